@@ -115,6 +115,7 @@ class EvalSettings:
     alpha_cbf: float | None = None
     max_step: float | None = None
     cbf_iters: int = 1
+    cbf_last_steps: int | None = None  # GADGET's CBF only at the last this many reverse steps (None = every step)
     mpd_lambda: float | None = None  # None = the GADGET CBF's lambda_cbf (see `mpd_guide`)
     mpd_guide_fraction: float = 0.25
     mpd_guide_iters: int = 5
@@ -259,7 +260,8 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
     if method != "mpd" and not mcfg.scene_conditioning:
         raise CheckpointError(f"{path}: GADGET needs a scene-conditioned model, this one has none (an MPD checkpoint?)")
     if method == "gadget":
-        cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_iters=s.cbf_iters)
+        cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_iters=s.cbf_iters,
+                            cbf_last_steps=s.cbf_last_steps)
         guide = gadget_guide(s)
     elif method == "gadget_nocbf":
         cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_last_steps=0)
@@ -724,6 +726,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--max-step", type=float, default=None,
                     help="trust region of the CBF / MPD step per waypoint (default: guidance.DEFAULT_MAX_STEP)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
+    ap.add_argument("--cbf-last-steps", type=int, default=None,
+                    help="apply GADGET's CBF only at the last this many reverse steps (default: every step, as the paper)")
+    ap.add_argument("--settings", type=pathlib.Path, default=None,
+                    help="JSON object of EvalSettings fields (e.g. a sweep's best.json 'settings'); its values "
+                         "override the corresponding flags")
     ap.add_argument("--mpd-lambda", type=float, default=None, help="MPD guidance step size (default: GADGET's lambda_cbf)")
     ap.add_argument("--mpd-guide-fraction", type=float, default=EvalSettings.mpd_guide_fraction)
     ap.add_argument("--mpd-guide-iters", type=int, default=EvalSettings.mpd_guide_iters)
@@ -748,14 +755,38 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"[eval] skipping mpd: no checkpoint at {a.mpd_checkpoint} (see --help)", flush=True)
         methods.remove("mpd")
     s = EvalSettings(samples=a.samples, seed=a.seed, steps=a.steps, lambda_cfg=a.lambda_cfg, lambda_cbf=a.lambda_cbf,
-                     eps=a.eps, alpha_cbf=a.alpha_cbf, max_step=a.max_step, cbf_iters=a.cbf_iters, mpd_lambda=a.mpd_lambda,
+                     eps=a.eps, alpha_cbf=a.alpha_cbf, max_step=a.max_step, cbf_iters=a.cbf_iters,
+                     cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
                      mpd_guide_fraction=a.mpd_guide_fraction, mpd_guide_iters=a.mpd_guide_iters,
                      birrt_time=a.birrt_time, bitstar_time=a.bitstar_time, simplify_time=a.simplify_time,
                      checkpoint=a.checkpoint, mpd_checkpoint=a.mpd_checkpoint)
+    if a.settings is not None:
+        s = apply_settings_file(s, a.settings)
     return evaluate(a.robot, problem_sets(a.robot, a.env, a.problems, a.name), methods, a.n, s, a.out,
                     workers=a.workers, fresh=a.fresh and not a.aggregate_only, plot=not a.no_plot,
                     progress=not a.quiet, stop_after=0 if a.aggregate_only else None,
                     command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
+
+
+def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:
+    """`s` with the fields given in the JSON object at `path` (a sweep's best.json: its "settings").
+
+    Raises:
+        ConfigurationError: unreadable file, not an object, or a key that is no EvalSettings field.
+    """
+    try:
+        d = json.loads(pathlib.Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigurationError(f"--settings {path}: cannot read a JSON object ({e})") from e
+    if isinstance(d, dict) and isinstance(d.get("settings"), dict):
+        d = d["settings"]
+    if not isinstance(d, dict):
+        raise ConfigurationError(f"--settings {path}: expected a JSON object of EvalSettings fields")
+    fields = {f.name for f in dataclasses.fields(EvalSettings)}
+    bad = sorted(set(d) - fields)
+    if bad:
+        raise ConfigurationError(f"--settings {path}: unknown field(s) {bad}; allowed: {sorted(fields)}")
+    return dataclasses.replace(s, **d)
 
 
 def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: list[str], n: int, s: EvalSettings,

@@ -287,8 +287,14 @@ def main(argv: list[str] | None = None) -> None:
             strip_voxels(f, args.strip_to / f.name)
         return
     if args.restore_voxels:
-        n = sum(restore_voxels(f, DataConfig.n_max) for f in sorted(args.out.glob("shard_*.npz")))
-        print(f"restored voxels in {n} shards")
+        files = sorted(args.out.glob("shard_*.npz"))
+        t0 = time.perf_counter()
+        if args.workers > 1 and len(files) > 1:
+            with mp.get_context("spawn").Pool(min(args.workers, len(files))) as pool:
+                n = sum(pool.starmap(restore_voxels, [(f, DataConfig.n_max) for f in files]))
+        else:
+            n = sum(restore_voxels(f, DataConfig.n_max) for f in files)
+        print(f"restored voxels in {n} of {len(files)} shards in {time.perf_counter() - t0:.1f} s")
         return
     if args.num_scenes < 1 or args.shard_size < 1 or args.problems_per_scene < 1 or args.horizon < 2:
         ap.error("--num-scenes, --shard-size, --problems-per-scene must be >= 1 and --horizon >= 2")
