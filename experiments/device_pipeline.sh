@@ -6,7 +6,9 @@
 #   bash experiments/device_pipeline.sh collect SEC  # wait up to SEC s (or until done), snapshot to $OUT
 #
 # Inputs carried into the checkout (ignored by git): .carry/whl/*.whl (cp312 mujoco, mujoco-core,
-# mujoco-mjx, ompl) and .carry/strip/ (the training shards without voxels: `make_data --strip-to`).
+# mujoco-mjx) and .carry/strip/ (the training shards without voxels: `make_data --strip-to`) with the
+# first call; .carry/whl2/*.whl (ompl) with the second (`collect` installs it), because all of it at
+# once exceeds the 64 MiB a call may carry. The OMPL stages wait until ompl imports.
 # Everything runs in a private copy of the checkout (/tmp/gj/repo), so the device tool's re-sync of the
 # working tree between calls cannot touch it; results go to /tmp/gj/repo/{results,checkpoints}.
 # Stages write `stage_<name>.done` markers; a deadline (DEADLINE_S after start) stops the evaluation.
@@ -39,10 +41,19 @@ export_ckpt() {  # export_ckpt RUN_DIR DEST: the last step's EMA weights + confi
     rm -rf "$dest" && mv "$dest.tmp" "$dest"
 }
 
+wait_ompl() {  # until the second call's ompl wheel is installed (at most 20 min)
+    for _ in $(seq 1 240); do
+        python3 -c "import ompl" 2>/dev/null && return 0
+        sleep 5
+    done
+    echo "ompl never arrived" >&2
+    return 1
+}
+
 pipeline() {
     local t0=$SECONDS
     cd "$R" || exit 1
-    export PYTHONPATH=$G/site:$R PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+    export PYTHONPATH=$G/site:$G/site2:$R PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
     mkdir -p logs results/device
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > logs/gpu.txt 2>&1
     lscpu > logs/lscpu.txt 2>&1
@@ -52,7 +63,7 @@ pipeline() {
     python3 -m experiments.make_data --out data/train --restore-voxels --workers 14 > logs/restore.log 2>&1
     touch $G/stage_data.done
     # OMPL baselines on 10 CPU cores, while the GPU trains
-    (python3 -m experiments.eval --robot panda --env all --method birrt,bitstar --n $OMPL_N --workers $WORKERS --no-plot \
+    (wait_ompl; python3 -m experiments.eval --robot panda --env all --method birrt,bitstar --n $OMPL_N --workers $WORKERS --no-plot \
         --quiet > logs/eval_ompl.log 2>&1; touch $G/stage_ompl.done) &
     # GADGET and the MPD prior (no scene conditioning), both on the GPU at once
     python3 -m experiments.train --data data/train --out runs/gadget_panda --preset small --batch $BATCH --lr 7e-4 \
@@ -77,6 +88,7 @@ print(' '.join(f'--{k} {v}' for k, v in (('num-steps', s.get('steps')), ('cbf-la
 ('lambda-cbf', s.get('lambda_cbf'))) if v is not None))")
     ls $G/stage_ompl.done > logs/ompl_state_at_bench.txt 2>&1
     [ -n "$SKIP_BENCH" ] || {
+    wait_ompl
     timeout 200 python3 -m experiments.bench_sampler --num-problems $BENCH_PROBLEMS $args --out results/device/bench_sampler_gpu.json \
         > logs/bench_sampler.log 2>&1
     timeout 120 python3 -m experiments.bench_train --presets small full --batch 256 --steps 20 \
@@ -114,6 +126,10 @@ run)
     pipeline
     ;;
 collect)
+    if [ -d .carry/whl2 ] && [ ! -d $G/site2 ]; then
+        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $G/site2.tmp \
+            .carry/whl2/*.whl && mv $G/site2.tmp $G/site2 && echo "installed .carry/whl2"
+    fi
     limit=${2:-540}
     for _ in $(seq 1 "$limit"); do
         [ -f $G/stage_all.done ] && break

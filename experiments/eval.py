@@ -79,7 +79,6 @@ from gadget_jax.collision import check_paths
 from gadget_jax.config import to_dict
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError, PlanningError
 from gadget_jax.guidance import DEFAULT_LAMBDA_CBF, GuideParams
-from gadget_jax.planners import plan_ompl, resample_path
 from gadget_jax.robot import Robot, load_robot
 from gadget_jax.sampler import SamplerConfig, sample_paths
 from gadget_jax.scene import Problem, load_problems, parse_problem
@@ -308,6 +307,8 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
 def _check_one(robot: Robot, prob: Problem, path: np.ndarray, resolution: float):
     """Check a (K, dof) polyline on max(PLANNER_WAYPOINTS, K) waypoints of the same polyline."""
     k = max(PLANNER_WAYPOINTS, 1 << (len(path) - 1).bit_length())
+    from gadget_jax.planners import resample_path  # OMPL is imported only for the planner methods
+
     dense = resample_path(path, k)  # K <= k: every vertex kept, the polyline is unchanged
     res = check_paths(robot, prob.scene, dense[None].astype(np.float32), resolution=resolution,
                       allowed_contacts=prob.allowed_contacts, batch_size=1)
@@ -333,6 +334,8 @@ def plan_problem(robot: Robot, prob: Problem, index: int, method: str, s: EvalSe
     _OMPL_SEEDED.append(True)
     t0 = time.perf_counter()
     try:
+        from gadget_jax.planners import plan_ompl
+
         r = plan_ompl(robot, prob.scene, prob.q_start, prob.q_goal, allowed_contacts=prob.allowed_contacts,
                       resolution=s.resolution, seed=seed, **kw)
     except PlanningError as e:
