@@ -77,7 +77,8 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
 def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_weights: str | None = None,
                   problems_path: str | None = None, robot_name: str = "panda", num_samples: int = 30,
                   num_steps: int | None = None, cbf_last_steps: int | None = None, lambda_cbf: float | None = None,
-                  full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0) -> dict[str, Any]:
+                  full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
+                  cbf_iters: int = 1) -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict."""
     import jax
 
@@ -97,7 +98,8 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     else:
         path = checkpoint or str(DEFAULT_CHECKPOINT)
         model, weights = load_model(path), path
-    cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps)
+    cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
+                        cbf_iters=cbf_iters)
     guide = GuideParams.create(lambda_cbf=lambda_cbf)
     problems = bench_problems(robot, num_problems, problems_path)
     key = jax.random.key(seed)
@@ -143,7 +145,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     return {"devices": [str(d) for d in jax.devices()], "platform": jax.default_backend(),
             "host": {"machine": platform.machine(), "cpus": os.cpu_count()}, "weights": weights,
             "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
-            "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps,
+            "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
                         "training_steps": model.cfg.diffusion.num_steps},
             "guide": {k: float(getattr(guide, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step")},
             "gadget": gadget, "rrtconnect": rrt}
@@ -161,13 +163,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--num-steps", type=int, default=None)
     ap.add_argument("--cbf-last-steps", type=int, default=None)
     ap.add_argument("--lambda-cbf", type=float, default=None)
+    ap.add_argument("--cbf-iters", type=int, default=1)
     ap.add_argument("--no-full-warmup", action="store_true")
     ap.add_argument("--ompl-time-limit", type=float, default=2.0)
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf,
-                        not args.no_full_warmup, args.ompl_time_limit)
+                        not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters)
     text = json.dumps(res, indent=1)
     if args.out:
         pathlib.Path(args.out).write_text(text)

@@ -13,7 +13,7 @@ import pytest
 
 from experiments import eval as ev
 from gadget_jax.config import ModelConfig
-from gadget_jax.errors import CheckpointError, GadgetError
+from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError
 from gadget_jax.model import GadgetNet, example_inputs, init_params
 from gadget_jax.scene import Problem, parse_scene
 
@@ -203,3 +203,36 @@ def test_diffusion_methods_plumbing(arm2, tmp_path, tiny_checkpoints):
     with pytest.raises(CheckpointError, match="scene conditioning"):
         ev.run_method("mpd", arm2, probs, tmp_path / "c", dataclasses.replace(s, mpd_checkpoint=s.checkpoint),
                       set_id="t", progress=False)
+
+
+def test_settings_file_overrides_and_rejects_unknown_fields(tmp_path):
+    f = tmp_path / "best.json"
+    f.write_text(json.dumps({"tag": "x", "settings": {"steps": 25, "cbf_last_steps": 5, "lambda_cbf": 2e9}}))
+    s = ev.apply_settings_file(ev.EvalSettings(samples=7), f)
+    assert (s.steps, s.cbf_last_steps, s.lambda_cbf, s.samples) == (25, 5, 2e9, 7)
+    f.write_text(json.dumps({"steps": 25, "lambda_typo": 1.0}))
+    with pytest.raises(ConfigurationError, match="lambda_typo"):
+        ev.apply_settings_file(S, f)
+    f.write_text("[1, 2]")
+    with pytest.raises(ConfigurationError, match="JSON object"):
+        ev.apply_settings_file(S, f)
+    with pytest.raises(ConfigurationError, match="cannot read"):
+        ev.apply_settings_file(S, tmp_path / "missing.json")
+
+
+def test_sweep_pick_best_ranks_by_sr_then_ci_then_time():
+    from experiments.sweep_guidance import pick_best
+
+    def row(tag, method, env, sr, ci, t):
+        return {"tag": tag, "method": method, "env": env, "sr": sr, "ci": ci, "time_mean": t, "n": 20,
+                "settings": {"steps": 100, "checkpoint": "ck", "mpd_checkpoint": "m", "cbf_last_steps": len(tag)}}
+
+    rows = [row("nocbf", "gadget_nocbf", "bin", 1.0, 0.0, 0.1), row("nocbf", "gadget_nocbf", "shelf", 1.0, 0.0, 0.1),
+            row("a", "gadget", "bin", 0.8, 0.05, 0.5), row("a", "gadget", "shelf", 0.6, 0.05, 0.5),
+            row("bb", "gadget", "bin", 0.7, 0.01, 0.2), row("bb", "gadget", "shelf", 0.7, 0.01, 0.2),
+            row("ccc", "gadget", "bin", 0.7, 0.01, 0.1), row("ccc", "gadget", "shelf", 0.7, 0.01, 0.1)]
+    best = pick_best(rows)
+    assert best["tag"] == "ccc"  # a ties on mean SR (0.7) but has the higher CI; bb ties on CI but is slower
+    assert "checkpoint" not in best["settings"] and best["settings"]["cbf_last_steps"] == 3
+    assert best["per_env"]["shelf"]["sr"] == 0.7
+    assert pick_best([r for r in rows if r["method"] == "gadget_nocbf"]) is None

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Session-2 device call 2 (one call, foreground, ends by DEADLINE_S): Table 1 on the GPU with the
+# committed checkpoints and the sweep's setting (results/sweep/best.json), the OMPL baselines on the
+# machine's CPU cores at the same time, then the GPU benchmarks. Results and logs go to $OUT/snap.tgz.
+#
+#   bash experiments/device_eval.sh      # carry .carry/whl (mujoco, mujoco-core, mujoco-mjx) and .carry/whl2 (ompl)
+#
+# Rounds of increasing n keep every method on the same first-n problems if the deadline cuts a round.
+set -u
+DEADLINE_S=${DEADLINE_S:-540}
+EVAL_UNTIL=${EVAL_UNTIL:-380}   # the diffusion rounds stop starting new problems here; benches follow
+ROUNDS=${ROUNDS:-100 200 300 500 1000}
+WORKERS=${WORKERS:-12}
+OUT=${OUT:-/tmp/out}
+t0=$SECONDS
+[ -n "${SKIP_INSTALL:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
+    .carry/whl/*.whl .carry/whl2/*.whl || exit 1
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+mkdir -p logs results/device "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > logs/gpu.txt 2>&1
+lscpu > logs/lscpu.txt 2>&1
+
+snapshot() {
+    tar czf "$OUT/snap.tgz" results/eval results/device logs 2>/dev/null
+}
+
+# OMPL baselines on the CPU cores (background, own rounds, killed at the deadline)
+(
+    for n in $ROUNDS; do
+        python3 -m experiments.eval --robot panda --env all --method birrt,bitstar --n "$n" --workers "$WORKERS" \
+            --no-plot --quiet >> logs/eval_ompl.log 2>&1
+        echo "ompl round n=$n ended at $((SECONDS - t0)) s" >> logs/eval_ompl.log
+    done
+) &
+ompl=$!
+
+for n in $ROUNDS; do
+    left=$((EVAL_UNTIL - (SECONDS - t0)))
+    [ $left -gt 20 ] || break
+    timeout $left python3 -m experiments.eval --robot panda --env all --method gadget,gadget_nocbf,mpd --n "$n" \
+        --settings results/sweep/best.json --no-plot --quiet >> logs/eval_diffusion.log 2>&1
+    echo "diffusion round n=$n ended at $((SECONDS - t0)) s (rc $?)" | tee -a logs/eval_diffusion.log
+    snapshot
+done
+
+args=$(python3 -c "import json; s=json.load(open('results/sweep/best.json'))['settings']; \
+print(' '.join(f'--{k} {v}' for k, v in (('num-steps', s.get('steps')), ('cbf-last-steps', s.get('cbf_last_steps')), \
+('lambda-cbf', s.get('lambda_cbf')), ('cbf-iters', s.get('cbf_iters'))) if v is not None))")
+left=$((DEADLINE_S - 60 - (SECONDS - t0)))
+[ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems 50 $args \
+    --out results/device/bench_sampler_gpu.json > logs/bench_sampler.log 2>&1
+echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
+snapshot
+left=$((DEADLINE_S - 15 - (SECONDS - t0)))
+[ $left -gt 30 ] && timeout $left python3 -m experiments.bench --only fk,check --mjx \
+    --out results/device/bench_gpu.json > logs/bench.log 2>&1
+echo "bench ended at $((SECONDS - t0)) s" | tee -a logs/bench.log
+kill $ompl 2>/dev/null; pkill -f "experiments.eval" 2>/dev/null
+sleep 2
+snapshot
+ls -la "$OUT"
