@@ -50,7 +50,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/sweep"))
     ap.add_argument("--configs", type=pathlib.Path, default=None,
                     help="JSON list of {tag, method, settings} to sweep instead of the lambda grid")
+    ap.add_argument("--table", type=pathlib.Path, default=None,
+                    help="only print the markdown table of an existing sweep.json (and write sweep.md beside it)")
     a = ap.parse_args(argv)
+    if a.table is not None:
+        out = json.loads(a.table.read_text())
+        text = sweep_table(out)
+        (a.table.parent / "sweep.md").write_text(text)
+        print(text)
+        return out
     sets = [(e, a.valsets / f"panda_{e}.json") for e in a.envs.split(",")]
     robot = load_robot("panda")  # one Robot for every setting: the sampler compiles once
     rows = []
@@ -74,11 +82,32 @@ def main(argv: list[str] | None = None) -> dict:
     out["best"] = best
     a.out.mkdir(parents=True, exist_ok=True)
     _write_json(a.out / "sweep.json", out)
+    (a.out / "sweep.md").write_text(sweep_table(out))
     if best is not None:
         _write_json(a.out / "best.json", best)
         print(f"best: {best['tag']} (mean SR {100 * best['mean_sr']:.1f} %, CI {100 * best['mean_ci']:.1f} %, "
               f"T {best['mean_time']:.2f} s) -> {a.out / 'best.json'}", flush=True)
     return out
+
+
+def sweep_table(out: dict) -> str:
+    """Markdown: one row per setting, SR / CI / mean T per environment, and the mean SR."""
+    rows = out["rows"]
+    envs = list(dict.fromkeys(r["env"] for r in rows))
+    tags = list(dict.fromkeys(r["tag"] for r in rows))
+    best = (out.get("best") or {}).get("tag")
+    head = "| setting | method | " + " | ".join(f"{e} SR / CI [%] / T [s]" for e in envs) + " | mean SR [%] |"
+    lines = [head, "| --- | --- | " + " | ".join("---" for _ in envs) + " | --- |"]
+    for tag in tags:
+        rs = {r["env"]: r for r in rows if r["tag"] == tag}
+        cells = [f"{100 * rs[e]['sr']:.0f} / {100 * rs[e]['ci']:.1f} / {rs[e]['time_mean']:.2f}" if e in rs else "-"
+                 for e in envs]
+        mean = sum(r["sr"] for r in rs.values()) / len(rs)
+        name = f"**{tag}**" if tag == best else tag
+        lines.append(f"| {name} | {next(iter(rs.values()))['method']} | " + " | ".join(cells) + f" | {100 * mean:.1f} |")
+    n = sorted({r["n"] for r in rows})
+    dev = out.get("devices", {})
+    return "\n".join(lines) + f"\n\nn = {n} validation problems per environment; devices: {json.dumps(dev)}\n"
 
 
 def _write_json(path: pathlib.Path, obj: object) -> None:
