@@ -25,7 +25,7 @@ from gadget_jax.errors import CheckpointError, GadgetError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
 from gadget_jax.robot import Robot, fk_spheres, fk_tcp, load_robot
-from gadget_jax.sampler import SamplerConfig
+from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, SamplerConfig
 from gadget_jax.scene import Problem, Scene, load_problems
 
 
@@ -43,7 +43,11 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="run or checkpoint directory")
     ap.add_argument("--num-samples", type=int, default=30)
     ap.add_argument("--num-steps", type=int, default=None, help="reverse steps (default: the K training steps)")
-    ap.add_argument("--cbf-last-steps", type=int, default=None, help="CBF only at the last N steps (default: all)")
+    ap.add_argument("--cbf-last-steps", type=_last_steps, default=RECOMMENDED_CBF_LAST_STEPS,
+                    help=f"CBF only at the last N reverse steps, or 'all' (the paper; default {RECOMMENDED_CBF_LAST_STEPS}, "
+                         f"chosen on the validation sets)")
+    ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS,
+                    help=f"CBF gradient iterations per step (default {RECOMMENDED_CBF_ITERS})")
     g = GuideParams.create()
     ap.add_argument("--lambda-cfg", type=float, default=float(g.lambda_cfg))
     ap.add_argument("--lambda-cbf", type=float, default=float(g.lambda_cbf))
@@ -54,9 +58,21 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seed", type=int, default=0)
 
 
+def _last_steps(text: str) -> int | None:
+    if text == "all":
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer or 'all', got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer or 'all', got {v}")
+    return v
+
+
 def sampler_from_args(args: argparse.Namespace, model: GadgetModel) -> tuple[SamplerConfig, GuideParams]:
     cfg = SamplerConfig(model=model.cfg, num_samples=args.num_samples, num_steps=args.num_steps,
-                        cbf_last_steps=args.cbf_last_steps)
+                        cbf_last_steps=args.cbf_last_steps, cbf_iters=args.cbf_iters)
     guide = GuideParams.create(lambda_cfg=args.lambda_cfg, lambda_cbf=args.lambda_cbf, eps=args.eps,
                                alpha_cbf=args.alpha_cbf, max_step=args.max_step)
     return cfg, guide

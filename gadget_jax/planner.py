@@ -180,7 +180,8 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
             joint goal by mink IK (`solve_ik`) from q_start, q_home, then random valid seeds, up to
             `ik_restarts` attempts, the first collision-free solution wins.
         model: the network (`load_model`).
-        cfg: sampler config; None = `SamplerConfig(model.cfg)`. Its `model` must equal `model.cfg`.
+        cfg: sampler config; None = `SamplerConfig.recommended(model.cfg)` (CBF at the last 10 of the K
+            steps, 3 iterations each). Its `model` must equal `model.cfg`.
         guide: guidance parameters; None = `GuideParams.create()`.
         key: PRNG key for sampling and IK restarts; None = `jax.random.key(0)`.
         allowed_contacts: (robot body, obstacle name) pairs that may touch (Scene only).
@@ -196,7 +197,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         ConfigurationError, SceneError: malformed input (module docstring).
     """
     t0 = time.perf_counter()
-    cfg = SamplerConfig(model=model.cfg) if cfg is None else cfg
+    cfg = SamplerConfig.recommended(model.cfg) if cfg is None else cfg
     if cfg.model != model.cfg:
         raise ConfigurationError("plan: cfg.model differs from model.cfg: " + "; ".join(diff_configs(cfg.model, model.cfg)))
     if (q_goal is None) == (goal_pose is None):

@@ -74,6 +74,14 @@ from gadget_jax.scene import Scene, SceneArrays, scene_arrays
 from gadget_jax.schedule import Schedule, cosine_alphas_cumprod, make_schedule, posterior_mean, predict_x0
 from gadget_jax.voxels import VoxelSet
 
+# The recommended CBF window, chosen on the validation sets (never the test sets) with the shipped
+# checkpoint: `results/sweep/sweep.md` (20 problems per environment, one H100, session 2). The CBF step
+# at the last 10 of the K = 100 reverse steps with 3 gradient iterations each gave a mean SR of 81.7 %
+# (shelf 60, bin 95, spheres 90) against 73.3 % for the paper's single CBF step at every reverse step
+# (55 / 80 / 85) and 38.3 % without CBF, at 0.15 s vs 0.18-0.24 s a query.
+RECOMMENDED_CBF_LAST_STEPS = 10
+RECOMMENDED_CBF_ITERS = 3
+
 
 @dataclasses.dataclass(frozen=True)
 class SamplerConfig:
@@ -110,6 +118,13 @@ class SamplerConfig:
             raise ConfigurationError(f"SamplerConfig.cbf_iters must be >= 1, got {self.cbf_iters}")
         if self.cbf_batch_size is not None and self.cbf_batch_size < 1:
             raise ConfigurationError(f"SamplerConfig.cbf_batch_size must be >= 1 or None, got {self.cbf_batch_size}")
+
+    @staticmethod
+    def recommended(model: ModelConfig, **overrides) -> SamplerConfig:
+        """The validated default: CBF at the last `RECOMMENDED_CBF_LAST_STEPS` steps with
+        `RECOMMENDED_CBF_ITERS` iterations (see their comment); `overrides` are other fields."""
+        kw = {"cbf_last_steps": RECOMMENDED_CBF_LAST_STEPS, "cbf_iters": RECOMMENDED_CBF_ITERS, **overrides}
+        return SamplerConfig(model=model, **kw)
 
     @property
     def steps(self) -> int:
