@@ -10,9 +10,12 @@ Problems: ``--env`` picks the held-out sets ``data/testsets/<robot>_<env>.json``
 
 Methods (``--method``, comma-separated; default all but ``linear``):
 
-* ``gadget``: the checkpoint (``--checkpoint``) with CFG (``--lambda-cfg``) and CBF shaping at
-  every reverse step (``--lambda-cbf``, ``--eps``, ``--alpha-cbf``, ``--max-step``; defaults: those of
-  `gadget_jax.guidance`), ``--samples`` paths per query.
+* ``gadget``: the checkpoint (``--checkpoint``) with CFG (``--lambda-cfg``) and CBF shaping
+  (``--lambda-cbf``, ``--eps``, ``--alpha-cbf``, ``--max-step``; defaults: those of
+  `gadget_jax.guidance`) at the last ``--cbf-last-steps`` reverse steps (``all`` = every step, as in
+  the paper) with ``--cbf-iters`` gradient iterations each (defaults: `SamplerConfig.recommended`,
+  chosen on the validation sets), ``--samples`` paths per query. ``--settings FILE`` takes all of
+  these from a sweep's ``best.json`` (`experiments.sweep_guidance`).
 * ``gadget_nocbf``: the same without CBF (lambda_cbf = 0, and the CBF term is not computed at all).
 * ``mpd``: Motion Planning Diffusion (Carvalho et al. 2023): the same denoiser family trained on the
   same data without scene conditioning (``--mpd-checkpoint``, ``experiments.train --no-scene``), no
@@ -80,7 +83,7 @@ from gadget_jax.config import to_dict
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError, PlanningError
 from gadget_jax.guidance import DEFAULT_LAMBDA_CBF, GuideParams
 from gadget_jax.robot import Robot, load_robot
-from gadget_jax.sampler import SamplerConfig, sample_paths
+from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, SamplerConfig, sample_paths
 from gadget_jax.scene import Problem, load_problems, parse_problem
 from gadget_jax.voxels import scene_voxels
 
@@ -113,8 +116,8 @@ class EvalSettings:
     eps: float | None = None  # None: the `GuideParams.create` defaults, for these four
     alpha_cbf: float | None = None
     max_step: float | None = None
-    cbf_iters: int = 1
-    cbf_last_steps: int | None = None  # GADGET's CBF only at the last this many reverse steps (None = every step)
+    cbf_iters: int = RECOMMENDED_CBF_ITERS
+    cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS  # GADGET's CBF only at the last this many steps (None = every step)
     mpd_lambda: float | None = None  # None = the GADGET CBF's lambda_cbf (see `mpd_guide`)
     mpd_guide_fraction: float = 0.25
     mpd_guide_iters: int = 5
@@ -729,8 +732,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--max-step", type=float, default=None,
                     help="trust region of the CBF / MPD step per waypoint (default: guidance.DEFAULT_MAX_STEP)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
-    ap.add_argument("--cbf-last-steps", type=int, default=None,
-                    help="apply GADGET's CBF only at the last this many reverse steps (default: every step, as the paper)")
+    ap.add_argument("--cbf-last-steps", type=_last_steps, default=EvalSettings.cbf_last_steps,
+                    help="apply GADGET's CBF only at the last this many reverse steps, or 'all' (the paper) "
+                         f"(default {EvalSettings.cbf_last_steps}: gadget_jax.sampler.RECOMMENDED_CBF_LAST_STEPS)")
     ap.add_argument("--settings", type=pathlib.Path, default=None,
                     help="JSON object of EvalSettings fields (e.g. a sweep's best.json 'settings'); its values "
                          "override the corresponding flags")
@@ -769,6 +773,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     workers=a.workers, fresh=a.fresh and not a.aggregate_only, plot=not a.no_plot,
                     progress=not a.quiet, stop_after=0 if a.aggregate_only else None,
                     command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
+
+
+def _last_steps(text: str) -> int | None:
+    """--cbf-last-steps: a non-negative integer or 'all' (None: every step)."""
+    if text == "all":
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer or 'all', got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer or 'all', got {v}")
+    return v
 
 
 def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:
