@@ -9,9 +9,11 @@ clearance) and writes `demo.png`: the scene, the arm's collision spheres along t
 TCP trace and the other samples' traces (green valid, grey invalid). Exits with status 2 and a hint
 to run `make train` when the checkpoint is missing (never falls back to random weights).
 
-Steps: on an accelerator the full sampler (K reverse steps, CBF at every step); on a CPU, unless
---num-steps / --cbf-last-steps say otherwise, `CPU_STEPS` respaced steps with CBF at the last
-`CPU_CBF_STEPS` (the full sampler takes ~2 minutes a query on a 2-core CPU).
+Steps: on an accelerator the recommended sampler (`SamplerConfig.recommended`: K = 100 reverse steps,
+CBF at the last 10 with 3 iterations each, ~0.15 s a query on an H100); on a CPU, unless --num-steps
+is given, `CPU_STEPS` respaced steps with CBF at the last `CPU_CBF_STEPS` (3 iterations each): about
+3.5 s of sampling plus up to 5 s of checking a query on this 2-core CPU, where the recommended one
+takes 12-14 s of sampling (measured with `experiments.sweep_guidance` on 4 validation shelves).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from gadget_jax.robot import load_robot
     from gadget_jax.scenegen import generate_scene_with_regions
 
-    if jax.default_backend() == "cpu" and args.num_steps is None and args.cbf_last_steps is None:
+    if jax.default_backend() == "cpu" and args.num_steps is None:
         args.num_steps, args.cbf_last_steps = CPU_STEPS, CPU_CBF_STEPS
     robot = load_robot("panda")
     scene, regions = generate_scene_with_regions("shelf", args.seed)
