@@ -51,6 +51,10 @@ left=$((DEADLINE_S - 60 - (SECONDS - t0)))
     --out results/device/bench_sampler_gpu.json > logs/bench_sampler.log 2>&1
 echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
 snapshot
+left=$((DEADLINE_S - 75 - (SECONDS - t0)))
+[ $left -gt 20 ] && timeout $left python3 -m experiments.bench_train --presets small --batch 256 --steps 30 \
+    > logs/bench_train.log 2>&1
+echo "bench_train ended at $((SECONDS - t0)) s" | tee -a logs/bench_train.log
 left=$((DEADLINE_S - 15 - (SECONDS - t0)))
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench --only fk,check --mjx \
     --out results/device/bench_gpu.json > logs/bench.log 2>&1
