@@ -77,6 +77,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from experiments.plan import last_steps_arg
 from gadget_jax import checkpoint, metrics
 from gadget_jax.collision import check_paths
 from gadget_jax.config import to_dict
@@ -732,7 +733,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--max-step", type=float, default=None,
                     help="trust region of the CBF / MPD step per waypoint (default: guidance.DEFAULT_MAX_STEP)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
-    ap.add_argument("--cbf-last-steps", type=_last_steps, default=EvalSettings.cbf_last_steps,
+    ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=EvalSettings.cbf_last_steps,
                     help="apply GADGET's CBF only at the last this many reverse steps, or 'all' (the paper) "
                          f"(default {EvalSettings.cbf_last_steps}: gadget_jax.sampler.RECOMMENDED_CBF_LAST_STEPS)")
     ap.add_argument("--settings", type=pathlib.Path, default=None,
@@ -773,19 +774,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     workers=a.workers, fresh=a.fresh and not a.aggregate_only, plot=not a.no_plot,
                     progress=not a.quiet, stop_after=0 if a.aggregate_only else None,
                     command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
-
-
-def _last_steps(text: str) -> int | None:
-    """--cbf-last-steps: a non-negative integer or 'all' (None: every step)."""
-    if text == "all":
-        return None
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer or 'all', got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer or 'all', got {v}")
-    return v
 
 
 def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:

@@ -43,7 +43,7 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="run or checkpoint directory")
     ap.add_argument("--num-samples", type=int, default=30)
     ap.add_argument("--num-steps", type=int, default=None, help="reverse steps (default: the K training steps)")
-    ap.add_argument("--cbf-last-steps", type=_last_steps, default=RECOMMENDED_CBF_LAST_STEPS,
+    ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=RECOMMENDED_CBF_LAST_STEPS,
                     help=f"CBF only at the last N reverse steps, or 'all' (the paper; default {RECOMMENDED_CBF_LAST_STEPS}, "
                          f"chosen on the validation sets)")
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS,
@@ -58,7 +58,8 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seed", type=int, default=0)
 
 
-def _last_steps(text: str) -> int | None:
+def last_steps_arg(text: str) -> int | None:
+    """argparse type of --cbf-last-steps: a non-negative integer, or 'all' (None: every step)."""
     if text == "all":
         return None
     try:
