@@ -27,7 +27,7 @@ snapshot() {
 # OMPL baselines on the CPU cores (background, own rounds, killed at the deadline)
 (
     for n in $ROUNDS; do
-        python3 -m experiments.eval --robot panda --env all --method birrt,bitstar --n "$n" --workers "$WORKERS" \
+        JAX_PLATFORMS=cpu python3 -m experiments.eval --robot panda --env all --method birrt,bitstar --n "$n" --workers "$WORKERS" \
             --no-plot --quiet >> logs/eval_ompl.log 2>&1
         echo "ompl round n=$n ended at $((SECONDS - t0)) s" >> logs/eval_ompl.log
     done
