@@ -523,6 +523,7 @@ def summarize_method(records: list[dict[str, Any]]) -> dict[str, Any]:
     comp = [r["compile_s"] for r in records if r.get("compile_s") is not None]
     agg["compile_s"] = {"count": len(comp), "total": float(sum(comp)), "first": comp[0] if comp else None}
     agg["d_min_inf"] = sum(1 for r in records if r["success"] and r.get("d_min_inf"))
+    agg["timed_on"] = sorted({r["device"] for r in records if r.get("device")})  # from the records, not this run
     return agg
 
 
@@ -617,9 +618,13 @@ def render_tables(summary: dict[str, Any]) -> str:
     by_device: dict[str, list[str]] = {}
     for e in envs:
         for m, entry in summary["envs"][e]["methods"].items():
+            timed = entry.get("aggregate", {}).get("timed_on")
+            if not entry.get("aggregate", {}).get("n"):
+                continue  # no records yet: nothing was timed
             dev = entry.get("devices") or summary.get("devices", {})
-            text = (f"JAX on {', '.join(dev.get('jax_devices', []))} ({dev.get('jax_backend')}), host CPU {dev.get('cpu')} "
-                    f"({dev.get('cpu_count')} logical cores)")
+            text = ("timed on " + " + ".join(timed)) if timed else (
+                f"JAX on {', '.join(dev.get('jax_devices', []))} ({dev.get('jax_backend')}), host CPU {dev.get('cpu')} "
+                f"({dev.get('cpu_count')} logical cores)")
             if f"{e}/{LABELS[m]}" not in by_device.setdefault(text, []):
                 by_device[text].append(f"{e}/{LABELS[m]}")
     out += [""] + [f"Devices: {text}: {', '.join(runs)}." for text, runs in by_device.items()]
