@@ -200,3 +200,23 @@ def test_two_pass_check_agrees_with_check_paths(arm2, one_sphere, voxels):
     ok = got.valid
     np.testing.assert_allclose(got.min_scene_distance[ok], want.min_scene_distance[ok], atol=1e-6)
     assert np.all(got.min_scene_distance >= want.min_scene_distance - 1e-6)  # upper bounds where rejected
+
+
+def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
+    """Scenes with other obstacle counts or orders in one capacity bucket reuse the compiled check
+    (the obstacle ids are static reporting fields and must not reach the jit cache key)."""
+    from gadget_jax.collision import check_paths_arrays
+    from gadget_jax.sampler import check_samples
+    from gadget_jax.scene import parse_scene
+
+    def scene(n, offset):
+        return parse_scene({"obstacles": [{"type": "sphere", "position": [0.3 + 0.05 * i + offset, 0.4, 0.1],
+                                           "radius": 0.03} for i in range(n)]})
+
+    u = np.linspace(0.0, 1.0, 8)[None, :, None]
+    paths = (np.array([0.0, 0.3]) + u * np.array([[0.02, 0.0], [0.0, -0.02]])[:, None]).astype(np.float32)
+    check_samples(arm2, paths, voxels, scene(5, 0.0))  # compiles (capacity bucket 8, one substep)
+    before = check_paths_arrays._cache_size()
+    for n, off in ((6, 0.01), (7, 0.02), (8, 0.03)):
+        check_samples(arm2, paths, voxels, scene(n, off))
+    assert check_paths_arrays._cache_size() == before
