@@ -67,6 +67,8 @@ def resolve(path: str | os.PathLike) -> tuple[pathlib.Path, int]:
     if not p.is_dir():
         raise CheckpointError(f"no checkpoint at {p}: directory does not exist")
     if (p / "model_config").is_dir() and p.name.isdigit():
+        if not _finished(p):
+            raise CheckpointError(f"{p}: an unfinished checkpoint step (no model_config/metadata or params_ema/_METADATA)")
         return p.parent, int(p.name)
     root = p / CHECKPOINT_SUBDIR if (p / CHECKPOINT_SUBDIR).is_dir() else p
     step = latest_step(root)
@@ -80,8 +82,14 @@ def latest_step(directory: str | os.PathLike) -> int | None:
     d = pathlib.Path(directory).absolute()
     if not d.is_dir():
         return None
-    steps = [int(c.name) for c in d.iterdir() if c.is_dir() and c.name.isdigit() and (c / "model_config").is_dir()]
+    steps = [int(c.name) for c in d.iterdir() if c.is_dir() and c.name.isdigit() and _finished(c)]
     return max(steps) if steps else None
+
+
+def _finished(step_dir: pathlib.Path) -> bool:
+    """A step directory whose config and EMA weights were both written (an interrupted save, or a
+    copy that kept a deleted step's folders, has neither file)."""
+    return (step_dir / "model_config" / "metadata").is_file() and (step_dir / "params_ema" / "_METADATA").is_file()
 
 
 def read_model_config(path: str | os.PathLike) -> ModelConfig:

@@ -84,6 +84,17 @@ def test_unfinished_save_is_ignored(saved, tmp_path):
     assert cfg == CFG
 
 
+def test_stale_step_folders_are_ignored(saved, tmp_path):
+    """A newer step holding only empty folders (a sync that kept a deleted checkpoint's directories)
+    is not taken for the latest checkpoint, and naming it gives the documented error."""
+    run = _copy(saved, tmp_path)
+    for sub in ("model_config", "params_ema/d"):
+        (run / "checkpoints" / "23000" / sub).mkdir(parents=True)
+    assert ckpt.resolve(run) == ((run / "checkpoints").absolute(), 7)
+    with pytest.raises(CheckpointError, match="unfinished checkpoint step"):
+        ckpt.resolve(run / "checkpoints" / "23000")
+
+
 def test_corrupt_checkpoint_raises(saved, tmp_path):
     run = _copy(saved, tmp_path)
     step = run / "checkpoints" / "7"
