@@ -236,3 +236,16 @@ def test_sweep_pick_best_ranks_by_sr_then_ci_then_time():
     assert "checkpoint" not in best["settings"] and best["settings"]["cbf_last_steps"] == 3
     assert best["per_env"]["shelf"]["sr"] == 0.7
     assert pick_best([r for r in rows if r["method"] == "gadget_nocbf"]) is None
+
+
+def test_sweep_table_marks_the_best_and_averages_sr():
+    from experiments.sweep_guidance import sweep_table
+
+    rows = [{"tag": t, "method": "gadget", "env": e, "sr": sr, "ci": 0.01, "time_mean": 0.2, "n": 20}
+            for t, e, sr in (("a", "bin", 1.0), ("a", "shelf", 0.5), ("b", "bin", 0.5), ("b", "shelf", 0.5))]
+    text = sweep_table({"rows": rows, "best": {"tag": "a"}, "devices": {"jax_backend": "cpu"}})
+    lines = text.splitlines()
+    assert lines[0].startswith("| setting | method | bin SR") and "shelf SR" in lines[0]
+    assert lines[2].startswith("| **a** |") and lines[2].endswith("| 75.0 |")
+    assert lines[3].startswith("| b |") and lines[3].endswith("| 50.0 |")
+    assert "n = [20]" in text
