@@ -38,6 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from experiments.plan import last_steps_arg
+from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS
+
 TEST_SETS = ("data/testsets/panda_shelf.json", "data/testsets/panda_bin.json", "data/testsets/panda_spheres.json")
 GENERATED_SEED_BASE = 10_000_000
 
@@ -76,9 +79,10 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
 
 def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_weights: str | None = None,
                   problems_path: str | None = None, robot_name: str = "panda", num_samples: int = 30,
-                  num_steps: int | None = None, cbf_last_steps: int | None = None, lambda_cbf: float | None = None,
+                  num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
+                  lambda_cbf: float | None = None,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
-                  cbf_iters: int = 1) -> dict[str, Any]:
+                  cbf_iters: int = RECOMMENDED_CBF_ITERS) -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict."""
     import jax
 
@@ -161,9 +165,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--robot", default="panda")
     ap.add_argument("--num-samples", type=int, default=30)
     ap.add_argument("--num-steps", type=int, default=None)
-    ap.add_argument("--cbf-last-steps", type=int, default=None)
+    ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=RECOMMENDED_CBF_LAST_STEPS,
+                    help="CBF at the last N reverse steps, or 'all' (default: SamplerConfig.recommended)")
     ap.add_argument("--lambda-cbf", type=float, default=None)
-    ap.add_argument("--cbf-iters", type=int, default=1)
+    ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS)
     ap.add_argument("--no-full-warmup", action="store_true")
     ap.add_argument("--ompl-time-limit", type=float, default=2.0)
     ap.add_argument("--out", default=None, help="also write the result JSON here")
