@@ -44,7 +44,7 @@ for n in $ROUNDS; do
 done
 
 args=$(python3 -c "import json; s=json.load(open('results/sweep/best.json'))['settings']; \
-print(' '.join(f'--{k} {v}' for k, v in (('num-steps', s.get('steps')), ('cbf-last-steps', s.get('cbf_last_steps')), \
+print(' '.join(f'--{k} {v}' for k, v in (('num-steps', s.get('steps')), ('cbf-last-steps', 'all' if s.get('cbf_last_steps') is None else s['cbf_last_steps']), \
 ('lambda-cbf', s.get('lambda_cbf')), ('cbf-iters', s.get('cbf_iters'))) if v is not None))")
 left=$((DEADLINE_S - 60 - (SECONDS - t0)))
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems 50 $args \
