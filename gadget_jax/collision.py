@@ -160,10 +160,21 @@ def _check_one_path(robot: Robot, arrays: SceneArrays, allow: AllowMask, x: jax.
     return wp, seg, inside, jnp.min(d_all), jnp.min(d_scene)
 
 
-@functools.partial(jax.jit, static_argnames=("num_substeps", "batch_size"))
 def check_paths_arrays(robot: Robot, arrays: SceneArrays, allow: AllowMask, paths: jax.Array,
                        num_substeps: int, batch_size: int = 8) -> CheckResult:
-    """Jitted core of `check_paths` for (B, T, nq) paths and a static number of substeps per segment."""
+    """Core of `check_paths` for (B, T, nq) paths and a static number of substeps per segment.
+
+    The obstacle ids of `arrays` are static pytree fields used only for reporting: they are dropped
+    before the jitted call, so that every scene of one capacity bucket shares one compilation instead
+    of one per id layout (with them, nearly every new scene recompiled).
+    """
+    return _check_paths_jit(robot, arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=()), allow, paths,
+                            num_substeps, batch_size)
+
+
+@functools.partial(jax.jit, static_argnames=("num_substeps", "batch_size"))
+def _check_paths_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, paths: jax.Array,
+                     num_substeps: int, batch_size: int) -> CheckResult:
     wp, seg, inside, dmin, dscene = jax.lax.map(
         lambda x: _check_one_path(robot, arrays, allow, x, num_substeps), paths, batch_size=batch_size)
     valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(seg, axis=1)
@@ -221,9 +232,6 @@ def check_paths(robot: Robot, scene: Scene | SceneArrays, paths, *, resolution: 
         n = 1
     else:
         n = substeps_for(arr, resolution)
-    # the obstacle ids are static pytree fields used only for reporting: dropped, so that scenes of
-    # one capacity share one compilation instead of one per id layout
-    arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
     res = check_paths_arrays(robot, arrays, allow, jnp.asarray(arr), n, batch_size=min(batch_size, arr.shape[0]))
     res = jax.tree.map(np.asarray, res)
     if paths is not None and np.asarray(paths).shape[-2] == 1:

@@ -401,9 +401,6 @@ def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scen
             if allowed_contacts:
                 raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
             arrays, allow = scene, no_allow_mask(robot, scene)
-        # the obstacle ids are static pytree fields (reporting only): dropped so that every scene of one
-        # capacity bucket shares one compilation (with them, nearly every new scene recompiled the check)
-        arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
         run = lambda x, n: check_paths_arrays(robot, arrays, allow, jnp.asarray(x), n, batch_size=len(x))  # noqa: E731
     else:
         if allowed_contacts:

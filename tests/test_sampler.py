@@ -205,7 +205,7 @@ def test_two_pass_check_agrees_with_check_paths(arm2, one_sphere, voxels):
 def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     """Scenes with other obstacle counts or orders in one capacity bucket reuse the compiled check
     (the obstacle ids are static reporting fields and must not reach the jit cache key)."""
-    from gadget_jax.collision import check_paths_arrays
+    from gadget_jax.collision import _check_paths_jit
     from gadget_jax.sampler import check_samples
     from gadget_jax.scene import parse_scene
 
@@ -216,7 +216,7 @@ def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     u = np.linspace(0.0, 1.0, 8)[None, :, None]
     paths = (np.array([0.0, 0.3]) + u * np.array([[0.02, 0.0], [0.0, -0.02]])[:, None]).astype(np.float32)
     check_samples(arm2, paths, voxels, scene(5, 0.0))  # compiles (capacity bucket 8, one substep)
-    before = check_paths_arrays._cache_size()
+    before = _check_paths_jit._cache_size()
     for n, off in ((6, 0.01), (7, 0.02), (8, 0.03)):
         check_samples(arm2, paths, voxels, scene(n, off))
-    assert check_paths_arrays._cache_size() == before
+    assert _check_paths_jit._cache_size() == before
