@@ -77,6 +77,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from experiments.machine import cpu_model
 from experiments.plan import last_steps_arg
 from gadget_jax import checkpoint, metrics
 from gadget_jax.collision import check_paths
@@ -533,17 +534,9 @@ def summarize_method(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 def devices_record() -> dict[str, Any]:
     """Accelerator (jax.devices()) and host CPU of this run."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     devs = jax.devices()
     return {"jax_backend": jax.default_backend(), "jax_devices": [d.device_kind for d in devs],
-            "jax_version": jax.__version__, "cpu": cpu, "cpu_count": os.cpu_count(), "host": platform.node()}
+            "jax_version": jax.__version__, "cpu": cpu_model(), "cpu_count": os.cpu_count(), "host": platform.node()}
 
 
 def device_tag(method: str) -> str:
