@@ -82,8 +82,10 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                   num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
                   lambda_cbf: float | None = None,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
-                  cbf_iters: int = RECOMMENDED_CBF_ITERS) -> dict[str, Any]:
-    """Run the benchmark (module docstring) and return its results as a dict."""
+                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None) -> dict[str, Any]:
+    """Run the benchmark (module docstring) and return its results as a dict.
+
+    `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cbf=lambda_cbf)` when given."""
     import jax
 
     from gadget_jax.config import ModelConfig
@@ -104,7 +106,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
         model, weights = load_model(path), path
     cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
                         cbf_iters=cbf_iters)
-    guide = GuideParams.create(lambda_cbf=lambda_cbf)
+    guide = GuideParams.create(lambda_cbf=lambda_cbf) if guide is None else guide
     problems = bench_problems(robot, num_problems, problems_path)
     key = jax.random.key(seed)
 
@@ -171,11 +173,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS)
     ap.add_argument("--no-full-warmup", action="store_true")
     ap.add_argument("--ompl-time-limit", type=float, default=2.0)
+    ap.add_argument("--settings", type=pathlib.Path, default=None,
+                    help="JSON of experiments.eval EvalSettings fields (a sweep's best.json): its samples, steps, "
+                         "CBF window and guidance values replace the flags above")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
+    guide = None
+    if args.settings is not None:
+        from experiments.eval import EvalSettings, apply_settings_file, gadget_guide
+
+        s = apply_settings_file(EvalSettings(), args.settings)
+        args.num_samples, args.num_steps, args.cbf_last_steps, args.cbf_iters = (
+            s.samples, s.steps, s.cbf_last_steps, s.cbf_iters)
+        guide = gadget_guide(s)
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf,
-                        not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters)
+                        not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide)
     text = json.dumps(res, indent=1)
     if args.out:
         pathlib.Path(args.out).write_text(text)

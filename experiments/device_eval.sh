@@ -43,11 +43,8 @@ for n in $ROUNDS; do
     snapshot
 done
 
-args=$(python3 -c "import json; s=json.load(open('results/sweep/best.json'))['settings']; \
-print(' '.join(f'--{k} {v}' for k, v in (('num-steps', s.get('steps')), ('cbf-last-steps', 'all' if s.get('cbf_last_steps') is None else s['cbf_last_steps']), \
-('lambda-cbf', s.get('lambda_cbf')), ('cbf-iters', s.get('cbf_iters'))) if v is not None))")
 left=$((DEADLINE_S - 60 - (SECONDS - t0)))
-[ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems 50 $args \
+[ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems 50 --settings results/sweep/best.json \
     --out results/device/bench_sampler_gpu.json > logs/bench_sampler.log 2>&1
 echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
 snapshot

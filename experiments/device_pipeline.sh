@@ -82,14 +82,10 @@ pipeline() {
     # no sweep result (it failed): the paper's configuration, CBF at every one of the K steps
     [ -f results/sweep/best.json ] || echo '{"tag": "fallback_paper", "settings": {"steps": 100}}' > results/sweep/best.json
     # GPU benchmarks (nothing else on the GPU now; OMPL may still hold CPU cores: recorded in the log)
-    local args
-    args=$(python3 -c "import json; s=json.load(open('results/sweep/best.json'))['settings']; \
-print(' '.join(f'--{k} {v}' for k, v in (('num-steps', s.get('steps')), ('cbf-last-steps', s.get('cbf_last_steps')), \
-('lambda-cbf', s.get('lambda_cbf'))) if v is not None))")
     ls $G/stage_ompl.done > logs/ompl_state_at_bench.txt 2>&1
     [ -n "$SKIP_BENCH" ] || {
     wait_ompl
-    timeout 200 python3 -m experiments.bench_sampler --num-problems $BENCH_PROBLEMS $args --out results/device/bench_sampler_gpu.json \
+    timeout 200 python3 -m experiments.bench_sampler --num-problems $BENCH_PROBLEMS --settings results/sweep/best.json --out results/device/bench_sampler_gpu.json \
         > logs/bench_sampler.log 2>&1
     timeout 120 python3 -m experiments.bench_train --presets small full --batch 256 --steps 20 \
         > logs/bench_train.log 2>&1
