@@ -77,38 +77,9 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
     return out
 
 
-def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_weights: str | None = None,
-                  problems_path: str | None = None, robot_name: str = "panda", num_samples: int = 30,
-                  num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
-                  lambda_cbf: float | None = None,
-                  full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
-                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None) -> dict[str, Any]:
-    """Run the benchmark (module docstring) and return its results as a dict.
-
-    `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cbf=lambda_cbf)` when given."""
-    import jax
-
-    from gadget_jax.config import ModelConfig
-    from gadget_jax.guidance import GuideParams
-    from gadget_jax.model import init_params
-    from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, load_model, plan
-    from gadget_jax.planners import plan_ompl
-    from gadget_jax.robot import load_robot
-    from gadget_jax.sampler import SamplerConfig
-
-    print(f"jax.devices(): {jax.devices()}", file=sys.stderr)
-    robot = load_robot(robot_name)
-    if random_weights:
-        mc = getattr(ModelConfig, random_weights)()
-        model, weights = GadgetModel(params=init_params(mc, jax.random.key(seed)), cfg=mc), f"random {random_weights}"
-    else:
-        path = checkpoint or str(DEFAULT_CHECKPOINT)
-        model, weights = load_model(path), path
-    cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
-                        cbf_iters=cbf_iters)
-    guide = GuideParams.create(lambda_cbf=lambda_cbf) if guide is None else guide
-    problems = bench_problems(robot, num_problems, problems_path)
-    key = jax.random.key(seed)
+def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, plan) -> dict[str, Any]:
+    """Latency of `plan` with (cfg, guide) on every problem: one warm-up pass (all problems, or the
+    first only), then the timed pass."""
 
     def run(pr):
         t = time.perf_counter()
@@ -135,6 +106,58 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
               "clearance_median": float(np.median(clear)) if clear else None,
               "breakdown_median_s": {k: float(np.median(v)) for k, v in parts.items()},
               "compile_s": first - float(np.median(lat))}
+    return gadget
+
+
+def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_weights: str | None = None,
+                  problems_path: str | None = None, robot_name: str = "panda", num_samples: int = 30,
+                  num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
+                  lambda_cbf: float | None = None,
+                  full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
+                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None,
+                  variants: tuple[tuple[str, dict[str, Any], Any], ...] = ()) -> dict[str, Any]:
+    """Run the benchmark (module docstring) and return its results as a dict.
+
+    `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cbf=lambda_cbf)` when given.
+    `variants`: further GADGET settings timed on the same problems in the same run, each
+    (tag, `SamplerConfig` fields, `GuideParams`); results under ``variants[tag]`` (same keys as
+    ``gadget``)."""
+    import jax
+
+    from gadget_jax.config import ModelConfig
+    from gadget_jax.guidance import GuideParams
+    from gadget_jax.model import init_params
+    from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, load_model, plan
+    from gadget_jax.planners import plan_ompl
+    from gadget_jax.robot import load_robot
+    from gadget_jax.sampler import SamplerConfig
+
+    print(f"jax.devices(): {jax.devices()}", file=sys.stderr)
+    robot = load_robot(robot_name)
+    if random_weights:
+        mc = getattr(ModelConfig, random_weights)()
+        model, weights = GadgetModel(params=init_params(mc, jax.random.key(seed)), cfg=mc), f"random {random_weights}"
+    else:
+        path = checkpoint or str(DEFAULT_CHECKPOINT)
+        model, weights = load_model(path), path
+    cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
+                        cbf_iters=cbf_iters)
+    guide = GuideParams.create(lambda_cbf=lambda_cbf) if guide is None else guide
+    problems = bench_problems(robot, num_problems, problems_path)
+    key = jax.random.key(seed)
+
+    def time_gadget(cfg, guide) -> dict[str, Any]:
+        return _time_gadget(robot, model, cfg, guide, key, problems, full_warmup, plan)
+
+    gadget = time_gadget(cfg, guide)
+    timed_variants = {}
+    for tag, fields, g in variants:
+        vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, **fields)
+        timed_variants[tag] = {"sampler": {"num_steps": vcfg.steps, "cbf_last_steps": vcfg.cbf_last_steps,
+                                           "cbf_iters": vcfg.cbf_iters},
+                               "guide": {k: float(getattr(g, k)) for k in ("lambda_cfg", "lambda_cbf", "eps",
+                                                                            "alpha_cbf", "max_step")},
+                               **time_gadget(vcfg, g)}
 
     o_lat, o_solve, o_ok, o_len = [], [], [], []
     for k, pr in enumerate(problems):
@@ -154,7 +177,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
             "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
                         "training_steps": model.cfg.diffusion.num_steps},
             "guide": {k: float(getattr(guide, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step")},
-            "gadget": gadget, "rrtconnect": rrt}
+            "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -173,22 +196,34 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS)
     ap.add_argument("--no-full-warmup", action="store_true")
     ap.add_argument("--ompl-time-limit", type=float, default=2.0)
-    ap.add_argument("--settings", type=pathlib.Path, default=None,
-                    help="JSON of experiments.eval EvalSettings fields (a sweep's best.json): its samples, steps, "
-                         "CBF window and guidance values replace the flags above")
+    ap.add_argument("--settings", type=pathlib.Path, action="append", default=None,
+                    help="JSON of experiments.eval EvalSettings fields (a sweep's best.json or a setting's "
+                         "summary_panda.json): its samples, steps, CBF window and guidance values replace the flags "
+                         "above; repeat it to time more settings on the same problems in the same run (the first is "
+                         "``gadget``, the others ``variants[<folder or file stem>]``)")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
-    guide = None
-    if args.settings is not None:
+    guide, variants = None, []
+    if args.settings:
         from experiments.eval import EvalSettings, apply_settings_file, gadget_guide
 
-        s = apply_settings_file(EvalSettings(), args.settings)
-        args.num_samples, args.num_steps, args.cbf_last_steps, args.cbf_iters = (
-            s.samples, s.steps, s.cbf_last_steps, s.cbf_iters)
-        guide = gadget_guide(s)
+        for k, path in enumerate(args.settings):
+            s = apply_settings_file(EvalSettings(), path)
+            if k == 0:
+                args.num_samples, args.num_steps, args.cbf_last_steps, args.cbf_iters = (
+                    s.samples, s.steps, s.cbf_last_steps, s.cbf_iters)
+                guide = gadget_guide(s)
+            else:
+                if s.samples != args.num_samples:
+                    raise SystemExit(f"--settings {path}: samples {s.samples} differs from the first setting's "
+                                     f"{args.num_samples}; time one sample count per run")
+                tag = path.parent.name if path.stem.startswith(("summary", "best", "settings")) else path.stem
+                variants.append((tag, {"num_steps": s.steps, "cbf_last_steps": s.cbf_last_steps,
+                                       "cbf_iters": s.cbf_iters}, gadget_guide(s)))
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf,
-                        not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide)
+                        not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
+                        variants=tuple(variants))
     text = json.dumps(res, indent=1)
     if args.out:
         pathlib.Path(args.out).write_text(text)
