@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Session-2 device call 2 (one call, foreground, ends by DEADLINE_S): Table 1 on the GPU with the
-# committed checkpoints and the sweep's setting (results/sweep/best.json), the OMPL baselines on the
-# machine's CPU cores at the same time, then the GPU benchmarks. Results and logs go to $OUT/snap.tgz.
+# One device call (foreground, ends by DEADLINE_S): Table 1 on the GPU with the committed checkpoints
+# and the sweep's setting (results/sweep/best.json), the OMPL baselines on the machine's CPU cores at
+# the same time, then (BENCH=1) the GPU benchmarks. Results and logs go to $OUT/snap.tgz.
+# Diffusion problems from index TIMED_FIRST on run QUERY_BATCH queries per call (eval --query-batch:
+# throughput; T comes from the first TIMED_FIRST, run one at a time); if a batched round fails at
+# once (e.g. out of memory) the rest runs one query at a time.
 #
 #   bash experiments/device_eval.sh      # carry .carry/whl (mujoco, mujoco-core, mujoco-mjx) and .carry/whl2 (ompl)
 #
@@ -10,6 +13,9 @@ set -u
 DEADLINE_S=${DEADLINE_S:-540}
 EVAL_UNTIL=${EVAL_UNTIL:-380}   # the diffusion rounds stop starting new problems here; benches follow
 ROUNDS=${ROUNDS:-100 200 300 500 1000}
+QUERY_BATCH=${QUERY_BATCH:-16}
+TIMED_FIRST=${TIMED_FIRST:-100}
+BENCH=${BENCH:-1}
 WORKERS=${WORKERS:-12}
 OUT=${OUT:-/tmp/out}
 t0=$SECONDS
@@ -34,15 +40,23 @@ snapshot() {
 ) &
 ompl=$!
 
+qb=$QUERY_BATCH
 for n in $ROUNDS; do
     left=$((EVAL_UNTIL - (SECONDS - t0)))
     [ $left -gt 20 ] || break
+    ts=$SECONDS
     timeout $left python3 -m experiments.eval --robot panda --env all --method gadget,gadget_nocbf,mpd --n "$n" \
-        --settings results/sweep/best.json --no-plot --quiet >> logs/eval_diffusion.log 2>&1
-    echo "diffusion round n=$n ended at $((SECONDS - t0)) s (rc $?)" | tee -a logs/eval_diffusion.log
+        --settings results/sweep/best.json --query-batch $qb --timed-first $TIMED_FIRST --no-plot --quiet \
+        >> logs/eval_diffusion.log 2>&1
+    rc=$?
+    echo "diffusion round n=$n (query batch $qb) ended at $((SECONDS - t0)) s (rc $rc)" | tee -a logs/eval_diffusion.log
+    if [ $rc -ne 0 ] && [ $rc -ne 124 ] && [ $qb -gt 1 ] && [ $((SECONDS - ts)) -lt 240 ]; then
+        qb=1; echo "batched round failed: one query at a time from now on" | tee -a logs/eval_diffusion.log
+    fi
     snapshot
 done
 
+[ "$BENCH" = 1 ] || { kill $ompl 2>/dev/null; pkill -f "experiments.eval" 2>/dev/null; sleep 2; snapshot; ls -la "$OUT"; exit 0; }
 left=$((DEADLINE_S - 60 - (SECONDS - t0)))
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems 50 --settings results/sweep/best.json \
     --out results/device/bench_sampler_gpu.json > logs/bench_sampler.log 2>&1

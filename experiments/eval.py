@@ -45,6 +45,12 @@ query during which JAX compiled anything (new shapes: scene capacity, check subs
 recorded as ``compile_s``. Planner T = OMPL's solve time.
 On a failure T is the time spent (``time_s`` with ``success`` false); the paper's T is over successes.
 
+Throughput (``--query-batch Q``, diffusion methods; for GPUs, where one query leaves the device idle):
+problems from index ``--timed-first`` on (default 100) run Q at a time (`sample_paths_batch`: the
+same samples up to float rounding, each query checked as alone). Their records carry ``timed``
+false, ``time_s`` null and the amortised ``batch_sample_s``: T statistics (the table's T, p50, p95)
+come from the first ``--timed-first`` problems, run one query at a time; SR, CI, PL, d_min from all.
+
 Output, under ``--out`` (default ``results/eval``):
 
 * ``<robot>_<env>/<method>.jsonl``: one JSON record per problem, appended and fsynced line by line.
@@ -85,7 +91,13 @@ from gadget_jax.config import to_dict
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError, PlanningError
 from gadget_jax.guidance import DEFAULT_LAMBDA_CBF, GuideParams
 from gadget_jax.robot import Robot, load_robot
-from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, SamplerConfig, sample_paths
+from gadget_jax.sampler import (
+    RECOMMENDED_CBF_ITERS,
+    RECOMMENDED_CBF_LAST_STEPS,
+    SamplerConfig,
+    sample_paths,
+    sample_paths_batch,
+)
 from gadget_jax.scene import Problem, load_problems, parse_problem
 from gadget_jax.voxels import scene_voxels
 
@@ -294,19 +306,45 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
             first = res.timings.sample_s + res.timings.check_s
             res, again = watch_compiles(once)
             compile_s = max(0.0, first - res.timings.sample_s - res.timings.check_s)
-        m = metrics.metrics_from_arrays(res.paths, res.valid, res.collision_intensity, res.min_clearance,
-                                        prob.q_start, prob.q_goal)
-        rec = _metric_fields(m, res.paths.shape[1])
+        rec = _sample_record(res, prob)
         rec.update(time_s=res.timings.sample_s + res.timings.check_s, sample_s=res.timings.sample_s,
                    check_s=res.timings.check_s, voxelize_s=voxelize_s, compile_s=compile_s,
-                   compiled_in_timed_run=bool(again), status="success" if rec["success"] else "no_free_sample")
+                   compiled_in_timed_run=bool(again))
         return rec
 
+    def run_batch(indices: list[int], probs: list[Problem], query_batch: int) -> list[dict[str, Any]]:
+        """Records of `probs` sampled `query_batch` at a time (untimed: see the module docstring)."""
+        t0 = time.perf_counter()
+        voxels = [scene_voxels(p.scene, n_max=n_points) for p in probs]
+        voxelize_s = (time.perf_counter() - t0) / len(probs)
+        keys = [jax.random.fold_in(base_key, i) for i in indices]
+        results = sample_paths_batch(params, robot, voxels, [p.q_start for p in probs], [p.q_goal for p in probs],
+                                     keys, cfg, guide, scenes=[p.scene for p in probs],
+                                     allowed_contacts=[p.allowed_contacts for p in probs], resolution=s.resolution,
+                                     batch_size=query_batch)
+        recs = []
+        for res, prob in zip(results, probs):
+            rec = _sample_record(res, prob)
+            rec.update(time_s=None, timed=False, query_batch=query_batch, batch_sample_s=res.timings.sample_s,
+                       check_s=res.timings.check_s, voxelize_s=voxelize_s)
+            recs.append(rec)
+        return recs
+
+    run.batch = run_batch  # type: ignore[attr-defined]  run_method's --query-batch path
     record = {"kind": "diffusion", "checkpoint": str(path), "checkpoint_step": step, "checkpoint_dir": str(root),
               "model": to_dict(mcfg), "sampler": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "model"},
               "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}, "seed": s.seed,
               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
     return run, record
+
+
+def _sample_record(res, prob: Problem) -> dict[str, Any]:
+    """The metric fields and status of one query's `SampleResult`."""
+    m = metrics.metrics_from_arrays(res.paths, res.valid, res.collision_intensity, res.min_clearance,
+                                    prob.q_start, prob.q_goal)
+    rec = _metric_fields(m, res.paths.shape[1])
+    rec["status"] = "success" if rec["success"] else "no_free_sample"
+    return rec
 
 
 def _check_one(robot: Robot, prob: Problem, path: np.ndarray, resolution: float):
@@ -432,7 +470,7 @@ def _planner_outcomes(robot: Robot, problems: list[Problem], todo: list[int], me
 
 def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: pathlib.Path, s: EvalSettings, *,
                set_id: str, workers: int = 1, fresh: bool = False, progress: bool = True,
-               stop_after: int | None = None) -> dict[str, Any]:
+               stop_after: int | None = None, query_batch: int = 1, timed_first: int = 100) -> dict[str, Any]:
     """Evaluate one method on `problems`, appending to ``out_dir/<method>.jsonl``; resumes.
 
     Args:
@@ -446,6 +484,9 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         fresh: delete existing records first.
         progress: print progress.
         stop_after: stop after this many new records (tests: a simulated kill).
+        query_batch: diffusion methods: problems with index >= `timed_first` run this many at a time
+            (throughput; untimed records, module docstring); 1 = every query alone and timed.
+        timed_first: see `query_batch`.
 
     Returns:
         The method's configuration record (for the summary).
@@ -455,6 +496,8 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     """
     if method not in METHODS:
         raise ConfigurationError(f"unknown method {method!r}; allowed: {METHODS}")
+    if query_batch < 1 or timed_first < 0:
+        raise ConfigurationError(f"query_batch must be >= 1 and timed_first >= 0, got {query_batch}, {timed_first}")
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{method}.jsonl"
     if fresh and path.exists():
@@ -496,8 +539,14 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
             print(f"[eval] {out_dir.name}/{method}: {k}/{len(todo)} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     if runner is not None:
+        batched = [i for i in todo if i >= timed_first] if query_batch > 1 and hasattr(runner, "batch") else []
         for i in todo:
-            emit(i, runner(i, problems[i]))
+            if i not in batched:
+                emit(i, runner(i, problems[i]))
+        for lo in range(0, len(batched), query_batch):
+            idx = batched[lo:lo + query_batch]
+            for i, rec in zip(idx, runner.batch(idx, [problems[i] for i in idx], query_batch)):
+                emit(i, rec)
     else:
         for outcome in _planner_outcomes(robot, problems, todo, method, s, workers):
             i = outcome["index"]
@@ -517,8 +566,9 @@ def load_method_records(out_dir: pathlib.Path, method: str, n: int) -> list[dict
 def summarize_method(records: list[dict[str, Any]]) -> dict[str, Any]:
     """`metrics.aggregate` plus the timing breakdown of a method's records."""
     agg = metrics.aggregate(records)
+    agg["n_timed"] = sum(1 for r in records if r.get("timed", True))
     for key in ("sample_s", "check_s", "voxelize_s", "solve_s", "simplify_s"):
-        vals = [r.get(key) for r in records if r.get(key) is not None]
+        vals = [r.get(key) for r in records if r.get(key) is not None and r.get("timed", True)]
         if vals:
             agg[key] = metrics.summarize(vals)
     comp = [r["compile_s"] for r in records if r.get("compile_s") is not None]
@@ -591,7 +641,14 @@ def render_tables(summary: dict[str, Any]) -> str:
                                                   f"{p['sr']:.1f}"]
         out.append("| GADGET (paper, Table 1) | " + " | ".join(cells) + " |")
     ns = {e: sorted({a["aggregate"]["n"] for a in summary["envs"][e]["methods"].values()}) for e in envs}
-    out += ["", "n: " + ", ".join(f"{e} {'/'.join(map(str, v))}" for e, v in ns.items()), ""]
+    out += ["", "n: " + ", ".join(f"{e} {'/'.join(map(str, v))}" for e, v in ns.items())]
+    part = [f"{e}/{LABELS[m]} {a['aggregate']['n_timed']} of {a['aggregate']['n']}" for e in envs
+            for m, a in summary["envs"][e]["methods"].items()
+            if a.get("aggregate", {}).get("n_timed", a.get("aggregate", {}).get("n")) != a.get("aggregate", {}).get("n")]
+    if part:
+        out += ["", "T statistics from the queries run one at a time (the rest ran batched for throughput, "
+                "--query-batch): " + ", ".join(part) + "."]
+    out += [""]
     out += ["Extra metrics (not in the paper): d_min [cm] = clearance of the returned path to the obstacles (mean ± "
             "std over successes), free [%] = share of collision-free samples, T p50 / p95 [s] over successes, T all "
             "[s] = mean over every query (failures: time spent), SR 95 % = Wilson interval.", ""]
@@ -746,6 +803,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     ap.add_argument("--mpd-checkpoint", default=str(DEFAULT_MPD_CHECKPOINT))
     ap.add_argument("--workers", type=int, default=1, help="processes for the OMPL planners")
+    ap.add_argument("--query-batch", type=int, default=1,
+                    help="diffusion methods: sample this many queries per call from problem --timed-first on "
+                         "(throughput on a GPU; those records are untimed, see the module docstring)")
+    ap.add_argument("--timed-first", type=int, default=100,
+                    help="with --query-batch > 1: problems 0..N-1 still run one at a time and give the T statistics")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/eval"))
     ap.add_argument("--fresh", action="store_true", help="discard existing records of the selected runs")
     ap.add_argument("--aggregate-only", action="store_true",
@@ -768,10 +830,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      checkpoint=a.checkpoint, mpd_checkpoint=a.mpd_checkpoint)
     if a.settings is not None:
         s = apply_settings_file(s, a.settings)
+    if a.query_batch < 1 or a.timed_first < 0:
+        ap.error(f"--query-batch must be >= 1 and --timed-first >= 0, got {a.query_batch} and {a.timed_first}")
     return evaluate(a.robot, problem_sets(a.robot, a.env, a.problems, a.name), methods, a.n, s, a.out,
                     workers=a.workers, fresh=a.fresh and not a.aggregate_only, plot=not a.no_plot,
                     progress=not a.quiet, stop_after=0 if a.aggregate_only else None,
-                    command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
+                    query_batch=a.query_batch, timed_first=a.timed_first, command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
 
 
 def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:
@@ -797,7 +861,8 @@ def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:
 
 def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: list[str], n: int, s: EvalSettings,
              out: pathlib.Path, *, workers: int = 1, fresh: bool = False, plot: bool = True, progress: bool = True,
-             command: str = "", stop_after: int | None = None, robot: Robot | None = None) -> dict[str, Any]:
+             command: str = "", stop_after: int | None = None, robot: Robot | None = None, query_batch: int = 1,
+             timed_first: int = 100) -> dict[str, Any]:
     """Run `methods` on the first `n` problems of each set, then aggregate (see the module docstring).
 
     Args:
@@ -824,7 +889,8 @@ def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: lis
         for m in methods:
             t0 = time.perf_counter()
             config = run_method(m, robot, problems, env_dir, s, set_id=sid, workers=workers, fresh=fresh,
-                                progress=progress, stop_after=stop_after)
+                                progress=progress, stop_after=stop_after, query_batch=query_batch,
+                                timed_first=timed_first)
             records = load_method_records(env_dir, m, len(problems))
             results[env][m] = {"aggregate": summarize_method(records), "config": config, "devices": devices,
                                "records": str(env_dir / f"{m}.jsonl"), "wall_s_this_run": time.perf_counter() - t0}

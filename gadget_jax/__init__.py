@@ -37,7 +37,8 @@ _EXPORTS = {
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _OPTIONAL = {  # modules that may not exist in a partial checkout: exported when present
     "guidance": ("GuideParams", "cbf_loss", "cbf_barrier", "cbf_grad", "clip_step"),
-    "sampler": ("SamplerConfig", "SampleResult", "sample_paths", "denoise", "check_samples", "respaced_schedule"),
+    "sampler": ("SamplerConfig", "SampleResult", "sample_paths", "sample_paths_batch", "denoise", "denoise_batch",
+                "check_samples", "respaced_schedule"),
     "planner": ("plan", "PlanStatus", "GadgetPlan", "GadgetModel", "load_model", "DEFAULT_CHECKPOINT"),
 }
 for _module, _names in _OPTIONAL.items():

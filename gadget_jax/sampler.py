@@ -49,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -248,6 +249,24 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
 
     x0, _ = jax.lax.scan(step, x_T, jnp.arange(n - 1, -1, -1))
     return unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def denoise_batch(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: jax.Array, keys: jax.Array,
+                  guide: GuideParams, cfg: SamplerConfig) -> jax.Array:
+    """`denoise` for Q queries in one call (vmap over queries; one compile per Q and `cfg`).
+
+    Args:
+        voxels: a `VoxelSet` with a leading query axis, points (Q, N, 3) and mask (Q, N).
+        q_start, q_goal: (Q, dof) rad.
+        keys: (Q,) PRNG keys; query q gets the paths `denoise` gives with keys[q] (up to float
+            rounding: the batched network sums in another order).
+        params, robot, guide, cfg: as `denoise` (one robot and one guidance setting for all).
+
+    Returns:
+        (Q, B, T, dof) joint paths, rad.
+    """
+    return jax.vmap(lambda v, qs, qg, k: denoise(params, robot, v, qs, qg, k, guide, cfg))(voxels, q_start, q_goal, keys)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -459,6 +478,14 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
+    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0, t0)
+
+
+def _checked(robot: Robot, paths: np.ndarray, qs: np.ndarray, qg: np.ndarray, voxels: VoxelSet,
+             scene: Scene | SceneArrays | None, allowed_contacts: tuple[tuple[str, str], ...], resolution: float,
+             sample_s: float, t0: float) -> SampleResult:
+    """Check one query's sampled paths and assemble its `SampleResult` (`t0`: start of its timing)."""
+    t1 = time.perf_counter()
     paths[:, 0], paths[:, -1] = qs, qg  # exact ends (pinning in normalised space rounds at ~1e-7 rad)
     res = check_samples(robot, paths, voxels, scene, allowed_contacts, resolution)
     t2 = time.perf_counter()
@@ -469,4 +496,73 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         paths=paths, valid=valid, collision_intensity=np.asarray(res.waypoint_collision, np.float64).mean(axis=1),
         path_length=length, min_clearance=np.asarray(res.min_scene_distance, np.float64),
         min_distance=np.asarray(res.min_distance, np.float64), within_limits=np.asarray(res.within_limits, bool),
-        best=best, timings=Timings(sample_s=t1 - t0, check_s=t2 - t1, total_s=time.perf_counter() - t0))
+        best=best, timings=Timings(sample_s=sample_s, check_s=t2 - t1, total_s=time.perf_counter() - t0))
+
+
+def sample_paths_batch(params, robot: Robot, voxels: Sequence[VoxelSet], q_start, q_goal, keys: Sequence[jax.Array],
+                       cfg: SamplerConfig, guide: GuideParams | None = None, *,
+                       scenes: Sequence[Scene | SceneArrays | None] | None = None,
+                       allowed_contacts: Sequence[tuple[tuple[str, str], ...]] | None = None,
+                       resolution: float = DEFAULT_RESOLUTION, batch_size: int | None = None) -> list[SampleResult]:
+    """`sample_paths` for Q queries of one robot: the reverse processes run together (`denoise_batch`),
+    `batch_size` queries per call (None = all Q), then every query's samples are checked as
+    `sample_paths` checks them.
+
+    Throughput, not latency: on a GPU a batch of queries costs little more than one (the single-query
+    network is launch-bound), on a CPU it costs about Q single queries. A short last batch is padded
+    with copies of its last query (so one compile serves every batch) and the copies are dropped.
+
+    Args:
+        voxels: Q voxel sets (N = cfg.model.encoder.num_points, one voxel size).
+        q_start, q_goal: (Q, dof) rad (or sequences of (dof,)).
+        keys: Q PRNG keys; query q's paths equal `sample_paths` with keys[q] up to float rounding.
+        scenes: None, or Q scenes (entries may be None) for the exact check.
+        allowed_contacts: None, or Q tuples of allowed (robot body, obstacle) contacts.
+        other arguments: as `sample_paths`.
+
+    Returns:
+        Q `SampleResult`s. `timings.sample_s` of each is its batch's sampling time divided by the
+        queries in it (amortised); `check_s` is the query's own check.
+
+    Raises:
+        ConfigurationError: bad queries (as `sample_paths`), inconsistent lengths, voxel sizes that differ,
+            or a batch_size < 1.
+        SceneError: a voxel set of the wrong size.
+    """
+    voxels = list(voxels)
+    qn = len(voxels)
+    q_start, q_goal, keys = list(q_start), list(q_goal), list(keys)
+    scenes = [None] * qn if scenes is None else list(scenes)
+    allowed = [()] * qn if allowed_contacts is None else list(allowed_contacts)
+    if qn == 0:
+        return []
+    if not len(q_start) == len(q_goal) == len(keys) == len(scenes) == len(allowed) == qn:
+        raise ConfigurationError(f"sample_paths_batch: {qn} voxel sets but {len(q_start)} starts, {len(q_goal)} goals, "
+                                 f"{len(keys)} keys, {len(scenes)} scenes, {len(allowed)} allowed-contact tuples")
+    sizes = sorted({float(v.voxel_size) for v in voxels})
+    if len(sizes) > 1:
+        raise ConfigurationError(f"sample_paths_batch: one voxel size per batch, got {sizes}")
+    if batch_size is not None and batch_size < 1:
+        raise ConfigurationError(f"sample_paths_batch: batch_size must be >= 1 or None, got {batch_size}")
+    bs = qn if batch_size is None else batch_size
+    guide = GuideParams.create() if guide is None else guide
+    checked = [validate_query(robot, v, a, b, cfg) for v, a, b in zip(voxels, q_start, q_goal)]
+    out: list[SampleResult] = []
+    for lo in range(0, qn, bs):
+        t0 = time.perf_counter()
+        idx = list(range(lo, min(lo + bs, qn)))
+        idx += [idx[-1]] * (bs - len(idx))  # pad: one compiled shape
+        vs = VoxelSet(points=jnp.stack([jnp.asarray(voxels[i].points) for i in idx]),
+                      mask=jnp.stack([jnp.asarray(voxels[i].mask) for i in idx]), voxel_size=sizes[0])
+        qs = jnp.asarray(np.stack([checked[i][0] for i in idx]))
+        qg = jnp.asarray(np.stack([checked[i][1] for i in idx]))
+        paths = denoise_batch(params, robot, vs, qs, qg, jnp.stack([keys[i] for i in idx]), guide, cfg)
+        paths = np.array(jax.block_until_ready(paths))
+        real = min(bs, qn - lo)
+        sample_s = (time.perf_counter() - t0) / real
+        for j in range(real):
+            i = lo + j
+            out.append(_checked(robot, paths[j], checked[i][0], checked[i][1], voxels[i], scenes[i], allowed[i],
+                                resolution, sample_s, time.perf_counter() - sample_s))
+    return out
+

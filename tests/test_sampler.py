@@ -16,7 +16,7 @@ from gadget_jax.errors import ConfigurationError, SceneError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.model import GadgetNet
 from gadget_jax.normalize import normalize, pin_ends, unnormalize
-from gadget_jax.sampler import SamplerConfig, denoise, respaced_schedule, sample_paths
+from gadget_jax.sampler import SamplerConfig, denoise, denoise_batch, respaced_schedule, sample_paths, sample_paths_batch
 from gadget_jax.schedule import make_schedule, posterior_mean, predict_x0
 from gadget_jax.voxels import VoxelSet
 
@@ -220,3 +220,38 @@ def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     for n, off in ((6, 0.01), (7, 0.02), (8, 0.03)):
         check_samples(arm2, paths, voxels, scene(n, off))
     assert _check_paths_jit._cache_size() == before
+
+
+def test_sample_paths_batch_matches_single_queries(tiny_model, arm2, voxels, cfg):
+    """Batched queries (with a padded last batch) give each query's single-query result, and a
+    batch needs one compile whatever the number of queries."""
+    g = GuideParams.create(lambda_cfg=1.0, eps=0.05)
+    empty = VoxelSet.empty(64)
+    goals = [Q_GOAL, np.array([1.0, -0.4], np.float32), np.array([-0.2, 0.8], np.float32)]
+    vox = [voxels, empty, voxels]
+    keys = [jax.random.key(7 + i) for i in range(3)]
+    batched = sample_paths_batch(tiny_model.params, arm2, vox, [Q_START] * 3, goals, keys, cfg, g, batch_size=2,
+                                 resolution=0.5)
+    assert len(batched) == 3
+    for i, res in enumerate(batched):
+        one = sample_paths(tiny_model.params, arm2, vox[i], Q_START, goals[i], keys[i], cfg, g, resolution=0.5)
+        np.testing.assert_allclose(res.paths, one.paths, atol=1e-4)  # the batched network sums in another order
+        np.testing.assert_array_equal(res.paths[:, -1], np.broadcast_to(goals[i], res.paths[:, -1].shape))
+        np.testing.assert_array_equal(res.valid, one.valid)
+        assert res.timings.sample_s > 0 and res.timings.total_s >= res.timings.check_s
+    n = denoise_batch._cache_size()
+    sample_paths_batch(tiny_model.params, arm2, vox[:1], [Q_START], goals[:1], keys[:1], cfg, g, batch_size=2)
+    assert denoise_batch._cache_size() == n  # the 1-query batch is padded to the compiled 2
+
+
+def test_sample_paths_batch_rejects_bad_input(tiny_model, arm2, voxels, cfg):
+    key = jax.random.key(0)
+    with pytest.raises(ConfigurationError, match="2 voxel sets but 1 starts"):
+        sample_paths_batch(tiny_model.params, arm2, [voxels, voxels], [Q_START], [Q_GOAL] * 2, [key] * 2, cfg)
+    with pytest.raises(ConfigurationError, match="one voxel size"):
+        sample_paths_batch(tiny_model.params, arm2, [voxels, VoxelSet.empty(64, voxel_size=0.05)], [Q_START] * 2,
+                           [Q_GOAL] * 2, [key] * 2, cfg)
+    with pytest.raises(ConfigurationError, match="non-finite"):
+        sample_paths_batch(tiny_model.params, arm2, [voxels], [Q_START], [[np.nan, 0.0]], [key], cfg)
+    with pytest.raises(ConfigurationError, match="batch_size"):
+        sample_paths_batch(tiny_model.params, arm2, [voxels], [Q_START], [Q_GOAL], [key], cfg, batch_size=0)
