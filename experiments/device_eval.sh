@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call (foreground, ends by DEADLINE_S): Table 1 on the GPU with the committed checkpoints
 # and the sweep's setting (results/sweep/best.json), the OMPL baselines on the machine's CPU cores at
-# the same time, then (BENCH=1) the GPU benchmarks. Results and logs go to $OUT/snap.tgz.
+# the same time, then (BENCH=1) the GPU latency bench alone (BENCH_ALL=1: also training, FK, check). Results and logs go to $OUT/snap.tgz.
 # Diffusion problems from index TIMED_FIRST on run QUERY_BATCH queries per call (eval --query-batch:
 # throughput; T comes from the first TIMED_FIRST, run one at a time); if a batched round fails at
 # once (e.g. out of memory) the rest runs one query at a time.
@@ -12,7 +12,7 @@
 set -u
 DEADLINE_S=${DEADLINE_S:-540}
 EVAL_UNTIL=${EVAL_UNTIL:-380}   # the diffusion rounds stop starting new problems here; benches follow
-ROUNDS=${ROUNDS:-100 200 300 500 1000}
+ROUNDS=${ROUNDS:-100 400 1000}
 QUERY_BATCH=${QUERY_BATCH:-16}
 TIMED_FIRST=${TIMED_FIRST:-100}
 BENCH=${BENCH:-1}
@@ -56,12 +56,19 @@ for n in $ROUNDS; do
     snapshot
 done
 
-[ "$BENCH" = 1 ] || { kill $ompl 2>/dev/null; pkill -f "experiments.eval" 2>/dev/null; sleep 2; snapshot; ls -la "$OUT"; exit 0; }
-left=$((DEADLINE_S - 60 - (SECONDS - t0)))
-[ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems 50 --settings results/sweep/best.json \
-    --out results/device/bench_sampler_gpu.json > logs/bench_sampler.log 2>&1
+# the benches run alone: the OMPL workers stop here (they resume in the next call)
+kill $ompl 2>/dev/null; pkill -f "experiments.eval" 2>/dev/null
+sleep 2
+snapshot
+[ "$BENCH" = 1 ] || { ls -la "$OUT"; exit 0; }
+left=$((DEADLINE_S - 15 - (SECONDS - t0)))
+[ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems ${BENCH_PROBLEMS:-100} \
+    --settings results/sweep/best.json --settings experiments/presets/fast25.json \
+    --settings experiments/presets/fast10.json --out results/device/bench_sampler_gpu.json \
+    > logs/bench_sampler.json 2> logs/bench_sampler.log
 echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
 snapshot
+[ -n "${BENCH_ALL:-}" ] || { ls -la "$OUT"; exit 0; }
 left=$((DEADLINE_S - 75 - (SECONDS - t0)))
 [ $left -gt 20 ] && timeout $left python3 -m experiments.bench_train --presets small --batch 256 --steps 30 \
     > logs/bench_train.log 2>&1
@@ -70,7 +77,5 @@ left=$((DEADLINE_S - 15 - (SECONDS - t0)))
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench --only fk,check --mjx \
     --out results/device/bench_gpu.json > logs/bench.log 2>&1
 echo "bench ended at $((SECONDS - t0)) s" | tee -a logs/bench.log
-kill $ompl 2>/dev/null; pkill -f "experiments.eval" 2>/dev/null
-sleep 2
 snapshot
 ls -la "$OUT"
