@@ -62,9 +62,12 @@ sleep 2
 snapshot
 [ "$BENCH" = 1 ] || { ls -la "$OUT"; exit 0; }
 left=$((DEADLINE_S - 15 - (SECONDS - t0)))
+bset=()
+for f in ${BENCH_SETTINGS:-results/sweep/best.json experiments/presets/fast25.json experiments/presets/fast10.json}; do
+    bset+=(--settings "$f")
+done
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems ${BENCH_PROBLEMS:-100} \
-    --settings results/sweep/best.json --settings experiments/presets/fast25.json \
-    --settings experiments/presets/fast10.json --out results/device/bench_sampler_gpu.json \
+    "${bset[@]}" --out results/device/bench_sampler_gpu.json \
     > logs/bench_sampler.json 2> logs/bench_sampler.log
 echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
 snapshot

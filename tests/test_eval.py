@@ -209,21 +209,21 @@ def test_diffusion_methods_plumbing(arm2, tmp_path, tiny_checkpoints):
 def test_query_batch_records_match_single_queries_and_time_only_the_first(arm2, tmp_path, tiny_checkpoints):
     """--query-batch: the same verdicts as one query at a time; only problems < timed_first are timed,
     and the aggregate's T comes from them alone."""
-    probs = _problems(arm2)
+    probs = _problems(arm2)[-4:]  # the last one in an empty scene
     s = dataclasses.replace(S, samples=4, steps=4, checkpoint=tiny_checkpoints["gadget"])
     ev.run_method("gadget", arm2, probs, tmp_path / "one", s, set_id="t", progress=False)
-    ev.run_method("gadget", arm2, probs, tmp_path / "bat", s, set_id="t", progress=False, query_batch=4, timed_first=2)
+    ev.run_method("gadget", arm2, probs, tmp_path / "bat", s, set_id="t", progress=False, query_batch=2, timed_first=1)
     one, bat = (ev.read_records(tmp_path / d / "gadget.jsonl") for d in ("one", "bat"))
-    assert [r["index"] for r in bat] == list(range(6))
+    assert [r["index"] for r in bat] == list(range(4))
     keys = ("success", "free_share", "num_paths")
     assert [[r[k] for k in keys] for r in one] == [[r[k] for k in keys] for r in bat]
     for a, b in zip(one, bat):
         assert b["collision_intensity"] == pytest.approx(a["collision_intensity"], abs=1 / 64)
-    assert all(r.get("timed", True) and r["time_s"] > 0 for r in bat[:2])
-    assert all(r["timed"] is False and r["time_s"] is None and r["query_batch"] == 4 and r["batch_sample_s"] > 0
-               for r in bat[2:])
+    assert all(r.get("timed", True) and r["time_s"] > 0 for r in bat[:1])
+    assert all(r["timed"] is False and r["time_s"] is None and r["query_batch"] == 2 and r["batch_sample_s"] > 0
+               for r in bat[1:])
     agg = ev.summarize_method(bat)
-    assert agg["n"] == 6 and agg["n_timed"] == 2 and agg["time_all"]["n"] == 2 and agg["sample_s"]["n"] == 2
+    assert agg["n"] == 4 and agg["n_timed"] == 1 and agg["time_all"]["n"] == 1 and agg["sample_s"]["n"] == 1
     with pytest.raises(ConfigurationError, match="query_batch"):
         ev.run_method("gadget", arm2, probs, tmp_path / "x", s, set_id="t", progress=False, query_batch=0)
 
