@@ -77,14 +77,14 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
     return out
 
 
-def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, plan) -> dict[str, Any]:
+def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, plan, check: str = "all") -> dict[str, Any]:
     """Latency of `plan` with (cfg, guide) on every problem: one warm-up pass (all problems, or the
     first only), then the timed pass."""
 
     def run(pr):
         t = time.perf_counter()
         res = plan(robot, pr.scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=key,
-                   allowed_contacts=pr.allowed_contacts)
+                   allowed_contacts=pr.allowed_contacts, check=check)
         return res, time.perf_counter() - t
 
     first = run(problems[0])[1]
@@ -115,13 +115,13 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                   lambda_cbf: float | None = None,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
                   cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None,
-                  variants: tuple[tuple[str, dict[str, Any], Any], ...] = ()) -> dict[str, Any]:
+                  variants: tuple[tuple[str, dict[str, Any], Any], ...] = (), check: str = "all") -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict.
 
     `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cbf=lambda_cbf)` when given.
     `variants`: further GADGET settings timed on the same problems in the same run, each
     (tag, `SamplerConfig` fields, `GuideParams`); results under ``variants[tag]`` (same keys as
-    ``gadget``)."""
+    ``gadget``). `check`: `plan`'s check mode ("shortest": stop once the shortest free sample is known)."""
     import jax
 
     from gadget_jax.config import ModelConfig
@@ -147,7 +147,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     key = jax.random.key(seed)
 
     def time_gadget(cfg, guide) -> dict[str, Any]:
-        return _time_gadget(robot, model, cfg, guide, key, problems, full_warmup, plan)
+        return _time_gadget(robot, model, cfg, guide, key, problems, full_warmup, plan, check)
 
     gadget = time_gadget(cfg, guide)
     timed_variants = {}
@@ -174,7 +174,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     return {"devices": [str(d) for d in jax.devices()], "platform": jax.default_backend(),
             "host": {"machine": platform.machine(), "cpus": os.cpu_count()}, "weights": weights,
             "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
-            "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
+            "check": check, "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
                         "training_steps": model.cfg.diffusion.num_steps},
             "guide": {k: float(getattr(guide, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step")},
             "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
@@ -201,6 +201,8 @@ def main(argv: list[str] | None = None) -> None:
                          "summary_panda.json): its samples, steps, CBF window and guidance values replace the flags "
                          "above; repeat it to time more settings on the same problems in the same run (the first is "
                          "``gadget``, the others ``variants[<folder or file stem>]``)")
+    ap.add_argument("--check", default="all", choices=("all", "shortest"),
+                    help="plan's check mode: every sample verified, or stop at the shortest free one")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
     guide, variants = None, []
@@ -223,7 +225,7 @@ def main(argv: list[str] | None = None) -> None:
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf,
                         not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
-                        variants=tuple(variants))
+                        variants=tuple(variants), check=args.check)
     text = json.dumps(res, indent=1)
     if args.out:
         pathlib.Path(args.out).write_text(text)

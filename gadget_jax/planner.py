@@ -34,7 +34,7 @@ from gadget_jax.errors import ConfigurationError, PlanningError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.problems import solve_ik
 from gadget_jax.robot import Robot, validate_configs
-from gadget_jax.sampler import SamplerConfig, SampleResult, check_paths_voxels, sample_paths
+from gadget_jax.sampler import CHECK_MODES, SamplerConfig, SampleResult, check_paths_voxels, sample_paths
 from gadget_jax.scene import Scene, quat_to_mat_np
 from gadget_jax.voxels import VoxelSet, scene_voxels
 
@@ -167,7 +167,8 @@ def solve_goal_pose(robot: Robot, position: np.ndarray, rotation: np.ndarray, is
 def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, goal_pose=None, *,
          model: GadgetModel, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
          key: jax.Array | None = None, allowed_contacts: tuple[tuple[str, str], ...] = (),
-         resolution: float = DEFAULT_RESOLUTION, ik_restarts: int = 8, voxels: VoxelSet | None = None) -> GadgetPlan:
+         resolution: float = DEFAULT_RESOLUTION, ik_restarts: int = 8, voxels: VoxelSet | None = None,
+         check: str = "all") -> GadgetPlan:
     """Plan a collision-free joint path with GADGET.
 
     Args:
@@ -189,6 +190,8 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         ik_restarts: IK attempts for a goal pose.
         voxels: with a `Scene`, use these voxels (e.g. from the cameras, `carved_voxels`, or cached)
             as the encoder and CBF input instead of `scene_voxels(scene)`; checks still use the scene.
+        check: "all" (every sample verified) or "shortest" (stop once the shortest free sample is
+            known: the same path, less checking on a CPU; see `sample_paths`).
 
     Returns:
         `GadgetPlan` (see the module docstring for statuses and errors).
@@ -202,6 +205,8 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         raise ConfigurationError("plan: cfg.model differs from model.cfg: " + "; ".join(diff_configs(cfg.model, model.cfg)))
     if (q_goal is None) == (goal_pose is None):
         raise ConfigurationError("plan: give exactly one of q_goal and goal_pose")
+    if check not in CHECK_MODES:
+        raise ConfigurationError(f"plan: check must be one of {CHECK_MODES}, got {check!r}")
     if not isinstance(scene_or_voxels, Scene | VoxelSet):
         raise ConfigurationError(f"plan: scene_or_voxels must be a Scene or a VoxelSet, got {type(scene_or_voxels).__name__}")
     if robot.dof > model.cfg.denoiser.dof:
@@ -257,8 +262,11 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
     timings["voxelize_s"] = time.perf_counter() - t
     res = sample_paths(model.params, robot, voxels, qs, qg, key, cfg, guide,
                        scene=scene_or_voxels if is_scene else None, allowed_contacts=allowed_contacts,
-                       resolution=resolution)
+                       resolution=resolution, check=check)
     timings["sample_s"], timings["check_s"] = res.timings.sample_s, res.timings.check_s
     if res.best < 0:
         return done(PlanStatus.NO_VALID_SAMPLE, f"none of the {len(res.valid)} samples is collision-free", qg, res)
+    if res.unverified is not None and res.unverified.any():
+        return done(PlanStatus.SUCCESS, f"{int(res.valid.sum())} of {len(res.valid)} samples verified valid "
+                                        f"({int(res.unverified.sum())} longer ones left unchecked)", qg, res)
     return done(PlanStatus.SUCCESS, f"{int(res.valid.sum())} of {len(res.valid)} samples valid", qg, res)

@@ -339,6 +339,9 @@ class SampleResult:
         within_limits: (B,) bool.
         best: index of the shortest valid path, -1 if none is valid.
         timings: wall times.
+        unverified: with ``check="shortest"``, the samples whose segments were not checked because a
+            shorter one had already passed (their ``valid`` is False, ``min_clearance`` and
+            ``min_distance`` come from the waypoints only); None when every sample was checked.
     """
 
     paths: np.ndarray
@@ -350,6 +353,7 @@ class SampleResult:
     within_limits: np.ndarray
     best: int
     timings: Timings
+    unverified: np.ndarray | None = None  # (B,) bool: samples left unchecked by check="shortest" (None: none)
 
     @property
     def best_path(self) -> np.ndarray | None:
@@ -387,6 +391,7 @@ def path_lengths(paths: np.ndarray) -> np.ndarray:
     return np.sum(np.linalg.norm(np.diff(p, axis=-2), axis=-1), axis=-1)
 
 
+CHECK_MODES = ("all", "shortest")
 MAX_SUBSTEPS = 64  # states per segment at most: a segment moving > 64 * resolution is not verified
 DENSE_CHUNK = 4  # paths per call of the dense check (one compilation per substep count)
 
@@ -411,6 +416,14 @@ def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scen
         `min_distance` and `min_scene_distance` come from the waypoints alone (the distances are then
         upper bounds of the dense ones); `valid`, `waypoint_collision` and `within_limits` are exact.
     """
+    return _check_samples(robot, paths, voxels, scene, allowed_contacts, resolution)[0]
+
+
+def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
+                   allowed_contacts: tuple[tuple[str, str], ...] = (), resolution: float = DEFAULT_RESOLUTION,
+                   shortest: bool = False) -> tuple[CheckResult, np.ndarray]:
+    """`check_samples`; with `shortest`, pass 2 takes the survivors shortest first and stops after the
+    first chunk that holds a free path (returned as the second value: the survivors left unchecked)."""
     p = np.asarray(paths, np.float32)
     if scene is not None:
         if isinstance(scene, Scene):
@@ -429,24 +442,32 @@ def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scen
     step = np.max(np.abs(np.diff(p, axis=-2)), axis=(-2, -1))  # (B,) largest joint step per segment
     n_path = np.ones(len(p), np.int64)
     keep = np.flatnonzero(res.valid)
-    keep = keep[np.argsort(step[keep], kind="stable")]  # similar paths share a chunk and its substeps
+    if shortest:  # shortest first: the first chunk with a free path holds the shortest free path
+        keep = keep[np.argsort(path_lengths(p)[keep], kind="stable")]
+    else:
+        keep = keep[np.argsort(step[keep], kind="stable")]  # similar paths share a chunk and its substeps
+    unverified = np.zeros(len(p), bool)
     for c in range(0, len(keep), DENSE_CHUNK):
+        if shortest and np.any(res.valid[keep[:c]]):  # a shorter free path is known: leave the rest
+            unverified[keep[c:]] = True
+            res.valid[keep[c:]] = False
+            break
         chunk = keep[c:c + DENSE_CHUNK]
         n = min(substeps_for(p[chunk], resolution), MAX_SUBSTEPS)
-        if n == 1:
-            continue
-        idx = np.concatenate([chunk, np.full(DENSE_CHUNK - len(chunk), chunk[0])])
-        dense = run(p[idx], n)
-        for f in ("valid", "segment_collision", "min_distance", "min_scene_distance"):
-            getattr(res, f)[chunk] = np.asarray(getattr(dense, f))[: len(chunk)]
-        n_path[chunk] = n
-    return res.replace(valid=res.valid & (step <= n_path * resolution + 1e-9), num_substeps=int(n_path.max()))
+        if n > 1:
+            idx = np.concatenate([chunk, np.full(DENSE_CHUNK - len(chunk), chunk[0])])
+            dense = run(p[idx], n)
+            for f in ("valid", "segment_collision", "min_distance", "min_scene_distance"):
+                getattr(res, f)[chunk] = np.asarray(getattr(dense, f))[: len(chunk)]
+            n_path[chunk] = n
+        res.valid[chunk] &= step[chunk] <= n * resolution + 1e-9  # a segment too long to verify at n
+    return res.replace(num_substeps=int(n_path.max())), unverified
 
 
 def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: jax.Array, cfg: SamplerConfig,
                  guide: GuideParams | None = None, *, scene: Scene | SceneArrays | None = None,
                  allowed_contacts: tuple[tuple[str, str], ...] = (),
-                 resolution: float = DEFAULT_RESOLUTION) -> SampleResult:
+                 resolution: float = DEFAULT_RESOLUTION, check: str = "all") -> SampleResult:
     """Sample `cfg.num_samples` GADGET trajectories for one query and check them all.
 
     The reverse process is the jitted `denoise` (compiled once per `cfg`, robot and voxel-set shape;
@@ -464,6 +485,10 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         scene: the scene for an exact check (optional).
         allowed_contacts: (robot body, obstacle) pairs that may touch (needs a `Scene`).
         resolution: max joint step between checked states, rad.
+        check: "all" verifies every sample (per-sample validity, as the benchmark needs); "shortest"
+            checks the waypoints of all samples, then the segments of the survivors shortest first,
+            and stops once the shortest free path is known (the same `best`, less checking: the rest
+            are marked `unverified`).
 
     Returns:
         `SampleResult`.
@@ -472,22 +497,25 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         ConfigurationError: bad start/goal (shape, dof, non-finite, out of limits) or too many joints.
         SceneError: a voxel set of the wrong size.
     """
+    if check not in CHECK_MODES:
+        raise ConfigurationError(f"check must be one of {CHECK_MODES}, got {check!r}")
     t0 = time.perf_counter()
     qs, qg = validate_query(robot, voxels, q_start, q_goal, cfg)
     guide = GuideParams.create() if guide is None else guide
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
-    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0, t0)
+    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0, t0,
+                    shortest=check == "shortest")
 
 
 def _checked(robot: Robot, paths: np.ndarray, qs: np.ndarray, qg: np.ndarray, voxels: VoxelSet,
              scene: Scene | SceneArrays | None, allowed_contacts: tuple[tuple[str, str], ...], resolution: float,
-             sample_s: float, t0: float) -> SampleResult:
+             sample_s: float, t0: float, shortest: bool = False) -> SampleResult:
     """Check one query's sampled paths and assemble its `SampleResult` (`t0`: start of its timing)."""
     t1 = time.perf_counter()
     paths[:, 0], paths[:, -1] = qs, qg  # exact ends (pinning in normalised space rounds at ~1e-7 rad)
-    res = check_samples(robot, paths, voxels, scene, allowed_contacts, resolution)
+    res, unverified = _check_samples(robot, paths, voxels, scene, allowed_contacts, resolution, shortest)
     t2 = time.perf_counter()
     length = path_lengths(paths)
     valid = np.asarray(res.valid, bool)
@@ -496,7 +524,8 @@ def _checked(robot: Robot, paths: np.ndarray, qs: np.ndarray, qg: np.ndarray, vo
         paths=paths, valid=valid, collision_intensity=np.asarray(res.waypoint_collision, np.float64).mean(axis=1),
         path_length=length, min_clearance=np.asarray(res.min_scene_distance, np.float64),
         min_distance=np.asarray(res.min_distance, np.float64), within_limits=np.asarray(res.within_limits, bool),
-        best=best, timings=Timings(sample_s=sample_s, check_s=t2 - t1, total_s=time.perf_counter() - t0))
+        best=best, timings=Timings(sample_s=sample_s, check_s=t2 - t1, total_s=time.perf_counter() - t0),
+        unverified=unverified if shortest else None)
 
 
 def sample_paths_batch(params, robot: Robot, voxels: Sequence[VoxelSet], q_start, q_goal, keys: Sequence[jax.Array],

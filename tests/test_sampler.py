@@ -16,7 +16,14 @@ from gadget_jax.errors import ConfigurationError, SceneError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.model import GadgetNet
 from gadget_jax.normalize import normalize, pin_ends, unnormalize
-from gadget_jax.sampler import SamplerConfig, denoise, denoise_batch, respaced_schedule, sample_paths, sample_paths_batch
+from gadget_jax.sampler import (
+    SamplerConfig,
+    denoise,
+    denoise_batch,
+    respaced_schedule,
+    sample_paths,
+    sample_paths_batch,
+)
 from gadget_jax.schedule import make_schedule, posterior_mean, predict_x0
 from gadget_jax.voxels import VoxelSet
 
@@ -255,3 +262,36 @@ def test_sample_paths_batch_rejects_bad_input(tiny_model, arm2, voxels, cfg):
         sample_paths_batch(tiny_model.params, arm2, [voxels], [Q_START], [[np.nan, 0.0]], [key], cfg)
     with pytest.raises(ConfigurationError, match="batch_size"):
         sample_paths_batch(tiny_model.params, arm2, [voxels], [Q_START], [Q_GOAL], [key], cfg, batch_size=0)
+
+
+def test_shortest_check_finds_the_same_best_path_with_less_checking(arm2, one_sphere, voxels):
+    from gadget_jax.collision import check_paths
+    from gadget_jax.sampler import DENSE_CHUNK, _check_samples, path_lengths
+
+    s = np.array([0.0, 0.3])
+    ends = np.array([[1.5, 0.3], [1.5, -1.2], [-1.5, 1.0], [0.5, 1.8], [1.2, -1.5], [-1.5, -1.5],
+                     [-0.4, 0.9], [-0.8, 0.2], [-0.3, -0.5], [-1.0, -0.6], [0.2, 1.2]])
+    u = np.linspace(0.0, 1.0, 16)[None, :, None]
+    paths = (s + u * (ends - s)[:, None]).astype(np.float32)
+    want = check_paths(arm2, one_sphere, paths)
+    got, unverified = _check_samples(arm2, paths, voxels, one_sphere, shortest=True)
+    length = path_lengths(paths)
+    best = lambda v: int(np.argmin(np.where(v, length, np.inf)))  # noqa: E731
+    assert want.valid.sum() > DENSE_CHUNK  # enough free paths that the early stop can skip some
+    assert best(got.valid) == best(want.valid)
+    assert unverified.any() and not np.any(got.valid & unverified)
+    assert np.all(got.valid <= want.valid)  # never a false "free"
+    np.testing.assert_array_equal(got.valid[~unverified], want.valid[~unverified])  # checked ones: exact verdicts
+    np.testing.assert_array_equal(got.waypoint_collision, want.waypoint_collision)
+
+
+def test_sample_paths_check_modes(tiny_model, arm2, voxels, cfg):
+    key, g = jax.random.key(2), GuideParams.create(lambda_cfg=1.0, eps=0.05)
+    full = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5)
+    short = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5,
+                         check="shortest")
+    assert full.unverified is None and short.unverified is not None
+    assert short.best == full.best
+    assert np.all(short.valid <= full.valid)
+    with pytest.raises(ConfigurationError, match="check must be one of"):
+        sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, check="some")
