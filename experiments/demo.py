@@ -50,10 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg, guide = sampler_from_args(args, model)
     key = jax.random.key(args.seed)
     t = time.perf_counter()
-    plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=key)  # compiles
+    plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=key, check=args.check)  # compiles
     compile_s = time.perf_counter() - t
     t = time.perf_counter()
-    res = plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=key)
+    res = plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=key, check=args.check)
     elapsed = time.perf_counter() - t
     name = (f"GADGET shelf seed {args.seed} on {jax.devices()[0].platform} ({cfg.steps} steps, CBF at "
             f"{'all' if cfg.cbf_last_steps is None else cfg.cbf_last_steps})")

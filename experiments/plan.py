@@ -56,6 +56,8 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--max-step", type=float, default=float(g.max_step),
                     help="trust region of the CBF step per waypoint, normalised units (inf = off)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--check", default="all", choices=("all", "shortest"),
+                    help="verify every sample, or stop once the shortest free one is known (faster on a CPU)")
 
 
 def last_steps_arg(text: str) -> int | None:
@@ -176,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         res = plan(robot, pr.scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide,
-                   key=jax.random.key(args.seed), allowed_contacts=pr.allowed_contacts)
+                   key=jax.random.key(args.seed), allowed_contacts=pr.allowed_contacts, check=args.check)
     except GadgetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

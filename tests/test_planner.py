@@ -105,6 +105,8 @@ def test_malformed_input_raises(arm2, tiny_model, cfg):
     with pytest.raises(ConfigurationError, match="cfg.model"):
         plan(arm2, Scene(), Q_START, Q_GOAL, model=tiny_model,
              cfg=SamplerConfig(model=tiny_model.cfg.with_horizon(32)))
+    with pytest.raises(ConfigurationError, match="check must be one of"):
+        plan(arm2, Scene(), Q_START, Q_GOAL, check="first", **kw)
 
 
 def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2):
