@@ -77,6 +77,11 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
     return out
 
 
+def _guide_fields(g) -> dict[str, float]:
+    """The guidance values of a `GuideParams`, for the result JSON."""
+    return {k: float(getattr(g, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step")}
+
+
 def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, plan, check: str = "all") -> dict[str, Any]:
     """Latency of `plan` with (cfg, guide) on every problem: one warm-up pass (all problems, or the
     first only), then the timed pass."""
@@ -155,8 +160,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
         vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, **fields)
         timed_variants[tag] = {"sampler": {"num_steps": vcfg.steps, "cbf_last_steps": vcfg.cbf_last_steps,
                                            "cbf_iters": vcfg.cbf_iters},
-                               "guide": {k: float(getattr(g, k)) for k in ("lambda_cfg", "lambda_cbf", "eps",
-                                                                            "alpha_cbf", "max_step")},
+                               "guide": _guide_fields(g),
                                **time_gadget(vcfg, g)}
 
     o_lat, o_solve, o_ok, o_len = [], [], [], []
@@ -176,7 +180,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
             "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
             "check": check, "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
                         "training_steps": model.cfg.diffusion.num_steps},
-            "guide": {k: float(getattr(guide, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step")},
+            "guide": _guide_fields(guide),
             "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
 
 

@@ -539,10 +539,10 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
             print(f"[eval] {out_dir.name}/{method}: {k}/{len(todo)} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     if runner is not None:
-        batched = [i for i in todo if i >= timed_first] if query_batch > 1 and hasattr(runner, "batch") else []
-        for i in todo:
-            if i not in batched:
-                emit(i, runner(i, problems[i]))
+        batch = query_batch > 1 and hasattr(runner, "batch")
+        batched = [i for i in todo if i >= timed_first] if batch else []
+        for i in (i for i in todo if i < timed_first) if batch else todo:
+            emit(i, runner(i, problems[i]))
         for lo in range(0, len(batched), query_batch):
             idx = batched[lo:lo + query_batch]
             for i, rec in zip(idx, runner.batch(idx, [problems[i] for i in idx], query_batch)):
@@ -642,9 +642,9 @@ def render_tables(summary: dict[str, Any]) -> str:
         out.append("| GADGET (paper, Table 1) | " + " | ".join(cells) + " |")
     ns = {e: sorted({a["aggregate"]["n"] for a in summary["envs"][e]["methods"].values()}) for e in envs}
     out += ["", "n: " + ", ".join(f"{e} {'/'.join(map(str, v))}" for e, v in ns.items())]
-    part = [f"{e}/{LABELS[m]} {a['aggregate']['n_timed']} of {a['aggregate']['n']}" for e in envs
-            for m, a in summary["envs"][e]["methods"].items()
-            if a.get("aggregate", {}).get("n_timed", a.get("aggregate", {}).get("n")) != a.get("aggregate", {}).get("n")]
+    aggs = [(e, m, entry.get("aggregate", {})) for e in envs for m, entry in summary["envs"][e]["methods"].items()]
+    part = [f"{e}/{LABELS[m]} {a['n_timed']} of {a['n']}" for e, m, a in aggs  # summaries before n_timed: all timed
+            if a.get("n_timed", a.get("n")) != a.get("n")]
     if part:
         out += ["", "T statistics from the queries run one at a time (the rest ran batched for throughput, "
                 "--query-batch): " + ", ".join(part) + "."]

@@ -505,14 +505,14 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
-    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0, t0,
+    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0,
                     shortest=check == "shortest")
 
 
 def _checked(robot: Robot, paths: np.ndarray, qs: np.ndarray, qg: np.ndarray, voxels: VoxelSet,
              scene: Scene | SceneArrays | None, allowed_contacts: tuple[tuple[str, str], ...], resolution: float,
-             sample_s: float, t0: float, shortest: bool = False) -> SampleResult:
-    """Check one query's sampled paths and assemble its `SampleResult` (`t0`: start of its timing)."""
+             sample_s: float, shortest: bool = False) -> SampleResult:
+    """Check one query's sampled paths and assemble its `SampleResult` (its sampling took `sample_s`)."""
     t1 = time.perf_counter()
     paths[:, 0], paths[:, -1] = qs, qg  # exact ends (pinning in normalised space rounds at ~1e-7 rad)
     res, unverified = _check_samples(robot, paths, voxels, scene, allowed_contacts, resolution, shortest)
@@ -524,7 +524,7 @@ def _checked(robot: Robot, paths: np.ndarray, qs: np.ndarray, qg: np.ndarray, vo
         paths=paths, valid=valid, collision_intensity=np.asarray(res.waypoint_collision, np.float64).mean(axis=1),
         path_length=length, min_clearance=np.asarray(res.min_scene_distance, np.float64),
         min_distance=np.asarray(res.min_distance, np.float64), within_limits=np.asarray(res.within_limits, bool),
-        best=best, timings=Timings(sample_s=sample_s, check_s=t2 - t1, total_s=time.perf_counter() - t0),
+        best=best, timings=Timings(sample_s=sample_s, check_s=t2 - t1, total_s=sample_s + time.perf_counter() - t1),
         unverified=unverified if shortest else None)
 
 
@@ -592,6 +592,6 @@ def sample_paths_batch(params, robot: Robot, voxels: Sequence[VoxelSet], q_start
         for j in range(real):
             i = lo + j
             out.append(_checked(robot, paths[j], checked[i][0], checked[i][1], voxels[i], scenes[i], allowed[i],
-                                resolution, sample_s, time.perf_counter() - sample_s))
+                                resolution, sample_s))
     return out
 
