@@ -163,10 +163,14 @@ def _violation_sum(c_t: jax.Array, c_prev: jax.Array, points: jax.Array, weight:
 
 
 def _violation_fwd(c_t, c_prev, points, weight, rad2, decay):
-    h_t = pairwise_sq_dist(c_t, points) - rad2[:, None]
     h_prev = pairwise_sq_dist(c_prev, points) - rad2[:, None]
+    # alpha = 1 (the default) makes h_t drop out: skip its (M, N) pass (measured 0.37 -> 0.20 s for 30
+    # Panda samples x 64 waypoints x 1024 voxels on a 2-core CPU). `decay` is one traced scalar, so this
+    # is a real branch (a select only if a caller vmaps over guidance settings).
+    r = jax.lax.cond(decay == 0, lambda: -h_prev,
+                     lambda: decay * (pairwise_sq_dist(c_t, points) - rad2[:, None]) - h_prev)
     # where, not a multiply: padding rows of any content (even NaN) cannot leak in
-    v = jnp.where(weight[None, :] > 0, jax.nn.relu(decay * h_t - h_prev), 0.0)  # (M, N) m^2
+    v = jnp.where(weight[None, :] > 0, jax.nn.relu(r), 0.0)  # (M, N) m^2
     u = v * weight[None, :]
     return jnp.sum(v * u), (c_prev, points, u)
 

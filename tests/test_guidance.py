@@ -67,9 +67,10 @@ def test_barrier_matches_definition(arm2, violating):
                 assert h[k, s, o] == pytest.approx(want, abs=2e-6)
 
 
-def test_loss_and_grad_match_plain_autodiff_of_the_definition(arm2, violating):
+@pytest.mark.parametrize("alpha", [0.2, 1.0])  # 1.0 takes the branch that skips h(x_t)
+def test_loss_and_grad_match_plain_autodiff_of_the_definition(arm2, violating, alpha):
     x_t, x_prev, vox = violating
-    args = (arm2, x_t, x_prev, vox, G)
+    args = (arm2, x_t, x_prev, vox, G.replace(alpha_cbf=jnp.float32(alpha)))
     assert float(cbf_loss(*args)) > 0.0
     np.testing.assert_allclose(cbf_loss(*args), cbf_loss_reference(*args), rtol=1e-5)
     np.testing.assert_allclose(cbf_grad(*args), cbf_grad_reference(*args), rtol=1e-4, atol=1e-9)
