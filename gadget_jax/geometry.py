@@ -41,6 +41,44 @@ def point_cylinder_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, radius: jax
     return jnp.minimum(jnp.max(d, axis=-1), 0.0) + safe_norm(jnp.maximum(d, 0.0))
 
 
+def _local_coords(p: jax.Array, pos: jax.Array, rot: jax.Array) -> jax.Array:
+    """Points p (..., 3) in the frames of K primitives (pos (K, 3), rot (K, 3, 3)): (..., 3, K).
+
+    rot^T (p - pos) for all K at once as one (3, 3K) product, p @ R - rot^T pos, with the coordinate
+    axis before the primitive axis so that the elementwise work after it runs over contiguous K-blocks
+    (on CPU 2-3x faster than the broadcast (..., K, 3, 3) einsum of `point_box_sdf`).
+    """
+    k = pos.shape[0]
+    r = jnp.transpose(rot, (1, 2, 0)).reshape(3, 3 * k)  # r[j, i K + b] = rot[b, j, i]
+    off = jnp.einsum("bj,bji->ib", pos, rot)  # (3, K) rot^T pos
+    hi = jax.lax.Precision.HIGHEST  # no TF32 rounding on GPUs
+    return jnp.matmul(p, r, precision=hi).reshape(p.shape[:-1] + (3, k)) - off
+
+
+def boxes_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, half: jax.Array) -> jax.Array:
+    """`point_box_sdf` of points p (..., 3) to every one of K boxes (pos (K, 3), rot (K, 3, 3), half
+    (K, 3)) at once: (..., K)."""
+    q = jnp.abs(_local_coords(p, pos, rot)) - half.T  # (..., 3, K)
+    o = jnp.maximum(q, 0.0)
+    sq = jnp.sum(o * o, axis=-2)
+    pos_ = sq > 0
+    outside = jnp.where(pos_, jnp.sqrt(jnp.where(pos_, sq, 1.0)), 0.0)  # zero-safe, as safe_norm
+    return outside + jnp.minimum(jnp.max(q, axis=-2), 0.0)
+
+
+def cylinders_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, radius: jax.Array, half_length: jax.Array) -> jax.Array:
+    """`point_cylinder_sdf` of points p (..., 3) to every one of K capped cylinders at once: (..., K)."""
+    local = _local_coords(p, pos, rot)  # (..., 3, K)
+    xy = local[..., 0, :] ** 2 + local[..., 1, :] ** 2
+    pos_ = xy > 0
+    radial = jnp.where(pos_, jnp.sqrt(jnp.where(pos_, xy, 1.0)), 0.0) - radius
+    axial = jnp.abs(local[..., 2, :]) - half_length
+    o2 = jnp.maximum(radial, 0.0) ** 2 + jnp.maximum(axial, 0.0) ** 2
+    pos2 = o2 > 0
+    outside = jnp.where(pos2, jnp.sqrt(jnp.where(pos2, o2, 1.0)), 0.0)
+    return jnp.minimum(jnp.maximum(radial, axial), 0.0) + outside
+
+
 def smooth_min(x: jax.Array, temperature: jax.Array | float, axis: int = -1) -> jax.Array:
     """Soft minimum ``-T logsumexp(-x / T)``: a lower bound on min(x) within T log(n), smooth in x."""
     return -temperature * jax.nn.logsumexp(-x / temperature, axis=axis)

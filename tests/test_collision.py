@@ -15,7 +15,7 @@ from gadget_jax.collision import (
     state_distances,
 )
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.geometry import point_box_sdf, point_cylinder_sdf, point_sphere_sdf
+from gadget_jax.geometry import boxes_sdf, cylinders_sdf, point_box_sdf, point_cylinder_sdf, point_sphere_sdf
 from gadget_jax.robot import ROBOT_NAMES, random_configs
 from gadget_jax.scene import parse_scene, scene_arrays
 from gadget_jax.scenegen import FAMILIES, generate_scene
@@ -38,6 +38,34 @@ def test_point_cylinder_sdf_analytic():
     pts = jnp.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.4, 0.0, 0.7], [0.05, 0.0, 0.0]])
     want = [0.4, 0.2, -0.1, np.hypot(0.3, 0.4), -0.05]
     np.testing.assert_allclose(point_cylinder_sdf(pts, pos, EYE, r, h), want, atol=1e-6)
+
+
+def _random_frames(key, k):
+    """k random rotations (QR of Gaussian matrices, det +1) and positions."""
+    a = jax.random.normal(key, (k, 3, 3))
+    q, r = jnp.linalg.qr(a)
+    q = q * jnp.sign(jnp.diagonal(r, axis1=1, axis2=2))[:, None, :]
+    q = q * jnp.sign(jnp.linalg.det(q))[:, None, None]
+    return jax.random.uniform(jax.random.fold_in(key, 1), (k, 3), minval=-0.5, maxval=0.5), q
+
+
+def test_all_primitive_sdfs_equal_the_single_primitive_ones():
+    """boxes_sdf / cylinders_sdf (the checker's fast layout) give point_box_sdf / point_cylinder_sdf for
+    every (point, primitive) pair: points inside, outside, near faces, edges and corners."""
+    key = jax.random.key(5)
+    pos, rot = _random_frames(key, 6)
+    half = jax.random.uniform(jax.random.fold_in(key, 2), (6, 3), minval=0.02, maxval=0.3)
+    pts = jax.random.uniform(jax.random.fold_in(key, 3), (4, 50, 3), minval=-0.8, maxval=0.8)  # batch dims
+    want = point_box_sdf(pts[..., None, :], pos, rot, half)  # (4, 50, 6)
+    assert float(jnp.mean(want < 0)) > 0.01  # some points inside
+    np.testing.assert_allclose(boxes_sdf(pts, pos, rot, half), want, atol=1e-6)
+    rad, hl = half[:, 0], half[:, 1]
+    want = point_cylinder_sdf(pts[..., None, :], pos, rot, rad, hl)
+    np.testing.assert_allclose(cylinders_sdf(pts, pos, rot, rad, hl), want, atol=1e-6)
+    # degenerate points (centre, on the axis) keep finite gradients
+    for f, args in ((boxes_sdf, (half,)), (cylinders_sdf, (rad, hl))):
+        g = jax.grad(lambda x, f=f, args=args: jnp.sum(f(x, pos, rot, *args)))(pos)
+        assert np.all(np.isfinite(np.asarray(g)))
 
 
 @pytest.mark.parametrize("fn,args", [
