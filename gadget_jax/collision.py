@@ -109,14 +109,15 @@ def self_distances(robot: Robot, centres: jax.Array) -> jax.Array:
 
     The differences c_i - c_j of all P pairs come from one (P, S) x (S, 3) product with a +-1
     selection matrix (exact: one rounding, as a direct subtraction): gathering c_i and c_j per state
-    costs ~5x more on CPU under vmap (measured 27 vs 5 us a Panda state, 704 pairs).
+    costs ~5x more on CPU under vmap (measured 32 vs 6.5 us a Panda state, 704 pairs; the (3, P) layout
+    keeps the norm over contiguous rows).
     """
     i, j = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
     p, s = robot.self_pairs.shape[0], centres.shape[0]
     rows = jnp.arange(p)
     sel = jnp.zeros((p, s), centres.dtype).at[rows, i].add(1.0).at[rows, j].add(-1.0)
-    d = jnp.matmul(sel, centres, precision=jax.lax.Precision.HIGHEST)  # (P, 3) c_i - c_j
-    return safe_norm(d) - (robot.sphere_radius[i] + robot.sphere_radius[j])
+    d = jnp.matmul(centres.T, sel.T, precision=jax.lax.Precision.HIGHEST)  # (3, P) c_i - c_j
+    return safe_norm(d, axis=0) - (robot.sphere_radius[i] + robot.sphere_radius[j])
 
 
 def state_distances(robot: Robot, arrays: SceneArrays, q: jax.Array,
