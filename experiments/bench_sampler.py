@@ -145,9 +145,9 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     else:
         path = checkpoint or str(DEFAULT_CHECKPOINT)
         model, weights = load_model(path), path
-    cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
-                        cbf_iters=cbf_iters)
     guide = GuideParams.create(lambda_cbf=lambda_cbf) if guide is None else guide
+    cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
+                        cbf_iters=cbf_iters, cond_only=float(guide.lambda_cfg) == 0.0)  # CFG weight 0: one pass
     problems = bench_problems(robot, num_problems, problems_path)
     key = jax.random.key(seed)
 
@@ -157,7 +157,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     gadget = time_gadget(cfg, guide)
     timed_variants = {}
     for tag, fields, g in variants:
-        vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, **fields)
+        vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, cond_only=float(g.lambda_cfg) == 0.0, **fields)
         timed_variants[tag] = {"sampler": {"num_steps": vcfg.steps, "cbf_last_steps": vcfg.cbf_last_steps,
                                            "cbf_iters": vcfg.cbf_iters},
                                "guide": _guide_fields(g),

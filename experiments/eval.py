@@ -277,15 +277,16 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
         raise CheckpointError(f"{path}: GADGET needs a scene-conditioned model, this one has none (an MPD checkpoint?)")
     if method == "gadget":
         cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_iters=s.cbf_iters,
-                            cbf_last_steps=s.cbf_last_steps)
+                            cbf_last_steps=s.cbf_last_steps, cond_only=s.lambda_cfg == 0.0)
         guide = gadget_guide(s)
     elif method == "gadget_nocbf":
-        cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_last_steps=0)
+        cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_last_steps=0,
+                            cond_only=s.lambda_cfg == 0.0)
         guide = gadget_guide(s, cbf=False)
     else:
         last = math.ceil(s.mpd_guide_fraction * (s.steps or mcfg.diffusion.num_steps))
         cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_last_steps=last,
-                            cbf_iters=s.mpd_guide_iters)
+                            cbf_iters=s.mpd_guide_iters, cond_only=True)  # MPD has no CFG
         guide = mpd_guide(s)
     n_points = mcfg.encoder.num_points
     base_key = jax.random.key(s.seed)
@@ -332,7 +333,10 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
 
     run.batch = run_batch  # type: ignore[attr-defined]  run_method's --query-batch path
     record = {"kind": "diffusion", "checkpoint": str(path), "checkpoint_step": step, "checkpoint_dir": str(root),
-              "model": to_dict(mcfg), "sampler": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "model"},
+              # cond_only is an execution option (lambda_cfg = 0 either way, the same samples up to float
+              # rounding), like the query batch: kept out of the record so that its config_id stays comparable
+              "model": to_dict(mcfg),
+              "sampler": {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "cond_only")},
               "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}, "seed": s.seed,
               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
     return run, record

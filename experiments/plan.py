@@ -75,7 +75,8 @@ def last_steps_arg(text: str) -> int | None:
 
 def sampler_from_args(args: argparse.Namespace, model: GadgetModel) -> tuple[SamplerConfig, GuideParams]:
     cfg = SamplerConfig(model=model.cfg, num_samples=args.num_samples, num_steps=args.num_steps,
-                        cbf_last_steps=args.cbf_last_steps, cbf_iters=args.cbf_iters)
+                        cbf_last_steps=args.cbf_last_steps, cbf_iters=args.cbf_iters,
+                        cond_only=args.lambda_cfg == 0.0)  # CFG weight 0: skip the unconditional pass
     guide = GuideParams.create(lambda_cfg=args.lambda_cfg, lambda_cbf=args.lambda_cbf, eps=args.eps,
                                alpha_cbf=args.alpha_cbf, max_step=args.max_step)
     return cfg, guide

@@ -98,6 +98,10 @@ class SamplerConfig:
         cbf_batch_size: samples per `lax.map` chunk in the CBF gradient (bounds memory at
             B x T x S x N pairs); None = 1 on CPU (fastest there: cache-sized chunks), all B at once
             (plain vmap) on accelerators.
+        cond_only: run the conditional prediction alone (a (B, T, D) network pass instead of (2B, T, D)),
+            i.e. CFG weight 0: `GuideParams.lambda_cfg` must then be 0 (`sample_paths` raises otherwise;
+            `denoise` ignores it). The same samples as lambda_cfg = 0 without it, up to float rounding of
+            the smaller batch, at about half the network cost.
     """
 
     model: ModelConfig
@@ -106,6 +110,7 @@ class SamplerConfig:
     cbf_last_steps: int | None = None
     cbf_iters: int = 1
     cbf_batch_size: int | None = None
+    cond_only: bool = False
 
     def __post_init__(self) -> None:
         k = self.model.diffusion.num_steps
@@ -224,8 +229,10 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
 
     phi = apply(voxels.points, voxels.mask, method=GadgetNet.encode)  # (Dphi,): once per query
     ctx = apply(qs_n, qg_n, phi, method=GadgetNet.context)  # (C,)
-    null = apply(method=GadgetNet.null_context)  # (C,): no encoder
-    ctx2 = jnp.concatenate([jnp.broadcast_to(ctx, (B,) + ctx.shape), jnp.broadcast_to(null, (B,) + null.shape)])
+    ctx_b = jnp.broadcast_to(ctx, (B,) + ctx.shape)
+    if not cfg.cond_only:
+        null = apply(method=GadgetNet.null_context)  # (C,): no encoder
+        ctx2 = jnp.concatenate([ctx_b, jnp.broadcast_to(null, (B,) + null.shape)])
 
     k_init, k_noise = jax.random.split(key)
     x_T = pin_ends(jax.random.normal(k_init, (B, T, D)), qs_n, qg_n)
@@ -233,9 +240,12 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     obstacles = voxels if cbf_voxels is None else cbf_voxels
 
     def step(x: jax.Array, i: jax.Array) -> tuple[jax.Array, None]:
-        t = jnp.broadcast_to(ts[i], (2 * B,))
-        e = apply(jnp.concatenate([x, x]), t, ctx2, method=GadgetNet.eps)  # one pass: cond + uncond
-        eps = (1.0 + guide.lambda_cfg) * e[:B] - guide.lambda_cfg * e[B:]
+        if cfg.cond_only:
+            eps = apply(x, jnp.broadcast_to(ts[i], (B,)), ctx_b, method=GadgetNet.eps)
+        else:
+            t = jnp.broadcast_to(ts[i], (2 * B,))
+            e = apply(jnp.concatenate([x, x]), t, ctx2, method=GadgetNet.eps)  # one pass: cond + uncond
+            eps = (1.0 + guide.lambda_cfg) * e[:B] - guide.lambda_cfg * e[B:]
         x0 = jnp.clip(predict_x0(sched, x, i, eps), -1.0, 1.0)
         mu = pin_ends(posterior_mean(sched, x0, x, i), qs_n, qg_n)
         if n_cbf == n:
@@ -385,6 +395,15 @@ def validate_query(robot: Robot, voxels: VoxelSet, q_start, q_goal, cfg: Sampler
     return qs, qg
 
 
+def _checked_guide(guide: GuideParams | None, cfg: SamplerConfig) -> GuideParams:
+    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only`."""
+    guide = GuideParams.create(lambda_cfg=0.0 if cfg.cond_only else 1.0) if guide is None else guide
+    if cfg.cond_only and float(guide.lambda_cfg) != 0.0:
+        raise ConfigurationError(f"SamplerConfig.cond_only runs no unconditional pass, so lambda_cfg must be 0, got "
+                                 f"{float(guide.lambda_cfg)} (use cond_only=False for classifier-free guidance)")
+    return guide
+
+
 def path_lengths(paths: np.ndarray) -> np.ndarray:
     """(B, T, dof) -> (B,) joint-space lengths sum_k ||x_{k+1} - x_k||_2, rad (float64)."""
     p = np.asarray(paths, np.float64)
@@ -481,7 +500,7 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         q_start, q_goal: (dof,) rad, within limits.
         key: PRNG key; the same key gives the same paths.
         cfg: static sampler config.
-        guide: guidance parameters; None = `GuideParams.create()` defaults.
+        guide: guidance parameters; None = `GuideParams.create()` defaults (lambda_cfg 0 with `cfg.cond_only`).
         scene: the scene for an exact check (optional).
         allowed_contacts: (robot body, obstacle) pairs that may touch (needs a `Scene`).
         resolution: max joint step between checked states, rad.
@@ -501,7 +520,7 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         raise ConfigurationError(f"check must be one of {CHECK_MODES}, got {check!r}")
     t0 = time.perf_counter()
     qs, qg = validate_query(robot, voxels, q_start, q_goal, cfg)
-    guide = GuideParams.create() if guide is None else guide
+    guide = _checked_guide(guide, cfg)
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
@@ -574,7 +593,7 @@ def sample_paths_batch(params, robot: Robot, voxels: Sequence[VoxelSet], q_start
     if batch_size is not None and batch_size < 1:
         raise ConfigurationError(f"sample_paths_batch: batch_size must be >= 1 or None, got {batch_size}")
     bs = qn if batch_size is None else batch_size
-    guide = GuideParams.create() if guide is None else guide
+    guide = _checked_guide(guide, cfg)
     checked = [validate_query(robot, v, a, b, cfg) for v, a, b in zip(voxels, q_start, q_goal)]
     out: list[SampleResult] = []
     for lo in range(0, qn, bs):

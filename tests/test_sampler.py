@@ -103,6 +103,19 @@ def test_lambda_cbf_zero_is_plain_cfg_sampling(tiny_model, arm2, voxels, cfg):
     assert denoise._cache_size() == n
 
 
+def test_cond_only_equals_cfg_weight_zero_and_refuses_a_cfg_weight(tiny_model, arm2, voxels, cfg):
+    """cond_only skips the unconditional pass: the same paths as lambda_cfg = 0 with both passes (CBF on,
+    so the guided step sees the same eps), and sample_paths refuses a nonzero CFG weight with it."""
+    key, g = jax.random.key(4), GuideParams.create(lambda_cfg=0.0, lambda_cbf=3e4, eps=0.05)
+    one = dataclasses.replace(cfg, cond_only=True)
+    np.testing.assert_allclose(run(tiny_model, arm2, voxels, one, key, g), run(tiny_model, arm2, voxels, cfg, key, g),
+                               atol=1e-4)
+    with pytest.raises(ConfigurationError, match="cond_only"):
+        sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, one, GuideParams.create(lambda_cfg=1.0))
+    res = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, one, resolution=0.5)  # default: w = 0
+    assert res.paths.shape == (cfg.num_samples, cfg.model.denoiser.horizon, 2)
+
+
 def test_cbf_shaping_reduces_barrier_violation(tiny_model, arm2, voxels, cfg):
     key = jax.random.key(5)
     g = GuideParams.create(lambda_cfg=1.0, lambda_cbf=0.0, eps=0.05)
