@@ -154,35 +154,41 @@ def _violation_sum(c_t: jax.Array, c_prev: jax.Array, points: jax.Array, weight:
     """sum_{i,j : weight_j > 0} weight_j max(0, decay h_t_ij - h_prev_ij)^2, h_ij = d2(c_i, o_j) - rad2_i.
 
     c_t, c_prev (M, 3) m; points (N, 3) m, finite; weight (N,) (0 for masked voxels); rad2 (M,) m^2;
-    decay () = 1 - alpha. The custom VJP differentiates with respect to c_prev only, in closed form
-    (d/dc_i = 2 (c_i sum_j G_ij - sum_j G_ij o_j) with G = dL/dd2): one fused pass over the (M, N)
-    pairs and one (M, N) x (N, 3) product, where autodiff of the forward needs three passes. Callers
+    decay () = 1 - alpha. The custom VJP differentiates with respect to c_prev only, in closed form:
+    with u_ij = weight_j max(0, .), dL/dd2_prev_ij = -2 u_ij and d/dc_i = -4 (c_i sum_j u_ij - sum_j u_ij o_j).
+    The forward pass already reduces u to those two row sums (one fused pass over the (M, N) pairs and
+    one (M, N) x (N, 4) product), so the backward pass is O(M) and no (M, N) residual is kept. Callers
     stop the gradient of every other argument, so their zero cotangents are exact.
     """
     return _violation_fwd(c_t, c_prev, points, weight, rad2, decay)[0]
 
 
-def _violation_fwd(c_t, c_prev, points, weight, rad2, decay):
-    h_prev = pairwise_sq_dist(c_prev, points) - rad2[:, None]
-    # alpha = 1 (the default) makes h_t drop out: skip its (M, N) pass (measured 0.37 -> 0.20 s for 30
-    # Panda samples x 64 waypoints x 1024 voxels on a 2-core CPU). `decay` is one traced scalar, so this
-    # is a real branch (a select only if a caller vmaps over guidance settings).
-    r = jax.lax.cond(decay == 0, lambda: -h_prev,
-                     lambda: decay * (pairwise_sq_dist(c_t, points) - rad2[:, None]) - h_prev)
+def _violation_terms(c_t, c_prev, points, weight, rad2, decay, use_t: bool):
+    """(loss, sum_j u_ij (M,), sum_j u_ij o_j (M, 3)) in one pass; `use_t` False drops h_t (decay = 0)."""
+    r = rad2[:, None] - pairwise_sq_dist(c_prev, points)  # -h_prev
+    if use_t:
+        r = r + decay * (pairwise_sq_dist(c_t, points) - rad2[:, None])
     # where, not a multiply: padding rows of any content (even NaN) cannot leak in
     v = jnp.where(weight[None, :] > 0, jax.nn.relu(r), 0.0)  # (M, N) m^2
     u = v * weight[None, :]
-    return jnp.sum(v * u), (c_prev, points, u)
+    hi = jax.lax.Precision.HIGHEST
+    su = jnp.matmul(u, jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=1), precision=hi)  # (M, 4)
+    return jnp.sum(v * u), su[:, 3], su[:, :3]
+
+
+def _violation_fwd(c_t, c_prev, points, weight, rad2, decay):
+    # alpha = 1 (the default) makes h_t drop out: the branch skips its (M, N) pass. Each branch holds the
+    # whole pass, so it fuses as one (a select instead only if a caller vmaps over guidance settings).
+    args = (c_t, c_prev, points, weight, rad2, decay)
+    loss, s_u, s_uo = jax.lax.cond(decay == 0, lambda: _violation_terms(*args, use_t=False),
+                                   lambda: _violation_terms(*args, use_t=True))
+    return loss, (c_prev, s_u, s_uo)
 
 
 def _violation_bwd(res, ct):
-    c_prev, points, u = res
-    G = -2.0 * ct * u  # dL/dd2_prev = dL/dh_prev, (M, N)
-    hi = jax.lax.Precision.HIGHEST
-    gc = 2.0 * (c_prev * jnp.sum(G, axis=1, keepdims=True) - jnp.matmul(G, points, precision=hi))
-    z = jnp.zeros_like
-    return z(c_prev), gc, z(points), jnp.zeros(u.shape[1:], u.dtype), jnp.zeros(u.shape[:1], u.dtype), \
-        jnp.zeros((), u.dtype)
+    c_prev, s_u, s_uo = res
+    gc = -4.0 * ct * (c_prev * s_u[:, None] - s_uo)
+    return None, gc, None, None, None, None  # None: a zero cotangent (every other input is a constant)
 
 
 _violation_sum.defvjp(_violation_fwd, _violation_bwd)
