@@ -34,7 +34,7 @@ from gadget_jax.errors import ConfigurationError, PlanningError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.problems import solve_ik
 from gadget_jax.robot import Robot, validate_configs
-from gadget_jax.sampler import CHECK_MODES, SamplerConfig, SampleResult, check_paths_voxels, sample_paths
+from gadget_jax.sampler import CHECK_MODES, SamplerConfig, SampleResult, check_paths_voxels, resolve_guide, sample_paths
 from gadget_jax.scene import Scene, quat_to_mat_np
 from gadget_jax.voxels import VoxelSet, scene_voxels
 
@@ -183,7 +183,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         model: the network (`load_model`).
         cfg: sampler config; None = `SamplerConfig.recommended(model.cfg)` (CBF at the last 10 of the K
             steps, 3 iterations each). Its `model` must equal `model.cfg`.
-        guide: guidance parameters; None = `GuideParams.create()`.
+        guide: guidance parameters; None = `GuideParams.create()` (lambda_cfg 0 when `cfg.cond_only`).
         key: PRNG key for sampling and IK restarts; None = `jax.random.key(0)`.
         allowed_contacts: (robot body, obstacle name) pairs that may touch (Scene only).
         resolution: max joint step between checked states, rad.
@@ -207,6 +207,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         raise ConfigurationError("plan: give exactly one of q_goal and goal_pose")
     if check not in CHECK_MODES:
         raise ConfigurationError(f"plan: check must be one of {CHECK_MODES}, got {check!r}")
+    guide = resolve_guide(guide, cfg)  # a CFG weight that cfg.cond_only cannot run fails here, before any work
     if not isinstance(scene_or_voxels, Scene | VoxelSet):
         raise ConfigurationError(f"plan: scene_or_voxels must be a Scene or a VoxelSet, got {type(scene_or_voxels).__name__}")
     if robot.dof > model.cfg.denoiser.dof:

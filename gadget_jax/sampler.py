@@ -395,8 +395,12 @@ def validate_query(robot: Robot, voxels: VoxelSet, q_start, q_goal, cfg: Sampler
     return qs, qg
 
 
-def _checked_guide(guide: GuideParams | None, cfg: SamplerConfig) -> GuideParams:
-    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only`."""
+def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig) -> GuideParams:
+    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only`.
+
+    Raises:
+        ConfigurationError: `cfg.cond_only` with a nonzero lambda_cfg.
+    """
     guide = GuideParams.create(lambda_cfg=0.0 if cfg.cond_only else 1.0) if guide is None else guide
     if cfg.cond_only and float(guide.lambda_cfg) != 0.0:
         raise ConfigurationError(f"SamplerConfig.cond_only runs no unconditional pass, so lambda_cfg must be 0, got "
@@ -520,7 +524,7 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         raise ConfigurationError(f"check must be one of {CHECK_MODES}, got {check!r}")
     t0 = time.perf_counter()
     qs, qg = validate_query(robot, voxels, q_start, q_goal, cfg)
-    guide = _checked_guide(guide, cfg)
+    guide = resolve_guide(guide, cfg)
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
@@ -593,7 +597,7 @@ def sample_paths_batch(params, robot: Robot, voxels: Sequence[VoxelSet], q_start
     if batch_size is not None and batch_size < 1:
         raise ConfigurationError(f"sample_paths_batch: batch_size must be >= 1 or None, got {batch_size}")
     bs = qn if batch_size is None else batch_size
-    guide = _checked_guide(guide, cfg)
+    guide = resolve_guide(guide, cfg)
     checked = [validate_query(robot, v, a, b, cfg) for v, a, b in zip(voxels, q_start, q_goal)]
     out: list[SampleResult] = []
     for lo in range(0, qn, bs):

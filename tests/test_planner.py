@@ -4,6 +4,8 @@ every path is valid (an empty scene, where arm2 cannot collide with itself)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -12,6 +14,7 @@ import pytest
 
 from gadget_jax.collision import HostChecker
 from gadget_jax.errors import ConfigurationError, PlanningError
+from gadget_jax.guidance import GuideParams
 from gadget_jax.planner import GadgetPlan, PlanStatus, plan
 from gadget_jax.robot import fk_tcp
 from gadget_jax.sampler import SamplerConfig
@@ -107,6 +110,9 @@ def test_malformed_input_raises(arm2, tiny_model, cfg):
              cfg=SamplerConfig(model=tiny_model.cfg.with_horizon(32)))
     with pytest.raises(ConfigurationError, match="check must be one of"):
         plan(arm2, Scene(), Q_START, Q_GOAL, check="first", **kw)
+    with pytest.raises(ConfigurationError, match="lambda_cfg must be 0"):
+        plan(arm2, Scene(), Q_START, Q_GOAL, model=tiny_model, cfg=dataclasses.replace(cfg, cond_only=True),
+             guide=GuideParams.create(lambda_cfg=1.0))
 
 
 def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2):
