@@ -10,7 +10,8 @@ One reverse step from tau_t (all arrays in normalised joint space, `gadget_jax.n
     tau_t-1 = pin(mu_t + sigma_t z),  z ~ N(0, I),  sigma_t^2 = beta_tilde_t  (0 at the last step)
 
 * Both eps predictions come from one forward pass on a (2B, T, D) batch holding the conditional
-  context and the learned null context (`GadgetNet.null_context`, no encoder).
+  context and the learned null context (`GadgetNet.null_context`, no encoder). With
+  `SamplerConfig.cond_only` (CFG weight 0) the pass is (B, T, D), conditional only.
 * The scene encoder and the context fusion run once per query, before the `lax.scan` over steps.
 * ``pin`` overwrites the first and last waypoints with the normalised start and goal, so the
   returned paths start and end at q_start and q_goal exactly (up to the float32 round trip
