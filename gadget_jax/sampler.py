@@ -402,7 +402,8 @@ def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig) -> GuideParams:
     Raises:
         ConfigurationError: `cfg.cond_only` with a nonzero lambda_cfg.
     """
-    guide = GuideParams.create(lambda_cfg=0.0 if cfg.cond_only else 1.0) if guide is None else guide
+    if guide is None:
+        guide = GuideParams.create(lambda_cfg=0.0) if cfg.cond_only else GuideParams.create()
     if cfg.cond_only and float(guide.lambda_cfg) != 0.0:
         raise ConfigurationError(f"SamplerConfig.cond_only runs no unconditional pass, so lambda_cfg must be 0, got "
                                  f"{float(guide.lambda_cfg)} (use cond_only=False for classifier-free guidance)")
