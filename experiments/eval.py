@@ -544,8 +544,9 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
 
     if runner is not None:
         batch = query_batch > 1 and hasattr(runner, "batch")
+        single = [i for i in todo if i < timed_first] if batch else todo
         batched = [i for i in todo if i >= timed_first] if batch else []
-        for i in (i for i in todo if i < timed_first) if batch else todo:
+        for i in single:
             emit(i, runner(i, problems[i]))
         for lo in range(0, len(batched), query_batch):
             idx = batched[lo:lo + query_batch]

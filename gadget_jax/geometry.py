@@ -12,11 +12,15 @@ import jax
 import jax.numpy as jnp
 
 
-def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
-    """Euclidean norm with a zero (not NaN) gradient at v = 0."""
-    sq = jnp.sum(v * v, axis=axis)
+def safe_sqrt(sq: jax.Array) -> jax.Array:
+    """sqrt of a non-negative array with a zero (not NaN) gradient at 0."""
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm with a zero (not NaN) gradient at v = 0."""
+    return safe_sqrt(jnp.sum(v * v, axis=axis))
 
 
 def point_sphere_sdf(p: jax.Array, centre: jax.Array, radius: jax.Array) -> jax.Array:
@@ -59,23 +63,15 @@ def boxes_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, half: jax.Array) -> 
     """`point_box_sdf` of points p (..., 3) to every one of K boxes (pos (K, 3), rot (K, 3, 3), half
     (K, 3)) at once: (..., K)."""
     q = jnp.abs(_local_coords(p, pos, rot)) - half.T  # (..., 3, K)
-    o = jnp.maximum(q, 0.0)
-    sq = jnp.sum(o * o, axis=-2)
-    pos_ = sq > 0
-    outside = jnp.where(pos_, jnp.sqrt(jnp.where(pos_, sq, 1.0)), 0.0)  # zero-safe, as safe_norm
-    return outside + jnp.minimum(jnp.max(q, axis=-2), 0.0)
+    return safe_norm(jnp.maximum(q, 0.0), axis=-2) + jnp.minimum(jnp.max(q, axis=-2), 0.0)
 
 
 def cylinders_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, radius: jax.Array, half_length: jax.Array) -> jax.Array:
     """`point_cylinder_sdf` of points p (..., 3) to every one of K capped cylinders at once: (..., K)."""
     local = _local_coords(p, pos, rot)  # (..., 3, K)
-    xy = local[..., 0, :] ** 2 + local[..., 1, :] ** 2
-    pos_ = xy > 0
-    radial = jnp.where(pos_, jnp.sqrt(jnp.where(pos_, xy, 1.0)), 0.0) - radius
+    radial = safe_sqrt(local[..., 0, :] ** 2 + local[..., 1, :] ** 2) - radius
     axial = jnp.abs(local[..., 2, :]) - half_length
-    o2 = jnp.maximum(radial, 0.0) ** 2 + jnp.maximum(axial, 0.0) ** 2
-    pos2 = o2 > 0
-    outside = jnp.where(pos2, jnp.sqrt(jnp.where(pos2, o2, 1.0)), 0.0)
+    outside = safe_sqrt(jnp.maximum(radial, 0.0) ** 2 + jnp.maximum(axial, 0.0) ** 2)
     return jnp.minimum(jnp.maximum(radial, axial), 0.0) + outside
 
 
