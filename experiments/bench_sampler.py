@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from experiments.plan import last_steps_arg
-from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS
+from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, RECOMMENDED_LAMBDA_CFG
 
 TEST_SETS = ("data/testsets/panda_shelf.json", "data/testsets/panda_bin.json", "data/testsets/panda_spheres.json")
 GENERATED_SEED_BASE = 10_000_000
@@ -117,13 +117,14 @@ def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, pla
 def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_weights: str | None = None,
                   problems_path: str | None = None, robot_name: str = "panda", num_samples: int = 30,
                   num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
-                  lambda_cbf: float | None = None,
+                  lambda_cbf: float | None = None, lambda_cfg: float = RECOMMENDED_LAMBDA_CFG,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
                   cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None,
                   variants: tuple[tuple[str, dict[str, Any], Any], ...] = (), check: str = "all") -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict.
 
-    `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cbf=lambda_cbf)` when given.
+    `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cfg=lambda_cfg, lambda_cbf=lambda_cbf)`
+    when given.
     `variants`: further GADGET settings timed on the same problems in the same run, each
     (tag, `SamplerConfig` fields, `GuideParams`); results under ``variants[tag]`` (same keys as
     ``gadget``). `check`: `plan`'s check mode ("shortest": stop once the shortest free sample is known)."""
@@ -145,7 +146,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     else:
         path = checkpoint or str(DEFAULT_CHECKPOINT)
         model, weights = load_model(path), path
-    guide = GuideParams.create(lambda_cbf=lambda_cbf) if guide is None else guide
+    guide = GuideParams.create(lambda_cfg=lambda_cfg, lambda_cbf=lambda_cbf) if guide is None else guide
     cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
                         cbf_iters=cbf_iters, cond_only=float(guide.lambda_cfg) == 0.0)  # CFG weight 0: one pass
     problems = bench_problems(robot, num_problems, problems_path)
@@ -197,6 +198,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=RECOMMENDED_CBF_LAST_STEPS,
                     help="CBF at the last N reverse steps, or 'all' (default: SamplerConfig.recommended)")
     ap.add_argument("--lambda-cbf", type=float, default=None)
+    ap.add_argument("--lambda-cfg", type=float, default=RECOMMENDED_LAMBDA_CFG,
+                    help=f"CFG weight (default {RECOMMENDED_LAMBDA_CFG}, the recommended one; 0 skips the unconditional pass)")
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS)
     ap.add_argument("--no-full-warmup", action="store_true")
     ap.add_argument("--ompl-time-limit", type=float, default=2.0)
@@ -227,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
                 variants.append((tag, {"num_steps": s.steps, "cbf_last_steps": s.cbf_last_steps,
                                        "cbf_iters": s.cbf_iters}, gadget_guide(s)))
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
-                        args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf,
+                        args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf, args.lambda_cfg,
                         not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
                         variants=tuple(variants), check=args.check)
     text = json.dumps(res, indent=1)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call (foreground, ends by DEADLINE_S): Table 1 on the GPU with the committed checkpoints
-# and the sweep's setting (results/sweep/best.json), the OMPL baselines on the machine's CPU cores at
+# and the recommended setting (SETTINGS, default results/sweep_cpu_val50/best.json: CFG weight 0), the OMPL baselines on the machine's CPU cores at
 # the same time, then (BENCH=1) the GPU latency bench alone (BENCH_ALL=1: also training, FK, check). Results and logs go to $OUT/snap.tgz.
 # Diffusion problems from index TIMED_FIRST on run QUERY_BATCH queries per call (eval --query-batch:
 # throughput; T comes from the first TIMED_FIRST, run one at a time); if a batched round fails at
@@ -15,6 +15,7 @@ EVAL_UNTIL=${EVAL_UNTIL:-380}   # the diffusion rounds stop starting new problem
 ROUNDS=${ROUNDS:-100 400 1000}
 QUERY_BATCH=${QUERY_BATCH:-16}
 TIMED_FIRST=${TIMED_FIRST:-100}
+SETTINGS=${SETTINGS:-results/sweep_cpu_val50/best.json}
 BENCH=${BENCH:-1}
 WORKERS=${WORKERS:-12}
 OUT=${OUT:-/tmp/out}
@@ -46,7 +47,7 @@ for n in $ROUNDS; do
     [ $left -gt 20 ] || break
     ts=$SECONDS
     timeout $left python3 -m experiments.eval --robot panda --env all --method gadget,gadget_nocbf,mpd --n "$n" \
-        --settings results/sweep/best.json --query-batch $qb --timed-first $TIMED_FIRST --no-plot --quiet \
+        --settings "$SETTINGS" --query-batch $qb --timed-first $TIMED_FIRST --no-plot --quiet \
         >> logs/eval_diffusion.log 2>&1
     rc=$?
     echo "diffusion round n=$n (query batch $qb) ended at $((SECONDS - t0)) s (rc $rc)" | tee -a logs/eval_diffusion.log
@@ -63,7 +64,7 @@ snapshot
 [ "$BENCH" = 1 ] || { ls -la "$OUT"; exit 0; }
 left=$((DEADLINE_S - 15 - (SECONDS - t0)))
 bset=()
-for f in ${BENCH_SETTINGS:-results/sweep/best.json experiments/presets/fast25.json experiments/presets/fast10.json}; do
+for f in ${BENCH_SETTINGS:-$SETTINGS experiments/presets/fast25.json experiments/presets/fast10.json}; do
     bset+=(--settings "$f")
 done
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems ${BENCH_PROBLEMS:-100} \

@@ -94,6 +94,7 @@ from gadget_jax.robot import Robot, load_robot
 from gadget_jax.sampler import (
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
+    RECOMMENDED_LAMBDA_CFG,
     SamplerConfig,
     sample_paths,
     sample_paths_batch,
@@ -125,7 +126,7 @@ class EvalSettings:
     samples: int = 30
     seed: int = 0
     steps: int | None = None  # reverse steps (None = the K training steps)
-    lambda_cfg: float = 1.0
+    lambda_cfg: float = RECOMMENDED_LAMBDA_CFG
     lambda_cbf: float | None = None  # None = guidance.DEFAULT_LAMBDA_CBF
     eps: float | None = None  # None: the `GuideParams.create` defaults, for these four
     alpha_cbf: float | None = None

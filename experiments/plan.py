@@ -25,7 +25,7 @@ from gadget_jax.errors import CheckpointError, GadgetError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
 from gadget_jax.robot import Robot, fk_spheres, fk_tcp, load_robot
-from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, SamplerConfig
+from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, RECOMMENDED_LAMBDA_CFG, SamplerConfig
 from gadget_jax.scene import Problem, Scene, load_problems
 
 
@@ -49,7 +49,9 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS,
                     help=f"CBF gradient iterations per step (default {RECOMMENDED_CBF_ITERS})")
     g = GuideParams.create()
-    ap.add_argument("--lambda-cfg", type=float, default=float(g.lambda_cfg))
+    ap.add_argument("--lambda-cfg", type=float, default=RECOMMENDED_LAMBDA_CFG,
+                    help=f"classifier-free guidance weight (default {RECOMMENDED_LAMBDA_CFG}: the conditional "
+                         f"prediction alone, chosen on the validation sets; the unconditional pass is skipped at 0)")
     ap.add_argument("--lambda-cbf", type=float, default=float(g.lambda_cbf))
     ap.add_argument("--eps", type=float, default=float(g.eps), help="CBF safety margin, m")
     ap.add_argument("--alpha-cbf", type=float, default=float(g.alpha_cbf))

@@ -83,6 +83,12 @@ from gadget_jax.voxels import VoxelSet
 # (55 / 80 / 85) and 38.3 % without CBF, at 0.15 s vs 0.18-0.24 s a query.
 RECOMMENDED_CBF_LAST_STEPS = 10
 RECOMMENDED_CBF_ITERS = 3
+# The recommended classifier-free guidance weight: 0, i.e. the conditional prediction alone (run with
+# `SamplerConfig.cond_only`, half the network cost). Chosen on all 50 validation problems of each
+# environment (`results/sweep_cpu_val50/`, this project's 2-core CPU, session 5) against w = 1 with the
+# same CBF window: SR shelf 68 vs 60 %, bin 98 vs 96 %, spheres 94 vs 82 %; 14 problems only w = 0
+# solves, 3 only w = 1 (two-sided sign test p = 0.013). Collision intensity within 0.3 points.
+RECOMMENDED_LAMBDA_CFG = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,8 +135,11 @@ class SamplerConfig:
     @staticmethod
     def recommended(model: ModelConfig, **overrides) -> SamplerConfig:
         """The validated default: CBF at the last `RECOMMENDED_CBF_LAST_STEPS` steps with
-        `RECOMMENDED_CBF_ITERS` iterations (see their comment); `overrides` are other fields."""
-        kw = {"cbf_last_steps": RECOMMENDED_CBF_LAST_STEPS, "cbf_iters": RECOMMENDED_CBF_ITERS, **overrides}
+        `RECOMMENDED_CBF_ITERS` iterations, CFG weight `RECOMMENDED_LAMBDA_CFG` = 0 run as `cond_only`
+        (see their comments; `sample_paths` / `plan` then default to lambda_cfg 0); `overrides` are
+        other fields (``cond_only=False`` for classifier-free guidance with a nonzero weight)."""
+        kw = {"cbf_last_steps": RECOMMENDED_CBF_LAST_STEPS, "cbf_iters": RECOMMENDED_CBF_ITERS,
+              "cond_only": RECOMMENDED_LAMBDA_CFG == 0.0, **overrides}
         return SamplerConfig(model=model, **kw)
 
     @property
