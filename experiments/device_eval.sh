@@ -6,7 +6,7 @@
 # throughput; T comes from the first TIMED_FIRST, run one at a time); if a batched round fails at
 # once (e.g. out of memory) the rest runs one query at a time.
 #
-#   bash experiments/device_eval.sh      # carry .carry/whl (mujoco, mujoco-core, mujoco-mjx) and .carry/whl2 (ompl)
+#   bash experiments/device_eval.sh      # carry .carry/whl (mujoco, mujoco-core, mujoco-mjx, trimesh) and .carry/whl2 (ompl)
 #
 # Rounds of increasing n keep every method on the same first-n problems if the deadline cuts a round.
 set -u
@@ -23,6 +23,9 @@ t0=$SECONDS
 [ -n "${SKIP_INSTALL:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
     .carry/whl/*.whl .carry/whl2/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}  # later rounds reuse compiled code
+# fail fast (non-zero) when the carried wheels do not import (e.g. a dependency missing on the machine)
+python3 -c "import gadget_jax.robot, gadget_jax.collision, experiments.eval, ompl" || { echo "import check failed: see above" >&2; exit 3; }
 mkdir -p logs results/device "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > logs/gpu.txt 2>&1
 lscpu > logs/lscpu.txt 2>&1

@@ -4,7 +4,7 @@
 # the GPU latency bench (experiments.bench_sampler, 100 test problems, the sweep's best setting and
 # two respaced ones, RRTConnect on the same problems). Results and logs go to $OUT/snap.tgz.
 #
-#   bash experiments/device_tune.sh      # carry .carry/whl (mujoco, mujoco-core, mujoco-mjx) and .carry/whl2 (ompl)
+#   bash experiments/device_tune.sh      # carry .carry/whl (mujoco, mujoco-core, mujoco-mjx, trimesh) and .carry/whl2 (ompl)
 set -u
 DEADLINE_S=${DEADLINE_S:-560}
 SWEEP_UNTIL=${SWEEP_UNTIL:-330}
@@ -13,6 +13,9 @@ t0=$SECONDS
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
     .carry/whl/*.whl .carry/whl2/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}  # later rounds reuse compiled code
+# fail fast (non-zero) when the carried wheels do not import (e.g. a dependency missing on the machine)
+python3 -c "import gadget_jax.robot, gadget_jax.collision, experiments.eval, ompl" || { echo "import check failed: see above" >&2; exit 3; }
 mkdir -p logs results/device "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > logs/gpu.txt 2>&1
 snapshot() { tar czf "$OUT/snap.tgz" results/sweep results/device logs 2>/dev/null; }
