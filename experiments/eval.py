@@ -334,10 +334,10 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
 
     run.batch = run_batch  # type: ignore[attr-defined]  run_method's --query-batch path
     record = {"kind": "diffusion", "checkpoint": str(path), "checkpoint_step": step, "checkpoint_dir": str(root),
-              # cond_only is an execution option (lambda_cfg = 0 either way, the same samples up to float
-              # rounding), like the query batch: kept out of the record so that its config_id stays comparable
+              # cond_only and cbf_prune are execution options (the same samples up to float rounding), like
+              # the query batch: kept out of the record so that its config_id stays comparable
               "model": to_dict(mcfg),
-              "sampler": {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "cond_only")},
+              "sampler": {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "cond_only", "cbf_prune")},
               "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}, "seed": s.seed,
               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
     return run, record

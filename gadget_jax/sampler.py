@@ -68,7 +68,15 @@ from gadget_jax.collision import (
 )
 from gadget_jax.config import DiffusionConfig, ModelConfig
 from gadget_jax.errors import ConfigurationError, SceneError
-from gadget_jax.guidance import GuideParams, cbf_loss, clip_step, sphere_voxel_distances
+from gadget_jax.guidance import (
+    GuideParams,
+    ReachGrid,
+    cbf_loss,
+    clip_step,
+    max_reach,
+    reach_grid,
+    sphere_voxel_distances,
+)
 from gadget_jax.model import GadgetNet
 from gadget_jax.normalize import normalize, pin_ends, unnormalize
 from gadget_jax.robot import Robot, fk_spheres, validate_configs
@@ -105,6 +113,10 @@ class SamplerConfig:
         cbf_batch_size: samples per `lax.map` chunk in the CBF gradient (bounds memory at
             B x T x S x N pairs); None = 1 on CPU (fastest there: cache-sized chunks), all B at once
             (plain vmap) on accelerators.
+        cbf_prune: pair only the sphere centres near some voxel with the voxels in the CBF pass
+            (`guidance.reach_grid`, built once per query; alpha_cbf = 1 only, the full pass otherwise):
+            the same update up to float rounding. None = on for CPUs, where it makes a CBF gradient
+            ~5x cheaper (most of the arm is far from the obstacles); off on accelerators (dense pass).
         cond_only: run the conditional prediction alone (a (B, T, D) network pass instead of (2B, T, D)),
             i.e. CFG weight 0: `GuideParams.lambda_cfg` must then be 0 (`sample_paths` raises otherwise;
             `denoise` ignores it). The same samples as lambda_cfg = 0 without it, up to float rounding of
@@ -117,6 +129,7 @@ class SamplerConfig:
     cbf_last_steps: int | None = None
     cbf_iters: int = 1
     cbf_batch_size: int | None = None
+    cbf_prune: bool | None = None
     cond_only: bool = False
 
     def __post_init__(self) -> None:
@@ -187,7 +200,7 @@ def respaced_schedule(cfg: DiffusionConfig, num_steps: int | None = None) -> tup
 
 
 def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet, guide: GuideParams,
-                q_start_n: jax.Array, q_goal_n: jax.Array, cfg: SamplerConfig) -> jax.Array:
+                q_start_n: jax.Array, q_goal_n: jax.Array, cfg: SamplerConfig, grid: ReachGrid | None) -> jax.Array:
     """`cfg.cbf_iters` CBF gradient steps on the candidates mu_n (B, T, D), normalised; tau_t = x_n."""
     dof = robot.dof
     to_q = lambda z: unnormalize(z[..., :dof], robot.q_limits)  # noqa: E731  drop padded joints
@@ -195,7 +208,7 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
     def grad_one(xm: tuple[jax.Array, jax.Array]) -> jax.Array:
         x, mu = xm
         q_t = to_q(x)
-        return jax.grad(lambda m: cbf_loss(robot, q_t, to_q(m), voxels, guide))(mu)
+        return jax.grad(lambda m: cbf_loss(robot, q_t, to_q(m), voxels, guide, grid))(mu)
 
     bs = cfg.cbf_batch_size or (1 if jax.default_backend() == "cpu" else cfg.num_samples)
 
@@ -248,6 +261,8 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     x_T = pin_ends(jax.random.normal(k_init, (B, T, D)), qs_n, qg_n)
     n_cbf = n if cfg.cbf_last_steps is None else min(cfg.cbf_last_steps, n)
     obstacles = voxels if cbf_voxels is None else cbf_voxels
+    prune = jax.default_backend() == "cpu" if cfg.cbf_prune is None else cfg.cbf_prune
+    grid = reach_grid(obstacles, max_reach(robot, obstacles, guide)) if prune and n_cbf > 0 else None
 
     def step(x: jax.Array, i: jax.Array) -> tuple[jax.Array, None]:
         if cfg.cond_only:
@@ -259,9 +274,9 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
         x0 = jnp.clip(predict_x0(sched, x, i, eps), -1.0, 1.0)
         mu = pin_ends(posterior_mean(sched, x0, x, i), qs_n, qg_n)
         if n_cbf == n:
-            mu = _cbf_update(robot, x, mu, obstacles, guide, qs_n, qg_n, cfg)
+            mu = _cbf_update(robot, x, mu, obstacles, guide, qs_n, qg_n, cfg, grid)
         elif n_cbf > 0:
-            mu = jax.lax.cond(i < n_cbf, lambda m: _cbf_update(robot, x, m, obstacles, guide, qs_n, qg_n, cfg),
+            mu = jax.lax.cond(i < n_cbf, lambda m: _cbf_update(robot, x, m, obstacles, guide, qs_n, qg_n, cfg, grid),
                               lambda m: m, mu)
         z = jax.random.normal(jax.random.fold_in(k_noise, i), (B, T, D))
         x_prev = mu + jnp.sqrt(sched.posterior_variance[i]) * z

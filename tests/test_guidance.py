@@ -162,3 +162,60 @@ def test_clip_step_bounds_each_waypoint_and_keeps_direction():
     np.testing.assert_array_equal(np.asarray(clip_step(step, jnp.float32(np.inf))), np.asarray(step))
     g = jax.grad(lambda s: jnp.sum(clip_step(s, jnp.float32(0.1))))(jnp.zeros((2, 2)))
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The pruned barrier pass (reach grid): a superset filter, and the same loss and gradient
+
+
+def test_reach_candidates_cover_every_centre_within_reach():
+    """Every point closer than its reach to some valid voxel passes the filter (the pruning is exact);
+    points far from all voxels, inside the grid and outside it, are ruled out."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-0.3, -0.2, 0.0], [0.4, 0.3, 0.5], (40, 3)).astype(np.float32)
+    vox = make_voxels(pts, n_max=64, fill=np.nan)  # NaN padding must not leak into the grid
+    margin = jnp.float32(0.15)
+    grid = jax.jit(guidance.reach_grid, static_argnames="cells")(vox, margin, cells=24)
+    reach = rng.uniform(0.02, 0.15, 25000).astype(np.float32)
+    u = rng.normal(size=(5000, 3))
+    edge = pts[rng.integers(0, 40, 5000)] + u / np.linalg.norm(u, axis=1, keepdims=True) * (reach[:5000, None] - 1e-3)
+    q = np.concatenate([edge, rng.uniform(-1.0, 1.5, (20000, 3))]).astype(np.float32)  # 5000 just inside reach
+    cand = np.asarray(jax.jit(guidance.reach_candidates)(grid, jnp.asarray(q), jnp.asarray(reach)))
+    d = np.sqrt(((q[:, None, :].astype(np.float64) - pts[None]) ** 2).sum(-1)).min(1)
+    within = d < reach
+    assert within.sum() > 100
+    assert np.all(cand[within])  # no violating centre is dropped
+    assert not np.any(cand[d > reach + 0.2])  # a useful filter: far points never pass (cell 3.6 cm here)
+    assert cand.mean() < 0.3
+    empty = jax.jit(guidance.reach_grid, static_argnames="cells")(VoxelSet.empty(64), margin, cells=24)
+    assert not np.any(np.asarray(guidance.reach_candidates(empty, jnp.asarray(q), jnp.asarray(reach))))
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.2])  # 0.2: the decay term keeps the full pass (same result by construction)
+def test_pruned_pass_equals_the_full_pass(arm2, alpha):
+    """With the reach grid the loss and gradient equal the full pass and the definition, over several
+    chunks of candidates (more than PRUNE_CHUNK sphere centres near the voxels) and with NaN padding."""
+    rng = np.random.default_rng(1)
+    T = 160
+    x_prev = jnp.asarray(rng.uniform(-1.5, 1.5, (T, 2)), jnp.float32)
+    x_t = x_prev + 0.05
+    centres = np.asarray(fk_path(arm2, x_prev)).reshape(-1, 3)
+    near = centres[rng.choice(len(centres), 40, replace=False)] + rng.normal(0, 0.03, (40, 3))
+    vox = make_voxels(near.astype(np.float32), n_max=64, fill=np.nan)
+    g = G.replace(alpha_cbf=jnp.float32(alpha), eps=jnp.float32(0.05))
+    grid = guidance.reach_grid(vox, guidance.max_reach(arm2, vox, g))
+    rad = np.sqrt(np.tile(np.asarray(guidance._radius_sq(arm2, vox, g)), T))
+    n_cand = int(np.asarray(guidance.reach_candidates(grid, jnp.asarray(centres), jnp.asarray(rad))).sum())
+    assert n_cand > 2 * guidance.PRUNE_CHUNK  # three or more chunks
+    pruned_loss = jax.jit(lambda a, b: guidance.cbf_loss(arm2, a, b, vox, g, grid))
+    pruned_grad = jax.jit(jax.grad(lambda a, b: guidance.cbf_loss(arm2, a, b, vox, g, grid), argnums=1))
+    full = (arm2, x_t, x_prev, vox, g)
+    assert float(cbf_loss(*full)) > 0.0
+    np.testing.assert_allclose(pruned_loss(x_t, x_prev), cbf_loss(*full), rtol=2e-5)
+    np.testing.assert_allclose(pruned_grad(x_t, x_prev), cbf_grad(*full), rtol=1e-4, atol=1e-9)
+    ref = (arm2, x_t, x_prev, make_voxels(near.astype(np.float32), n_max=64), g)  # the reference needs finite padding
+    np.testing.assert_allclose(pruned_loss(x_t, x_prev), cbf_loss_reference(*ref), rtol=2e-5)
+    np.testing.assert_allclose(pruned_grad(x_t, x_prev), cbf_grad_reference(*ref), rtol=1e-4, atol=1e-9)
+    empty = VoxelSet.empty(64)
+    egrid = guidance.reach_grid(empty, guidance.max_reach(arm2, empty, g))
+    assert float(guidance.cbf_loss(arm2, x_t, x_prev, empty, g, egrid)) == 0.0

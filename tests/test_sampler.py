@@ -116,6 +116,17 @@ def test_cond_only_equals_cfg_weight_zero_and_refuses_a_cfg_weight(tiny_model, a
     assert res.paths.shape == (cfg.num_samples, cfg.model.denoiser.horizon, 2)
 
 
+def test_pruned_cbf_pass_gives_the_same_paths(tiny_model, arm2, voxels, cfg):
+    """cbf_prune (the CPU default) pairs only sphere centres near a voxel: the same paths as the full
+    pass, with the CBF active (the paths differ from no CBF at all)."""
+    key, g = jax.random.key(6), GuideParams.create(lambda_cfg=1.0, lambda_cbf=3e4, eps=0.05)
+    on, off = dataclasses.replace(cfg, cbf_prune=True), dataclasses.replace(cfg, cbf_prune=False)
+    pruned, full = run(tiny_model, arm2, voxels, on, key, g), run(tiny_model, arm2, voxels, off, key, g)
+    np.testing.assert_allclose(pruned, full, atol=1e-5)
+    plain = run(tiny_model, arm2, voxels, off, key, g.replace(lambda_cbf=jnp.float32(0.0)))
+    assert np.max(np.abs(full - plain)) > 1e-3
+
+
 def test_cbf_shaping_reduces_barrier_violation(tiny_model, arm2, voxels, cfg):
     key = jax.random.key(5)
     g = GuideParams.create(lambda_cfg=1.0, lambda_cbf=0.0, eps=0.05)
