@@ -191,6 +191,18 @@ def _check_paths_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, paths:
                        min_distance=dmin, min_scene_distance=dscene, num_substeps=num_substeps)
 
 
+@jax.jit
+def check_states_arrays(robot: Robot, arrays: SceneArrays, allow: AllowMask, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(smallest signed distance over scene and self pairs (K,), over scene pairs only (K,)) for
+    (K, nq) states, m; < 0 = collision. Pass `arrays` without obstacle ids (see `check_paths_arrays`)."""
+    def one(q):
+        d_scene, d_self = state_distances(robot, arrays, q, allow)
+        m = jnp.min(d_scene)
+        return (jnp.minimum(m, jnp.min(d_self)) if d_self.shape[0] else m), m
+
+    return jax.vmap(one)(qs)
+
+
 def substeps_for(paths, resolution: float = DEFAULT_RESOLUTION) -> int:
     """Substeps per segment so that no joint moves more than `resolution` between checked states,
     rounded up to a power of two so that similar batches share one compilation."""

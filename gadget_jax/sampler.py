@@ -39,7 +39,8 @@ abar'_i = abar_{S_i}, beta'_i = 1 - abar'_i / abar'_{i-1}; the network is querie
 timestep S_i. With num_steps = K (the default) this is the training schedule exactly.
 
 Checking (`check_samples`): the waypoints of all B samples in one batched call, then the segments of
-the samples whose waypoints are free, at the project's 0.01 rad resolution (`check_paths` semantics).
+the samples whose waypoints are free, each at its own substep count for the project's 0.01 rad
+resolution (`check_paths` semantics: no joint moves more than that between checked states).
 
 Randomness: ``k_init, k_noise = split(key)``; tau_T = N(0, I) from k_init; the noise of reverse step
 i (i = n-1 .. 0) is drawn from ``fold_in(k_noise, i)``, shape (B, T, D).
@@ -61,10 +62,10 @@ from gadget_jax.collision import (
     CheckResult,
     allow_mask,
     check_paths_arrays,
+    check_states_arrays,
     interpolate_path,
     no_allow_mask,
     self_distances,
-    substeps_for,
 )
 from gadget_jax.config import DiffusionConfig, ModelConfig
 from gadget_jax.errors import ConfigurationError, SceneError
@@ -308,22 +309,29 @@ def denoise_batch(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_
 # Checking against voxels (when no Scene is at hand, e.g. perception output)
 
 
+def _voxel_state(robot: Robot, voxels: VoxelSet, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(smallest signed distance over voxel cubes and self pairs, over voxel cubes only) at q, m."""
+    c = fk_spheres(robot, q)
+    d_scene = jnp.min(sphere_voxel_distances(c, robot.sphere_radius, voxels))
+    d_self = self_distances(robot, c)
+    return (jnp.minimum(d_scene, jnp.min(d_self)) if d_self.shape[0] else d_scene), d_scene
+
+
 def _voxel_check_one(robot: Robot, voxels: VoxelSet, x: jax.Array, num_substeps: int):
     dense = interpolate_path(x, num_substeps)  # (M, dof)
-
-    def state(q):
-        c = fk_spheres(robot, q)
-        d_scene = jnp.min(sphere_voxel_distances(c, robot.sphere_radius, voxels))
-        d_self = self_distances(robot, c)
-        return d_scene, (jnp.minimum(d_scene, jnp.min(d_self)) if d_self.shape[0] else d_scene)
-
-    d_scene, d_all = jax.lax.map(state, dense, batch_size=16)  # (M,) each
+    d_all, d_scene = jax.lax.map(lambda q: _voxel_state(robot, voxels, q), dense, batch_size=16)  # (M,) each
     coll = d_all < 0.0
     wp = coll[::num_substeps]
     seg = jnp.any(coll[:-1].reshape(x.shape[0] - 1, num_substeps), axis=1) | coll[num_substeps::num_substeps]
     lim = robot.q_limits
     inside = jnp.all((x >= lim[:, 0] - 1e-6) & (x <= lim[:, 1] + 1e-6))
     return wp, seg, inside, jnp.min(d_all), jnp.min(d_scene)
+
+
+@jax.jit
+def _voxel_states(robot: Robot, voxels: VoxelSet, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`_voxel_state` for (K, dof) states, 16 at a time (bounds the K x S x N pair memory)."""
+    return jax.lax.map(lambda q: _voxel_state(robot, voxels, q), qs, batch_size=16)
 
 
 @functools.partial(jax.jit, static_argnames=("num_substeps",))
@@ -442,7 +450,50 @@ def path_lengths(paths: np.ndarray) -> np.ndarray:
 
 CHECK_MODES = ("all", "shortest")
 MAX_SUBSTEPS = 64  # states per segment at most: a segment moving > 64 * resolution is not verified
-DENSE_CHUNK = 4  # paths per call of the dense check (one compilation per substep count)
+DENSE_CHUNK = 4  # paths per group of the dense pass with check="shortest"
+STATE_CALLS = (4096, 512)  # states per call of the dense pass: one compilation each, padding < 512
+
+
+def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The interior states that verify (B, T, dof) paths at `resolution`, segment by segment.
+
+    Segment k of a path gets n_k = ceil(max_j |x_{k+1,j} - x_{k,j}| / resolution) substeps (at most
+    `MAX_SUBSTEPS`), i.e. its states x_k + (i / n_k)(x_{k+1} - x_k), i = 1 .. n_k - 1: with the
+    waypoints, no joint moves more than `resolution` between consecutive checked states. Each segment
+    gets its own count, so a path costs about its L-infinity length / resolution states instead of
+    (T - 1) times its longest segment's count.
+
+    Returns:
+        states (K, dof) float32, seg (K,) int64 segment index b * (T - 1) + k of each state, and
+        n (B, T - 1) substeps per segment.
+    """
+    p = np.asarray(paths, np.float32)
+    B, T, dof = p.shape
+    d = np.diff(p, axis=1)  # (B, T-1, dof)
+    n = np.maximum(1, np.ceil(np.max(np.abs(d), axis=-1) / resolution - 1e-9)).astype(np.int64)
+    n = np.minimum(n, MAX_SUBSTEPS)
+    counts = (n - 1).ravel()
+    seg = np.repeat(np.arange(B * (T - 1)), counts)
+    first = np.cumsum(counts) - counts  # index of each segment's first interior state
+    i = np.arange(len(seg)) - np.repeat(first, counts) + 1
+    u = (i / np.repeat(n.ravel(), counts)).astype(np.float32)[:, None]
+    states = p[:, :-1].reshape(-1, dof)[seg] + u * d.reshape(-1, dof)[seg]
+    return states.astype(np.float32), seg, n
+
+
+def _eval_states(fn, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """fn (K, dof) -> ((K,), (K,)) over any number of states, in calls of the `STATE_CALLS` sizes."""
+    outs, k = [], 0
+    while k < len(states):
+        size = STATE_CALLS[0] if len(states) - k > STATE_CALLS[0] - STATE_CALLS[1] else STATE_CALLS[1]
+        part = states[k:k + size]
+        pad = np.concatenate([part, np.repeat(part[:1], size - len(part), axis=0)])
+        a, b = fn(jnp.asarray(pad))
+        outs.append((np.asarray(a)[: len(part)], np.asarray(b)[: len(part)]))
+        k += size
+    if not outs:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    return np.concatenate([o[0] for o in outs]), np.concatenate([o[1] for o in outs])
 
 
 def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
@@ -453,17 +504,18 @@ def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scen
 
     Against `scene` with `check_paths_arrays` (exact primitives) when given, else against the voxel
     cubes (`check_paths_voxels`). Pass 1 checks the waypoints of all samples at once (a path with a
-    colliding waypoint is invalid whatever its segments do). Pass 2 checks the surviving paths along
-    their segments, `DENSE_CHUNK` paths per call (sorted by their largest joint step), each chunk at
-    min(`substeps_for(chunk, resolution)`, `MAX_SUBSTEPS`) states per segment (`num_substeps` of the
-    result: the largest used). A survivor with a segment too long for `resolution` at
-    that count (a joint step over 0.64 rad at 0.01 rad: no trained model produces those, a random
+    colliding waypoint is invalid whatever its segments do). Pass 2 checks the interior states of the
+    surviving paths' segments (`segment_states`: each segment at its own substep count, so that no
+    joint moves more than `resolution` between checked states), all survivors' states in a few
+    fixed-size calls (`STATE_CALLS`). A survivor with a segment too long for `resolution` at
+    `MAX_SUBSTEPS` (a joint step over 0.64 rad at 0.01 rad: no trained model produces those, a random
     one does) is invalid, which bounds the cost of checking garbage.
 
     Returns:
-        `CheckResult` of numpy arrays (B, ...). For samples rejected in pass 1, `segment_collision`,
-        `min_distance` and `min_scene_distance` come from the waypoints alone (the distances are then
-        upper bounds of the dense ones); `valid`, `waypoint_collision` and `within_limits` are exact.
+        `CheckResult` of numpy arrays (B, ...); `num_substeps` is the largest per-segment count used.
+        For samples rejected in pass 1, `segment_collision`, `min_distance` and `min_scene_distance`
+        come from the waypoints alone (the distances are then upper bounds of the dense ones);
+        `valid`, `waypoint_collision` and `within_limits` are exact.
     """
     return _check_samples(robot, paths, voxels, scene, allowed_contacts, resolution)[0]
 
@@ -471,8 +523,9 @@ def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scen
 def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
                    allowed_contacts: tuple[tuple[str, str], ...] = (), resolution: float = DEFAULT_RESOLUTION,
                    shortest: bool = False) -> tuple[CheckResult, np.ndarray]:
-    """`check_samples`; with `shortest`, pass 2 takes the survivors shortest first and stops after the
-    first chunk that holds a free path (returned as the second value: the survivors left unchecked)."""
+    """`check_samples`; with `shortest`, pass 2 takes the survivors shortest first, `DENSE_CHUNK` at a
+    time, and stops after the first group that holds a free path (returned as the second value: the
+    survivors left unchecked)."""
     p = np.asarray(paths, np.float32)
     if scene is not None:
         if isinstance(scene, Scene):
@@ -482,35 +535,47 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
             if allowed_contacts:
                 raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
             arrays, allow = scene, no_allow_mask(robot, scene)
+        arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())  # static reporting fields: one compile per bucket
         run = lambda x, n: check_paths_arrays(robot, arrays, allow, jnp.asarray(x), n, batch_size=len(x))  # noqa: E731
+        states_fn = lambda qs: check_states_arrays(robot, arrays, allow, qs)  # noqa: E731
     else:
         if allowed_contacts:
             raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
         run = lambda x, n: check_paths_voxels(robot, voxels, jnp.asarray(x), n)  # noqa: E731
+        states_fn = lambda qs: _voxel_states(robot, voxels, qs)  # noqa: E731
     res = jax.tree.map(np.array, run(p, 1))  # pass 1: waypoints (segments only at their ends)
     step = np.max(np.abs(np.diff(p, axis=-2)), axis=(-2, -1))  # (B,) largest joint step per segment
-    n_path = np.ones(len(p), np.int64)
     keep = np.flatnonzero(res.valid)
-    if shortest:  # shortest first: the first chunk with a free path holds the shortest free path
+    groups = [keep]
+    if shortest:  # shortest first: the first group with a free path holds the shortest free path
         keep = keep[np.argsort(path_lengths(p)[keep], kind="stable")]
-    else:
-        keep = keep[np.argsort(step[keep], kind="stable")]  # similar paths share a chunk and its substeps
+        groups = [keep[c:c + DENSE_CHUNK] for c in range(0, len(keep), DENSE_CHUNK)]
     unverified = np.zeros(len(p), bool)
-    for c in range(0, len(keep), DENSE_CHUNK):
-        if shortest and np.any(res.valid[keep[:c]]):  # a shorter free path is known: leave the rest
-            unverified[keep[c:]] = True
-            res.valid[keep[c:]] = False
+    n_max, T = 1, p.shape[1]
+    for g, group in enumerate(groups):
+        if shortest and g > 0 and np.any(res.valid[keep[:g * DENSE_CHUNK]]):  # a shorter free path is known
+            rest = keep[g * DENSE_CHUNK:]
+            unverified[rest] = True
+            res.valid[rest] = False
             break
-        chunk = keep[c:c + DENSE_CHUNK]
-        n = min(substeps_for(p[chunk], resolution), MAX_SUBSTEPS)
-        if n > 1:
-            idx = np.concatenate([chunk, np.full(DENSE_CHUNK - len(chunk), chunk[0])])
-            dense = run(p[idx], n)
-            for f in ("valid", "segment_collision", "min_distance", "min_scene_distance"):
-                getattr(res, f)[chunk] = np.asarray(getattr(dense, f))[: len(chunk)]
-            n_path[chunk] = n
-        res.valid[chunk] &= step[chunk] <= n * resolution + 1e-9  # a segment too long to verify at n
-    return res.replace(num_substeps=int(n_path.max())), unverified
+        if len(group) == 0:
+            continue
+        states, seg, n = segment_states(p[group], resolution)
+        n_max = max(n_max, int(n.max()))
+        d_all, d_scene = _eval_states(states_fn, states)
+        segc = np.zeros(len(group) * (T - 1), bool)
+        np.logical_or.at(segc, seg, d_all < 0.0)
+        segc = segc.reshape(len(group), T - 1)
+        path = seg // (T - 1)
+        dmin = np.full(len(group), np.inf, np.float32)
+        dsc = np.full(len(group), np.inf, np.float32)
+        np.minimum.at(dmin, path, d_all)
+        np.minimum.at(dsc, path, d_scene)
+        res.segment_collision[group] |= segc
+        res.min_distance[group] = np.minimum(res.min_distance[group], dmin)
+        res.min_scene_distance[group] = np.minimum(res.min_scene_distance[group], dsc)
+        res.valid[group] &= ~segc.any(axis=1) & (step[group] <= MAX_SUBSTEPS * resolution + 1e-9)
+    return res.replace(num_substeps=n_max), unverified
 
 
 def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: jax.Array, cfg: SamplerConfig,

@@ -218,7 +218,8 @@ def test_two_pass_check_agrees_with_check_paths(arm2, one_sphere, voxels):
     from gadget_jax.collision import check_paths
     from gadget_jax.sampler import check_samples
 
-    # straight lines from one start with the same largest joint step, so both use the same substeps
+    # straight lines from one start (check_samples takes each segment at its own substep count,
+    # check_paths all at the longest one's power of two: other states, the same resolution)
     s = np.array([0.0, 0.3])
     ends = np.array([[1.5, 0.3], [1.5, -1.2], [-1.5, 1.0], [0.5, 1.8], [1.2, -1.5], [-1.5, -1.5]])
     u = np.linspace(0.0, 1.0, 16)[None, :, None]
@@ -229,14 +230,59 @@ def test_two_pass_check_agrees_with_check_paths(arm2, one_sphere, voxels):
     np.testing.assert_array_equal(got.valid, want.valid)
     np.testing.assert_array_equal(got.waypoint_collision, want.waypoint_collision)
     ok = got.valid
-    np.testing.assert_allclose(got.min_scene_distance[ok], want.min_scene_distance[ok], atol=1e-6)
-    assert np.all(got.min_scene_distance >= want.min_scene_distance - 1e-6)  # upper bounds where rejected
+    np.testing.assert_allclose(got.min_scene_distance[ok], want.min_scene_distance[ok], atol=2e-3)
+    assert np.all(got.min_scene_distance >= want.min_scene_distance - 2e-3)  # upper bounds where rejected
+
+
+def test_segment_states_meet_the_resolution():
+    """Every segment gets its own substeps: consecutive checked states (waypoints included) differ by at
+    most the resolution in every joint, the states lie on their segments, and a segment longer than
+    MAX_SUBSTEPS x resolution is capped (check_samples then rejects its path)."""
+    from gadget_jax.sampler import MAX_SUBSTEPS, segment_states
+
+    rng = np.random.default_rng(3)
+    paths = np.cumsum(rng.normal(0, 0.05, (3, 12, 4)), axis=1).astype(np.float32)
+    paths[2, 5] += 1.0  # one segment of 1 rad: capped at MAX_SUBSTEPS substeps
+    states, seg, n = segment_states(paths, 0.01)
+    assert n.shape == (3, 11) and len(states) == len(seg) == int(np.sum(n - 1))
+    assert n[2, 4] == MAX_SUBSTEPS
+    for b in range(2):
+        seq = [paths[b, 0]]
+        for k in range(11):
+            seq += list(states[seg == b * 11 + k]) + [paths[b, k + 1]]
+        assert np.max(np.abs(np.diff(np.asarray(seq), axis=0))) <= 0.01 + 1e-6
+    for k in range(33):  # on the segment: x_k + u (x_{k+1} - x_k) with 0 < u < 1
+        b, i = divmod(k, 11)
+        d = paths[b, i + 1] - paths[b, i]
+        j = int(np.argmax(np.abs(d)))
+        u = (states[seg == k][:, j] - paths[b, i, j]) / d[j]
+        np.testing.assert_allclose(states[seg == k], paths[b, i] + u[:, None] * d, atol=1e-5)
+        assert np.all((u > 0) & (u < 1))
+
+
+def test_check_samples_catches_a_collision_between_free_waypoints(arm2, one_sphere, voxels):
+    """A two-waypoint path whose ends are free but whose segment sweeps the arm through the ball."""
+    from gadget_jax.collision import check_paths
+    from gadget_jax.sampler import check_samples
+
+    angles = np.linspace(-np.pi, np.pi, 181, dtype=np.float32)
+    single = np.stack([angles, np.ones_like(angles)], axis=1)[:, None, :].repeat(2, axis=1)
+    free = check_paths(arm2, one_sphere, single).valid  # joint 1 swept, joint 2 at 1 rad
+    hit = np.flatnonzero(~free[1:] & free[:-1])  # free -> colliding transitions (the joint limits count too)
+    i = int(hit[0])  # the ball (the second transition is into the joint limit)
+    j = i + 1 + int(np.argmax(free[i + 1:]))  # the next free angle
+    a, b = angles[i], angles[j]
+    assert free[i] and free[j] and not free[i + 1:j].any() and b - a < 0.64  # free ends within 64 substeps
+    path = np.array([[[a, 1.0], [b, 1.0]]], np.float32)
+    got = check_samples(arm2, path, voxels, one_sphere)
+    assert not got.waypoint_collision.any() and got.segment_collision[0, 0] and not got.valid[0]
+    assert got.min_scene_distance[0] < 0.0
 
 
 def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     """Scenes with other obstacle counts or orders in one capacity bucket reuse the compiled check
     (the obstacle ids are static reporting fields and must not reach the jit cache key)."""
-    from gadget_jax.collision import _check_paths_jit
+    from gadget_jax.collision import _check_paths_jit, check_states_arrays
     from gadget_jax.sampler import check_samples
     from gadget_jax.scene import parse_scene
 
@@ -247,10 +293,13 @@ def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     u = np.linspace(0.0, 1.0, 8)[None, :, None]
     paths = (np.array([0.0, 0.3]) + u * np.array([[0.02, 0.0], [0.0, -0.02]])[:, None]).astype(np.float32)
     check_samples(arm2, paths, voxels, scene(5, 0.0))  # compiles (capacity bucket 8, one substep)
-    before = _check_paths_jit._cache_size()
+    longer = paths * 10.0  # segments of 0.03 rad: a dense pass with interior states
+    check_samples(arm2, longer, voxels, scene(5, 0.0))
+    before = _check_paths_jit._cache_size(), check_states_arrays._cache_size()
     for n, off in ((6, 0.01), (7, 0.02), (8, 0.03)):
         check_samples(arm2, paths, voxels, scene(n, off))
-    assert _check_paths_jit._cache_size() == before
+        check_samples(arm2, longer, voxels, scene(n, off))
+    assert (_check_paths_jit._cache_size(), check_states_arrays._cache_size()) == before
 
 
 def test_sample_paths_batch_matches_single_queries(tiny_model, arm2, voxels, cfg):
