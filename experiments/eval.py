@@ -203,8 +203,18 @@ def append_record(path: pathlib.Path, record: dict[str, Any]) -> None:
         os.fsync(f.fileno())
 
 
+LOCATION_KEYS = ("checkpoint_dir",)  # where a clone keeps its files, not what they hold: out of the id
+
+
 def config_id(config: dict[str, Any]) -> str:
-    """Short stable hash of a method's configuration (recorded in every record)."""
+    """Short stable hash of a method's configuration (recorded in every record), without the
+    location-only fields (`LOCATION_KEYS`): records resume in any clone of the repository."""
+    return legacy_config_id({k: v for k, v in config.items() if k not in LOCATION_KEYS})
+
+
+def legacy_config_id(config: dict[str, Any]) -> str:
+    """The id of records made before session 5, which also hashed the absolute checkpoint folder;
+    `run_method` still resumes those (in the clone that made them)."""
     return hashlib.sha256(json.dumps(metrics.json_safe(config), sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -519,7 +529,7 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     cid = config_id(config)
     done = read_records(path, repair=True)
     for r in done:
-        if r.get("config_id") != cid:
+        if r.get("config_id") not in (cid, legacy_config_id(config)):
             raise GadgetError(f"{path} holds records made with another configuration or problem set "
                               f"({r.get('config_id')} != {cid}); rerun with --fresh or another --out")
     have = {r["index"] for r in done}

@@ -86,6 +86,18 @@ def test_other_config_is_refused_and_fresh_restarts(arm2, tmp_path):
     ev.run_method("linear", arm2, more, tmp_path, S, set_id="other problems", progress=False, stop_after=0)
 
 
+def test_config_id_ignores_where_the_checkpoint_lies_but_not_what_it_is():
+    """Records resume in another clone: the absolute checkpoint folder is not part of the id; the
+    checkpoint as given, its step and every setting are."""
+    c = {"method": "gadget", "checkpoint": "checkpoints/gadget_panda", "checkpoint_step": 23000,
+         "checkpoint_dir": "/work/main/checkpoints/gadget_panda/checkpoints", "sampler": {"num_steps": 100}}
+    moved = {**c, "checkpoint_dir": "/home/user/gadget_jax/checkpoints/gadget_panda/checkpoints"}
+    assert ev.config_id(c) == ev.config_id(moved)
+    assert ev.legacy_config_id(c) != ev.legacy_config_id(moved)  # the pre-session-5 ids did not
+    assert ev.config_id({**c, "checkpoint_step": 22000}) != ev.config_id(c)
+    assert ev.config_id({**c, "sampler": {"num_steps": 10}}) != ev.config_id(c)
+
+
 def test_read_records_torn_unterminated_and_corrupt(tmp_path):
     f = tmp_path / "r.jsonl"
     ev.append_record(f, {"index": 0, "x": float("inf")})
