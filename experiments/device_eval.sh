@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call (foreground, ends by DEADLINE_S): Table 1 on the GPU with the committed checkpoints
-# and the recommended setting (SETTINGS, default results/sweep_cpu_val50/best.json: CFG weight 0), the OMPL baselines on the machine's CPU cores at
+# and the recommended setting (SETTINGS, default experiments/presets/default.json: CFG weight 0), the OMPL baselines on the machine's CPU cores at
 # the same time, then (BENCH=1) the GPU latency bench alone (BENCH_ALL=1: also training, FK, check). Results and logs go to $OUT/snap.tgz.
 # Diffusion problems from index TIMED_FIRST on run QUERY_BATCH queries per call (eval --query-batch:
 # throughput; T comes from the first TIMED_FIRST, run one at a time); if a batched round fails at
@@ -15,7 +15,7 @@ EVAL_UNTIL=${EVAL_UNTIL:-380}   # the diffusion rounds stop starting new problem
 ROUNDS=${ROUNDS:-100 400 1000}
 QUERY_BATCH=${QUERY_BATCH:-16}
 TIMED_FIRST=${TIMED_FIRST:-100}
-SETTINGS=${SETTINGS:-results/sweep_cpu_val50/best.json}
+SETTINGS=${SETTINGS:-experiments/presets/default.json}
 BENCH=${BENCH:-1}
 WORKERS=${WORKERS:-12}
 OUT=${OUT:-/tmp/out}
