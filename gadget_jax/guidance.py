@@ -118,8 +118,10 @@ def voxel_radius(voxel_size: float) -> float:
 # every o, so it can violate only if D(g) - half_diagonal < reach_l. The grid spans the voxels' box
 # grown by the largest reach, so a centre outside it is farther than reach from every voxel. Measured
 # on sampled Panda paths (shelf / bin / spheres test scenes, 30 samples of 64 waypoints x 61 spheres):
-# 1-8 % of the sphere centres pass the filter at 4 cm cells, so the (M, N) pass shrinks ~10x.
-REACH_GRID_CELLS = 48  # cells per axis (cubic cells: the longest side of the box / this)
+# 1-8 % of the sphere centres pass the filter at 4 cm cells, so the (M, N) pass shrinks ~10x. 32 cells
+# per axis (~6 cm for a 2 m box) build in ~0.04 s on a 2-core CPU against ~0.2 s for 48, and a CBF
+# gradient of 30 samples costs the same ~0.05-0.08 s with either (FK and its backward pass dominate).
+REACH_GRID_CELLS = 32  # cells per axis (cubic cells: the longest side of the box / this)
 PRUNE_CHUNK = 256  # candidate sphere centres per pass of the pruned barrier
 _REACH_SLACK = 1e-4  # m, covers the float32 rounding of the d2 formula at the reach boundary
 
