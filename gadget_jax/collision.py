@@ -127,11 +127,17 @@ def state_distances(robot: Robot, arrays: SceneArrays, q: jax.Array,
     return sphere_scene_distances(c, robot.sphere_radius, arrays, allow), self_distances(robot, c)
 
 
-def state_min_distance(robot: Robot, arrays: SceneArrays, q: jax.Array, allow: AllowMask | None = None) -> jax.Array:
-    """Smallest signed distance over all checked pairs (scene and self) for q (nq,); < 0 = collision."""
+def state_mins(robot: Robot, arrays: SceneArrays, q: jax.Array,
+               allow: AllowMask | None = None) -> tuple[jax.Array, jax.Array]:
+    """(smallest signed distance over scene and self pairs, over scene pairs only) for q (nq,), m."""
     d_scene, d_self = state_distances(robot, arrays, q, allow)
     m = jnp.min(d_scene)
-    return jnp.minimum(m, jnp.min(d_self)) if d_self.shape[0] else m
+    return (jnp.minimum(m, jnp.min(d_self)) if d_self.shape[0] else m), m
+
+
+def state_min_distance(robot: Robot, arrays: SceneArrays, q: jax.Array, allow: AllowMask | None = None) -> jax.Array:
+    """Smallest signed distance over all checked pairs (scene and self) for q (nq,); < 0 = collision."""
+    return state_mins(robot, arrays, q, allow)[0]
 
 
 @struct.dataclass
@@ -156,9 +162,7 @@ def interpolate_path(x: jax.Array, num_substeps: int) -> jax.Array:
 
 def _check_one_path(robot: Robot, arrays: SceneArrays, allow: AllowMask, x: jax.Array, num_substeps: int):
     dense = interpolate_path(x, num_substeps)  # (M, nq)
-    d_scene, d_self = jax.vmap(lambda q: state_distances(robot, arrays, q, allow))(dense)
-    d_scene = jnp.min(d_scene, axis=-1)  # (M,)
-    d_all = jnp.minimum(d_scene, jnp.min(d_self, axis=-1)) if d_self.shape[-1] else d_scene
+    d_all, d_scene = jax.vmap(lambda q: state_mins(robot, arrays, q, allow))(dense)  # (M,) each
     coll = d_all < 0.0
     wp = coll[::num_substeps]  # (T,)
     n_seg = x.shape[0] - 1
@@ -191,16 +195,15 @@ def _check_paths_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, paths:
                        min_distance=dmin, min_scene_distance=dscene, num_substeps=num_substeps)
 
 
-@jax.jit
 def check_states_arrays(robot: Robot, arrays: SceneArrays, allow: AllowMask, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(smallest signed distance over scene and self pairs (K,), over scene pairs only (K,)) for
-    (K, nq) states, m; < 0 = collision. Pass `arrays` without obstacle ids (see `check_paths_arrays`)."""
-    def one(q):
-        d_scene, d_self = state_distances(robot, arrays, q, allow)
-        m = jnp.min(d_scene)
-        return (jnp.minimum(m, jnp.min(d_self)) if d_self.shape[0] else m), m
+    """`state_mins` of (K, nq) states: ((K,), (K,)) m, < 0 = collision. Like `check_paths_arrays`, drops
+    the static obstacle ids before the jitted call (one compilation per capacity bucket)."""
+    return _check_states_jit(robot, arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=()), allow, qs)
 
-    return jax.vmap(one)(qs)
+
+@jax.jit
+def _check_states_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return jax.vmap(lambda q: state_mins(robot, arrays, q, allow))(qs)
 
 
 def substeps_for(paths, resolution: float = DEFAULT_RESOLUTION) -> int:

@@ -263,18 +263,15 @@ def _violation_terms_pruned(c_prev, points, weight, rad2, cand):
     count = jnp.sum(cand)
     m_pad = -(-M // C) * C
     idx = jnp.pad(jnp.nonzero(cand, size=M, fill_value=0)[0], (0, m_pad - M))  # candidates first
-    hi = jax.lax.Precision.HIGHEST
-    points1 = jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=1)
 
     def chunk(k, carry):
         loss, s_u, s_uo = carry
         rows = jax.lax.dynamic_slice(idx, (k * C,), (C,))
         ok = k * C + jnp.arange(C) < count
-        r = rad2[rows][:, None] - pairwise_sq_dist(c_prev[rows], points)
-        v = jnp.where(ok[:, None] & (weight[None, :] > 0), jax.nn.relu(r), 0.0)  # (C, N)
-        u = v * weight[None, :]
-        su = jnp.matmul(u, points1, precision=hi)  # (C, 4)
-        return loss + jnp.sum(v * u), s_u.at[rows].add(su[:, 3]), s_uo.at[rows].add(su[:, :3])
+        r2 = jnp.where(ok, rad2[rows], -jnp.inf)  # slots past the candidates: relu(-inf) = 0, no violation
+        c = c_prev[rows]
+        part, su, suo = _violation_terms(c, c, points, weight, r2, 0.0, use_t=False)
+        return loss + part, s_u.at[rows].add(su), s_uo.at[rows].add(suo)
 
     zero = (jnp.zeros((), c_prev.dtype), jnp.zeros((M,), c_prev.dtype), jnp.zeros((M, 3), c_prev.dtype))
     return jax.lax.fori_loop(0, (count + C - 1) // C, chunk, zero)

@@ -535,7 +535,6 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
             if allowed_contacts:
                 raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
             arrays, allow = scene, no_allow_mask(robot, scene)
-        arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())  # static reporting fields: one compile per bucket
         run = lambda x, n: check_paths_arrays(robot, arrays, allow, jnp.asarray(x), n, batch_size=len(x))  # noqa: E731
         states_fn = lambda qs: check_states_arrays(robot, arrays, allow, qs)  # noqa: E731
     else:

@@ -282,7 +282,7 @@ def test_check_samples_catches_a_collision_between_free_waypoints(arm2, one_sphe
 def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     """Scenes with other obstacle counts or orders in one capacity bucket reuse the compiled check
     (the obstacle ids are static reporting fields and must not reach the jit cache key)."""
-    from gadget_jax.collision import _check_paths_jit, check_states_arrays
+    from gadget_jax.collision import _check_paths_jit, _check_states_jit
     from gadget_jax.sampler import check_samples
     from gadget_jax.scene import parse_scene
 
@@ -295,11 +295,11 @@ def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     check_samples(arm2, paths, voxels, scene(5, 0.0))  # compiles (capacity bucket 8, one substep)
     longer = paths * 10.0  # segments of 0.03 rad: a dense pass with interior states
     check_samples(arm2, longer, voxels, scene(5, 0.0))
-    before = _check_paths_jit._cache_size(), check_states_arrays._cache_size()
+    before = _check_paths_jit._cache_size(), _check_states_jit._cache_size()
     for n, off in ((6, 0.01), (7, 0.02), (8, 0.03)):
         check_samples(arm2, paths, voxels, scene(n, off))
         check_samples(arm2, longer, voxels, scene(n, off))
-    assert (_check_paths_jit._cache_size(), check_states_arrays._cache_size()) == before
+    assert (_check_paths_jit._cache_size(), _check_states_jit._cache_size()) == before
 
 
 def test_sample_paths_batch_matches_single_queries(tiny_model, arm2, voxels, cfg):
