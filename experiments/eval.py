@@ -527,9 +527,10 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
                                 "(so planner runs are not reproducible query by query)", "resolution": s.resolution}
     config = {"method": method, "robot": robot.name, "problem_set": set_id, **config}
     cid = config_id(config)
+    accepted = (cid, legacy_config_id(config))
     done = read_records(path, repair=True)
     for r in done:
-        if r.get("config_id") not in (cid, legacy_config_id(config)):
+        if r.get("config_id") not in accepted:
             raise GadgetError(f"{path} holds records made with another configuration or problem set "
                               f"({r.get('config_id')} != {cid}); rerun with --fresh or another --out")
     have = {r["index"] for r in done}

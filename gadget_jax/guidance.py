@@ -161,9 +161,9 @@ def reach_grid(voxels: VoxelSet, margin: jax.Array, cells: int = REACH_GRID_CELL
     cell = jnp.where(any_valid, jnp.max(hi - lo) / cells, 1.0)
     axis = (jnp.arange(cells, dtype=jnp.float32) + 0.5) * cell
     pts0 = jnp.where(mask[:, None], pts, 0.0)
+    gy, gz = jnp.meshgrid(axis, axis, indexing="ij")
 
     def slab(i: jax.Array) -> jax.Array:  # (G, G) distances of the cells with first index i
-        gy, gz = jnp.meshgrid(axis, axis, indexing="ij")
         g = jnp.stack([jnp.full_like(gy, axis[i]), gy, gz], axis=-1).reshape(-1, 3) + lo
         d2 = jnp.where(mask[None, :], pairwise_sq_dist(g, pts0), jnp.inf)
         return jnp.sqrt(jnp.maximum(jnp.min(d2, axis=1), 0.0)).reshape(cells, cells)
