@@ -77,6 +77,14 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
     return out
 
 
+def _write_atomic(path: pathlib.Path, text: str) -> None:
+    """Write `text` to `path` via a temporary file and a rename (a reader never sees half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _guide_fields(g) -> dict[str, float]:
     """The guidance values of a `GuideParams`, for the result JSON."""
     return {k: float(getattr(g, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step")}
@@ -120,14 +128,17 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                   lambda_cbf: float | None = None, lambda_cfg: float = RECOMMENDED_LAMBDA_CFG,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
                   cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None,
-                  variants: tuple[tuple[str, dict[str, Any], Any], ...] = (), check: str = "all") -> dict[str, Any]:
+                  variants: tuple[tuple[str, dict[str, Any], Any], ...] = (), check: str = "all",
+                  on_partial=None) -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict.
 
     `guide` (a `GuideParams`) replaces `GuideParams.create(lambda_cfg=lambda_cfg, lambda_cbf=lambda_cbf)`
     when given.
     `variants`: further GADGET settings timed on the same problems in the same run, each
     (tag, `SamplerConfig` fields, `GuideParams`); results under ``variants[tag]`` (same keys as
-    ``gadget``). `check`: `plan`'s check mode ("shortest": stop once the shortest free sample is known)."""
+    ``gadget``). `check`: `plan`'s check mode ("shortest": stop once the shortest free sample is known).
+    `on_partial(result)`, when given, receives the result so far after every timed section (``gadget``,
+    each variant; ``rrtconnect`` is None until its section ends), so a run cut by a deadline keeps them."""
     import jax
 
     from gadget_jax.config import ModelConfig
@@ -155,14 +166,28 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     def time_gadget(cfg, guide) -> dict[str, Any]:
         return _time_gadget(robot, model, cfg, guide, key, problems, full_warmup, plan, check)
 
+    def result(gadget, timed_variants, rrt) -> dict[str, Any]:
+        return {"devices": [str(d) for d in jax.devices()], "platform": jax.default_backend(),
+                "host": {"machine": platform.machine(), "cpus": os.cpu_count()}, "weights": weights,
+                "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
+                "check": check, "sampler": {"num_samples": num_samples, "num_steps": cfg.steps,
+                                            "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
+                                            "training_steps": model.cfg.diffusion.num_steps},
+                "guide": _guide_fields(guide),
+                "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
+
     gadget = time_gadget(cfg, guide)
     timed_variants = {}
+    if on_partial is not None:
+        on_partial(result(gadget, timed_variants, None))
     for tag, fields, g in variants:
         vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, cond_only=float(g.lambda_cfg) == 0.0, **fields)
         timed_variants[tag] = {"sampler": {"num_steps": vcfg.steps, "cbf_last_steps": vcfg.cbf_last_steps,
                                            "cbf_iters": vcfg.cbf_iters},
                                "guide": _guide_fields(g),
                                **time_gadget(vcfg, g)}
+        if on_partial is not None:
+            on_partial(result(gadget, dict(timed_variants), None))
 
     o_lat, o_solve, o_ok, o_len = [], [], [], []
     for k, pr in enumerate(problems):
@@ -176,13 +201,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
             o_len.append(r.path_length)
     rrt = {"latency_s": _stats(o_lat), "solve_only_s": _stats(o_solve), "success_rate": float(np.mean(o_ok)),
            "path_length_median": float(np.median(o_len)) if o_len else None, "time_limit_s": ompl_time_limit}
-    return {"devices": [str(d) for d in jax.devices()], "platform": jax.default_backend(),
-            "host": {"machine": platform.machine(), "cpus": os.cpu_count()}, "weights": weights,
-            "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
-            "check": check, "sampler": {"num_samples": num_samples, "num_steps": cfg.steps, "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
-                        "training_steps": model.cfg.diffusion.num_steps},
-            "guide": _guide_fields(guide),
-            "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
+    return result(gadget, timed_variants, rrt)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -232,10 +251,12 @@ def main(argv: list[str] | None = None) -> None:
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf, args.lambda_cfg,
                         not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
-                        variants=tuple(variants), check=args.check)
+                        variants=tuple(variants), check=args.check,
+                        on_partial=(lambda r: _write_atomic(pathlib.Path(args.out), json.dumps(r, indent=1)))
+                        if args.out else None)
     text = json.dumps(res, indent=1)
     if args.out:
-        pathlib.Path(args.out).write_text(text)
+        _write_atomic(pathlib.Path(args.out), text)
     print(text)
 
 

@@ -16,7 +16,7 @@ ROUNDS=${ROUNDS:-100 400 1000}
 QUERY_BATCH=${QUERY_BATCH:-16}
 TIMED_FIRST=${TIMED_FIRST:-100}
 SETTINGS=${SETTINGS:-experiments/presets/default.json}
-BENCH=${BENCH:-1}
+BENCH=${BENCH:-1}            # BENCH_SETTINGS (default: SETTINGS, fast25, fast10), BENCH_PROBLEMS (100), BENCH_OMPL_LIMIT (1 s), BENCH_CHECK (all)
 WORKERS=${WORKERS:-12}
 OUT=${OUT:-/tmp/out}
 t0=$SECONDS
@@ -71,7 +71,7 @@ for f in ${BENCH_SETTINGS:-$SETTINGS experiments/presets/fast25.json experiments
     bset+=(--settings "$f")
 done
 [ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems ${BENCH_PROBLEMS:-100} \
-    "${bset[@]}" --out results/device/bench_sampler_gpu.json \
+    "${bset[@]}" --ompl-time-limit ${BENCH_OMPL_LIMIT:-1} --check ${BENCH_CHECK:-all} --out results/device/bench_sampler_gpu.json \
     > logs/bench_sampler.json 2> logs/bench_sampler.log
 echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
 snapshot
