@@ -317,15 +317,19 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     """
     sg = jax.lax.stop_gradient
     fk = jax.vmap(lambda q: fk_spheres(robot, q))
-    c_t, c_prev = sg(fk(x_t)), fk(x_prev)  # (T, S, 3)
+    c_prev = fk(x_prev)  # (T, S, 3)
     T, S = c_prev.shape[:2]
+    decay = sg(1.0 - g.alpha_cbf)
+    # h_t enters only for alpha < 1: alpha = 1 (the default) skips FK(x_t) (a cond, not a select, so
+    # the pass is not even run; ~10 % of a CBF gradient on a CPU)
+    c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(sg(x_t)))
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (T * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
     rad2 = jnp.tile(sg(_radius_sq(robot, voxels, g)), T)  # (T * S,)
     points = jnp.where(voxels.mask[:, None], sg(voxels.points), 0.0)  # padding may hold anything
     c_prev = c_prev.reshape(T * S, 3)
     cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), jnp.sqrt(rad2)))
-    return _violation_sum(c_t.reshape(T * S, 3), c_prev, points, sg(weight), rad2, sg(1.0 - g.alpha_cbf), cand)
+    return _violation_sum(sg(c_t).reshape(T * S, 3), c_prev, points, sg(weight), rad2, decay, cand)
 
 
 def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet,
