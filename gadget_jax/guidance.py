@@ -119,8 +119,12 @@ def voxel_radius(voxel_size: float) -> float:
 # grown by the largest reach, so a centre outside it is farther than reach from every voxel. Measured
 # on sampled Panda paths (shelf / bin / spheres test scenes, 30 samples of 64 waypoints x 61 spheres):
 # 1-8 % of the sphere centres pass the filter at 4 cm cells, so the (M, N) pass shrinks ~10x. 32 cells
-# per axis (~6 cm for a 2 m box) build in ~0.04 s on a 2-core CPU against ~0.2 s for 48, and a CBF
-# gradient of 30 samples costs the same ~0.05-0.08 s with either (FK and its backward pass dominate).
+# per axis (~6 cm for a 2 m box) build in ~0.02-0.04 s on a 2-core CPU against ~0.2 s for 48. A CBF
+# gradient of 30 samples (one at a time, `lax.map`) then costs ~0.05 s there (session 6 probes): FK
+# and its backward pass ~0.015 s, the filter ~0.008 s, the rest the pass over the candidate rows,
+# which sits near its floor (the candidates are 1.1-3x the centres truly within reach; a tighter
+# filter with the exact offset to the cell centre instead of the half-diagonal passed ~30 % fewer
+# centres and saved no measurable time, and compacting them without scatters saved none either).
 REACH_GRID_CELLS = 32  # cells per axis (cubic cells: the longest side of the box / this)
 PRUNE_CHUNK = 256  # candidate sphere centres per pass of the pruned barrier
 _REACH_SLACK = 1e-4  # m, covers the float32 rounding of the d2 formula at the reach boundary
