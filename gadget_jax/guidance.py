@@ -122,7 +122,8 @@ def voxel_radius(voxel_size: float) -> float:
 # per axis (~6 cm for a 2 m box) build in ~0.02-0.04 s on a 2-core CPU against ~0.2 s for 48. A CBF
 # gradient of 30 samples (one at a time, `lax.map`) then costs ~0.05 s there (session 6 probes): FK
 # and its backward pass ~0.015 s, the filter ~0.008 s, the rest the pass over the candidate rows,
-# which sits near its floor (the candidates are 1.1-3x the centres truly within reach; a tighter
+# which sits near its floor (the candidates were 1.4-3x the centres truly within reach on 8 of 9
+# probe queries, the ninth all but free of contacts; a tighter
 # filter with the exact offset to the cell centre instead of the half-diagonal passed ~30 % fewer
 # centres and saved no measurable time, and compacting them without scatters saved none either).
 REACH_GRID_CELLS = 32  # cells per axis (cubic cells: the longest side of the box / this)
