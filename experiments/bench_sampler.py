@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.machine import cpu_model
 from experiments.plan import last_steps_arg
 from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, RECOMMENDED_LAMBDA_CFG
 
@@ -168,7 +169,8 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
 
     def result(gadget, timed_variants, rrt) -> dict[str, Any]:
         return {"devices": [str(d) for d in jax.devices()], "platform": jax.default_backend(),
-                "host": {"machine": platform.machine(), "cpus": os.cpu_count()}, "weights": weights,
+                "host": {"machine": platform.machine(), "cpu": cpu_model(), "cpus": os.cpu_count()},
+                "weights": weights,
                 "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
                 "check": check, "sampler": {"num_samples": num_samples, "num_steps": cfg.steps,
                                             "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
