@@ -1,0 +1,26 @@
+"""experiments.bench_sampler: the result keeps every finished section when a run is cut short."""
+
+from __future__ import annotations
+
+import json
+
+from experiments import bench_sampler
+from gadget_jax.guidance import GuideParams
+
+
+def test_partial_results_are_written_after_each_section(tmp_path):
+    """`on_partial` sees the GADGET section, then each variant, before OMPL runs; the --out file is
+    complete JSON at the end (written atomically) and names the CPU model."""
+    seen = []
+    g = GuideParams.create(lambda_cfg=0.0)
+    res = bench_sampler.bench_sampler(
+        num_problems=1, random_weights="tiny", num_steps=2, cbf_last_steps=1, cbf_iters=1, guide=g,
+        full_warmup=False, ompl_time_limit=0.2,
+        variants=(("two_steps", {"num_steps": 2, "cbf_last_steps": 0, "cbf_iters": 1}, g),),
+        on_partial=lambda r: seen.append(json.loads(json.dumps(r))))
+    assert [sorted(r["variants"]) for r in seen] == [[], ["two_steps"]]
+    assert all(r["rrtconnect"] is None and r["gadget"]["latency_s"]["n"] == 1 for r in seen)
+    assert res["rrtconnect"]["latency_s"]["n"] == 1 and res["variants"]["two_steps"]["latency_s"]["n"] == 1
+    out = tmp_path / "b.json"
+    bench_sampler._write_atomic(out, json.dumps(res))
+    assert json.loads(out.read_text())["host"]["cpu"] and not list(tmp_path.glob(".*tmp*"))
