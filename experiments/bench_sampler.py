@@ -41,6 +41,7 @@ import numpy as np
 from experiments.machine import cpu_model
 from experiments.plan import last_steps_arg
 from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, RECOMMENDED_LAMBDA_CFG
+from gadget_jax.scene import atomic_write_text
 
 TEST_SETS = ("data/testsets/panda_shelf.json", "data/testsets/panda_bin.json", "data/testsets/panda_spheres.json")
 GENERATED_SEED_BASE = 10_000_000
@@ -76,14 +77,6 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
             pass
         seed += 1
     return out
-
-
-def _write_atomic(path: pathlib.Path, text: str) -> None:
-    """Write `text` to `path` via a temporary file and a rename (a reader never sees half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _guide_fields(g) -> dict[str, float]:
@@ -254,11 +247,11 @@ def main(argv: list[str] | None = None) -> None:
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf, args.lambda_cfg,
                         not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
                         variants=tuple(variants), check=args.check,
-                        on_partial=(lambda r: _write_atomic(pathlib.Path(args.out), json.dumps(r, indent=1)))
+                        on_partial=(lambda r: atomic_write_text(pathlib.Path(args.out), json.dumps(r, indent=1), make_parents=True))
                         if args.out else None)
     text = json.dumps(res, indent=1)
     if args.out:
-        _write_atomic(pathlib.Path(args.out), text)
+        atomic_write_text(pathlib.Path(args.out), text, make_parents=True)
     print(text)
 
 

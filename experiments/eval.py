@@ -99,7 +99,7 @@ from gadget_jax.sampler import (
     sample_paths,
     sample_paths_batch,
 )
-from gadget_jax.scene import Problem, load_problems, parse_problem
+from gadget_jax.scene import Problem, atomic_write_text, load_problems, parse_problem
 from gadget_jax.voxels import scene_voxels
 
 ENVS = ("spheres", "bin", "shelf")
@@ -733,12 +733,6 @@ def plot_bars(summary: dict[str, Any], png: pathlib.Path) -> None:
     os.replace(tmp, png)
 
 
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def update_summary(out: pathlib.Path, robot: str, results: dict[str, dict[str, dict[str, Any]]],
                    info: dict[str, Any], plot: bool = True) -> dict[str, Any]:
     """Merge this run's (env -> method -> entry) into ``summary_<robot>.json`` and rewrite the table and chart."""
@@ -752,8 +746,8 @@ def update_summary(out: pathlib.Path, robot: str, results: dict[str, dict[str, d
     summary.update({k: v for k, v in info.items() if k != "envs"})
     summary["timing_method"] = TIMING_METHOD
     summary["paper_gadget_cbf"] = PAPER if robot == "panda" else None
-    _atomic_write(path, json.dumps(metrics.json_safe(summary), indent=1))
-    _atomic_write(out / f"table_{robot}.md", render_tables(summary))
+    atomic_write_text(path, json.dumps(metrics.json_safe(summary), indent=1))
+    atomic_write_text(out / f"table_{robot}.md", render_tables(summary))
     if plot:
         plot_bars(summary, out / f"bars_{robot}.png")
     return summary

@@ -123,9 +123,9 @@ def voxel_radius(voxel_size: float) -> float:
 # gradient of 30 samples (one at a time, `lax.map`) then costs ~0.05 s there (session 6 probes): FK
 # and its backward pass ~0.015 s, the filter ~0.008 s, the rest the pass over the candidate rows,
 # which sits near its floor (the candidates were 1.4-3x the centres truly within reach on 8 of 9
-# probe queries, the ninth all but free of contacts; a tighter
-# filter with the exact offset to the cell centre instead of the half-diagonal passed ~30 % fewer
-# centres and saved no measurable time, and compacting them without scatters saved none either).
+# probe queries, the ninth all but free of contacts; a tighter filter with the exact offset to the
+# cell centre instead of the half-diagonal passed ~30 % fewer centres and saved no measurable time,
+# and compacting them without scatters saved none either).
 REACH_GRID_CELLS = 32  # cells per axis (cubic cells: the longest side of the box / this)
 PRUNE_CHUNK = 256  # candidate sphere centres per pass of the pruned barrier
 _REACH_SLACK = 1e-4  # m, covers the float32 rounding of the d2 formula at the reach boundary
@@ -326,7 +326,7 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     T, S = c_prev.shape[:2]
     decay = sg(1.0 - g.alpha_cbf)
     # h_t enters only for alpha < 1: alpha = 1 (the default) skips FK(x_t) (a cond, not a select, so
-    # the pass is not even run; ~10 % of a CBF gradient on a CPU)
+    # it is not even run; a CPU CBF gradient of 30 samples went 80 -> 48 ms in a session-6 A/B probe)
     c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(sg(x_t)))
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (T * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
@@ -334,7 +334,7 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     points = jnp.where(voxels.mask[:, None], sg(voxels.points), 0.0)  # padding may hold anything
     c_prev = c_prev.reshape(T * S, 3)
     cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), jnp.sqrt(rad2)))
-    return _violation_sum(sg(c_t).reshape(T * S, 3), c_prev, points, sg(weight), rad2, decay, cand)
+    return _violation_sum(c_t.reshape(T * S, 3), c_prev, points, sg(weight), rad2, decay, cand)
 
 
 def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet,

@@ -205,10 +205,14 @@ def load_scene(path: str | os.PathLike) -> Scene:
 
 
 def save_scene(scene: Scene, path: str | os.PathLike) -> None:
-    _atomic_write_text(pathlib.Path(path), json.dumps(scene.to_dict(), indent=1))
+    atomic_write_text(pathlib.Path(path), json.dumps(scene.to_dict(), indent=1))
 
 
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+def atomic_write_text(path: pathlib.Path, text: str, make_parents: bool = False) -> None:
+    """Write `text` to `path` via a temporary file beside it and a rename: a reader (or a killed run)
+    never sees half a file. The folder must exist unless `make_parents`."""
+    if make_parents:
+        path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)
@@ -303,7 +307,7 @@ def load_problems(path: str | os.PathLike) -> list[Problem]:
 
 
 def save_problems(problems: list[Problem], path: str | os.PathLike) -> None:
-    _atomic_write_text(pathlib.Path(path), json.dumps([pr.to_dict() for pr in problems], indent=1))
+    atomic_write_text(pathlib.Path(path), json.dumps([pr.to_dict() for pr in problems], indent=1))
 
 
 # ---------------------------------------------------------------------------------------------

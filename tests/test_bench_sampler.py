@@ -6,11 +6,13 @@ import json
 
 from experiments import bench_sampler
 from gadget_jax.guidance import GuideParams
+from gadget_jax.scene import atomic_write_text
 
 
 def test_partial_results_are_written_after_each_section(tmp_path):
-    """`on_partial` sees the GADGET section, then each variant, before OMPL runs; the --out file is
-    complete JSON at the end (written atomically) and names the CPU model."""
+    """`on_partial` sees the GADGET section, then each variant, before OMPL runs; the result names the
+    CPU model, and the writer behind --out (`atomic_write_text`, creating the folder) leaves no
+    temporary file behind."""
     seen = []
     g = GuideParams.create(lambda_cfg=0.0)
     res = bench_sampler.bench_sampler(
@@ -21,6 +23,6 @@ def test_partial_results_are_written_after_each_section(tmp_path):
     assert [sorted(r["variants"]) for r in seen] == [[], ["two_steps"]]
     assert all(r["rrtconnect"] is None and r["gadget"]["latency_s"]["n"] == 1 for r in seen)
     assert res["rrtconnect"]["latency_s"]["n"] == 1 and res["variants"]["two_steps"]["latency_s"]["n"] == 1
-    out = tmp_path / "b.json"
-    bench_sampler._write_atomic(out, json.dumps(res))
-    assert json.loads(out.read_text())["host"]["cpu"] and not list(tmp_path.glob(".*tmp*"))
+    out = tmp_path / "device" / "b.json"
+    atomic_write_text(out, json.dumps(res), make_parents=True)
+    assert json.loads(out.read_text())["host"]["cpu"] and not list(out.parent.glob(".*tmp*"))
