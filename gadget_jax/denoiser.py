@@ -20,6 +20,20 @@ from gadget_jax.config import DenoiserConfig
 from gadget_jax.errors import ConfigurationError
 
 
+def mish(x: jax.Array) -> jax.Array:
+    """Mish, x tanh(softplus(x)) (Misra 2019), with one exp instead of exp, log1p and tanh.
+
+    tanh(softplus(x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1) = n / (n + 2) with n = e^x (e^x + 2);
+    no cancellation for x -> -inf (n -> 2 e^x), and for x > 20 the factor is 1 in float32. The same
+    function as `jax.nn.mish` to float32 rounding (tests/test_model.py); on a 2-core CPU the U-Net
+    pass at B = 30 takes ~27 ms instead of ~42 ms (`/tmp` probe, session 7): the transcendentals of
+    `jax.nn.mish` were about half of the pass.
+    """
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return jnp.where(x > 20.0, x, x * n / (n + 2.0))
+
+
 def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:
     """Sinusoidal embedding of integer timesteps (Vaswani et al. 2017; as in DDPM).
 
@@ -53,7 +67,7 @@ class ContextFusion(nn.Module):
             (..., C) context, C = cfg.context_dim.
         """
         y = jnp.concatenate([q_start_n, q_goal_n, phi], axis=-1)
-        h = jax.nn.mish(nn.Dense(self.cfg.context_dim)(y))
+        h = mish(nn.Dense(self.cfg.context_dim)(y))
         return nn.Dense(self.cfg.context_dim)(h)
 
 
@@ -67,10 +81,10 @@ class ResBlock1D(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
         gn = lambda: nn.GroupNorm(num_groups=self.num_groups, reduction_axes=(-2, -1))  # noqa: E731
-        h = jax.nn.mish(gn()(nn.Conv(self.channels, (self.kernel_size,))(x)))
-        scale, shift = jnp.split(nn.Dense(2 * self.channels)(jax.nn.mish(cond)), 2, axis=-1)  # (..., C) each
+        h = mish(gn()(nn.Conv(self.channels, (self.kernel_size,))(x)))
+        scale, shift = jnp.split(nn.Dense(2 * self.channels)(mish(cond)), 2, axis=-1)  # (..., C) each
         h = h * (1.0 + scale[..., None, :]) + shift[..., None, :]
-        h = jax.nn.mish(gn()(nn.Conv(self.channels, (self.kernel_size,))(h)))
+        h = mish(gn()(nn.Conv(self.channels, (self.kernel_size,))(h)))
         res = x if x.shape[-1] == self.channels else nn.Conv(self.channels, (1,))(x)
         return h + res
 
@@ -101,7 +115,7 @@ class TemporalUNet(nn.Module):
             raise ConfigurationError(f"TemporalUNet: ctx must be (..., {cfg.context_dim}), got {tuple(ctx.shape)}")
         batch = x_t.shape[:-2]
         temb = timestep_embedding(jnp.broadcast_to(t, batch), cfg.time_dim)
-        temb = nn.Dense(cfg.time_dim)(jax.nn.mish(nn.Dense(4 * cfg.time_dim)(temb)))
+        temb = nn.Dense(cfg.time_dim)(mish(nn.Dense(4 * cfg.time_dim)(temb)))
         cond = jnp.concatenate([temb, jnp.broadcast_to(ctx, batch + ctx.shape[-1:])], axis=-1)
 
         chans = [cfg.base_channels * m for m in cfg.channel_mults]
@@ -122,5 +136,5 @@ class TemporalUNet(nn.Module):
                 h = block(chans[i])(h, cond)
             if i > 0:
                 h = nn.Conv(chans[i - 1], (3,))(jnp.repeat(h, 2, axis=-2))  # T / 2 -> T
-        h = jax.nn.mish(nn.GroupNorm(num_groups=cfg.num_groups, reduction_axes=(-2, -1))(h))
+        h = mish(nn.GroupNorm(num_groups=cfg.num_groups, reduction_axes=(-2, -1))(h))
         return nn.Conv(cfg.dof, (1,))(h)

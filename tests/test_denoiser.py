@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gadget_jax.config import PANDA_Q_LIMITS, DenoiserConfig, ModelConfig
-from gadget_jax.denoiser import timestep_embedding
+from gadget_jax.denoiser import mish, timestep_embedding
 from gadget_jax.errors import ConfigurationError, GadgetError
 from gadget_jax.model import GadgetNet, init_params
 from gadget_jax.normalize import normalize, pin_ends, unnormalize
@@ -130,6 +130,23 @@ def test_config_validation():
         ModelConfig(denoiser=DenoiserConfig(base_channels=12, num_groups=8))
     six = CFG.with_robot("six", [(-1.0, 1.0)] * 6)
     assert six.denoiser.dof == 6 and len(six.q_limits) == 6
+
+
+def test_mish_equals_its_definition_and_gradient():
+    """The one-exp Mish equals x tanh(softplus(x)) (float64 reference) to float32 rounding, with the
+    reference's gradient, over the whole float32 range that matters (no overflow, no NaN)."""
+    x = np.concatenate([np.linspace(-100.0, 100.0, 200_001), [-1e4, -88.0, -20.0, 0.0, 20.0, 20.0001, 1e4]])
+    x32 = jnp.asarray(x, jnp.float32)
+    x64 = np.asarray(x32, np.float64)
+    ref = x64 * np.tanh(np.logaddexp(0.0, x64))
+    y = np.asarray(mish(x32), np.float64)
+    assert np.all(np.isfinite(y))
+    np.testing.assert_allclose(y, ref, rtol=1e-6, atol=1e-30)
+    g = np.asarray(jax.vmap(jax.grad(mish))(x32), np.float64)
+    th, sig = np.tanh(np.logaddexp(0.0, x64)), 0.5 * (1.0 + np.tanh(0.5 * x64))  # sigmoid = softplus'
+    g_ref = th + x64 * (1.0 - th ** 2) * sig  # d/dx x tanh(softplus(x))
+    assert np.all(np.isfinite(g))
+    np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-6)
 
 
 def test_timestep_embedding():

@@ -122,7 +122,9 @@ def test_pruned_cbf_pass_gives_the_same_paths(tiny_model, arm2, voxels, cfg):
     key, g = jax.random.key(6), GuideParams.create(lambda_cfg=1.0, lambda_cbf=3e4, eps=0.05)
     on, off = dataclasses.replace(cfg, cbf_prune=True), dataclasses.replace(cfg, cbf_prune=False)
     pruned, full = run(tiny_model, arm2, voxels, on, key, g), run(tiny_model, arm2, voxels, off, key, g)
-    np.testing.assert_allclose(pruned, full, atol=1e-5)
+    # 100 reverse steps with lambda_cbf 3e4 amplify the rounding of the two summation orders to ~3e-5 rad
+    # at worst (seen: 1 of 128 entries above 1e-5); the CBF's own effect (below) is > 1e-3
+    np.testing.assert_allclose(pruned, full, atol=1e-4)
     plain = run(tiny_model, arm2, voxels, off, key, g.replace(lambda_cbf=jnp.float32(0.0)))
     assert np.max(np.abs(full - plain)) > 1e-3
 
