@@ -121,7 +121,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                   num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
                   lambda_cbf: float | None = None, lambda_cfg: float = RECOMMENDED_LAMBDA_CFG,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
-                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None,
+                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None, cbf_substeps: int = 1,
                   variants: tuple[tuple[str, dict[str, Any], Any], ...] = (), check: str = "all",
                   on_partial=None) -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict.
@@ -153,7 +153,8 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
         model, weights = load_model(path), path
     guide = GuideParams.create(lambda_cfg=lambda_cfg, lambda_cbf=lambda_cbf) if guide is None else guide
     cfg = SamplerConfig(model=model.cfg, num_samples=num_samples, num_steps=num_steps, cbf_last_steps=cbf_last_steps,
-                        cbf_iters=cbf_iters, cond_only=float(guide.lambda_cfg) == 0.0)  # CFG weight 0: one pass
+                        cbf_iters=cbf_iters, cbf_substeps=cbf_substeps,
+                        cond_only=float(guide.lambda_cfg) == 0.0)  # CFG weight 0: one pass
     problems = bench_problems(robot, num_problems, problems_path)
     key = jax.random.key(seed)
 
@@ -167,6 +168,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                 "robot": robot_name, "num_problems": len(problems), "problems": [pr.name for pr in problems],
                 "check": check, "sampler": {"num_samples": num_samples, "num_steps": cfg.steps,
                                             "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
+                                            "cbf_substeps": cbf_substeps,
                                             "training_steps": model.cfg.diffusion.num_steps},
                 "guide": _guide_fields(guide),
                 "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
@@ -178,7 +180,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     for tag, fields, g in variants:
         vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, cond_only=float(g.lambda_cfg) == 0.0, **fields)
         timed_variants[tag] = {"sampler": {"num_steps": vcfg.steps, "cbf_last_steps": vcfg.cbf_last_steps,
-                                           "cbf_iters": vcfg.cbf_iters},
+                                           "cbf_iters": vcfg.cbf_iters, "cbf_substeps": vcfg.cbf_substeps},
                                "guide": _guide_fields(g),
                                **time_gadget(vcfg, g)}
         if on_partial is not None:
@@ -226,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="plan's check mode: every sample verified, or stop at the shortest free one")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
-    guide, variants = None, []
+    guide, variants, substeps = None, [], 1
     if args.settings:
         from experiments.eval import EvalSettings, apply_settings_file, gadget_guide
 
@@ -235,18 +237,18 @@ def main(argv: list[str] | None = None) -> None:
             if k == 0:
                 args.num_samples, args.num_steps, args.cbf_last_steps, args.cbf_iters = (
                     s.samples, s.steps, s.cbf_last_steps, s.cbf_iters)
-                guide = gadget_guide(s)
+                guide, substeps = gadget_guide(s), s.cbf_substeps
             else:
                 if s.samples != args.num_samples:
                     raise SystemExit(f"--settings {path}: samples {s.samples} differs from the first setting's "
                                      f"{args.num_samples}; time one sample count per run")
                 tag = path.parent.name if path.stem.startswith(("summary", "best", "settings")) else path.stem
                 variants.append((tag, {"num_steps": s.steps, "cbf_last_steps": s.cbf_last_steps,
-                                       "cbf_iters": s.cbf_iters}, gadget_guide(s)))
+                                       "cbf_iters": s.cbf_iters, "cbf_substeps": s.cbf_substeps}, gadget_guide(s)))
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf, args.lambda_cfg,
                         not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
-                        variants=tuple(variants), check=args.check,
+                        cbf_substeps=substeps, variants=tuple(variants), check=args.check,
                         on_partial=(lambda r: atomic_write_text(pathlib.Path(args.out), json.dumps(r, indent=1), make_parents=True))
                         if args.out else None)
     text = json.dumps(res, indent=1)

@@ -132,6 +132,7 @@ class EvalSettings:
     alpha_cbf: float | None = None
     max_step: float | None = None
     cbf_iters: int = RECOMMENDED_CBF_ITERS
+    cbf_substeps: int = 1  # GADGET's barrier states per segment (1 = the waypoints only, as in the paper)
     cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS  # GADGET's CBF only at the last this many steps (None = every step)
     mpd_lambda: float | None = None  # None = the GADGET CBF's lambda_cbf (see `mpd_guide`)
     mpd_guide_fraction: float = 0.25
@@ -288,7 +289,7 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
         raise CheckpointError(f"{path}: GADGET needs a scene-conditioned model, this one has none (an MPD checkpoint?)")
     if method == "gadget":
         cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_iters=s.cbf_iters,
-                            cbf_last_steps=s.cbf_last_steps, cond_only=s.lambda_cfg == 0.0)
+                            cbf_substeps=s.cbf_substeps, cbf_last_steps=s.cbf_last_steps, cond_only=s.lambda_cfg == 0.0)
         guide = gadget_guide(s)
     elif method == "gadget_nocbf":
         cfg = SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_last_steps=0,
@@ -345,9 +346,11 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
     run.batch = run_batch  # type: ignore[attr-defined]  run_method's --query-batch path
     record = {"kind": "diffusion", "checkpoint": str(path), "checkpoint_step": step, "checkpoint_dir": str(root),
               # cond_only and cbf_prune are execution options (the same samples up to float rounding), like
-              # the query batch: kept out of the record so that its config_id stays comparable
+              # the query batch: kept out of the record so that its config_id stays comparable; cbf_substeps
+              # (added in session 7) only where it is not 1, so that older records keep their id
               "model": to_dict(mcfg),
-              "sampler": {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("model", "cond_only", "cbf_prune")},
+              "sampler": {k: v for k, v in dataclasses.asdict(cfg).items()
+                          if k not in ("model", "cond_only", "cbf_prune") and not (k == "cbf_substeps" and v == 1)},
               "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}, "seed": s.seed,
               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
     return run, record
@@ -799,6 +802,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--max-step", type=float, default=None,
                     help="trust region of the CBF / MPD step per waypoint (default: guidance.DEFAULT_MAX_STEP)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
+    ap.add_argument("--cbf-substeps", type=int, default=EvalSettings.cbf_substeps,
+                    help="GADGET's barrier states per path segment (1 = the waypoints only, as in the paper)")
     ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=EvalSettings.cbf_last_steps,
                     help="apply GADGET's CBF only at the last this many reverse steps, or 'all' (the paper) "
                          f"(default {EvalSettings.cbf_last_steps}: gadget_jax.sampler.RECOMMENDED_CBF_LAST_STEPS)")
@@ -835,7 +840,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         methods.remove("mpd")
     s = EvalSettings(samples=a.samples, seed=a.seed, steps=a.steps, lambda_cfg=a.lambda_cfg, lambda_cbf=a.lambda_cbf,
                      eps=a.eps, alpha_cbf=a.alpha_cbf, max_step=a.max_step, cbf_iters=a.cbf_iters,
-                     cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
+                     cbf_substeps=a.cbf_substeps, cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
                      mpd_guide_fraction=a.mpd_guide_fraction, mpd_guide_iters=a.mpd_guide_iters,
                      birrt_time=a.birrt_time, bitstar_time=a.bitstar_time, simplify_time=a.simplify_time,
                      checkpoint=a.checkpoint, mpd_checkpoint=a.mpd_checkpoint)

@@ -23,7 +23,11 @@ k, sphere l and *valid* voxel o (masked voxels excluded)::
 
     L_CBF(x_t, x_{t-1}) = 1 / (T S N_valid) * sum_{k,l,o valid} max(0, (1 - alpha) h(x_t) - h(x_{t-1}))^2
 
-with ``L_CBF = 0`` when the voxel set is empty. ``h(x_t)`` is a constant (`jax.lax.stop_gradient`):
+with ``L_CBF = 0`` when the voxel set is empty. With ``substeps = m > 1`` (`SamplerConfig.cbf_substeps`;
+not in the paper) the k run over the (T - 1) m + 1 states of the path linearly interpolated at m
+states per segment (`collision.interpolate_path`, the waypoints included), so the barrier also holds between waypoints,
+where the collision check looks too; the gradient reaches both ends of a segment through the
+interpolation. ``h(x_t)`` is a constant (`jax.lax.stop_gradient`):
 the gradient flows only through ``h(x_{t-1})``, i.e. through the FK of the candidate ``x_{t-1}``.
 The sampler (`gadget_jax.sampler`) evaluates it with ``x_t`` = the current noisy trajectory tau_t and
 ``x_{t-1}`` = the DDPM mean mu_t, and steps ``mu_t - clip_step(lambda_cbf * grad L_CBF, max_step)``
@@ -42,6 +46,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from gadget_jax.collision import interpolate_path
 from gadget_jax.robot import Robot, fk_spheres
 from gadget_jax.voxels import VoxelSet
 
@@ -302,7 +307,7 @@ _violation_sum.defvjp(_violation_fwd, _violation_bwd)
 
 
 def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, g: GuideParams,
-             grid: ReachGrid | None = None) -> jax.Array:
+             grid: ReachGrid | None = None, substeps: int = 1) -> jax.Array:
     """Discrete-CBF violation L_CBF (module docstring), a scalar in m^4.
 
     Args:
@@ -315,19 +320,21 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
         grid: None, or `reach_grid(voxels, margin)` with margin >= `max_reach(robot, voxels, g)`: with
             alpha = 1 only the sphere centres it cannot rule out are paired with the voxels (exact up to
             float rounding; faster where most of the arm is far from the obstacles, as on CPUs).
+        substeps: static, states per segment at which the barrier is evaluated (`interpolate_path`; 1 = the
+            waypoints only, as in the paper).
 
     Returns:
-        () mean over waypoints, spheres and valid voxels of max(0, (1 - alpha) h(x_t) - h(x_prev))^2;
-        0 for an empty voxel set.
+        () mean over the (densified) states, spheres and valid voxels of
+        max(0, (1 - alpha) h(x_t) - h(x_prev))^2; 0 for an empty voxel set.
     """
     sg = jax.lax.stop_gradient
     fk = jax.vmap(lambda q: fk_spheres(robot, q))
-    c_prev = fk(x_prev)  # (T, S, 3)
+    c_prev = fk(interpolate_path(x_prev, substeps))  # (M, S, 3), M = (T - 1) substeps + 1
     T, S = c_prev.shape[:2]
     decay = sg(1.0 - g.alpha_cbf)
     # h_t enters only for alpha < 1: alpha = 1 (the default) skips FK(x_t) (a cond, not a select, so
     # it is not even run; a CPU CBF gradient of 30 samples went 80 -> 48 ms in a session-6 A/B probe)
-    c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(sg(x_t)))
+    c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(interpolate_path(sg(x_t), substeps)))
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (T * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
     rad2 = jnp.tile(sg(_radius_sq(robot, voxels, g)), T)  # (T * S,)
@@ -338,10 +345,10 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
 
 
 def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet,
-                       g: GuideParams) -> jax.Array:
+                       g: GuideParams, substeps: int = 1) -> jax.Array:
     """`cbf_loss` written directly from the definition with plain autodiff (slow; for tests)."""
-    h_t = jax.lax.stop_gradient(cbf_barrier(robot, x_t, voxels, g))
-    h_prev = cbf_barrier(robot, x_prev, voxels, g)
+    h_t = jax.lax.stop_gradient(cbf_barrier(robot, interpolate_path(x_t, substeps), voxels, g))
+    h_prev = cbf_barrier(robot, interpolate_path(x_prev, substeps), voxels, g)
     viol = jnp.where(voxels.mask[None, None, :], jax.nn.relu((1.0 - g.alpha_cbf) * h_t - h_prev), 0.0)
     count = viol.shape[0] * viol.shape[1] * jnp.maximum(jnp.sum(voxels.mask), 1)
     return jnp.sum(viol * viol) / count

@@ -21,6 +21,8 @@ One reverse step from tau_t (all arrays in normalised joint space, `gadget_jax.n
   through `unnormalize` and `fk_spheres` of mu_t, so `grad_{mu_t}` is the gradient in normalised
   coordinates (the chain rule of the de-normalisation is included). With several `cbf_iters`, h_t
   stays fixed and the candidate is updated repeatedly. The ends are re-pinned after each update.
+  With `SamplerConfig.cbf_substeps` m > 1 the barrier is also evaluated at m - 1 linearly
+  interpolated states inside every segment (`guidance.cbf_loss`'s `substeps`; not in the paper).
   ``clip`` scales each waypoint's step down to norm <= `GuideParams.max_step` (`guidance.clip_step`,
   a trust region not in the paper: without it no single lambda_cbf both moves mildly violating
   waypoints and keeps deeply violating ones inside the joint range).
@@ -111,6 +113,10 @@ class SamplerConfig:
         cbf_last_steps: apply the CBF step only at the last this many reverse steps (None = every step,
             as in the paper; 0 = never, plain CFG sampling).
         cbf_iters: CBF gradient iterations per reverse step (h_t fixed, candidate updated).
+        cbf_substeps: states per segment at which the barrier is evaluated (`guidance.cbf_loss`'s
+            `substeps`): 1 = the T waypoints only, as in the paper; m > 1 also the m - 1 linearly
+            interpolated states inside each segment (the collision check looks there too), at about
+            m times the CBF cost.
         cbf_batch_size: samples per `lax.map` chunk in the CBF gradient (bounds memory at
             B x T x S x N pairs); None = 1 on CPU (fastest there: cache-sized chunks), all B at once
             (plain vmap) on accelerators.
@@ -129,6 +135,7 @@ class SamplerConfig:
     num_steps: int | None = None
     cbf_last_steps: int | None = None
     cbf_iters: int = 1
+    cbf_substeps: int = 1
     cbf_batch_size: int | None = None
     cbf_prune: bool | None = None
     cond_only: bool = False
@@ -143,6 +150,8 @@ class SamplerConfig:
             raise ConfigurationError(f"SamplerConfig.cbf_last_steps must be >= 0 or None, got {self.cbf_last_steps}")
         if self.cbf_iters < 1:
             raise ConfigurationError(f"SamplerConfig.cbf_iters must be >= 1, got {self.cbf_iters}")
+        if self.cbf_substeps < 1:
+            raise ConfigurationError(f"SamplerConfig.cbf_substeps must be >= 1, got {self.cbf_substeps}")
         if self.cbf_batch_size is not None and self.cbf_batch_size < 1:
             raise ConfigurationError(f"SamplerConfig.cbf_batch_size must be >= 1 or None, got {self.cbf_batch_size}")
 
@@ -209,7 +218,7 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
     def grad_one(xm: tuple[jax.Array, jax.Array]) -> jax.Array:
         x, mu = xm
         q_t = to_q(x)
-        return jax.grad(lambda m: cbf_loss(robot, q_t, to_q(m), voxels, guide, grid))(mu)
+        return jax.grad(lambda m: cbf_loss(robot, q_t, to_q(m), voxels, guide, grid, cfg.cbf_substeps))(mu)
 
     bs = cfg.cbf_batch_size or (1 if jax.default_backend() == "cpu" else cfg.num_samples)
 

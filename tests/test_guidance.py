@@ -219,3 +219,30 @@ def test_pruned_pass_equals_the_full_pass(arm2, alpha):
     empty = VoxelSet.empty(64)
     egrid = guidance.reach_grid(empty, guidance.max_reach(arm2, empty, g))
     assert float(guidance.cbf_loss(arm2, x_t, x_prev, empty, g, egrid)) == 0.0
+
+
+def test_substeps_put_the_barrier_between_waypoints(arm2):
+    """A path whose waypoints all keep clear of a voxel but whose middle segment sweeps the outer
+    sphere through it: no violation at substeps = 1, a violation with interior states (substeps = 4
+    puts one exactly at q = 0), equal to the definition on the interpolated path (full and pruned
+    pass), with a gradient on both ends of that segment only, which one step lowers."""
+    x = jnp.asarray([[-1.2, 0.0], [-0.6, 0.0], [0.6, 0.0]], jnp.float32)
+    vox = make_voxels([arm2_point(arm2, [0.0, 0.0], 3)])
+    g = G.replace(alpha_cbf=jnp.float32(1.0))
+    loss = jax.jit(guidance.cbf_loss, static_argnums=6)
+    grad = jax.jit(jax.grad(guidance.cbf_loss, argnums=2), static_argnums=6)
+    ref = jax.jit(guidance.cbf_loss_reference, static_argnums=5)
+    ref_grad = jax.jit(jax.grad(guidance.cbf_loss_reference, argnums=2), static_argnums=5)
+    assert float(loss(arm2, x, x, vox, g, None, 1)) == 0.0
+    l4 = float(loss(arm2, x, x, vox, g, None, 4))
+    assert l4 > 0.0
+    np.testing.assert_allclose(l4, ref(arm2, x, x, vox, g, 4), rtol=1e-5)
+    g4 = np.asarray(grad(arm2, x, x, vox, g, None, 4))
+    np.testing.assert_allclose(g4, ref_grad(arm2, x, x, vox, g, 4), rtol=1e-4, atol=1e-9)
+    grid = guidance.reach_grid(vox, guidance.max_reach(arm2, vox, g))
+    np.testing.assert_allclose(loss(arm2, x, x, vox, g, grid, 4), l4, rtol=2e-5)
+    np.testing.assert_allclose(grad(arm2, x, x, vox, g, grid, 4), g4, rtol=1e-4, atol=1e-9)
+    np.testing.assert_array_equal(g4[0], 0.0)  # the first segment stays far from the voxel
+    assert abs(g4[1, 0]) > 0.0 and abs(g4[2, 0]) > 0.0
+    step = 0.02 / float(np.max(np.abs(g4)))
+    assert float(loss(arm2, x, x - step * g4, vox, g, None, 4)) < l4
