@@ -40,7 +40,12 @@ import numpy as np
 
 from experiments.machine import cpu_model
 from experiments.plan import last_steps_arg
-from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, RECOMMENDED_LAMBDA_CFG
+from gadget_jax.sampler import (
+    RECOMMENDED_CBF_ITERS,
+    RECOMMENDED_CBF_LAST_STEPS,
+    RECOMMENDED_CBF_SUBSTEPS,
+    RECOMMENDED_LAMBDA_CFG,
+)
 from gadget_jax.scene import atomic_write_text
 
 TEST_SETS = ("data/testsets/panda_shelf.json", "data/testsets/panda_bin.json", "data/testsets/panda_spheres.json")
@@ -121,7 +126,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                   num_steps: int | None = None, cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS,
                   lambda_cbf: float | None = None, lambda_cfg: float = RECOMMENDED_LAMBDA_CFG,
                   full_warmup: bool = True, ompl_time_limit: float = 2.0, seed: int = 0,
-                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None, cbf_substeps: int = 1,
+                  cbf_iters: int = RECOMMENDED_CBF_ITERS, guide=None, cbf_substeps: int = RECOMMENDED_CBF_SUBSTEPS,
                   variants: tuple[tuple[str, dict[str, Any], Any], ...] = (), check: str = "all",
                   on_partial=None) -> dict[str, Any]:
     """Run the benchmark (module docstring) and return its results as a dict.
@@ -228,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="plan's check mode: every sample verified, or stop at the shortest free one")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
-    guide, variants, substeps = None, [], 1
+    guide, variants, substeps = None, [], RECOMMENDED_CBF_SUBSTEPS
     if args.settings:
         from experiments.eval import EvalSettings, apply_settings_file, gadget_guide
 

@@ -94,6 +94,7 @@ from gadget_jax.robot import Robot, load_robot
 from gadget_jax.sampler import (
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
+    RECOMMENDED_CBF_SUBSTEPS,
     RECOMMENDED_LAMBDA_CFG,
     SamplerConfig,
     sample_paths,
@@ -132,7 +133,7 @@ class EvalSettings:
     alpha_cbf: float | None = None
     max_step: float | None = None
     cbf_iters: int = RECOMMENDED_CBF_ITERS
-    cbf_substeps: int = 1  # GADGET's barrier states per segment (1 = the waypoints only, as in the paper)
+    cbf_substeps: int = RECOMMENDED_CBF_SUBSTEPS  # GADGET's barrier states per segment (1 = the waypoints only, the paper)
     cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS  # GADGET's CBF only at the last this many steps (None = every step)
     mpd_lambda: float | None = None  # None = the GADGET CBF's lambda_cbf (see `mpd_guide`)
     mpd_guide_fraction: float = 0.25
@@ -803,7 +804,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="trust region of the CBF / MPD step per waypoint (default: guidance.DEFAULT_MAX_STEP)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
     ap.add_argument("--cbf-substeps", type=int, default=EvalSettings.cbf_substeps,
-                    help="GADGET's barrier states per path segment (1 = the waypoints only, as in the paper)")
+                    help=f"GADGET's barrier states per path segment (default {RECOMMENDED_CBF_SUBSTEPS}, chosen on the "
+                         f"validation sets; 1 = the waypoints only, as in the paper)")
     ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=EvalSettings.cbf_last_steps,
                     help="apply GADGET's CBF only at the last this many reverse steps, or 'all' (the paper) "
                          f"(default {EvalSettings.cbf_last_steps}: gadget_jax.sampler.RECOMMENDED_CBF_LAST_STEPS)")

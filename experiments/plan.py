@@ -25,7 +25,13 @@ from gadget_jax.errors import CheckpointError, GadgetError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
 from gadget_jax.robot import Robot, fk_spheres, fk_tcp, load_robot
-from gadget_jax.sampler import RECOMMENDED_CBF_ITERS, RECOMMENDED_CBF_LAST_STEPS, RECOMMENDED_LAMBDA_CFG, SamplerConfig
+from gadget_jax.sampler import (
+    RECOMMENDED_CBF_ITERS,
+    RECOMMENDED_CBF_LAST_STEPS,
+    RECOMMENDED_CBF_SUBSTEPS,
+    RECOMMENDED_LAMBDA_CFG,
+    SamplerConfig,
+)
 from gadget_jax.scene import Problem, Scene, load_problems
 
 
@@ -48,6 +54,8 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
                          f"chosen on the validation sets)")
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS,
                     help=f"CBF gradient iterations per step (default {RECOMMENDED_CBF_ITERS})")
+    ap.add_argument("--cbf-substeps", type=int, default=RECOMMENDED_CBF_SUBSTEPS,
+                    help=f"barrier states per path segment (default {RECOMMENDED_CBF_SUBSTEPS}; 1 = the waypoints only, the paper)")
     g = GuideParams.create()
     ap.add_argument("--lambda-cfg", type=float, default=RECOMMENDED_LAMBDA_CFG,
                     help=f"classifier-free guidance weight (default {RECOMMENDED_LAMBDA_CFG}: the conditional "
@@ -77,7 +85,7 @@ def last_steps_arg(text: str) -> int | None:
 
 def sampler_from_args(args: argparse.Namespace, model: GadgetModel) -> tuple[SamplerConfig, GuideParams]:
     cfg = SamplerConfig(model=model.cfg, num_samples=args.num_samples, num_steps=args.num_steps,
-                        cbf_last_steps=args.cbf_last_steps, cbf_iters=args.cbf_iters,
+                        cbf_last_steps=args.cbf_last_steps, cbf_iters=args.cbf_iters, cbf_substeps=args.cbf_substeps,
                         cond_only=args.lambda_cfg == 0.0)  # CFG weight 0: skip the unconditional pass
     guide = GuideParams.create(lambda_cfg=args.lambda_cfg, lambda_cbf=args.lambda_cbf, eps=args.eps,
                                alpha_cbf=args.alpha_cbf, max_step=args.max_step)

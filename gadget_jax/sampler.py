@@ -100,6 +100,14 @@ RECOMMENDED_CBF_ITERS = 3
 # same CBF window: SR shelf 68 vs 60 %, bin 98 vs 96 %, spheres 94 vs 82 %; 14 problems only w = 0
 # solves, 3 only w = 1 (two-sided sign test p = 0.013). Collision intensity within 0.3 points.
 RECOMMENDED_LAMBDA_CFG = 0.0
+# The recommended barrier states per segment: 4 (the waypoints and 3 interpolated states inside every
+# segment; `guidance.cbf_loss`'s `substeps`). A session-7 diagnosis of the validation shelves the default
+# failed found most of their samples free at every waypoint but colliding inside a segment (thin boards
+# passed between waypoints ~0.1 rad apart), which a waypoint-only barrier cannot see. On all 50
+# validation problems per environment (`results/sweep_cpu_val50/`, CFG 0, last 10 x 3, this project's
+# 2-core CPU) against substeps 1: SR shelf 92 vs 68 %, bin 100 vs 98 %, spheres 94 vs 94 %; 15 problems
+# only substeps 4 solves, 2 only substeps 1 (two-sided sign test p = 0.002); substeps 2: 88 / 98 / 94.
+RECOMMENDED_CBF_SUBSTEPS = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,11 +166,12 @@ class SamplerConfig:
     @staticmethod
     def recommended(model: ModelConfig, **overrides) -> SamplerConfig:
         """The validated default: CBF at the last `RECOMMENDED_CBF_LAST_STEPS` steps with
-        `RECOMMENDED_CBF_ITERS` iterations, CFG weight `RECOMMENDED_LAMBDA_CFG` = 0 run as `cond_only`
-        (see their comments; `sample_paths` / `plan` then default to lambda_cfg 0); `overrides` are
-        other fields (``cond_only=False`` for classifier-free guidance with a nonzero weight)."""
+        `RECOMMENDED_CBF_ITERS` iterations on `RECOMMENDED_CBF_SUBSTEPS` states per segment, CFG weight
+        `RECOMMENDED_LAMBDA_CFG` = 0 run as `cond_only` (see their comments; `sample_paths` / `plan`
+        then default to lambda_cfg 0); `overrides` are other fields (``cond_only=False`` for
+        classifier-free guidance with a nonzero weight)."""
         kw = {"cbf_last_steps": RECOMMENDED_CBF_LAST_STEPS, "cbf_iters": RECOMMENDED_CBF_ITERS,
-              "cond_only": RECOMMENDED_LAMBDA_CFG == 0.0, **overrides}
+              "cbf_substeps": RECOMMENDED_CBF_SUBSTEPS, "cond_only": RECOMMENDED_LAMBDA_CFG == 0.0, **overrides}
         return SamplerConfig(model=model, **kw)
 
     @property
