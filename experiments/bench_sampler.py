@@ -222,6 +222,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lambda-cfg", type=float, default=RECOMMENDED_LAMBDA_CFG,
                     help=f"CFG weight (default {RECOMMENDED_LAMBDA_CFG}, the recommended one; 0 skips the unconditional pass)")
     ap.add_argument("--cbf-iters", type=int, default=RECOMMENDED_CBF_ITERS)
+    ap.add_argument("--cbf-substeps", type=int, default=RECOMMENDED_CBF_SUBSTEPS,
+                    help=f"barrier states per path segment (default {RECOMMENDED_CBF_SUBSTEPS}; 1 = the waypoints only)")
     ap.add_argument("--no-full-warmup", action="store_true")
     ap.add_argument("--ompl-time-limit", type=float, default=2.0)
     ap.add_argument("--settings", type=pathlib.Path, action="append", default=None,
@@ -233,16 +235,16 @@ def main(argv: list[str] | None = None) -> None:
                     help="plan's check mode: every sample verified, or stop at the shortest free one")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
-    guide, variants, substeps = None, [], RECOMMENDED_CBF_SUBSTEPS
+    guide, variants = None, []
     if args.settings:
         from experiments.eval import EvalSettings, apply_settings_file, gadget_guide
 
         for k, path in enumerate(args.settings):
             s = apply_settings_file(EvalSettings(), path)
             if k == 0:
-                args.num_samples, args.num_steps, args.cbf_last_steps, args.cbf_iters = (
-                    s.samples, s.steps, s.cbf_last_steps, s.cbf_iters)
-                guide, substeps = gadget_guide(s), s.cbf_substeps
+                args.num_samples, args.num_steps, args.cbf_last_steps, args.cbf_iters, args.cbf_substeps = (
+                    s.samples, s.steps, s.cbf_last_steps, s.cbf_iters, s.cbf_substeps)
+                guide = gadget_guide(s)
             else:
                 if s.samples != args.num_samples:
                     raise SystemExit(f"--settings {path}: samples {s.samples} differs from the first setting's "
@@ -253,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
     res = bench_sampler(args.num_problems, args.checkpoint, args.random_weights, args.problems, args.robot,
                         args.num_samples, args.num_steps, args.cbf_last_steps, args.lambda_cbf, args.lambda_cfg,
                         not args.no_full_warmup, args.ompl_time_limit, cbf_iters=args.cbf_iters, guide=guide,
-                        cbf_substeps=substeps, variants=tuple(variants), check=args.check,
+                        cbf_substeps=args.cbf_substeps, variants=tuple(variants), check=args.check,
                         on_partial=(lambda r: atomic_write_text(pathlib.Path(args.out), json.dumps(r, indent=1), make_parents=True))
                         if args.out else None)
     text = json.dumps(res, indent=1)

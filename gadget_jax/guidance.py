@@ -330,18 +330,18 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     sg = jax.lax.stop_gradient
     fk = jax.vmap(lambda q: fk_spheres(robot, q))
     c_prev = fk(interpolate_path(x_prev, substeps))  # (M, S, 3), M = (T - 1) substeps + 1
-    T, S = c_prev.shape[:2]
+    M, S = c_prev.shape[:2]
     decay = sg(1.0 - g.alpha_cbf)
     # h_t enters only for alpha < 1: alpha = 1 (the default) skips FK(x_t) (a cond, not a select, so
     # it is not even run; a CPU CBF gradient of 30 samples went 80 -> 48 ms in a session-6 A/B probe)
     c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(interpolate_path(sg(x_t), substeps)))
     n_valid = jnp.sum(voxels.mask)
-    weight = jnp.where(voxels.mask, 1.0 / (T * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
-    rad2 = jnp.tile(sg(_radius_sq(robot, voxels, g)), T)  # (T * S,)
+    weight = jnp.where(voxels.mask, 1.0 / (M * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
+    rad2 = jnp.tile(sg(_radius_sq(robot, voxels, g)), M)  # (M * S,)
     points = jnp.where(voxels.mask[:, None], sg(voxels.points), 0.0)  # padding may hold anything
-    c_prev = c_prev.reshape(T * S, 3)
+    c_prev = c_prev.reshape(M * S, 3)
     cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), jnp.sqrt(rad2)))
-    return _violation_sum(c_t.reshape(T * S, 3), c_prev, points, sg(weight), rad2, decay, cand)
+    return _violation_sum(c_t.reshape(M * S, 3), c_prev, points, sg(weight), rad2, decay, cand)
 
 
 def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet,
