@@ -62,6 +62,8 @@ Output, under ``--out`` (default ``results/eval``):
 * ``table_<robot>.md``: the paper's layout (T, CI, PL, SR per environment) and a second table
   (d_min, free-sample share, T p50/p95, T over all queries, compile time).
 * ``bars_<robot>.png``: SR and CI per method and environment.
+* ``table_robots.md``: the spheres results of every robot summarised in the same ``--out`` (zero-shot
+  transfer of the Panda model) beside the paper's SR, once two robots have results.
 """
 
 from __future__ import annotations
@@ -118,6 +120,9 @@ PLANNER_WAYPOINTS = 64  # a planner path is checked on at least this many waypoi
 PAPER = {"spheres": {"sr": 95.5, "ci": 8.2, "time": 0.59, "path_length": 8.3},
          "bin": {"sr": 92.2, "ci": 4.6, "time": 0.60, "path_length": 8.7},
          "shelf": {"sr": 80.1, "ci": 5.9, "time": 0.77, "path_length": 8.7}}
+# GADGET with CBF, paper's cross-robot results (spheres scenes, model trained on the Panda only): SR [%]
+PAPER_ROBOTS_SR = {"panda": 95.5, "gen3_7dof": 97.7, "gen3_6dof": 97.9, "ur5": 89.7}
+ROBOTS = ("panda", "gen3_7dof", "gen3_6dof", "ur5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -661,6 +666,11 @@ def render_tables(summary: dict[str, Any]) -> str:
             cells += ["-"] * 4 if p is None else [f"{p['time']:.2f}", f"{p['ci']:.1f}", f"{p['path_length']:.1f}",
                                                   f"{p['sr']:.1f}"]
         out.append("| GADGET (paper, Table 1) | " + " | ".join(cells) + " |")
+    elif robot in PAPER_ROBOTS_SR and "spheres" in envs:
+        cells = []
+        for e in envs:
+            cells += ["-"] * 3 + [f"{PAPER_ROBOTS_SR[robot]:.1f}" if e == "spheres" else "-"]
+        out.append("| GADGET (paper, zero-shot) | " + " | ".join(cells) + " |")
     ns = {e: sorted({a["aggregate"]["n"] for a in summary["envs"][e]["methods"].values()}) for e in envs}
     out += ["", "n: " + ", ".join(f"{e} {'/'.join(map(str, v))}" for e, v in ns.items())]
     aggs = [(e, m, entry.get("aggregate", {})) for e in envs for m, entry in summary["envs"][e]["methods"].items()]
@@ -737,6 +747,36 @@ def plot_bars(summary: dict[str, Any], png: pathlib.Path) -> None:
     os.replace(tmp, png)
 
 
+def render_robot_table(out: pathlib.Path) -> str | None:
+    """Markdown: the spheres results of every robot with a ``summary_<robot>.json`` in ``out`` (zero-shot transfer
+    of the Panda model), beside the paper's SR; None when fewer than two robots have spheres results."""
+    rows, robots = [], []
+    for robot in ROBOTS:
+        path = out / f"summary_{robot}.json"
+        if not path.exists():
+            continue
+        methods = json.loads(path.read_text())["envs"].get("spheres", {}).get("methods", {})
+        aggs = {m: methods[m]["aggregate"] for m in METHODS if methods.get(m, {}).get("aggregate", {}).get("n")}
+        if not aggs:
+            continue
+        robots.append(robot)
+        for m, a in aggs.items():
+            ci95 = a.get("sr_ci95")
+            sr95 = "-" if not ci95 else f"{100 * ci95[0]:.1f}-{100 * ci95[1]:.1f}"
+            paper = f"{PAPER_ROBOTS_SR[robot]:.1f}" if m == "gadget" else "-"
+            rows.append(f"| {robot} | {LABELS[m]} | {a['n']} | {_fmt(a['sr'], 100, 1)} | {sr95} | {paper} | "
+                        f"{_fmt(a['ci'], 100, 1)} | {_pm(a['time'])} | {_pm(a['path_length'], 1, 1)} | "
+                        f"{_pm(a['d_min'], 100, 1)} |")
+    if len(robots) < 2:
+        return None
+    return "\n".join([
+        "# Spheres scenes per robot (the model is trained on the Panda only; the others are zero-shot)", "",
+        "SR [%] (95 % Wilson interval), paper SR = GADGET with CBF in the paper; CI [%] waypoints in collision; "
+        "T [s] and PL [rad] mean ± std over successes; d_min [cm] clearance of the returned path.", "",
+        "| robot | method | n | SR [%] | SR 95 % | paper SR [%] | CI [%] | T [s] | PL [rad] | d_min [cm] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", *rows, ""])
+
+
 def update_summary(out: pathlib.Path, robot: str, results: dict[str, dict[str, dict[str, Any]]],
                    info: dict[str, Any], plot: bool = True) -> dict[str, Any]:
     """Merge this run's (env -> method -> entry) into ``summary_<robot>.json`` and rewrite the table and chart."""
@@ -752,6 +792,9 @@ def update_summary(out: pathlib.Path, robot: str, results: dict[str, dict[str, d
     summary["paper_gadget_cbf"] = PAPER if robot == "panda" else None
     atomic_write_text(path, json.dumps(metrics.json_safe(summary), indent=1))
     atomic_write_text(out / f"table_{robot}.md", render_tables(summary))
+    robots_table = render_robot_table(out)
+    if robots_table is not None:
+        atomic_write_text(out / "table_robots.md", robots_table)
     if plot:
         plot_bars(summary, out / f"bars_{robot}.png")
     return summary

@@ -146,6 +146,23 @@ def test_summary_table_and_chart(arm2, tmp_path):
     assert set(json.loads((tmp_path / "summary_arm2.json").read_text())["envs"]) == {"toy", "toy2"}
 
 
+def test_robot_table_collects_the_spheres_results_of_each_robot(arm2, tmp_path):
+    probs = _problems(arm2)
+    env_dir = tmp_path / "arm2_toy"
+    ev.run_method("linear", arm2, probs, env_dir, S, set_id="t", progress=False)
+    agg = ev.summarize_method(ev.load_method_records(env_dir, "linear", len(probs)))
+    for robot, n in (("panda", len(probs)), ("ur5", 3)):
+        a = agg if n == len(probs) else ev.summarize_method(ev.load_method_records(env_dir, "linear", n))
+        ev.update_summary(tmp_path, robot, {"spheres": {"linear": {"aggregate": a}}}, {}, plot=False)
+        assert (tmp_path / "table_robots.md").exists() == (robot == "ur5")  # needs two robots
+    rows = [r for r in (tmp_path / "table_robots.md").read_text().splitlines() if r.startswith("| panda") or
+            r.startswith("| ur5")]
+    assert [r.split(" | ")[:3] for r in rows] == [["| panda", "straight line", str(len(probs))],
+                                                  ["| ur5", "straight line", "3"]]
+    assert f"{100 * agg['sr']:.1f}" in rows[0]
+    assert "GADGET (paper, zero-shot) | - | - | - | 89.7 |" in (tmp_path / "table_ur5.md").read_text()
+
+
 def test_mpd_without_checkpoint_fails_clearly(arm2, tmp_path):
     s = dataclasses.replace(S, mpd_checkpoint=str(tmp_path / "missing"))
     with pytest.raises(CheckpointError, match="--no-scene"):
