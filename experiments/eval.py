@@ -94,6 +94,7 @@ from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError, 
 from gadget_jax.guidance import DEFAULT_LAMBDA_CBF, GuideParams
 from gadget_jax.robot import Robot, load_robot
 from gadget_jax.sampler import (
+    MAX_SUBSTEPS,
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
     RECOMMENDED_CBF_SUBSTEPS,
@@ -358,7 +359,10 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
               "sampler": {k: v for k, v in dataclasses.asdict(cfg).items()
                           if k not in ("model", "cond_only", "cbf_prune") and not (k == "cbf_substeps" and v == 1)},
               "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}, "seed": s.seed,
-              "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
+              "key": "fold_in(key(seed), problem index)", "resolution": s.resolution,
+              # session 8: the dense check verifies any segment within a per-path budget (sampler.MAX_SUBSTEPS);
+              # records made before rejected every sample with a segment over 64 x resolution (a new config_id)
+              "check_budget": f"(T - 1) x {MAX_SUBSTEPS} states per path"}
     return run, record
 
 

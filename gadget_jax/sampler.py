@@ -467,7 +467,12 @@ def path_lengths(paths: np.ndarray) -> np.ndarray:
 
 
 CHECK_MODES = ("all", "shortest")
-MAX_SUBSTEPS = 64  # states per segment at most: a segment moving > 64 * resolution is not verified
+# Budget of the dense pass: a path gets at most (T - 1) x MAX_SUBSTEPS checked states (an L-infinity length of
+# (T - 1) x 64 x resolution: 40 rad at T = 64 and 0.01 rad); a longer path is not verified (invalid). A per-path
+# budget, not a per-segment cap: zero-shot arms with wide joint ranges (UR5, +-2 pi) get sampled paths with single
+# segments over 1 rad that are fine to verify (session 8: every UR5 sample had one, so a 64-substep cap per segment
+# rejected all of them), while garbage (a random model's paths) still costs a bounded number of states.
+MAX_SUBSTEPS = 64
 DENSE_CHUNK = 4  # paths per group of the dense pass with check="shortest"
 STATE_CALLS = (4096, 512)  # states per call of the dense pass: one compilation each, padding < 512
 
@@ -475,28 +480,30 @@ STATE_CALLS = (4096, 512)  # states per call of the dense pass: one compilation 
 def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The interior states that verify (B, T, dof) paths at `resolution`, segment by segment.
 
-    Segment k of a path gets n_k = ceil(max_j |x_{k+1,j} - x_{k,j}| / resolution) substeps (at most
-    `MAX_SUBSTEPS`), i.e. its states x_k + (i / n_k)(x_{k+1} - x_k), i = 1 .. n_k - 1: with the
-    waypoints, no joint moves more than `resolution` between consecutive checked states. Each segment
-    gets its own count, so a path costs about its L-infinity length / resolution states instead of
-    (T - 1) times its longest segment's count.
+    Segment k of a path gets n_k = ceil(max_j |x_{k+1,j} - x_{k,j}| / resolution) substeps, i.e. its
+    states x_k + (i / n_k)(x_{k+1} - x_k), i = 1 .. n_k - 1: with the waypoints, no joint moves more
+    than `resolution` between consecutive checked states. Each segment gets its own count, so a path
+    costs about its L-infinity length / resolution states instead of (T - 1) times its longest
+    segment's count. A path whose counts sum to more than (T - 1) x `MAX_SUBSTEPS` is over budget: it
+    gets no interior states (its n are 1) and ``over`` marks it (`check_samples` rejects it).
 
     Returns:
-        states (K, dof) float32, seg (K,) int64 segment index b * (T - 1) + k of each state, and
-        n (B, T - 1) substeps per segment.
+        states (K, dof) float32, seg (K,) int64 segment index b * (T - 1) + k of each state,
+        n (B, T - 1) substeps per segment, and over (B,) bool.
     """
     p = np.asarray(paths, np.float32)
     B, T, dof = p.shape
     d = np.diff(p, axis=1)  # (B, T-1, dof)
     n = np.maximum(1, np.ceil(np.max(np.abs(d), axis=-1) / resolution - 1e-9)).astype(np.int64)
-    n = np.minimum(n, MAX_SUBSTEPS)
+    over = n.sum(axis=1) > (T - 1) * MAX_SUBSTEPS
+    n[over] = 1
     counts = (n - 1).ravel()
     seg = np.repeat(np.arange(B * (T - 1)), counts)
     first = np.cumsum(counts) - counts  # index of each segment's first interior state
     i = np.arange(len(seg)) - np.repeat(first, counts) + 1
     u = (i / np.repeat(n.ravel(), counts)).astype(np.float32)[:, None]
     states = p[:, :-1].reshape(-1, dof)[seg] + u * d.reshape(-1, dof)[seg]
-    return states.astype(np.float32), seg, n
+    return states.astype(np.float32), seg, n, over
 
 
 def _eval_states(fn, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -525,9 +532,10 @@ def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scen
     colliding waypoint is invalid whatever its segments do). Pass 2 checks the interior states of the
     surviving paths' segments (`segment_states`: each segment at its own substep count, so that no
     joint moves more than `resolution` between checked states), all survivors' states in a few
-    fixed-size calls (`STATE_CALLS`). A survivor with a segment too long for `resolution` at
-    `MAX_SUBSTEPS` (a joint step over 0.64 rad at 0.01 rad: no trained model produces those, a random
-    one does) is invalid, which bounds the cost of checking garbage.
+    fixed-size calls (`STATE_CALLS`). A survivor too long to verify within the budget of
+    (T - 1) x `MAX_SUBSTEPS` states (an L-infinity length over 40 rad at T = 64 and 0.01 rad: no
+    trained model produces those, a random one does) is invalid, which bounds the cost of checking
+    garbage.
 
     Returns:
         `CheckResult` of numpy arrays (B, ...); `num_substeps` is the largest per-segment count used.
@@ -561,7 +569,6 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
         run = lambda x, n: check_paths_voxels(robot, voxels, jnp.asarray(x), n)  # noqa: E731
         states_fn = lambda qs: _voxel_states(robot, voxels, qs)  # noqa: E731
     res = jax.tree.map(np.array, run(p, 1))  # pass 1: waypoints (segments only at their ends)
-    step = np.max(np.abs(np.diff(p, axis=-2)), axis=(-2, -1))  # (B,) largest joint step per segment
     keep = np.flatnonzero(res.valid)
     groups = [keep]
     if shortest:  # shortest first: the first group with a free path holds the shortest free path
@@ -577,7 +584,7 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
             break
         if len(group) == 0:
             continue
-        states, seg, n = segment_states(p[group], resolution)
+        states, seg, n, over = segment_states(p[group], resolution)
         n_max = max(n_max, int(n.max()))
         d_all, d_scene = _eval_states(states_fn, states)
         segc = np.zeros(len(group) * (T - 1), bool)
@@ -591,7 +598,7 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
         res.segment_collision[group] |= segc
         res.min_distance[group] = np.minimum(res.min_distance[group], dmin)
         res.min_scene_distance[group] = np.minimum(res.min_scene_distance[group], dsc)
-        res.valid[group] &= ~segc.any(axis=1) & (step[group] <= MAX_SUBSTEPS * resolution + 1e-9)
+        res.valid[group] &= ~segc.any(axis=1) & ~over
     return res.replace(num_substeps=n_max), unverified
 
 

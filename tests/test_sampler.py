@@ -234,21 +234,31 @@ def test_two_pass_check_agrees_with_check_paths(arm2, one_sphere, voxels):
     ok = got.valid
     np.testing.assert_allclose(got.min_scene_distance[ok], want.min_scene_distance[ok], atol=2e-3)
     assert np.all(got.min_scene_distance >= want.min_scene_distance - 2e-3)  # upper bounds where rejected
+    # the same lines with 60 % of the motion in the last segment (0.9 rad or more: over MAX_SUBSTEPS x 0.01)
+    u = np.r_[np.linspace(0.0, 0.4, 15), 1.0][None, :, None]
+    jumpy = (s + u * (ends - s)[:, None]).astype(np.float32)
+    got, want = check_samples(arm2, jumpy, voxels, one_sphere), check_paths(arm2, one_sphere, jumpy)
+    long_free = want.valid & (np.abs(np.diff(jumpy, axis=1)).max(axis=(1, 2)) > 0.64)
+    assert long_free.any()  # verified, not rejected for its long segment
+    np.testing.assert_array_equal(got.valid, want.valid)
 
 
 def test_segment_states_meet_the_resolution():
     """Every segment gets its own substeps: consecutive checked states (waypoints included) differ by at
-    most the resolution in every joint, the states lie on their segments, and a segment longer than
-    MAX_SUBSTEPS x resolution is capped (check_samples then rejects its path)."""
+    most the resolution in every joint, also across a single segment of over MAX_SUBSTEPS x resolution,
+    the states lie on their segments, and a path over the budget of (T - 1) x MAX_SUBSTEPS states gets
+    none (`over`)."""
     from gadget_jax.sampler import MAX_SUBSTEPS, segment_states
 
     rng = np.random.default_rng(3)
-    paths = np.cumsum(rng.normal(0, 0.05, (3, 12, 4)), axis=1).astype(np.float32)
-    paths[2, 5] += 1.0  # one segment of 1 rad: capped at MAX_SUBSTEPS substeps
-    states, seg, n = segment_states(paths, 0.01)
-    assert n.shape == (3, 11) and len(states) == len(seg) == int(np.sum(n - 1))
-    assert n[2, 4] == MAX_SUBSTEPS
-    for b in range(2):
+    paths = np.cumsum(rng.normal(0, 0.05, (4, 12, 4)), axis=1).astype(np.float32)
+    paths[2, 5:] += 1.0  # one segment of 1 rad (100 substeps at 0.01 rad): verified like any other
+    paths[3, 5::2] += 1.5  # 1.5 rad up and down on 7 of the 11 segments: > 7 x 150 > 11 x 64 states
+    states, seg, n, over = segment_states(paths, 0.01)
+    assert 1.0 > MAX_SUBSTEPS * 0.01 and n[2, 4] >= 100
+    assert over.tolist() == [False, False, False, True] and np.all(n[3] == 1)
+    assert n.shape == (4, 11) and len(states) == len(seg) == int(np.sum(n - 1))
+    for b in range(3):
         seq = [paths[b, 0]]
         for k in range(11):
             seq += list(states[seg == b * 11 + k]) + [paths[b, k + 1]]
