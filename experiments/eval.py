@@ -92,7 +92,7 @@ from gadget_jax.collision import check_paths
 from gadget_jax.config import to_dict
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError, PlanningError
 from gadget_jax.guidance import DEFAULT_LAMBDA_CBF, GuideParams
-from gadget_jax.robot import Robot, load_robot
+from gadget_jax.robot import ROBOT_NAMES, Robot, load_robot
 from gadget_jax.sampler import (
     MAX_SUBSTEPS,
     RECOMMENDED_CBF_ITERS,
@@ -123,7 +123,6 @@ PAPER = {"spheres": {"sr": 95.5, "ci": 8.2, "time": 0.59, "path_length": 8.3},
          "shelf": {"sr": 80.1, "ci": 5.9, "time": 0.77, "path_length": 8.7}}
 # GADGET with CBF, paper's cross-robot results (spheres scenes, model trained on the Panda only): SR [%]
 PAPER_ROBOTS_SR = {"panda": 95.5, "gen3_7dof": 97.7, "gen3_6dof": 97.9, "ur5": 89.7}
-ROBOTS = ("panda", "gen3_7dof", "gen3_6dof", "ur5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -644,6 +643,12 @@ def _pm(st: dict[str, Any], scale: float = 1.0, digits: int = 2) -> str:
     return f"{st['mean'] * scale:.{digits}f} ± {st['std'] * scale:.{digits}f}"
 
 
+def _sr95(a: dict[str, Any]) -> str:
+    """The Wilson interval of an aggregate's SR as "lo-hi" in %, or "-"."""
+    ci95 = a.get("sr_ci95")
+    return "-" if not ci95 else f"{100 * ci95[0]:.1f}-{100 * ci95[1]:.1f}"
+
+
 def render_tables(summary: dict[str, Any]) -> str:
     """Markdown: the paper's layout, then the extra metrics."""
     envs = [e for e in summary["envs"]]
@@ -694,11 +699,9 @@ def render_tables(summary: dict[str, Any]) -> str:
             a = summary["envs"][e]["methods"].get(m, {}).get("aggregate")
             if a is None:
                 continue
-            ci95 = a.get("sr_ci95")
-            sr95 = "-" if not ci95 else f"{100 * ci95[0]:.1f}-{100 * ci95[1]:.1f}"
             comp = a.get("compile_s", {})
             out.append(f"| {e} | {LABELS[m]} | {_pm(a['d_min'], 100, 1)} | {_fmt(a['free_share'], 100, 1)} | "
-                       f"{_fmt(a['time']['p50'])} | {_fmt(a['time']['p95'])} | {_fmt(a['time_all']['mean'])} | {sr95} | "
+                       f"{_fmt(a['time']['p50'])} | {_fmt(a['time']['p95'])} | {_fmt(a['time_all']['mean'])} | {_sr95(a)} | "
                        f"{_fmt(comp.get('total') if comp.get('count') else None, 1, 1)} |")
     by_device: dict[str, list[str]] = {}
     for e in envs:
@@ -755,7 +758,7 @@ def render_robot_table(out: pathlib.Path) -> str | None:
     """Markdown: the spheres results of every robot with a ``summary_<robot>.json`` in ``out`` (zero-shot transfer
     of the Panda model), beside the paper's SR; None when fewer than two robots have spheres results."""
     rows, robots = [], []
-    for robot in ROBOTS:
+    for robot in ROBOT_NAMES:
         path = out / f"summary_{robot}.json"
         if not path.exists():
             continue
@@ -765,10 +768,8 @@ def render_robot_table(out: pathlib.Path) -> str | None:
             continue
         robots.append(robot)
         for m, a in aggs.items():
-            ci95 = a.get("sr_ci95")
-            sr95 = "-" if not ci95 else f"{100 * ci95[0]:.1f}-{100 * ci95[1]:.1f}"
             paper = f"{PAPER_ROBOTS_SR[robot]:.1f}" if m == "gadget" else "-"
-            rows.append(f"| {robot} | {LABELS[m]} | {a['n']} | {_fmt(a['sr'], 100, 1)} | {sr95} | {paper} | "
+            rows.append(f"| {robot} | {LABELS[m]} | {a['n']} | {_fmt(a['sr'], 100, 1)} | {_sr95(a)} | {paper} | "
                         f"{_fmt(a['ci'], 100, 1)} | {_pm(a['time'])} | {_pm(a['path_length'], 1, 1)} | "
                         f"{_pm(a['d_min'], 100, 1)} |")
     if len(robots) < 2:
@@ -832,7 +833,7 @@ def file_id(path: pathlib.Path) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description="GADGET Table 1 benchmark (resumable). See the module docstring.")
-    ap.add_argument("--robot", default="panda", choices=("panda", "gen3_7dof", "gen3_6dof", "ur5"))
+    ap.add_argument("--robot", default="panda", choices=ROBOT_NAMES)
     ap.add_argument("--env", default="all", choices=ENVS + ("all",))
     ap.add_argument("--problems", type=pathlib.Path, default=None, help="problem file or folder (instead of --env)")
     ap.add_argument("--name", default=None, help="label of --problems in the outputs (default: its file stem)")

@@ -477,7 +477,8 @@ DENSE_CHUNK = 4  # paths per group of the dense pass with check="shortest"
 STATE_CALLS = (4096, 512)  # states per call of the dense pass: one compilation each, padding < 512
 
 
-def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The interior states that verify (B, T, dof) paths at `resolution`, segment by segment.
 
     Segment k of a path gets n_k = ceil(max_j |x_{k+1,j} - x_{k,j}| / resolution) substeps, i.e. its
