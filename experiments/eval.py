@@ -137,6 +137,8 @@ class EvalSettings:
     eps: float | None = None  # None: the `GuideParams.create` defaults, for these four
     alpha_cbf: float | None = None
     max_step: float | None = None
+    lambda_self: float = 0.0  # GADGET's self-collision barrier weight (0 = off, the paper; guidance module docstring)
+    eps_self: float | None = None  # its margin, m (None = guidance.DEFAULT_EPS_SELF)
     cbf_iters: int = RECOMMENDED_CBF_ITERS
     cbf_substeps: int = RECOMMENDED_CBF_SUBSTEPS  # GADGET's barrier states per segment (1 = the waypoints only, the paper)
     cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS  # GADGET's CBF only at the last this many steps (None = every step)
@@ -261,8 +263,13 @@ def _guide_kwargs(s: EvalSettings) -> dict[str, float]:
 
 
 def gadget_guide(s: EvalSettings, cbf: bool = True) -> GuideParams:
-    """GuideParams of GADGET (with or without the CBF term)."""
-    return GuideParams.create(lambda_cfg=s.lambda_cfg, lambda_cbf=s.lambda_cbf if cbf else 0.0, **_guide_kwargs(s))
+    """GuideParams of GADGET (with or without the CBF term; without it, no self-collision term either)."""
+    kw = _guide_kwargs(s)
+    if cbf:
+        kw["lambda_self"] = s.lambda_self
+        if s.eps_self is not None:
+            kw["eps_self"] = s.eps_self
+    return GuideParams.create(lambda_cfg=s.lambda_cfg, lambda_cbf=s.lambda_cbf if cbf else 0.0, **kw)
 
 
 def mpd_guide(s: EvalSettings) -> GuideParams:
@@ -357,12 +364,22 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
               "model": to_dict(mcfg),
               "sampler": {k: v for k, v in dataclasses.asdict(cfg).items()
                           if k not in ("model", "cond_only", "cbf_prune") and not (k == "cbf_substeps" and v == 1)},
-              "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}, "seed": s.seed,
+              # the self-collision term (session 9) only where it is on, so that older records keep their id
+              "guide": guide_record(guide), "seed": s.seed,
               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution,
               # session 8: the dense check verifies any segment within a per-path budget (sampler.MAX_SUBSTEPS);
               # records made before rejected every sample with a segment over 64 x resolution (a new config_id)
               "check_budget": f"(T - 1) x {MAX_SUBSTEPS} states per path"}
     return run, record
+
+
+def guide_record(guide: GuideParams) -> dict[str, float]:
+    """The guidance values of a record; lambda_self and eps_self are left out while lambda_self = 0 (the
+    records made before the self-collision term existed keep their config_id)."""
+    d = {k: float(v) for k, v in dataclasses.asdict(guide).items()}
+    if d["lambda_self"] == 0.0:
+        del d["lambda_self"], d["eps_self"]
+    return d
 
 
 def _sample_record(res, prob: Problem) -> dict[str, Any]:
@@ -850,6 +867,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--alpha-cbf", type=float, default=None, help="CBF decay rate (default: guidance.DEFAULT_ALPHA_CBF)")
     ap.add_argument("--max-step", type=float, default=None,
                     help="trust region of the CBF / MPD step per waypoint (default: guidance.DEFAULT_MAX_STEP)")
+    ap.add_argument("--lambda-self", type=float, default=EvalSettings.lambda_self,
+                    help="GADGET's self-collision barrier weight, in voxel pairs per self pair (default 0 = off, the paper)")
+    ap.add_argument("--eps-self", type=float, default=None, help="its margin, m (default: guidance.DEFAULT_EPS_SELF)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
     ap.add_argument("--cbf-substeps", type=int, default=EvalSettings.cbf_substeps,
                     help=f"GADGET's barrier states per path segment (default {RECOMMENDED_CBF_SUBSTEPS}, chosen on the "
@@ -889,8 +909,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"[eval] skipping mpd: no checkpoint at {a.mpd_checkpoint} (see --help)", flush=True)
         methods.remove("mpd")
     s = EvalSettings(samples=a.samples, seed=a.seed, steps=a.steps, lambda_cfg=a.lambda_cfg, lambda_cbf=a.lambda_cbf,
-                     eps=a.eps, alpha_cbf=a.alpha_cbf, max_step=a.max_step, cbf_iters=a.cbf_iters,
-                     cbf_substeps=a.cbf_substeps, cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
+                     eps=a.eps, alpha_cbf=a.alpha_cbf, max_step=a.max_step, lambda_self=a.lambda_self,
+                     eps_self=a.eps_self, cbf_iters=a.cbf_iters, cbf_substeps=a.cbf_substeps, cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
                      mpd_guide_fraction=a.mpd_guide_fraction, mpd_guide_iters=a.mpd_guide_iters,
                      birrt_time=a.birrt_time, bitstar_time=a.bitstar_time, simplify_time=a.simplify_time,
                      checkpoint=a.checkpoint, mpd_checkpoint=a.mpd_checkpoint)

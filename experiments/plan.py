@@ -65,6 +65,9 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--alpha-cbf", type=float, default=float(g.alpha_cbf))
     ap.add_argument("--max-step", type=float, default=float(g.max_step),
                     help="trust region of the CBF step per waypoint, normalised units (inf = off)")
+    ap.add_argument("--lambda-self", type=float, default=float(g.lambda_self),
+                    help="self-collision barrier weight, voxel pairs per self pair (default 0 = off, the paper)")
+    ap.add_argument("--eps-self", type=float, default=float(g.eps_self), help="its margin, m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", default="all", choices=("all", "shortest"),
                     help="verify every sample, or stop once the shortest free one is known (faster on a CPU)")
@@ -88,7 +91,8 @@ def sampler_from_args(args: argparse.Namespace, model: GadgetModel) -> tuple[Sam
                         cbf_last_steps=args.cbf_last_steps, cbf_iters=args.cbf_iters, cbf_substeps=args.cbf_substeps,
                         cond_only=args.lambda_cfg == 0.0)  # CFG weight 0: skip the unconditional pass
     guide = GuideParams.create(lambda_cfg=args.lambda_cfg, lambda_cbf=args.lambda_cbf, eps=args.eps,
-                               alpha_cbf=args.alpha_cbf, max_step=args.max_step)
+                               alpha_cbf=args.alpha_cbf, max_step=args.max_step, lambda_self=args.lambda_self,
+                               eps_self=args.eps_self)
     return cfg, guide
 
 

@@ -4,7 +4,7 @@
     python -m experiments.sweep_guidance --valsets data/valsets --n 20 --envs shelf,bin,spheres \
         --lambda-cfg 0,1,3 --lambda-cbf-scale 0,0.1,1,10 --out results/sweep
 
-Each setting runs `experiments.eval` on the first ``--n`` problems of ``<valsets>/panda_<env>.json``
+Each setting runs `experiments.eval` on the first ``--n`` problems of ``<valsets>/<robot>_<env>.json``
 (scene seeds 20,000,000+, never the test sets) into ``<out>/cfg<w>_cbf<s>/`` (resumable), all in
 one process: the guidance values are traced, so the sampler compiles once. A CBF scale of 0 runs
 ``gadget_nocbf`` (no CBF term at all), any other runs ``gadget`` with lambda_cbf = scale x
@@ -30,7 +30,7 @@ import pathlib
 from experiments import eval as ev
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.guidance import DEFAULT_LAMBDA_CBF
-from gadget_jax.robot import load_robot
+from gadget_jax.robot import ROBOT_NAMES, load_robot
 
 
 def _floats(text: str) -> list[float]:
@@ -40,6 +40,8 @@ def _floats(text: str) -> list[float]:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--valsets", type=pathlib.Path, default=pathlib.Path("data/valsets"))
+    ap.add_argument("--robot", default="panda", choices=ROBOT_NAMES,
+                    help="the deployed arm: its <valsets>/<robot>_<env>.json (make_valsets --robots)")
     ap.add_argument("--envs", default="shelf,bin,spheres")
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--lambda-cfg", default="0,1,3")
@@ -59,14 +61,18 @@ def main(argv: list[str] | None = None) -> dict:
         (a.table.parent / "sweep.md").write_text(text)
         print(text)
         return out
-    sets = [(e, a.valsets / f"panda_{e}.json") for e in a.envs.split(",")]
-    robot = load_robot("panda")  # one Robot for every setting: the sampler compiles once
+    sets = [(e, a.valsets / f"{a.robot}_{e}.json") for e in a.envs.split(",")]
+    missing = [str(f) for _, f in sets if not f.is_file()]
+    if missing:
+        raise ConfigurationError(f"no validation set {', '.join(missing)}: make it with "
+                                 f"`python -m experiments.make_valsets --robots {a.robot} --families {a.envs}`")
+    robot = load_robot(a.robot)  # one Robot for every setting: the sampler compiles once
     rows = []
     for tag, method, s in _settings(a):
         w, scale = s.lambda_cfg, (s.lambda_cbf if s.lambda_cbf is not None else DEFAULT_LAMBDA_CBF) / DEFAULT_LAMBDA_CBF
         if method == "gadget_nocbf":
             scale = 0.0
-        summary = ev.evaluate("panda", sets, [method], a.n, s, a.out / tag, plot=False, progress=False,
+        summary = ev.evaluate(a.robot, sets, [method], a.n, s, a.out / tag, plot=False, progress=False,
                               command=f"sweep_guidance {tag}", robot=robot)
         for env, _ in sets:
             agg = summary["envs"][env]["methods"][method]["aggregate"]
@@ -75,7 +81,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "free_share": agg["free_share"], "time_mean": agg["time_all"]["mean"]})
             print(f"{tag:>16} {env:>8}: SR {100 * agg['sr']:5.1f} %  CI {100 * agg['ci']:5.1f} %  free "
                   f"{100 * agg['free_share']:5.1f} %  T {agg['time_all']['mean']:.2f} s (n {agg['n']})", flush=True)
-    out = {"valsets": str(a.valsets), "n": a.n, "settings": dataclasses.asdict(ev.EvalSettings(samples=a.samples,
+    out = {"valsets": str(a.valsets), "robot": a.robot, "n": a.n, "settings": dataclasses.asdict(ev.EvalSettings(samples=a.samples,
                                                                                                 steps=a.steps)),
            "devices": ev.devices_record(), "rows": rows}
     best = pick_best(rows)

@@ -23,7 +23,26 @@ k, sphere l and *valid* voxel o (masked voxels excluded)::
 
     L_CBF(x_t, x_{t-1}) = 1 / (T S N_valid) * sum_{k,l,o valid} max(0, (1 - alpha) h(x_t) - h(x_{t-1}))^2
 
-with ``L_CBF = 0`` when the voxel set is empty. With ``substeps = m > 1`` (`SamplerConfig.cbf_substeps`;
+with ``L_CBF = 0`` when the voxel set is empty.
+
+Self-collision barrier (not in the paper; off unless ``GuideParams.lambda_self > 0``): one per state k
+and self-collision sphere pair (i, j) of `Robot.self_pairs` (the pairs the collision check tests)::
+
+    h^self_{k,ij}(x) = ||c_i(x_k) - c_j(x_k)||^2 - (eps_self + r_i + r_j)^2
+
+enters the same discrete-CBF violation, each pair weighted like ``lambda_self`` voxel pairs::
+
+    L = L_CBF + lambda_self / (T S N_valid) * sum_{k,(i,j)} max(0, (1 - alpha) h^self(x_t) - h^self(x_{t-1}))^2
+
+(N_valid counted as 1 for an empty voxel set; T the states of L_CBF, the k here the T waypoints only,
+also with ``substeps > 1``: see `cbf_loss`). The paper's barrier keeps the arm off the obstacles
+only, so a sample can satisfy it while folding into itself; on the UR5 (whose unconstrained
++-2 pi joints let the Panda-trained model fold the arm) most samples that failed a session-8 probe
+collided with themselves. ``eps_self`` is a margin of its own: the start and goal of 23 % of the
+UR5 test problems already have two spheres within 2 cm (the obstacle margin), and a barrier that the
+pinned ends violate pushes their neighbours in every step.
+
+With ``substeps = m > 1`` (`SamplerConfig.cbf_substeps`;
 not in the paper) the k run over the (T - 1) m + 1 states of the path linearly interpolated at m
 states per segment (`collision.interpolate_path`, the waypoints included), so the barrier also holds between waypoints,
 where the collision check looks too; the gradient reaches both ends of a segment through the
@@ -47,6 +66,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gadget_jax.collision import interpolate_path
+from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot import Robot, fk_spheres
 from gadget_jax.voxels import VoxelSet
 
@@ -61,6 +81,9 @@ VOXEL_RADIUS_FACTOR = math.sqrt(3.0) / 2.0  # r_vox = this * voxel_size (circums
 DEFAULT_LAMBDA_CBF = 1.0e9
 DEFAULT_ALPHA_CBF = 1.0
 DEFAULT_MAX_STEP = 0.1
+# margin of the self-collision barrier (off by default): below the 2 cm obstacle margin because the start
+# and goal of many UR5 problems already hold sphere pairs closer than that (module docstring)
+DEFAULT_EPS_SELF = 0.005
 
 
 @struct.dataclass
@@ -78,6 +101,9 @@ class GuideParams:
         max_step: () trust region of the sampler's CBF update: the step lambda_cbf * grad of each
             waypoint is scaled down to at most this Euclidean norm in normalised joint units (inf = the
             plain update). Not in the paper's update; see `clip_step` for why it is needed.
+        lambda_self: () weight of the self-collision barrier (module docstring): each self pair counts
+            as this many voxel pairs; 0 = off (the paper).
+        eps_self: () margin of the self-collision barrier, m.
     """
 
     lambda_cfg: jax.Array
@@ -85,15 +111,45 @@ class GuideParams:
     eps: jax.Array
     alpha_cbf: jax.Array
     max_step: jax.Array
+    lambda_self: jax.Array
+    eps_self: jax.Array
 
     @staticmethod
     def create(lambda_cfg: float = 1.0, lambda_cbf: float | None = None, eps: float = 0.02,
-               alpha_cbf: float = DEFAULT_ALPHA_CBF, max_step: float = DEFAULT_MAX_STEP) -> GuideParams:
+               alpha_cbf: float = DEFAULT_ALPHA_CBF, max_step: float = DEFAULT_MAX_STEP,
+               lambda_self: float = 0.0, eps_self: float = DEFAULT_EPS_SELF) -> GuideParams:
         """Build float32 scalar parameters (defaults: w = 1, `DEFAULT_LAMBDA_CBF`, 2 cm, `DEFAULT_ALPHA_CBF`,
-        `DEFAULT_MAX_STEP`)."""
+        `DEFAULT_MAX_STEP`, no self-collision term, `DEFAULT_EPS_SELF`).
+
+        Raises:
+            ConfigurationError: a non-finite value, eps, eps_self or lambda_self below 0, alpha_cbf outside
+                (0, 1], or max_step not above 0 (checked when the values are concrete, not under a trace).
+        """
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-        return GuideParams(lambda_cfg=f(lambda_cfg), lambda_cbf=f(DEFAULT_LAMBDA_CBF if lambda_cbf is None else lambda_cbf),
-                           eps=f(eps), alpha_cbf=f(alpha_cbf), max_step=f(max_step))
+        lam = DEFAULT_LAMBDA_CBF if lambda_cbf is None else lambda_cbf
+        _check_concrete(lambda_cfg=lambda_cfg, lambda_cbf=lam, eps=eps, alpha_cbf=alpha_cbf, max_step=max_step,
+                        lambda_self=lambda_self, eps_self=eps_self)
+        return GuideParams(lambda_cfg=f(lambda_cfg), lambda_cbf=f(lam), eps=f(eps), alpha_cbf=f(alpha_cbf),
+                           max_step=f(max_step), lambda_self=f(lambda_self), eps_self=f(eps_self))
+
+
+def _check_concrete(**values) -> None:
+    """Range checks of `GuideParams.create` on the values that are plain numbers (traced ones pass)."""
+    rules = {"lambda_cbf": (0.0, False), "eps": (0.0, False), "lambda_self": (0.0, False), "eps_self": (0.0, False),
+             "max_step": (0.0, True)}
+    for name, v in values.items():
+        try:
+            x = float(v)
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            continue  # a tracer: sweeps pass traced values
+        if math.isnan(x) or (math.isinf(x) and name != "max_step"):
+            raise ConfigurationError(f"GuideParams.{name} must be finite, got {x}")
+        if name == "alpha_cbf" and not 0.0 < x <= 1.0:
+            raise ConfigurationError(f"GuideParams.alpha_cbf must be in (0, 1], got {x}")
+        if name in rules:
+            lo, strict = rules[name]
+            if x < lo or (strict and x == lo):
+                raise ConfigurationError(f"GuideParams.{name} must be {'>' if strict else '>='} {lo}, got {x}")
 
 
 
@@ -339,9 +395,39 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     weight = jnp.where(voxels.mask, 1.0 / (M * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
     rad2 = jnp.tile(sg(_radius_sq(robot, voxels, g)), M)  # (M * S,)
     points = jnp.where(voxels.mask[:, None], sg(voxels.points), 0.0)  # padding may hold anything
+    pair_w = sg(g.lambda_self) / (M * S * jnp.maximum(n_valid, 1))  # per pair and waypoint, as a voxel pair
+    # the self term is skipped (a cond) when off, so lambda_self = 0 costs nothing and changes nothing
+    # the self term at the waypoints (every substeps-th state) only: self pairs are 5-10 cm spheres, which a
+    # ~0.1 rad segment does not pass through as it does a 3 cm board, and the (P, S) product per state costs
+    self_term = jax.lax.cond(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps],
+                                                                              c_prev[::substeps], g, decay),
+                             lambda: jnp.zeros((), c_prev.dtype))
     c_prev = c_prev.reshape(M * S, 3)
     cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), jnp.sqrt(rad2)))
-    return _violation_sum(c_t.reshape(M * S, 3), c_prev, points, sg(weight), rad2, decay, cand)
+    return _violation_sum(c_t.reshape(M * S, 3), c_prev, points, sg(weight), rad2, decay, cand) + self_term
+
+
+def self_barrier(robot: Robot, centres: jax.Array, g: GuideParams) -> jax.Array:
+    """Self-collision barrier values (..., P) for sphere centres (..., S, 3), m^2; h >= 0 is safe:
+    ||c_i - c_j||^2 - (eps_self + r_i + r_j)^2 for every pair (i, j) of `Robot.self_pairs`."""
+    i, j = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
+    p, s = robot.self_pairs.shape[0], centres.shape[-2]
+    # c_i - c_j of all pairs as one product with a +-1 selection matrix (exact, as in
+    # `collision.self_distances`): its backward pass is a product too, where a gather's is a scatter-add,
+    # which doubled the CPU cost of the whole CBF gradient (ad-hoc probe, UR5, 30 samples: 60 -> 128 ms)
+    sel = jax.lax.stop_gradient(jnp.zeros((p, s), centres.dtype).at[jnp.arange(p), i].add(1.0).at[jnp.arange(p), j].add(-1.0))
+    d = jnp.einsum("ps,...sk->...pk", sel, centres, precision=jax.lax.Precision.HIGHEST)
+    rad = jax.lax.stop_gradient(g.eps_self + robot.sphere_radius[i] + robot.sphere_radius[j])
+    return jnp.sum(d * d, axis=-1) - rad * rad
+
+
+def _self_violation_sum(robot: Robot, c_t: jax.Array, c_prev: jax.Array, g: GuideParams, decay: jax.Array) -> jax.Array:
+    """sum over states and self pairs of max(0, decay h^self(c_t) - h^self(c_prev))^2 (c_t a constant)."""
+    h_prev = self_barrier(robot, c_prev, g)
+    h_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(h_prev),  # alpha = 1: h_t drops out, not computed
+                       lambda: decay * jax.lax.stop_gradient(self_barrier(robot, c_t, g)))
+    r = jax.nn.relu(h_t - h_prev)
+    return jnp.sum(r * r)
 
 
 def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet,
@@ -351,7 +437,11 @@ def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: 
     h_prev = cbf_barrier(robot, interpolate_path(x_prev, substeps), voxels, g)
     viol = jnp.where(voxels.mask[None, None, :], jax.nn.relu((1.0 - g.alpha_cbf) * h_t - h_prev), 0.0)
     count = viol.shape[0] * viol.shape[1] * jnp.maximum(jnp.sum(voxels.mask), 1)
-    return jnp.sum(viol * viol) / count
+    fk = jax.vmap(lambda q: fk_spheres(robot, q))
+    hs_t = jax.lax.stop_gradient(self_barrier(robot, fk(x_t), g))  # the self term: waypoints only
+    hs_prev = self_barrier(robot, fk(x_prev), g)
+    viol_self = jax.nn.relu((1.0 - g.alpha_cbf) * hs_t - hs_prev)
+    return (jnp.sum(viol * viol) + g.lambda_self * jnp.sum(viol_self * viol_self)) / count
 
 
 def cbf_grad(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, g: GuideParams) -> jax.Array:

@@ -300,3 +300,29 @@ def test_sweep_table_marks_the_best_and_averages_sr():
     assert lines[2].startswith("| **a** |") and lines[2].endswith("| 75.0 |")
     assert lines[3].startswith("| b |") and lines[3].endswith("| 50.0 |")
     assert "n = [20]" in text
+
+
+def test_guide_record_keeps_old_ids_while_the_self_term_is_off():
+    from gadget_jax.guidance import GuideParams
+
+    off = ev.guide_record(GuideParams.create(lambda_cfg=0.0))
+    assert set(off) == {"lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step"}  # the pre-session-9 keys
+    on = ev.guide_record(GuideParams.create(lambda_cfg=0.0, lambda_self=1.0))
+    assert on["lambda_self"] == 1.0 and on["eps_self"] > 0.0
+    # GADGET takes the self term from the settings; w/o CBF and MPD never carry it
+    s = dataclasses.replace(S, lambda_self=2.0, eps_self=0.01)
+    g = ev.gadget_guide(s)
+    assert float(g.lambda_self) == 2.0 and float(g.eps_self) == pytest.approx(0.01)
+    assert float(ev.gadget_guide(s, cbf=False).lambda_self) == 0.0
+    assert float(ev.mpd_guide(s).lambda_self) == 0.0
+
+
+def test_sweep_and_valsets_name_the_missing_or_unknown_robot_set(tmp_path):
+    from experiments import make_valsets, sweep_guidance
+
+    with pytest.raises(ConfigurationError, match="make_valsets --robots ur5"):
+        sweep_guidance.main(["--robot", "ur5", "--valsets", str(tmp_path), "--envs", "spheres", "--out", str(tmp_path / "o")])
+    with pytest.raises(SystemExit):
+        make_valsets.main(["--robots", "kuka", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        make_valsets.main(["--families", "attic", "--out", str(tmp_path)])

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax import guidance
+from gadget_jax import collision, guidance
+from gadget_jax.errors import ConfigurationError
 from gadget_jax.guidance import GuideParams, clip_step, voxel_radius
 from gadget_jax.robot import fk_spheres
 from gadget_jax.voxels import VoxelSet
@@ -246,3 +247,99 @@ def test_substeps_put_the_barrier_between_waypoints(arm2):
     assert abs(g4[1, 0]) > 0.0 and abs(g4[2, 0]) > 0.0
     step = 0.02 / float(np.max(np.abs(g4)))
     assert float(loss(arm2, x, x - step * g4, vox, g, None, 4)) < l4
+
+
+# ---------------------------------------------------------------------------------------------
+# Self-collision barrier (GuideParams.lambda_self; module docstring of gadget_jax.guidance)
+
+self_barrier = jax.jit(guidance.self_barrier)
+self_distances = jax.jit(lambda robot, q: collision.self_distances(robot, fk_spheres(robot, q)))
+cbf_loss_sub = jax.jit(guidance.cbf_loss, static_argnums=6)
+reference_sub = jax.jit(guidance.cbf_loss_reference, static_argnums=5)
+grad_sub = jax.jit(jax.grad(guidance.cbf_loss, argnums=2), static_argnums=6)
+grad_reference_sub = jax.jit(jax.grad(guidance.cbf_loss_reference, argnums=2), static_argnums=5)
+
+
+@pytest.fixture(scope="module")
+def folded_ur5(robots):
+    """A UR5 path whose middle waypoints fold the arm into itself (self pairs 1-4 cm deep), far from a
+    lone voxel; x_t is the same path 0.05 rad off."""
+    ur5 = robots["ur5"]
+    rng = np.random.default_rng(3)
+    lo, hi = np.asarray(ur5.q_limits).T
+    folded = []
+    while len(folded) < 2:
+        q = rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi)).astype(np.float32)
+        d = float(np.min(self_distances(ur5, jnp.asarray(q))))
+        if -0.04 < d < -0.01:
+            folded.append(q)
+    free = np.zeros(ur5.dof, np.float32)
+    free[1] = -np.pi / 2  # upright: no self pair closer than its radii
+    assert float(np.min(self_distances(ur5, jnp.asarray(free)))) > 0.01
+    x_prev = jnp.asarray(np.stack([free, folded[0], folded[1], free]))
+    vox = make_voxels([[3.0, 3.0, 3.0]])
+    return ur5, x_prev + 0.05, x_prev, vox
+
+
+def test_self_barrier_matches_the_check_distances(folded_ur5):
+    ur5, _, x_prev, _ = folded_ur5
+    g = G.replace(eps_self=jnp.float32(0.0))
+    for q in np.asarray(x_prev):
+        c = fk(ur5, jnp.asarray(q))
+        h = np.asarray(self_barrier(ur5, c, g), np.float64)
+        d = np.asarray(self_distances(ur5, jnp.asarray(q)), np.float64)
+        i, j = np.asarray(ur5.self_pairs).T
+        r = np.asarray(ur5.sphere_radius, np.float64)
+        # h = (d + r_i + r_j)^2 - (r_i + r_j)^2: same sign as the signed distance d of the check
+        np.testing.assert_allclose(h, (d + r[i] + r[j]) ** 2 - (r[i] + r[j]) ** 2, atol=2e-6)
+        assert np.array_equal(h < -1e-5, d < -1e-5)
+
+
+@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 1), (1.0, 3)])
+def test_self_term_matches_the_definition(folded_ur5, alpha, substeps):
+    ur5, x_t, x_prev, vox = folded_ur5
+    g = G.replace(alpha_cbf=jnp.float32(alpha), lambda_self=jnp.float32(10.0))
+    args = (ur5, x_t, x_prev, vox, g)
+    loss = float(cbf_loss_sub(*args, None, substeps))
+    assert loss > 0.0  # the lone voxel is metres away: all of it is the self term
+    np.testing.assert_allclose(loss, reference_sub(*args, substeps), rtol=1e-5)
+    np.testing.assert_allclose(grad_sub(*args, None, substeps), grad_reference_sub(*args, substeps), rtol=1e-4, atol=1e-9)
+    # off: exactly the obstacle loss, which is zero here
+    off = G.replace(alpha_cbf=jnp.float32(alpha))
+    assert float(cbf_loss_sub(ur5, x_t, x_prev, vox, off, None, substeps)) == 0.0
+    np.testing.assert_array_equal(grad_sub(ur5, x_t, x_prev, vox, off, None, substeps), 0.0)
+    # linear in lambda_self
+    np.testing.assert_allclose(cbf_loss_sub(*args[:4], g.replace(lambda_self=jnp.float32(30.0)), None, substeps),
+                               3.0 * loss, rtol=1e-5)
+
+
+def test_self_grad_matches_finite_differences(folded_ur5):
+    ur5, x_t, x_prev, vox = folded_ur5
+    g = G.replace(alpha_cbf=jnp.float32(1.0), lambda_self=jnp.float32(1.0))
+    grad = np.asarray(cbf_grad(ur5, x_t, x_prev, vox, g))
+    h = 1e-3
+    for k, j in [(1, 1), (1, 2), (2, 2), (2, 3)]:
+        e = jnp.zeros_like(x_prev).at[k, j].set(h)
+        fd = (float(cbf_loss(ur5, x_t, x_prev + e, vox, g)) - float(cbf_loss(ur5, x_t, x_prev - e, vox, g))) / (2 * h)
+        assert grad[k, j] == pytest.approx(fd, rel=3e-2, abs=1e-7), (k, j)
+
+
+def test_self_steps_unfold_the_arm(folded_ur5):
+    ur5, x_t, x_prev, _ = folded_ur5
+    empty = VoxelSet.empty(N_MAX)  # no obstacles at all: only the self term acts
+    g = G.replace(alpha_cbf=jnp.float32(1.0), lambda_self=jnp.float32(1.0))
+    depth = lambda x: min(float(np.min(self_distances(ur5, q))) for q in x[1:3])  # noqa: E731
+    x, d0 = x_prev, depth(x_prev)
+    for _ in range(20):
+        gr = cbf_grad(ur5, x_t, x, empty, g)
+        x = x - 0.02 / float(jnp.max(jnp.abs(gr))) * gr  # the worst joint moves 0.02 rad a step
+    assert depth(x) > d0 + 0.01  # at least 1 cm less deep
+    np.testing.assert_array_equal(np.asarray(x)[[0, 3]], np.asarray(x_prev)[[0, 3]])  # the free ends stay
+
+
+@pytest.mark.parametrize("kw", [{"lambda_self": -1.0}, {"eps_self": -0.01}, {"eps": float("nan")},
+                                {"alpha_cbf": 0.0}, {"alpha_cbf": 1.5}, {"max_step": 0.0}, {"lambda_cbf": float("inf")}])
+def test_guide_params_reject_bad_values(kw):
+    with pytest.raises(ConfigurationError, match=next(iter(kw))):
+        GuideParams.create(**kw)
+    GuideParams.create(max_step=float("inf"))  # inf = no trust region, allowed
