@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--robots", default="panda", help=f"comma-separated, of {', '.join(ROBOT_NAMES)}")
     a = ap.parse_args(argv)
     robots, families = a.robots.split(","), a.families.split(",")
-    for name, allowed, what in ((robots, ROBOT_NAMES, "robot"), (families, tuple(FAMILY_OFFSETS), "family")):
-        bad = [x for x in name if x not in allowed]
+    for given, allowed, what in ((robots, ROBOT_NAMES, "robot"), (families, tuple(FAMILY_OFFSETS), "family")):
+        bad = [x for x in given if x not in allowed]
         if bad:
             ap.error(f"unknown {what} {', '.join(bad)}: allowed {', '.join(allowed)}")
     a.out.mkdir(parents=True, exist_ok=True)

@@ -113,11 +113,18 @@ def self_distances(robot: Robot, centres: jax.Array) -> jax.Array:
     keeps the norm over contiguous rows).
     """
     i, j = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
-    p, s = robot.self_pairs.shape[0], centres.shape[0]
-    rows = jnp.arange(p)
-    sel = jnp.zeros((p, s), centres.dtype).at[rows, i].add(1.0).at[rows, j].add(-1.0)
+    sel = self_pair_selection(robot, centres.dtype)
     d = jnp.matmul(centres.T, sel.T, precision=jax.lax.Precision.HIGHEST)  # (3, P) c_i - c_j
     return safe_norm(d, axis=0) - (robot.sphere_radius[i] + robot.sphere_radius[j])
+
+
+def self_pair_selection(robot: Robot, dtype=jnp.float32) -> jax.Array:
+    """(P, S) matrix with +1 at (p, i_p) and -1 at (p, j_p) for the self pairs (i_p, j_p): sel @ centres
+    gives every pair's c_i - c_j in one product (`self_distances`, `guidance.self_barrier`), whose
+    backward pass is a product too (a gather's is a scatter-add, slow on CPU)."""
+    s = jnp.arange(robot.num_spheres)
+    i, j = robot.self_pairs[:, :1], robot.self_pairs[:, 1:]
+    return ((s == i).astype(dtype) - (s == j).astype(dtype))
 
 
 def state_distances(robot: Robot, arrays: SceneArrays, q: jax.Array,

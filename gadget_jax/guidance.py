@@ -65,7 +65,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gadget_jax.collision import interpolate_path
+from gadget_jax.collision import interpolate_path, self_pair_selection
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot import Robot, fk_spheres
 from gadget_jax.voxels import VoxelSet
@@ -411,11 +411,9 @@ def self_barrier(robot: Robot, centres: jax.Array, g: GuideParams) -> jax.Array:
     """Self-collision barrier values (..., P) for sphere centres (..., S, 3), m^2; h >= 0 is safe:
     ||c_i - c_j||^2 - (eps_self + r_i + r_j)^2 for every pair (i, j) of `Robot.self_pairs`."""
     i, j = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
-    p, s = robot.self_pairs.shape[0], centres.shape[-2]
-    # c_i - c_j of all pairs as one product with a +-1 selection matrix (exact, as in
-    # `collision.self_distances`): its backward pass is a product too, where a gather's is a scatter-add,
-    # which doubled the CPU cost of the whole CBF gradient (ad-hoc probe, UR5, 30 samples: 60 -> 128 ms)
-    sel = jax.lax.stop_gradient(jnp.zeros((p, s), centres.dtype).at[jnp.arange(p), i].add(1.0).at[jnp.arange(p), j].add(-1.0))
+    # c_i - c_j of all pairs as one product (exact): a gather here instead, whose backward is a
+    # scatter-add, doubled the CPU cost of the whole CBF gradient (ad-hoc probe, UR5, 30 samples: 60 -> 128 ms)
+    sel = jax.lax.stop_gradient(self_pair_selection(robot, centres.dtype))
     d = jnp.einsum("ps,...sk->...pk", sel, centres, precision=jax.lax.Precision.HIGHEST)
     rad = jax.lax.stop_gradient(g.eps_self + robot.sphere_radius[i] + robot.sphere_radius[j])
     return jnp.sum(d * d, axis=-1) - rad * rad
