@@ -38,8 +38,8 @@ enters the same discrete-CBF violation, each pair weighted like ``lambda_self`` 
 also with ``substeps > 1``: see `cbf_loss`). The paper's barrier keeps the arm off the obstacles
 only, so a sample can satisfy it while folding into itself; on the UR5 (whose unconstrained
 +-2 pi joints let the Panda-trained model fold the arm) most samples that failed a session-8 probe
-collided with themselves. ``eps_self`` is a margin of its own: the start and goal of 23 % of the
-UR5 test problems already have two spheres within 2 cm (the obstacle margin), and a barrier that the
+collided with themselves. ``eps_self`` is a margin of its own: 23 % of the starts and goals of the
+first 100 UR5 test problems already have two spheres within 2 cm (the obstacle margin), and a barrier that the
 pinned ends violate pushes their neighbours in every step.
 
 With ``substeps = m > 1`` (`SamplerConfig.cbf_substeps`;
@@ -412,7 +412,7 @@ def self_barrier(robot: Robot, centres: jax.Array, g: GuideParams) -> jax.Array:
     ||c_i - c_j||^2 - (eps_self + r_i + r_j)^2 for every pair (i, j) of `Robot.self_pairs`."""
     i, j = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
     # c_i - c_j of all pairs as one product (exact): a gather here instead, whose backward is a
-    # scatter-add, doubled the CPU cost of the whole CBF gradient (ad-hoc probe, UR5, 30 samples: 60 -> 128 ms)
+    # scatter-add, doubled the CPU cost of the whole CBF gradient (ad-hoc probe under load, UR5, 30 samples: 60 -> 128 ms)
     sel = jax.lax.stop_gradient(self_pair_selection(robot, centres.dtype))
     d = jnp.einsum("ps,...sk->...pk", sel, centres, precision=jax.lax.Precision.HIGHEST)
     rad = jax.lax.stop_gradient(g.eps_self + robot.sphere_radius[i] + robot.sphere_radius[j])
