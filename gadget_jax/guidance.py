@@ -42,6 +42,18 @@ collided with themselves. ``eps_self`` is a margin of its own: 23 % of the start
 first 100 UR5 test problems already have two spheres within 2 cm (the obstacle margin), and a barrier that the
 pinned ends violate pushes their neighbours in every step.
 
+End relaxation (not in the paper; off unless ``GuideParams.end_taper > 0``): the sampler pins the first
+and last waypoints to the start and goal, which are often closer to an obstacle than the reach
+``eps + r_l + r_vox`` (a goal on a shelf board). The barrier then pushes the waypoints next to a pinned
+end out to the full reach while the end stays put, and the path goes out and back (a spike: a session-8
+probe on 8 test shelves found median largest joint steps of 0.085 rad per sample without the CBF and
+0.387 rad with it, almost all in the last two segments). With ``end_taper = n`` the reach of sphere l
+at a state k waypoints from a pinned end is lowered by ``w_k * max(0, reach_l - d_l)``, where ``d_l`` is
+the distance of that end's sphere-l centre to the nearest valid voxel centre and
+``w_k = max(0, 1 - k / n)`` (k in waypoints, fractional for the interpolated states; of the two ends the
+larger cut). So the end itself satisfies its barrier exactly, and the requirement grows linearly back
+to the full reach over n waypoints. `state_reach` computes it; it is a constant of the loss.
+
 With ``substeps = m > 1`` (`SamplerConfig.cbf_substeps`;
 not in the paper) the k run over the (T - 1) m + 1 states of the path linearly interpolated at m
 states per segment (`collision.interpolate_path`, the waypoints included), so the barrier also holds between waypoints,
@@ -104,6 +116,8 @@ class GuideParams:
         lambda_self: () weight of the self-collision barrier (module docstring): each self pair counts
             as this many voxel pairs; 0 = off (the paper).
         eps_self: () margin of the self-collision barrier, m.
+        end_taper: () waypoints over which the obstacle barrier near the pinned start and goal relaxes to
+            their own clearance (module docstring, "End relaxation"); 0 = off (the paper).
     """
 
     lambda_cfg: jax.Array
@@ -113,30 +127,32 @@ class GuideParams:
     max_step: jax.Array
     lambda_self: jax.Array
     eps_self: jax.Array
+    end_taper: jax.Array
 
     @staticmethod
     def create(lambda_cfg: float = 1.0, lambda_cbf: float | None = None, eps: float = 0.02,
                alpha_cbf: float = DEFAULT_ALPHA_CBF, max_step: float = DEFAULT_MAX_STEP,
-               lambda_self: float = 0.0, eps_self: float = DEFAULT_EPS_SELF) -> GuideParams:
+               lambda_self: float = 0.0, eps_self: float = DEFAULT_EPS_SELF, end_taper: float = 0.0) -> GuideParams:
         """Build float32 scalar parameters (defaults: w = 1, `DEFAULT_LAMBDA_CBF`, 2 cm, `DEFAULT_ALPHA_CBF`,
-        `DEFAULT_MAX_STEP`, no self-collision term, `DEFAULT_EPS_SELF`).
+        `DEFAULT_MAX_STEP`, no self-collision term, `DEFAULT_EPS_SELF`, no end relaxation).
 
         Raises:
-            ConfigurationError: a non-finite value, eps, eps_self or lambda_self below 0, alpha_cbf outside
-                (0, 1], or max_step not above 0 (checked when the values are concrete, not under a trace).
+            ConfigurationError: a non-finite value, eps, eps_self, lambda_self or end_taper below 0, alpha_cbf
+                outside (0, 1], or max_step not above 0 (checked when the values are concrete, not under a trace).
         """
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         lam = DEFAULT_LAMBDA_CBF if lambda_cbf is None else lambda_cbf
         _check_concrete(lambda_cfg=lambda_cfg, lambda_cbf=lam, eps=eps, alpha_cbf=alpha_cbf, max_step=max_step,
-                        lambda_self=lambda_self, eps_self=eps_self)
+                        lambda_self=lambda_self, eps_self=eps_self, end_taper=end_taper)
         return GuideParams(lambda_cfg=f(lambda_cfg), lambda_cbf=f(lam), eps=f(eps), alpha_cbf=f(alpha_cbf),
-                           max_step=f(max_step), lambda_self=f(lambda_self), eps_self=f(eps_self))
+                           max_step=f(max_step), lambda_self=f(lambda_self), eps_self=f(eps_self),
+                           end_taper=f(end_taper))
 
 
 def _check_concrete(**values) -> None:
     """Range checks of `GuideParams.create` on the values that are plain numbers (traced ones pass)."""
     rules = {"lambda_cbf": (0.0, False), "eps": (0.0, False), "lambda_self": (0.0, False), "eps_self": (0.0, False),
-             "max_step": (0.0, True)}
+             "end_taper": (0.0, False), "max_step": (0.0, True)}
     for name, v in values.items():
         try:
             x = float(v)
@@ -285,6 +301,38 @@ def _radius_sq(robot: Robot, voxels: VoxelSet, g: GuideParams) -> jax.Array:
     return (g.eps + robot.sphere_radius + voxel_radius(voxels.voxel_size)) ** 2
 
 
+def end_clearance(robot: Robot, q_ends: jax.Array, voxels: VoxelSet) -> jax.Array:
+    """(E, S) distance from each sphere centre at the configurations q_ends (E, dof) to the nearest valid
+    voxel centre, m (+inf for an empty voxel set)."""
+    c = jax.vmap(lambda q: fk_spheres(robot, q))(q_ends)  # (E, S, 3)
+    E, S = c.shape[:2]
+    d2 = jnp.where(voxels.mask[None, :], pairwise_sq_dist(c.reshape(E * S, 3), voxels.points), jnp.inf)
+    return jnp.sqrt(jnp.maximum(jnp.min(d2, axis=1), 0.0)).reshape(E, S)
+
+
+def state_reach(robot: Robot, x: jax.Array, voxels: VoxelSet, g: GuideParams, substeps: int = 1) -> jax.Array:
+    """(M, S) reach eps + r_l + r_vox of every densified state and sphere, m, with the end relaxation
+    (module docstring) applied when ``g.end_taper > 0``; x (T, dof) has its ends pinned (x[0], x[-1]).
+
+    A constant of the loss (no gradient flows through it)."""
+    T = x.shape[0]
+    M = (T - 1) * substeps + 1
+    reach = g.eps + robot.sphere_radius + voxel_radius(voxels.voxel_size)  # (S,)
+
+    def relaxed() -> jax.Array:
+        d_end = end_clearance(robot, jnp.stack([x[0], x[-1]]), voxels)  # (2, S)
+        short = jax.nn.relu(reach[None, :] - d_end)  # how far inside its reach each end sphere already is
+        k = jnp.arange(M, dtype=reach.dtype) / substeps  # position along the path, in waypoints
+        taper = jnp.maximum(g.end_taper, 1e-6)
+        w_start = jax.nn.relu(1.0 - k / taper)
+        w_goal = jax.nn.relu(1.0 - (T - 1 - k) / taper)
+        cut = jnp.maximum(w_start[:, None] * short[0][None, :], w_goal[:, None] * short[1][None, :])
+        return reach[None, :] - cut
+
+    out = jax.lax.cond(g.end_taper > 0, relaxed, lambda: jnp.broadcast_to(reach, (M, reach.shape[0])))
+    return jax.lax.stop_gradient(out)
+
+
 def max_reach(robot: Robot, voxels: VoxelSet, g: GuideParams) -> jax.Array:
     """() the largest eps + r_l + r_vox, m: the smallest valid `reach_grid` margin for this robot."""
     return g.eps + jnp.max(robot.sphere_radius) + voxel_radius(voxels.voxel_size)
@@ -393,7 +441,7 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(interpolate_path(sg(x_t), substeps)))
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (M * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
-    rad2 = jnp.tile(sg(_radius_sq(robot, voxels, g)), M)  # (M * S,)
+    rad2 = (state_reach(robot, sg(x_prev), voxels, g, substeps) ** 2).reshape(M * S)
     points = jnp.where(voxels.mask[:, None], sg(voxels.points), 0.0)  # padding may hold anything
     pair_w = sg(g.lambda_self) / (M * S * jnp.maximum(n_valid, 1))  # per pair and waypoint, as a voxel pair
     # the self term is skipped (a cond) when off, so lambda_self = 0 costs nothing and changes nothing
@@ -431,11 +479,29 @@ def _self_violation_sum(robot: Robot, c_t: jax.Array, c_prev: jax.Array, g: Guid
 def cbf_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet,
                        g: GuideParams, substeps: int = 1) -> jax.Array:
     """`cbf_loss` written directly from the definition with plain autodiff (slow; for tests)."""
-    h_t = jax.lax.stop_gradient(cbf_barrier(robot, interpolate_path(x_t, substeps), voxels, g))
-    h_prev = cbf_barrier(robot, interpolate_path(x_prev, substeps), voxels, g)
+    fk = jax.vmap(lambda q: fk_spheres(robot, q))
+    # relaxed reach per state (end_taper > 0), written out here: w_k * shortfall at each pinned end
+    T = x_prev.shape[0]
+    k = jnp.arange((T - 1) * substeps + 1) / substeps
+    reach = g.eps + robot.sphere_radius + voxel_radius(voxels.voxel_size)
+    ends = fk(jnp.stack([x_prev[0], x_prev[-1]]))  # (2, S, 3)
+    dist = jnp.linalg.norm(ends[:, :, None, :] - voxels.points, axis=-1)  # (2, S, N)
+    d_end = jnp.min(jnp.where(voxels.mask, dist, jnp.inf), axis=-1)
+    short = jnp.maximum(reach - d_end, 0.0)
+    on = g.end_taper > 0
+    w_s = jnp.where(on, jnp.clip(1.0 - k / jnp.where(on, g.end_taper, 1.0), 0.0, None), 0.0)
+    w_g = jnp.where(on, jnp.clip(1.0 - (T - 1 - k) / jnp.where(on, g.end_taper, 1.0), 0.0, None), 0.0)
+    reach_k = reach[None, :] - jnp.maximum(w_s[:, None] * short[0], w_g[:, None] * short[1])  # (M, S)
+    reach_k = jax.lax.stop_gradient(reach_k)
+
+    def barrier(x):
+        c = fk(interpolate_path(x, substeps))  # (M, S, 3)
+        return jnp.sum((c[:, :, None, :] - voxels.points) ** 2, axis=-1) - reach_k[:, :, None] ** 2
+
+    h_t = jax.lax.stop_gradient(barrier(x_t))
+    h_prev = barrier(x_prev)
     viol = jnp.where(voxels.mask[None, None, :], jax.nn.relu((1.0 - g.alpha_cbf) * h_t - h_prev), 0.0)
     count = viol.shape[0] * viol.shape[1] * jnp.maximum(jnp.sum(voxels.mask), 1)
-    fk = jax.vmap(lambda q: fk_spheres(robot, q))
     hs_t = jax.lax.stop_gradient(self_barrier(robot, fk(x_t), g))  # the self term: waypoints only
     hs_prev = self_barrier(robot, fk(x_prev), g)
     viol_self = jax.nn.relu((1.0 - g.alpha_cbf) * hs_t - hs_prev)

@@ -24,7 +24,9 @@ One reverse step from tau_t (all arrays in normalised joint space, `gadget_jax.n
   With `SamplerConfig.cbf_substeps` m > 1 the barrier is also evaluated at m - 1 linearly
   interpolated states inside every segment (`guidance.cbf_loss`'s `substeps`; not in the paper).
   With `GuideParams.lambda_self` > 0 the loss also holds a self-collision barrier over the robot's
-  self pairs at the waypoints (`guidance` module docstring; not in the paper).
+  self pairs at the waypoints (`guidance` module docstring; not in the paper). With
+  `GuideParams.end_taper` > 0 the obstacle barrier relaxes near the pinned start and goal to their own
+  clearance (`guidance` module docstring, "End relaxation"; not in the paper).
   ``clip`` scales each waypoint's step down to norm <= `GuideParams.max_step` (`guidance.clip_step`,
   a trust region not in the paper: without it no single lambda_cbf both moves mildly violating
   waypoints and keeps deeply violating ones inside the joint range).

@@ -317,6 +317,29 @@ def test_guide_record_keeps_old_ids_while_the_self_term_is_off():
     assert float(ev.mpd_guide(s).lambda_self) == 0.0
 
 
+def test_guide_record_keeps_old_ids_while_the_end_relaxation_is_off():
+    from gadget_jax.guidance import GuideParams
+
+    assert "end_taper" not in ev.guide_record(GuideParams.create(lambda_cfg=0.0))
+    assert ev.guide_record(GuideParams.create(lambda_cfg=0.0, end_taper=3.0))["end_taper"] == 3.0
+    s = dataclasses.replace(S, end_taper=4.0)
+    assert float(ev.gadget_guide(s).end_taper) == 4.0
+    assert float(ev.gadget_guide(s, cbf=False).end_taper) == 0.0  # w/o CBF and MPD never carry it
+    assert float(ev.mpd_guide(s).end_taper) == 0.0
+
+
+def test_default_preset_still_resumes_the_committed_records(robots):
+    """The committed Table 1 records (results/eval_cpu_s8, session 8) were made with the default preset:
+    guidance fields added since (self term, end relaxation) must leave its config_id as it was."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    rec = json.loads((root / "results/eval_cpu_s8/panda_shelf/gadget.jsonl").read_text().splitlines()[0])
+    s = ev.apply_settings_file(S, root / "experiments/presets/default.json")
+    _, config = ev.diffusion_method("gadget", robots["panda"], s)
+    stored = json.loads((root / "results/eval_cpu_s8/summary_panda.json").read_text())
+    set_id = stored["envs"]["shelf"]["methods"]["gadget"]["config"]["problem_set"]
+    assert ev.config_id({"method": "gadget", "robot": "panda", "problem_set": set_id, **config}) == rec["config_id"]
+
+
 def test_sweep_and_valsets_name_the_missing_or_unknown_robot_set(tmp_path):
     from experiments import make_valsets, sweep_guidance
 

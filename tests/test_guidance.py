@@ -73,7 +73,8 @@ def test_loss_and_grad_match_plain_autodiff_of_the_definition(arm2, violating, a
     x_t, x_prev, vox = violating
     args = (arm2, x_t, x_prev, vox, G.replace(alpha_cbf=jnp.float32(alpha)))
     assert float(cbf_loss(*args)) > 0.0
-    np.testing.assert_allclose(cbf_loss(*args), cbf_loss_reference(*args), rtol=1e-5)
+    # the reference takes explicit differences; cbf_loss the |p|^2 + |o|^2 - 2 p.o form (float32 cancellation)
+    np.testing.assert_allclose(cbf_loss(*args), cbf_loss_reference(*args), rtol=3e-5)
     np.testing.assert_allclose(cbf_grad(*args), cbf_grad_reference(*args), rtol=1e-4, atol=1e-9)
     # x_t is a constant: no gradient flows into it
     np.testing.assert_array_equal(cbf_grad_x_t(*args), 0.0)
@@ -343,3 +344,77 @@ def test_guide_params_reject_bad_values(kw):
     with pytest.raises(ConfigurationError, match=next(iter(kw))):
         GuideParams.create(**kw)
     GuideParams.create(max_step=float("inf"))  # inf = no trust region, allowed
+
+
+# ---------------------------------------------------------------------------------------------
+# End relaxation (GuideParams.end_taper; module docstring of gadget_jax.guidance)
+
+state_reach = jax.jit(guidance.state_reach, static_argnums=4)
+
+
+@pytest.fixture(scope="module")
+def goal_near_voxel(arm2):
+    """An arm2 path of 8 waypoints whose goal puts the outer sphere 3 cm (centre to centre) from a voxel,
+    inside its reach (2 cm + radius + r_vox); the other waypoints swing far from it."""
+    x = np.zeros((8, 2), np.float32)
+    x[:, 0] = np.linspace(-2.0, 0.0, 8)
+    c = arm2_point(arm2, x[-1], 3)
+    vox = make_voxels([c + np.array([0.0, 0.0, 0.03], np.float32)])
+    return jnp.asarray(x), vox
+
+
+def test_state_reach_relaxes_linearly_to_the_end_clearance(arm2, goal_near_voxel):
+    x, vox = goal_near_voxel
+    g = G.replace(end_taper=jnp.float32(4.0))
+    full = 0.02 + np.asarray(arm2.sphere_radius) + voxel_radius(0.03)
+    np.testing.assert_allclose(state_reach(arm2, x, vox, G, 1), np.broadcast_to(full, (8, arm2.num_spheres)),
+                               rtol=1e-6)  # off: the full reach everywhere
+    for substeps in (1, 2):
+        r = np.asarray(state_reach(arm2, x, vox, g, substeps))
+        M = 7 * substeps + 1
+        assert r.shape == (M, arm2.num_spheres)
+        c = np.asarray(fk_path(arm2, x[jnp.array([0, -1])]), np.float64)
+        d = np.linalg.norm(c - np.asarray(vox.points[0], np.float64), axis=-1)  # (2, S)
+        short = np.maximum(full - d[1], 0.0)  # the start is far from the voxel: no cut there
+        assert short[3] > 0.01 and np.all(full - d[0] < 0)
+        for m in range(M):
+            w = max(0.0, 1.0 - (7 - m / substeps) / 4.0)
+            np.testing.assert_allclose(r[m], full - w * short, atol=1e-6)
+        np.testing.assert_allclose(r[-1, 3], d[1, 3], atol=1e-6)  # the goal sits exactly on its barrier
+
+
+@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 1), (1.0, 3)])
+def test_end_relaxed_loss_matches_the_definition(arm2, goal_near_voxel, alpha, substeps):
+    x, vox = goal_near_voxel
+    x_prev = x.at[1:-1].add(0.05)
+    x_t = x_prev + 0.03
+    g = G.replace(alpha_cbf=jnp.float32(alpha), end_taper=jnp.float32(3.0))
+    args = (arm2, x_t, x_prev, vox, g)
+    np.testing.assert_allclose(cbf_loss_sub(*args, None, substeps), reference_sub(*args, substeps), rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(grad_sub(*args, None, substeps), grad_reference_sub(*args, substeps), rtol=1e-4, atol=1e-9)
+    grid = guidance.reach_grid(vox, guidance.max_reach(arm2, vox, g))
+    np.testing.assert_allclose(cbf_loss_sub(*args, grid, substeps), cbf_loss_sub(*args, None, substeps),
+                               rtol=2e-5, atol=1e-12)
+    # relaxing only lowers reaches: never more violation than without
+    assert float(cbf_loss_sub(*args, None, substeps)) <= float(
+        cbf_loss_sub(arm2, x_t, x_prev, vox, g.replace(end_taper=jnp.float32(0.0)), None, substeps))
+
+
+def test_end_relaxation_removes_the_push_from_a_pinned_goal(arm2, goal_near_voxel):
+    """Only the goal is within reach of the voxel: without the relaxation the barrier is violated there
+    (and at the last interpolated states, which push the waypoint before the goal away); with it, the
+    goal sits on its own barrier and nothing is violated."""
+    x, vox = goal_near_voxel
+    g = G.replace(alpha_cbf=jnp.float32(1.0))
+    loss_off = float(cbf_loss_sub(arm2, x, x, vox, g, None, 4))
+    push_off = float(np.max(np.abs(grad_sub(arm2, x, x, vox, g, None, 4)[-2])))
+    assert loss_off > 0.0 and push_off > 0.0
+    on = g.replace(end_taper=jnp.float32(1.0))
+    # zero up to float32 rounding (the goal lies on its own barrier: sqrt of one distance formula vs another)
+    assert float(cbf_loss_sub(arm2, x, x, vox, on, None, 4)) < 1e-6 * loss_off
+    assert float(np.max(np.abs(grad_sub(arm2, x, x, vox, on, None, 4)))) < 1e-3 * push_off
+
+
+def test_end_taper_rejects_negative_values():
+    with pytest.raises(ConfigurationError, match="end_taper"):
+        GuideParams.create(end_taper=-1.0)
