@@ -87,7 +87,7 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
 def _guide_fields(g) -> dict[str, float]:
     """The guidance values of a `GuideParams`, for the result JSON."""
     return {k: float(getattr(g, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step",
-                                                "lambda_self", "eps_self", "end_taper")}
+                                                "lambda_self", "eps_self", "end_taper", "smooth_width")}
 
 
 def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, plan, check: str = "all") -> dict[str, Any]:

@@ -140,6 +140,7 @@ class EvalSettings:
     lambda_self: float = 0.0  # GADGET's self-collision barrier weight (0 = off, the paper; guidance module docstring)
     eps_self: float | None = None  # its margin, m (None = guidance.DEFAULT_EPS_SELF)
     end_taper: float = 0.0  # GADGET's end relaxation of the barrier, waypoints (0 = off, the paper; guidance docstring)
+    smooth_width: float = 0.0  # GADGET's CBF step spread over neighbouring waypoints (0 = off, the paper; guidance.smooth_step)
     cbf_iters: int = RECOMMENDED_CBF_ITERS
     cbf_substeps: int = RECOMMENDED_CBF_SUBSTEPS  # GADGET's barrier states per segment (1 = the waypoints only, the paper)
     cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS  # GADGET's CBF only at the last this many steps (None = every step)
@@ -264,12 +265,13 @@ def _guide_kwargs(s: EvalSettings) -> dict[str, float]:
 
 
 def gadget_guide(s: EvalSettings, cbf: bool = True) -> GuideParams:
-    """GuideParams of GADGET (with or without the CBF term; without it, no self-collision term or end
-    relaxation either)."""
+    """GuideParams of GADGET (with or without the CBF term; without it, no self-collision term, end
+    relaxation or step smoothing either)."""
     kw = _guide_kwargs(s)
     if cbf:
         kw["lambda_self"] = s.lambda_self
         kw["end_taper"] = s.end_taper
+        kw["smooth_width"] = s.smooth_width
         if s.eps_self is not None:
             kw["eps_self"] = s.eps_self
     return GuideParams.create(lambda_cfg=s.lambda_cfg, lambda_cbf=s.lambda_cbf if cbf else 0.0, **kw)
@@ -378,12 +380,13 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
 
 def guide_record(guide: GuideParams) -> dict[str, float]:
     """The guidance values of a record; lambda_self and eps_self are left out while lambda_self = 0, and
-    end_taper while it is 0 (the records made before those terms existed keep their config_id)."""
+    end_taper and smooth_width while they are 0 (the records made before those terms existed keep their config_id)."""
     d = {k: float(v) for k, v in dataclasses.asdict(guide).items()}
     if d["lambda_self"] == 0.0:
         del d["lambda_self"], d["eps_self"]
-    if d["end_taper"] == 0.0:
-        del d["end_taper"]
+    for k in ("end_taper", "smooth_width"):
+        if d[k] == 0.0:
+            del d[k]
     return d
 
 
@@ -882,6 +885,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--end-taper", type=float, default=EvalSettings.end_taper,
                     help="GADGET's end relaxation: waypoints over which the barrier relaxes to the start's and "
                          "goal's own clearance (default 0 = off, the paper)")
+    ap.add_argument("--smooth-width", type=float, default=EvalSettings.smooth_width,
+                    help="GADGET's CBF step spread over neighbouring waypoints, decay length in waypoints "
+                         "(default 0 = off, the paper: guidance.smooth_step)")
     ap.add_argument("--cbf-iters", type=int, default=EvalSettings.cbf_iters)
     ap.add_argument("--cbf-substeps", type=int, default=EvalSettings.cbf_substeps,
                     help=f"GADGET's barrier states per path segment (default {RECOMMENDED_CBF_SUBSTEPS}, chosen on the "
@@ -922,7 +928,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         methods.remove("mpd")
     s = EvalSettings(samples=a.samples, seed=a.seed, steps=a.steps, lambda_cfg=a.lambda_cfg, lambda_cbf=a.lambda_cbf,
                      eps=a.eps, alpha_cbf=a.alpha_cbf, max_step=a.max_step, lambda_self=a.lambda_self,
-                     eps_self=a.eps_self, end_taper=a.end_taper, cbf_iters=a.cbf_iters, cbf_substeps=a.cbf_substeps, cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
+                     eps_self=a.eps_self, end_taper=a.end_taper, smooth_width=a.smooth_width, cbf_iters=a.cbf_iters, cbf_substeps=a.cbf_substeps, cbf_last_steps=a.cbf_last_steps, mpd_lambda=a.mpd_lambda,
                      mpd_guide_fraction=a.mpd_guide_fraction, mpd_guide_iters=a.mpd_guide_iters,
                      birrt_time=a.birrt_time, bitstar_time=a.bitstar_time, simplify_time=a.simplify_time,
                      checkpoint=a.checkpoint, mpd_checkpoint=a.mpd_checkpoint)

@@ -71,6 +71,8 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--end-taper", type=float, default=float(g.end_taper),
                     help="waypoints over which the barrier relaxes to the start's and goal's own clearance "
                          "(default 0 = off, the paper)")
+    ap.add_argument("--smooth-width", type=float, default=float(g.smooth_width),
+                    help="spread each waypoint's CBF step over neighbours, decay length in waypoints (default 0 = off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", default="all", choices=("all", "shortest"),
                     help="verify every sample, or stop once the shortest free one is known (faster on a CPU)")
@@ -95,7 +97,7 @@ def sampler_from_args(args: argparse.Namespace, model: GadgetModel) -> tuple[Sam
                         cond_only=args.lambda_cfg == 0.0)  # CFG weight 0: skip the unconditional pass
     guide = GuideParams.create(lambda_cfg=args.lambda_cfg, lambda_cbf=args.lambda_cbf, eps=args.eps,
                                alpha_cbf=args.alpha_cbf, max_step=args.max_step, lambda_self=args.lambda_self,
-                               eps_self=args.eps_self, end_taper=args.end_taper)
+                               eps_self=args.eps_self, end_taper=args.end_taper, smooth_width=args.smooth_width)
     return cfg, guide
 
 

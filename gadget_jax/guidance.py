@@ -118,6 +118,8 @@ class GuideParams:
         eps_self: () margin of the self-collision barrier, m.
         end_taper: () waypoints over which the obstacle barrier near the pinned start and goal relaxes to
             their own clearance (module docstring, "End relaxation"); 0 = off (the paper).
+        smooth_width: () waypoints: spread each waypoint's CBF step over its neighbours (`smooth_step`);
+            0 = off (the paper: each waypoint moves alone).
     """
 
     lambda_cfg: jax.Array
@@ -128,31 +130,34 @@ class GuideParams:
     lambda_self: jax.Array
     eps_self: jax.Array
     end_taper: jax.Array
+    smooth_width: jax.Array
 
     @staticmethod
     def create(lambda_cfg: float = 1.0, lambda_cbf: float | None = None, eps: float = 0.02,
                alpha_cbf: float = DEFAULT_ALPHA_CBF, max_step: float = DEFAULT_MAX_STEP,
-               lambda_self: float = 0.0, eps_self: float = DEFAULT_EPS_SELF, end_taper: float = 0.0) -> GuideParams:
+               lambda_self: float = 0.0, eps_self: float = DEFAULT_EPS_SELF, end_taper: float = 0.0,
+               smooth_width: float = 0.0) -> GuideParams:
         """Build float32 scalar parameters (defaults: w = 1, `DEFAULT_LAMBDA_CBF`, 2 cm, `DEFAULT_ALPHA_CBF`,
-        `DEFAULT_MAX_STEP`, no self-collision term, `DEFAULT_EPS_SELF`, no end relaxation).
+        `DEFAULT_MAX_STEP`, no self-collision term, `DEFAULT_EPS_SELF`, no end relaxation, no step smoothing).
 
         Raises:
-            ConfigurationError: a non-finite value, eps, eps_self, lambda_self or end_taper below 0, alpha_cbf
+            ConfigurationError: a non-finite value, eps, eps_self, lambda_self, end_taper or smooth_width below 0, alpha_cbf
                 outside (0, 1], or max_step not above 0 (checked when the values are concrete, not under a trace).
         """
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         lam = DEFAULT_LAMBDA_CBF if lambda_cbf is None else lambda_cbf
         _check_concrete(lambda_cfg=lambda_cfg, lambda_cbf=lam, eps=eps, alpha_cbf=alpha_cbf, max_step=max_step,
-                        lambda_self=lambda_self, eps_self=eps_self, end_taper=end_taper)
+                        lambda_self=lambda_self, eps_self=eps_self, end_taper=end_taper,
+                        smooth_width=smooth_width)
         return GuideParams(lambda_cfg=f(lambda_cfg), lambda_cbf=f(lam), eps=f(eps), alpha_cbf=f(alpha_cbf),
                            max_step=f(max_step), lambda_self=f(lambda_self), eps_self=f(eps_self),
-                           end_taper=f(end_taper))
+                           end_taper=f(end_taper), smooth_width=f(smooth_width))
 
 
 def _check_concrete(**values) -> None:
     """Range checks of `GuideParams.create` on the values that are plain numbers (traced ones pass)."""
     rules = {"lambda_cbf": (0.0, False), "eps": (0.0, False), "lambda_self": (0.0, False), "eps_self": (0.0, False),
-             "end_taper": (0.0, False), "max_step": (0.0, True)}
+             "end_taper": (0.0, False), "smooth_width": (0.0, False), "max_step": (0.0, True)}
     for name, v in values.items():
         try:
             x = float(v)
@@ -182,6 +187,42 @@ def clip_step(step: jax.Array, max_norm: jax.Array) -> jax.Array:
     n2 = jnp.sum(step * step, axis=-1, keepdims=True)
     big = n2 > max_norm * max_norm
     return step * jnp.where(big, max_norm / jnp.sqrt(jnp.where(big, n2, 1.0)), 1.0)
+
+
+def smoothing_matrix(T: int, width: jax.Array) -> jax.Array:
+    """(T - 2, T - 2) S spreading a step of the interior waypoints over their neighbours (`smooth_step`).
+
+    S = G / diag(G) column by column, G = (I + width^2 D^T D)^-1, D the first-difference operator of the
+    interior waypoints with both ends held at zero (Dirichlet: the pinned ends do not move). Column k is a
+    bump with S[k, k] = 1 decaying about exp(-|j - k| / width) and reaching zero at the ends; the
+    preconditioner of CHOMP's covariant gradient step (Zucker et al. 2013) with the same metric, scaled
+    so a waypoint's own step keeps its length. width 0 gives the identity.
+    """
+    n = T - 2
+    lap = 2.0 * jnp.eye(n) - jnp.eye(n, k=1) - jnp.eye(n, k=-1)  # D^T D
+    G = jnp.linalg.inv(jnp.eye(n) + width * width * lap)
+    return G / jnp.diag(G)[None, :]
+
+
+def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array) -> jax.Array:
+    """The CBF update (..., T, D) with each interior waypoint's step spread over its neighbours by
+    `smoothing_matrix`, then clipped per waypoint to `max_norm` again (`clip_step`); the end rows
+    (pinned) are dropped to zero. width 0 returns `step` unchanged (a cond: nothing is computed).
+
+    Why: the barrier's gradient acts on the violating waypoints alone, so the trust-region step moves
+    them while their neighbours stay, and the path gets long segments where it was pushed off an
+    obstacle (0.35 rad median largest segment per sample on validation shelves against 0.10 without
+    the CBF; session-10 probe). Moving neighbours along keeps the deformation smooth.
+    """
+    T = step.shape[-2]
+
+    def smoothed() -> jax.Array:
+        S = smoothing_matrix(T, width)
+        inner = jnp.einsum("jk,...kd->...jd", S, step[..., 1:-1, :], precision=jax.lax.Precision.HIGHEST)
+        zero = jnp.zeros_like(step[..., :1, :])
+        return clip_step(jnp.concatenate([zero, inner, zero], axis=-2), max_norm)
+
+    return jax.lax.cond(width > 0, smoothed, lambda: step)
 
 
 def voxel_radius(voxel_size: float) -> float:

@@ -82,6 +82,7 @@ from gadget_jax.guidance import (
     clip_step,
     max_reach,
     reach_grid,
+    smooth_step,
     sphere_voxel_distances,
 )
 from gadget_jax.model import GadgetNet
@@ -237,7 +238,8 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
 
     def body(_, mu):
         g = jax.lax.map(grad_one, (x_n, mu), batch_size=min(bs, cfg.num_samples))
-        return pin_ends(mu - clip_step(guide.lambda_cbf * g, guide.max_step), q_start_n, q_goal_n)
+        d = smooth_step(clip_step(guide.lambda_cbf * g, guide.max_step), guide.smooth_width, guide.max_step)
+        return pin_ends(mu - d, q_start_n, q_goal_n)
 
     return jax.lax.fori_loop(0, cfg.cbf_iters, body, mu_n)
 

@@ -418,3 +418,48 @@ def test_end_relaxation_removes_the_push_from_a_pinned_goal(arm2, goal_near_voxe
 def test_end_taper_rejects_negative_values():
     with pytest.raises(ConfigurationError, match="end_taper"):
         GuideParams.create(end_taper=-1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Smoothed CBF step (GuideParams.smooth_width; guidance.smooth_step)
+
+smooth_step = jax.jit(guidance.smooth_step)
+
+
+def test_smoothing_matrix_is_a_pinned_bump_per_waypoint():
+    T = 20
+    np.testing.assert_allclose(guidance.smoothing_matrix(T, jnp.float32(0.0)), np.eye(T - 2), atol=1e-6)
+    S = np.asarray(guidance.smoothing_matrix(T, jnp.float32(2.0)), np.float64)
+    np.testing.assert_allclose(np.diag(S), 1.0, rtol=1e-5)
+    k = 9
+    col = S[:, k]
+    assert np.all(col > 0) and np.all(np.diff(col[: k + 1]) > 0) and np.all(np.diff(col[k:]) < 0)  # one bump
+    # the Green's function of I + w^2 D^T D decays by r per waypoint, r + 1/r = 2 + 1/w^2 (far from the ends)
+    r = (2 + 1 / 4.0 - math.sqrt((2 + 1 / 4.0) ** 2 - 4)) / 2
+    assert col[k + 2] / col[k + 1] == pytest.approx(r, rel=2e-3)
+    # (I + w^2 D^T D) S = G^-1 G / diag(G) has the inverse diagonal of G on its diagonal only
+    A = np.eye(T - 2) + 4.0 * (2 * np.eye(T - 2) - np.eye(T - 2, k=1) - np.eye(T - 2, k=-1))
+    prod = A @ S
+    np.testing.assert_allclose(prod - np.diag(np.diag(prod)), 0.0, atol=1e-5)
+
+
+def test_smooth_step_moves_neighbours_along_and_keeps_the_trust_region():
+    T, D, max_norm = 16, 3, jnp.float32(0.1)
+    step = np.zeros((2, T, D), np.float32)
+    step[0, 7] = [0.06, 0.0, 0.0]  # one waypoint pushed
+    step[1, 4:9] = [0.0, 0.1, 0.0]  # five neighbours pushed at the full trust region
+    step[:, 0] = step[:, -1] = 1.0  # the pinned ends' rows are dropped
+    np.testing.assert_array_equal(smooth_step(jnp.asarray(step), jnp.float32(0.0), max_norm), step)  # off
+    out = np.asarray(smooth_step(jnp.asarray(step), jnp.float32(2.0), max_norm))
+    np.testing.assert_array_equal(out[:, [0, -1]], 0.0)
+    np.testing.assert_allclose(out[0, 7], step[0, 7], rtol=1e-5)  # its own step keeps its length
+    assert np.all(out[0, 1:-1, 0] > 0) and np.all(out[0, :, 1:] == 0)  # the others follow, same direction
+    # (near-symmetric: the pinned ends are 7 and 8 waypoints away)
+    assert out[0, 6, 0] == pytest.approx(out[0, 8, 0], rel=3e-3) and out[0, 6, 0] < out[0, 7, 0]
+    n = np.linalg.norm(out, axis=-1)
+    assert np.all(n <= 0.1 + 1e-6) and n[1, 6] == pytest.approx(0.1, rel=1e-5)  # overlapping bumps clipped
+
+
+def test_smooth_width_rejects_negative_values():
+    with pytest.raises(ConfigurationError, match="smooth_width"):
+        GuideParams.create(smooth_width=-1.0)

@@ -380,3 +380,24 @@ def test_sample_paths_check_modes(tiny_model, arm2, voxels, cfg):
     assert np.all(short.valid <= full.valid)
     with pytest.raises(ConfigurationError, match="check must be one of"):
         sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, check="some")
+
+
+def test_smoothed_and_end_relaxed_cbf_keep_the_ends_and_shape_the_paths(tiny_model, arm2, voxels, cfg):
+    """The session-10 options (smooth_width, end_taper) plug into the jitted reverse process: ends pinned,
+    within the limits, finite, and the barrier still lowers the violation of the plain paths."""
+    key = jax.random.key(5)
+    g = GuideParams.create(lambda_cfg=1.0, lambda_cbf=0.0, eps=0.05)
+    plain = run(tiny_model, arm2, voxels, cfg, key, g)
+    shaped = run(tiny_model, arm2, voxels, cfg, key, g.replace(lambda_cbf=jnp.float32(3e4), smooth_width=jnp.float32(2.0),
+                                                               end_taper=jnp.float32(3.0)))
+    assert np.all(np.isfinite(shaped))
+    np.testing.assert_allclose(shaped[:, 0], np.broadcast_to(Q_START, (cfg.num_samples, 2)), atol=1e-5)
+    np.testing.assert_allclose(shaped[:, -1], np.broadcast_to(Q_GOAL, (cfg.num_samples, 2)), atol=1e-5)
+    lim = np.asarray(arm2.q_limits)
+    assert np.all(shaped >= lim[:, 0]) and np.all(shaped <= lim[:, 1])
+
+    def violation(paths):
+        h = np.stack([np.asarray(barrier(arm2, jnp.asarray(p), voxels, g))[..., :25] for p in paths])
+        return np.maximum(-h, 0.0).sum()
+
+    assert violation(shaped) < 0.75 * violation(plain)  # less than the CBF alone (< 0.5, above): spread, clipped steps
