@@ -47,7 +47,9 @@ and last waypoints to the start and goal, which are often closer to an obstacle 
 ``eps + r_l + r_vox`` (a goal on a shelf board). The barrier then pushes the waypoints next to a pinned
 end out to the full reach while the end stays put, and the path goes out and back (a spike: a session-8
 probe on 8 test shelves found median largest joint steps of 0.085 rad per sample without the CBF and
-0.387 rad with it, almost all in the last two segments). With ``end_taper = n`` the reach of sphere l
+0.387 rad with it). The interior of a path gets such long segments too, wherever the barrier moves
+violating waypoints and not their neighbours (a session-10 probe of 4 validation shelves); see
+`smooth_step` for that half. With ``end_taper = n`` the reach of sphere l
 at a state k waypoints from a pinned end is lowered by ``w_k * max(0, reach_l - d_l)``, where ``d_l`` is
 the distance of that end's sphere-l centre to the nearest valid voxel centre and
 ``w_k = max(0, 1 - k / n)`` (k in waypoints, fractional for the interpolated states; of the two ends the

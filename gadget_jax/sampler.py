@@ -26,7 +26,9 @@ One reverse step from tau_t (all arrays in normalised joint space, `gadget_jax.n
   With `GuideParams.lambda_self` > 0 the loss also holds a self-collision barrier over the robot's
   self pairs at the waypoints (`guidance` module docstring; not in the paper). With
   `GuideParams.end_taper` > 0 the obstacle barrier relaxes near the pinned start and goal to their own
-  clearance (`guidance` module docstring, "End relaxation"; not in the paper).
+  clearance (`guidance` module docstring, "End relaxation"; not in the paper). With
+  `GuideParams.smooth_width` > 0 each waypoint's clipped step is spread over its neighbours and
+  clipped again (`guidance.smooth_step`; not in the paper): ``mu_t <- pin(mu_t - smooth(clip(...)))``.
   ``clip`` scales each waypoint's step down to norm <= `GuideParams.max_step` (`guidance.clip_step`,
   a trust region not in the paper: without it no single lambda_cbf both moves mildly violating
   waypoints and keeps deeply violating ones inside the joint range).
