@@ -349,3 +349,14 @@ def test_sweep_and_valsets_name_the_missing_or_unknown_robot_set(tmp_path):
         make_valsets.main(["--robots", "kuka", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         make_valsets.main(["--families", "attic", "--out", str(tmp_path)])
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (pathlib.Path(__file__).resolve().parents[1]
+                                                         / "experiments/presets").glob("*.json")))
+def test_every_preset_is_a_valid_settings_file(name):
+    """Each committed preset loads into EvalSettings and gives GADGET guidance that passes the range checks."""
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments/presets" / name
+    s = ev.apply_settings_file(S, path)
+    assert json.loads(path.read_text()).get("note"), f"{name}: a preset says what it is for"
+    g = ev.gadget_guide(s)
+    assert float(g.lambda_cbf) > 0.0 and float(g.smooth_width) >= 0.0
