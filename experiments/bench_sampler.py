@@ -41,6 +41,7 @@ import numpy as np
 from experiments.machine import cpu_model
 from experiments.plan import last_steps_arg
 from gadget_jax.sampler import (
+    CHECK_MODES,
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
     RECOMMENDED_CBF_SUBSTEPS,
@@ -232,8 +233,9 @@ def main(argv: list[str] | None = None) -> None:
                          "summary_panda.json): its samples, steps, CBF window and guidance values replace the flags "
                          "above; repeat it to time more settings on the same problems in the same run (the first is "
                          "``gadget``, the others ``variants[<folder or file stem>]``)")
-    ap.add_argument("--check", default="all", choices=("all", "shortest"),
-                    help="plan's check mode: every sample verified, or stop at the shortest free one")
+    ap.add_argument("--check", default="all", choices=CHECK_MODES,
+                    help="plan's check mode: every sample verified (all), stop at the shortest free one (shortest), "
+                         "or every sample in one jitted call (device: for GPUs)")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
     guide, variants = None, []

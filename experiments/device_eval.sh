@@ -70,11 +70,17 @@ bset=()
 for f in ${BENCH_SETTINGS:-$SETTINGS experiments/presets/fast25.json experiments/presets/fast10.json}; do
     bset+=(--settings "$f")
 done
-[ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems ${BENCH_PROBLEMS:-100} \
-    "${bset[@]}" --ompl-time-limit ${BENCH_OMPL_LIMIT:-1} --check ${BENCH_CHECK:-all} --out results/device/bench_sampler_gpu.json \
-    > logs/bench_sampler.json 2> logs/bench_sampler.log
-echo "bench_sampler ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
-snapshot
+# BENCH_CHECK: one or more check modes, each a bench of its own (the first writes bench_sampler_gpu.json,
+# the others bench_sampler_gpu_<mode>.json), e.g. BENCH_CHECK="all device" to compare the check's cost
+for mode in ${BENCH_CHECK:-all}; do
+    left=$((DEADLINE_S - 15 - (SECONDS - t0)))
+    suffix=""; [ -n "${first_mode:-}" ] && suffix="_$mode"; first_mode=$mode
+    [ $left -gt 30 ] && timeout $left python3 -m experiments.bench_sampler --num-problems ${BENCH_PROBLEMS:-100} \
+        "${bset[@]}" --ompl-time-limit ${BENCH_OMPL_LIMIT:-1} --check "$mode" --out "results/device/bench_sampler_gpu$suffix.json" \
+        > "logs/bench_sampler$suffix.json" 2>> logs/bench_sampler.log
+    echo "bench_sampler (check $mode) ended at $((SECONDS - t0)) s" | tee -a logs/bench_sampler.log
+    snapshot
+done
 [ -n "${BENCH_ALL:-}" ] || { ls -la "$OUT"; exit 0; }
 left=$((DEADLINE_S - 75 - (SECONDS - t0)))
 [ $left -gt 20 ] && timeout $left python3 -m experiments.bench_train --presets small --batch 256 --steps 30 \

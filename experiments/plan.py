@@ -26,6 +26,7 @@ from gadget_jax.guidance import GuideParams
 from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
 from gadget_jax.robot import Robot, fk_spheres, fk_tcp, load_robot
 from gadget_jax.sampler import (
+    CHECK_MODES,
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
     RECOMMENDED_CBF_SUBSTEPS,
@@ -74,8 +75,9 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--smooth-width", type=float, default=float(g.smooth_width),
                     help="spread each waypoint's CBF step over neighbours, decay length in waypoints (default 0 = off)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--check", default="all", choices=("all", "shortest"),
-                    help="verify every sample, or stop once the shortest free one is known (faster on a CPU)")
+    ap.add_argument("--check", default="all", choices=CHECK_MODES,
+                    help="verify every sample (all), stop once the shortest free one is known (shortest: faster on "
+                         "a CPU), or verify every sample in one jitted call (device: for GPUs)")
 
 
 def last_steps_arg(text: str) -> int | None:

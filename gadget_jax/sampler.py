@@ -74,6 +74,7 @@ from gadget_jax.collision import (
     interpolate_path,
     no_allow_mask,
     self_distances,
+    state_mins,
 )
 from gadget_jax.config import DiffusionConfig, ModelConfig
 from gadget_jax.errors import ConfigurationError, SceneError
@@ -474,7 +475,7 @@ def path_lengths(paths: np.ndarray) -> np.ndarray:
     return np.sum(np.linalg.norm(np.diff(p, axis=-2), axis=-1), axis=-1)
 
 
-CHECK_MODES = ("all", "shortest")
+CHECK_MODES = ("all", "shortest", "device")
 # Budget of the dense pass: a path gets at most (T - 1) x MAX_SUBSTEPS checked states (an L-infinity length of
 # (T - 1) x 64 x resolution: 40 rad at T = 64 and 0.01 rad); a longer path is not verified (invalid). A per-path
 # budget, not a per-segment cap: zero-shot arms with wide joint ranges (UR5, +-2 pi) get sampled paths with single
@@ -513,6 +514,84 @@ def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION
     u = (i / np.repeat(n.ravel(), counts)).astype(np.float32)[:, None]
     states = p[:, :-1].reshape(-1, dof)[seg] + u * d.reshape(-1, dof)[seg]
     return states.astype(np.float32), seg, n, over
+
+
+DEVICE_CHECK_CHUNK = 4096  # states per lax.map slice of `check_samples_device` (bounds the pair memory)
+
+
+@functools.partial(jax.jit, static_argnames=("voxel_check",))
+def _check_samples_device(robot: Robot, arrays: SceneArrays | VoxelSet, allow, paths: jax.Array,
+                          resolution: jax.Array, voxel_check: bool) -> CheckResult:
+    """Jitted core of `check_samples_device`: the waypoints and every `segment_states` state of all B
+    paths in one call, each path's states in a fixed budget of (T - 1) (MAX_SUBSTEPS - 1) slots."""
+    B, T, dof = paths.shape
+    if voxel_check:
+        state_fn = lambda q: _voxel_state(robot, arrays, q)  # noqa: E731
+    else:
+        state_fn = lambda q: state_mins(robot, arrays, q, allow)  # noqa: E731
+    d = paths[:, 1:] - paths[:, :-1]  # (B, T-1, dof)
+    n = jnp.maximum(1, jnp.ceil(jnp.max(jnp.abs(d), axis=-1) / resolution - 1e-9)).astype(jnp.int32)
+    over = jnp.sum(n, axis=1) > (T - 1) * MAX_SUBSTEPS
+    n = jnp.where(over[:, None], 1, n)
+    ends = jnp.cumsum(n - 1, axis=1)  # (B, T-1): one past each segment's last interior slot
+    K = (T - 1) * (MAX_SUBSTEPS - 1)
+    j = jnp.arange(K)
+    k = jax.vmap(lambda e: jnp.searchsorted(e, j, side="right"))(ends)  # (B, K) segment of each slot
+    used = j[None, :] < ends[:, -1:]
+    k = jnp.minimum(k, T - 2)
+    first = jnp.take_along_axis(ends - (n - 1), k, axis=1)
+    nk = jnp.take_along_axis(n, k, axis=1)
+    u = ((j[None, :] - first + 1) / nk).astype(paths.dtype)  # i / n_k, i = 1 .. n_k - 1
+    p0 = jnp.take_along_axis(paths[:, :-1], k[..., None], axis=1)
+    dk = jnp.take_along_axis(d, k[..., None], axis=1)
+    states = (p0 + u[..., None] * dk).reshape(B * K, dof)
+    qs = jnp.concatenate([paths.reshape(B * T, dof), states])
+    d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
+    w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
+    inf = jnp.inf
+    s_all = jnp.where(used, d_all[B * T:].reshape(B, K), inf)
+    s_scene = jnp.where(used, d_scene[B * T:].reshape(B, K), inf)
+    wp = w_all < 0.0
+    # a segment collides if an interior state of it does (one-hot over segments, no scatter) or an end does
+    hit = jax.vmap(lambda kk, c: jnp.zeros(T - 1, jnp.int32).at[kk].max(c))(k, (s_all < 0.0).astype(jnp.int32)) > 0
+    seg = hit | wp[:, :-1] | wp[:, 1:]
+    lim = robot.q_limits
+    inside = jnp.all((paths >= lim[:, 0] - 1e-6) & (paths <= lim[:, 1] + 1e-6), axis=(1, 2))
+    valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(seg, axis=1) & ~over
+    dmin = jnp.minimum(jnp.min(w_all, axis=1), jnp.min(s_all, axis=1))
+    dsc = jnp.minimum(jnp.min(w_scene, axis=1), jnp.min(s_scene, axis=1))
+    return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=seg, within_limits=inside,
+                       min_distance=dmin, min_scene_distance=dsc, num_substeps=1)
+
+
+def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
+                         allowed_contacts: tuple[tuple[str, str], ...] = (),
+                         resolution: float = DEFAULT_RESOLUTION) -> CheckResult:
+    """`check_samples` in one jitted call, for accelerators: the same states (`segment_states`: each
+    segment at its own substep count, the per-path budget of (T - 1) x `MAX_SUBSTEPS`), the same
+    verdicts, but no host round trip between the waypoint and the segment pass, and every sample is
+    checked densely (also those with a colliding waypoint, so their distances are the dense ones).
+
+    Each path gets the whole budget of (T - 1)(MAX_SUBSTEPS - 1) state slots whatever its length
+    (slots past its states are masked), i.e. ~120k states for 30 Panda samples of 64 waypoints. That
+    is cheap on a GPU and far more than the host-built states of `check_samples` on a CPU (which only
+    evaluates the states a path needs, and only for paths whose waypoints are free): use "all" or
+    "shortest" there. `num_substeps` of the result is 1 (the counts vary per segment).
+    """
+    p = jnp.asarray(paths, jnp.float32)
+    if scene is not None:
+        if isinstance(scene, Scene):
+            arrays = scene_arrays(scene)
+            allow = allow_mask(robot, scene, arrays, allowed_contacts)
+        else:
+            if allowed_contacts:
+                raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
+            arrays, allow = scene, no_allow_mask(robot, scene)
+        arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())  # one compilation per capacity bucket
+        return _check_samples_device(robot, arrays, allow, p, jnp.float32(resolution), voxel_check=False)
+    if allowed_contacts:
+        raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
+    return _check_samples_device(robot, voxels, None, p, jnp.float32(resolution), voxel_check=True)
 
 
 def _eval_states(fn, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -635,7 +714,8 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         check: "all" verifies every sample (per-sample validity, as the benchmark needs); "shortest"
             checks the waypoints of all samples, then the segments of the survivors shortest first,
             and stops once the shortest free path is known (the same `best`, less checking: the rest
-            are marked `unverified`).
+            are marked `unverified`); "device" verifies every sample like "all" in one jitted call
+            (`check_samples_device`: no host round trips, more states evaluated; for GPUs).
 
     Returns:
         `SampleResult`.
@@ -652,17 +732,21 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
-    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0,
-                    shortest=check == "shortest")
+    return _checked(robot, paths, qs, qg, voxels, scene, allowed_contacts, resolution, t1 - t0, check=check)
 
 
 def _checked(robot: Robot, paths: np.ndarray, qs: np.ndarray, qg: np.ndarray, voxels: VoxelSet,
              scene: Scene | SceneArrays | None, allowed_contacts: tuple[tuple[str, str], ...], resolution: float,
-             sample_s: float, shortest: bool = False) -> SampleResult:
+             sample_s: float, check: str = "all") -> SampleResult:
     """Check one query's sampled paths and assemble its `SampleResult` (its sampling took `sample_s`)."""
     t1 = time.perf_counter()
     paths[:, 0], paths[:, -1] = qs, qg  # exact ends (pinning in normalised space rounds at ~1e-7 rad)
-    res, unverified = _check_samples(robot, paths, voxels, scene, allowed_contacts, resolution, shortest)
+    shortest = check == "shortest"
+    if check == "device":
+        res = jax.tree.map(np.array, check_samples_device(robot, paths, voxels, scene, allowed_contacts, resolution))
+        unverified = np.zeros(len(paths), bool)
+    else:
+        res, unverified = _check_samples(robot, paths, voxels, scene, allowed_contacts, resolution, shortest)
     t2 = time.perf_counter()
     length = path_lengths(paths)
     valid = np.asarray(res.valid, bool)

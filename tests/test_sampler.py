@@ -401,3 +401,46 @@ def test_smoothed_and_end_relaxed_cbf_keep_the_ends_and_shape_the_paths(tiny_mod
         return np.maximum(-h, 0.0).sum()
 
     assert violation(shaped) < 0.75 * violation(plain)  # less than the CBF alone (< 0.5, above): spread, clipped steps
+
+
+def test_device_check_equals_the_host_check(arm2, one_sphere, voxels):
+    """check="device" (one jitted call over a fixed budget of state slots) gives the host two-pass
+    check's verdicts on straight, jumpy (a segment over MAX_SUBSTEPS x resolution) and over-budget
+    paths, against a scene and against voxels, with the dense distances of the survivors."""
+    from gadget_jax.sampler import check_samples, check_samples_device
+
+    s = np.array([0.0, 0.3])
+    ends = np.array([[1.5, 0.3], [1.5, -1.2], [-1.5, 1.0], [0.5, 1.8], [1.2, -1.5], [-1.5, -1.5]])
+    u = np.linspace(0.0, 1.0, 16)[None, :, None]
+    straight = (s + u * (ends - s)[:, None]).astype(np.float32)
+    u = np.r_[np.linspace(0.0, 0.4, 15), 1.0][None, :, None]
+    jumpy = (s + u * (ends - s)[:, None]).astype(np.float32)
+    wild = straight[:1].copy()
+    wild[0, 1::2, 0] += 2.0  # 2 rad up and down on every segment: over the budget of 15 x 64 states
+    paths = np.concatenate([straight, jumpy, wild])
+    g = np.arange(-0.06, 0.0601, 0.03)  # voxel cubes filling the ball of `one_sphere` (0.08 m at 0.35, 0.25, 0.1)
+    pts = np.array([[0.35 + a, 0.25 + b, 0.1 + c] for a in g for b in g for c in g if a * a + b * b + c * c < 0.08 ** 2])
+    ball = np.zeros((128, 3), np.float32)
+    ball[: len(pts)] = pts
+    ball_voxels = VoxelSet(points=jnp.asarray(ball), mask=jnp.arange(128) < len(pts), voxel_size=0.03)
+    for scene, vox in ((one_sphere, voxels), (None, ball_voxels)):
+        want = check_samples(arm2, paths, vox, scene)
+        got = jax.tree.map(np.asarray, check_samples_device(arm2, paths, vox, scene))
+        assert 0 < want.valid.sum() < len(paths) and not want.valid[-1]
+        for f in ("valid", "waypoint_collision", "within_limits"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f)
+        ok = want.valid
+        np.testing.assert_array_equal(got.segment_collision[ok], want.segment_collision[ok])
+        np.testing.assert_allclose(got.min_scene_distance[ok], want.min_scene_distance[ok], atol=1e-5)
+        np.testing.assert_allclose(got.min_distance[ok], want.min_distance[ok], atol=1e-5)
+        # rejected in the host's waypoint pass: its distances are upper bounds of the device's dense ones
+        assert np.all(got.min_scene_distance[~ok] <= want.min_scene_distance[~ok] + 1e-5)
+
+
+def test_sample_paths_device_check_mode(tiny_model, arm2, voxels, cfg):
+    key = jax.random.key(2)
+    a = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, check="all")
+    b = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, check="device")
+    np.testing.assert_array_equal(a.paths, b.paths)
+    np.testing.assert_array_equal(a.valid, b.valid)
+    assert a.best == b.best and b.unverified is None  # every sample verified, as with "all"
