@@ -72,6 +72,21 @@ def allow_mask(robot: Robot, scene: Scene, arrays: SceneArrays,
     return AllowMask(*out)
 
 
+def scene_check_inputs(robot: Robot, scene: Scene | SceneArrays,
+                       allowed_contacts: tuple[tuple[str, str], ...] = ()) -> tuple[SceneArrays, AllowMask]:
+    """(arrays, allow mask) of a Scene with its allowed contacts, or of SceneArrays (no contacts allowed).
+
+    Raises:
+        ConfigurationError: allowed_contacts given with SceneArrays (they name obstacles, which arrays lack).
+    """
+    if isinstance(scene, Scene):
+        arrays = scene_arrays(scene)
+        return arrays, allow_mask(robot, scene, arrays, allowed_contacts)
+    if allowed_contacts:
+        raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
+    return scene, no_allow_mask(robot, scene)
+
+
 def no_allow_mask(robot: Robot, arrays: SceneArrays) -> AllowMask:
     s = robot.num_spheres
     return AllowMask(jnp.zeros((s, arrays.spheres.shape[0]), bool), jnp.zeros((s, arrays.boxes_pos.shape[0]), bool),
@@ -251,13 +266,7 @@ def check_paths(robot: Robot, scene: Scene | SceneArrays, paths, *, resolution: 
         raise ConfigurationError(f"paths: expected shape (B, T, {robot.dof}) with T >= 1, got {arr.shape}")
     if not (resolution > 0):
         raise ConfigurationError(f"resolution must be > 0 rad, got {resolution}")
-    if isinstance(scene, Scene):
-        arrays = scene_arrays(scene)
-        allow = allow_mask(robot, scene, arrays, allowed_contacts)
-    else:
-        if allowed_contacts:
-            raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
-        arrays, allow = scene, no_allow_mask(robot, scene)
+    arrays, allow = scene_check_inputs(robot, scene, allowed_contacts)
     if arr.shape[1] == 1:  # a single waypoint: duplicate it so the segment logic applies
         arr = np.concatenate([arr, arr], axis=1)
         n = 1

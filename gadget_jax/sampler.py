@@ -68,11 +68,10 @@ import numpy as np
 from gadget_jax.collision import (
     DEFAULT_RESOLUTION,
     CheckResult,
-    allow_mask,
     check_paths_arrays,
     check_states_arrays,
     interpolate_path,
-    no_allow_mask,
+    scene_check_inputs,
     self_distances,
     state_mins,
 )
@@ -91,7 +90,7 @@ from gadget_jax.guidance import (
 from gadget_jax.model import GadgetNet
 from gadget_jax.normalize import normalize, pin_ends, unnormalize
 from gadget_jax.robot import Robot, fk_spheres, validate_configs
-from gadget_jax.scene import Scene, SceneArrays, scene_arrays
+from gadget_jax.scene import Scene, SceneArrays
 from gadget_jax.schedule import Schedule, cosine_alphas_cumprod, make_schedule, posterior_mean, predict_x0
 from gadget_jax.voxels import VoxelSet
 
@@ -580,13 +579,7 @@ def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | S
     """
     p = jnp.asarray(paths, jnp.float32)
     if scene is not None:
-        if isinstance(scene, Scene):
-            arrays = scene_arrays(scene)
-            allow = allow_mask(robot, scene, arrays, allowed_contacts)
-        else:
-            if allowed_contacts:
-                raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
-            arrays, allow = scene, no_allow_mask(robot, scene)
+        arrays, allow = scene_check_inputs(robot, scene, allowed_contacts)
         arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())  # one compilation per capacity bucket
         return _check_samples_device(robot, arrays, allow, p, jnp.float32(resolution), voxel_check=False)
     if allowed_contacts:
@@ -642,13 +635,7 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
     survivors left unchecked)."""
     p = np.asarray(paths, np.float32)
     if scene is not None:
-        if isinstance(scene, Scene):
-            arrays = scene_arrays(scene)
-            allow = allow_mask(robot, scene, arrays, allowed_contacts)
-        else:
-            if allowed_contacts:
-                raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
-            arrays, allow = scene, no_allow_mask(robot, scene)
+        arrays, allow = scene_check_inputs(robot, scene, allowed_contacts)
         run = lambda x, n: check_paths_arrays(robot, arrays, allow, jnp.asarray(x), n, batch_size=len(x))  # noqa: E731
         states_fn = lambda qs: check_states_arrays(robot, arrays, allow, qs)  # noqa: E731
     else:
