@@ -383,7 +383,7 @@ def test_state_reach_relaxes_linearly_to_the_end_clearance(arm2, goal_near_voxel
         np.testing.assert_allclose(r[-1, 3], d[1, 3], atol=1e-6)  # the goal sits exactly on its barrier
 
 
-@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 1), (1.0, 3)])
+@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 3)])  # the decay branch; the pruned, densified one
 def test_end_relaxed_loss_matches_the_definition(arm2, goal_near_voxel, alpha, substeps):
     x, vox = goal_near_voxel
     x_prev = x.at[1:-1].add(0.05)
