@@ -573,9 +573,10 @@ def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | S
 
     Each path gets the whole budget of (T - 1)(MAX_SUBSTEPS - 1) state slots whatever its length
     (slots past its states are masked), i.e. ~120k states for 30 Panda samples of 64 waypoints. That
-    is cheap on a GPU and far more than the host-built states of `check_samples` on a CPU (which only
-    evaluates the states a path needs, and only for paths whose waypoints are free): use "all" or
-    "shortest" there. `num_substeps` of the result is 1 (the counts vary per segment).
+    is meant for a GPU (not yet timed there); on a CPU it is far more work than `check_samples`, which
+    evaluates only the states a path needs and only for paths whose waypoints are free (session-10
+    ad-hoc probe, 30 Panda samples on 3 validation shelves, 2-core CPU: 1.9-2.3 s vs 0.10-0.44 s, the
+    same verdicts): use "all" or "shortest" there. `num_substeps` of the result is 1 (the counts vary per segment).
     """
     p = jnp.asarray(paths, jnp.float32)
     if scene is not None:
