@@ -296,7 +296,7 @@ def test_self_barrier_matches_the_check_distances(folded_ur5):
         assert np.array_equal(h < -1e-5, d < -1e-5)
 
 
-@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 1), (1.0, 3)])
+@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow), (1.0, 1), (1.0, 3)])
 def test_self_term_matches_the_definition(folded_ur5, alpha, substeps):
     ur5, x_t, x_prev, vox = folded_ur5
     g = G.replace(alpha_cbf=jnp.float32(alpha), lambda_self=jnp.float32(10.0))
@@ -383,7 +383,8 @@ def test_state_reach_relaxes_linearly_to_the_end_clearance(arm2, goal_near_voxel
         np.testing.assert_allclose(r[-1, 3], d[1, 3], atol=1e-6)  # the goal sits exactly on its barrier
 
 
-@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 3)])  # the decay branch; the pruned, densified one
+@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow),  # the decay branch (slow)
+                                            (1.0, 3)])  # the pruned, densified one
 def test_end_relaxed_loss_matches_the_definition(arm2, goal_near_voxel, alpha, substeps):
     x, vox = goal_near_voxel
     x_prev = x.at[1:-1].add(0.05)
