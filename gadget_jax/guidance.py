@@ -339,9 +339,14 @@ def cbf_barrier(robot: Robot, x: jax.Array, voxels: VoxelSet, g: GuideParams) ->
     return d2 - _radius_sq(robot, voxels, g)[None, :, None]
 
 
+def _reach(robot: Robot, voxels: VoxelSet, g: GuideParams) -> jax.Array:
+    """(S,) reach eps + r_l + r_vox of each sphere, m: h < 0 within it."""
+    return g.eps + robot.sphere_radius + voxel_radius(voxels.voxel_size)
+
+
 def _radius_sq(robot: Robot, voxels: VoxelSet, g: GuideParams) -> jax.Array:
     """(S,) (eps + r_l + r_vox)^2, m^2."""
-    return (g.eps + robot.sphere_radius + voxel_radius(voxels.voxel_size)) ** 2
+    return _reach(robot, voxels, g) ** 2
 
 
 def end_clearance(robot: Robot, q_ends: jax.Array, voxels: VoxelSet) -> jax.Array:
@@ -360,7 +365,7 @@ def state_reach(robot: Robot, x: jax.Array, voxels: VoxelSet, g: GuideParams, su
     A constant of the loss (no gradient flows through it)."""
     T = x.shape[0]
     M = (T - 1) * substeps + 1
-    reach = g.eps + robot.sphere_radius + voxel_radius(voxels.voxel_size)  # (S,)
+    reach = _reach(robot, voxels, g)  # (S,)
 
     def relaxed() -> jax.Array:
         d_end = end_clearance(robot, jnp.stack([x[0], x[-1]]), voxels)  # (2, S)
@@ -378,7 +383,7 @@ def state_reach(robot: Robot, x: jax.Array, voxels: VoxelSet, g: GuideParams, su
 
 def max_reach(robot: Robot, voxels: VoxelSet, g: GuideParams) -> jax.Array:
     """() the largest eps + r_l + r_vox, m: the smallest valid `reach_grid` margin for this robot."""
-    return g.eps + jnp.max(robot.sphere_radius) + voxel_radius(voxels.voxel_size)
+    return jnp.max(_reach(robot, voxels, g))
 
 
 @jax.custom_vjp
@@ -484,7 +489,8 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(interpolate_path(sg(x_t), substeps)))
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (M * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
-    rad2 = (state_reach(robot, sg(x_prev), voxels, g, substeps) ** 2).reshape(M * S)
+    reach = state_reach(robot, sg(x_prev), voxels, g, substeps).reshape(M * S)
+    rad2 = reach * reach
     points = jnp.where(voxels.mask[:, None], sg(voxels.points), 0.0)  # padding may hold anything
     pair_w = sg(g.lambda_self) / (M * S * jnp.maximum(n_valid, 1))  # per pair and waypoint, as a voxel pair
     # the self term is skipped (a cond) when off, so lambda_self = 0 costs nothing and changes nothing
@@ -494,7 +500,7 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
                                                                               c_prev[::substeps], g, decay),
                              lambda: jnp.zeros((), c_prev.dtype))
     c_prev = c_prev.reshape(M * S, 3)
-    cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), jnp.sqrt(rad2)))
+    cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), reach))
     return _violation_sum(c_t.reshape(M * S, 3), c_prev, points, sg(weight), rad2, decay, cand) + self_term
 
 

@@ -551,7 +551,7 @@ def _check_samples_device(robot: Robot, arrays: SceneArrays | VoxelSet, allow, p
     s_all = jnp.where(used, d_all[B * T:].reshape(B, K), inf)
     s_scene = jnp.where(used, d_scene[B * T:].reshape(B, K), inf)
     wp = w_all < 0.0
-    # a segment collides if an interior state of it does (one-hot over segments, no scatter) or an end does
+    # a segment collides if an interior state of it does (a scatter-max over each path's slots) or an end does
     hit = jax.vmap(lambda kk, c: jnp.zeros(T - 1, jnp.int32).at[kk].max(c))(k, (s_all < 0.0).astype(jnp.int32)) > 0
     seg = hit | wp[:, :-1] | wp[:, 1:]
     lim = robot.q_limits

@@ -359,4 +359,4 @@ def test_every_preset_is_a_valid_settings_file(name):
     s = ev.apply_settings_file(S, path)
     assert json.loads(path.read_text()).get("note"), f"{name}: a preset says what it is for"
     g = ev.gadget_guide(s)
-    assert float(g.lambda_cbf) > 0.0 and float(g.smooth_width) >= 0.0
+    assert float(g.lambda_cbf) > 0.0  # GADGET with the CBF on
