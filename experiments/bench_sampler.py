@@ -193,6 +193,8 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
         if on_partial is not None:
             on_partial(result(gadget, dict(timed_variants), None))
 
+    if not ompl_time_limit:  # 0: no planner baseline (e.g. a second check mode on problems already timed)
+        return result(gadget, timed_variants, None)
     o_lat, o_solve, o_ok, o_len = [], [], [], []
     for k, pr in enumerate(problems):
         r = plan_ompl(robot, pr.scene, pr.q_start, pr.q_goal, "rrtconnect", time_limit=ompl_time_limit,
@@ -227,7 +229,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cbf-substeps", type=int, default=RECOMMENDED_CBF_SUBSTEPS,
                     help=f"barrier states per path segment (default {RECOMMENDED_CBF_SUBSTEPS}; 1 = the waypoints only)")
     ap.add_argument("--no-full-warmup", action="store_true")
-    ap.add_argument("--ompl-time-limit", type=float, default=2.0)
+    ap.add_argument("--ompl-time-limit", type=float, default=2.0,
+                    help="RRTConnect baseline's time cap, s; 0 skips the baseline (rrtconnect: null)")
     ap.add_argument("--settings", type=pathlib.Path, action="append", default=None,
                     help="JSON of experiments.eval EvalSettings fields (a sweep's best.json or a setting's "
                          "summary_panda.json): its samples, steps, CBF window and guidance values replace the flags "
@@ -238,6 +241,8 @@ def main(argv: list[str] | None = None) -> None:
                          "or every sample in one jitted call (device: for GPUs)")
     ap.add_argument("--out", default=None, help="also write the result JSON here")
     args = ap.parse_args(argv)
+    if args.ompl_time_limit < 0:
+        ap.error(f"--ompl-time-limit must be >= 0 (0 skips the baseline), got {args.ompl_time_limit}")
     guide, variants = None, []
     if args.settings:
         from experiments.eval import EvalSettings, apply_settings_file, gadget_guide
