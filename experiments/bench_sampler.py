@@ -10,7 +10,8 @@
   and latency only: random weights plan nothing useful).
 * ``gadget``: per query, the wall time of `gadget_jax.plan` (start check, voxelisation, the jitted
   sampler with 30 samples, the batched check of all samples): median, p95, mean, max, success rate,
-  median path length (rad) and clearance (m) of the successes, medians of the breakdown, and
+  median path length (rad) and clearance (m) of the successes, medians of the breakdown (``ends_s``:
+  start/goal checks, ``voxelize_s``, ``sample_s``, ``check_s``, ``other_s``: the rest of the call), and
   ``compile_s``: the first call's time minus the steady-state median (XLA compilation, reported
   separately and excluded from the latencies). By default a warm-up pass plans every problem once
   first, so the timed pass never compiles (the collision check compiles once per substep bucket).
@@ -104,13 +105,15 @@ def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, pla
     first = run(problems[0])[1]
     for pr in problems[1:] if full_warmup else ():
         run(pr)
-    lat, ok, lengths, clear, parts = [], [], [], [], {k: [] for k in ("voxelize_s", "sample_s", "check_s")}
+    lat, ok, lengths, clear = [], [], [], []
+    parts = {k: [] for k in ("ends_s", "voxelize_s", "sample_s", "check_s", "other_s")}
     for pr in problems:
         res, dt = run(pr)
         lat.append(dt)
         ok.append(res.success)
         for k in parts:
-            parts[k].append(res.timings[k])
+            parts[k].append(res.timings[k] if k != "other_s" else  # plan's own bookkeeping and the bench's call
+                            dt - sum(res.timings[j] for j in ("ends_s", "ik_s", "voxelize_s", "sample_s", "check_s")))
         if res.success:
             lengths.append(res.path_length)
             clear.append(res.clearance)

@@ -81,7 +81,8 @@ class GadgetPlan:
         path_length: rad, joint-space length of `path` (nan unless success).
         clearance: m, smallest distance of `path` to the obstacles over all checked states (nan unless success).
         samples: the full `SampleResult` (all paths, validity, intensities, lengths, clearances).
-        timings: wall times, s: ``ik_s``, ``voxelize_s``, ``sample_s``, ``check_s``, ``total_s``.
+        timings: wall times, s: ``ends_s`` (the start and joint-goal validity checks, with building
+            their checker), ``ik_s``, ``voxelize_s``, ``sample_s``, ``check_s``, ``total_s``.
     """
 
     status: PlanStatus
@@ -228,7 +229,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
     if voxels is not None and not is_scene:
         raise ConfigurationError("plan: voxels= goes with a Scene; pass a VoxelSet as scene_or_voxels alone")
-    timings = {"ik_s": 0.0, "voxelize_s": 0.0, "sample_s": 0.0, "check_s": 0.0}
+    timings = {"ends_s": 0.0, "ik_s": 0.0, "voxelize_s": 0.0, "sample_s": 0.0, "check_s": 0.0}
 
     def done(status: PlanStatus, message: str, goal=None, samples: SampleResult | None = None) -> GadgetPlan:
         ok = status is PlanStatus.SUCCESS
@@ -239,8 +240,11 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
                           clearance=float(samples.min_clearance[samples.best]) if ok else float("nan"),
                           timings=dict(timings))
 
+    t = time.perf_counter()
     is_valid = _state_checker(robot, scene_or_voxels, allowed_contacts, resolution)
-    if not is_valid(qs):
+    start_ok, goal_ok = is_valid(qs), qg is None or is_valid(qg)
+    timings["ends_s"] = time.perf_counter() - t
+    if not start_ok:
         return done(PlanStatus.START_IN_COLLISION, "the start configuration is in collision", qg)
     if pose is not None:
         t = time.perf_counter()
@@ -251,7 +255,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         if qg is None:
             return done(PlanStatus.GOAL_UNREACHABLE, f"no collision-free IK solution for the goal pose in "
                                                      f"{ik_restarts} attempts")
-    elif not is_valid(qg):
+    elif not goal_ok:
         return done(PlanStatus.GOAL_IN_COLLISION, "the goal configuration is in collision", qg)
 
     t = time.perf_counter()

@@ -58,7 +58,8 @@ def test_plan_succeeds_where_every_path_is_valid(arm2, tiny_model, cfg):
     np.testing.assert_array_equal(res.path[-1], Q_GOAL)
     assert res.path_length == pytest.approx(res.samples.path_length.min())
     assert res.clearance == np.inf  # no obstacles
-    assert set(res.timings) == {"ik_s", "voxelize_s", "sample_s", "check_s", "total_s"}
+    assert set(res.timings) == {"ends_s", "ik_s", "voxelize_s", "sample_s", "check_s", "total_s"}
+    assert res.timings["ends_s"] > 0 and sum(v for k, v in res.timings.items() if k != "total_s") <= res.timings["total_s"]
     assert res.raise_for_status() is res
 
 
