@@ -51,8 +51,8 @@ class AllowMask:
 
 
 def allow_mask(robot: Robot, scene: Scene, arrays: SceneArrays,
-               allowed_contacts: tuple[tuple[str, str], ...] = ()) -> AllowMask:
-    """Build the `AllowMask` for (robot body name, obstacle name) pairs."""
+               allowed_contacts: tuple[tuple[str, str], ...] = (), *, host: bool = False) -> AllowMask:
+    """Build the `AllowMask` for (robot body name, obstacle name) pairs (numpy arrays with `host`)."""
     names = scene.obstacle_names()
     body_of = np.asarray(robot.sphere_body)
     out = []
@@ -68,7 +68,7 @@ def allow_mask(robot: Robot, scene: Scene, arrays: SceneArrays,
             for slot, idx in enumerate(ids):
                 if idx == o:
                     m[body_of == b, slot] = True
-        out.append(jnp.asarray(m))
+        out.append(m if host else jnp.asarray(m))
     return AllowMask(*out)
 
 
@@ -373,8 +373,8 @@ class HostChecker:
         self.pair_r = self.radii[self.pair_i] + self.radii[self.pair_j]
         self.lim = np.asarray(robot.q_limits, np.float64)
         self.num_checks = 0
-        a = jax.tree.map(np.asarray, scene_arrays(scene))
-        allow = jax.tree.map(np.asarray, allow_mask(robot, scene, a, allowed_contacts))
+        a = scene_arrays(scene, host=True)
+        allow = allow_mask(robot, scene, a, allowed_contacts, host=True)
         self._sph = a.spheres[a.sphere_mask].astype(np.float64)
         self._sph_keep = ~allow.spheres[:, a.sphere_mask]  # (S, ns)
         self._box = (a.boxes_pos[a.box_mask].astype(np.float64), a.boxes_rot[a.box_mask].astype(np.float64),

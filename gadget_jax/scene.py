@@ -355,7 +355,7 @@ def quat_to_mat_np(q) -> np.ndarray:
     ])
 
 
-def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None) -> SceneArrays:
+def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None, *, host: bool = False) -> SceneArrays:
     """Pack a scene into `SceneArrays`.
 
     Args:
@@ -363,6 +363,8 @@ def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None) -> 
         capacity: (spheres, boxes, cylinders) slots; default: each count rounded up to a power of
             two (at least 4; 0 for a type the scene lacks), so jitted consumers recompile only when
             a bucket changes.
+        host: numpy arrays (the same float32 values) instead of JAX arrays, for host-side consumers
+            (`collision.HostChecker`): no transfer to the device and back.
 
     Raises:
         SceneError: the scene has more obstacles of a type than `capacity` allows.
@@ -402,11 +404,12 @@ def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None) -> 
         got = [i for i, _ in groups[k]]
         return tuple(got + [-1] * (cap - len(got)))
 
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    xp = np if host else jnp
+    f32 = lambda a: xp.asarray(a, xp.float32)  # noqa: E731
     return SceneArrays(
-        spheres=f32(spheres), sphere_mask=jnp.asarray(smask),
-        boxes_pos=f32(bpos), boxes_rot=f32(brot), boxes_half=f32(bhalf), box_mask=jnp.asarray(bmask),
-        cyl_pos=f32(cpos), cyl_rot=f32(crot), cyl_size=f32(csize), cyl_mask=jnp.asarray(cmask),
+        spheres=f32(spheres), sphere_mask=xp.asarray(smask),
+        boxes_pos=f32(bpos), boxes_rot=f32(brot), boxes_half=f32(bhalf), box_mask=xp.asarray(bmask),
+        cyl_pos=f32(cpos), cyl_rot=f32(crot), cyl_size=f32(csize), cyl_mask=xp.asarray(cmask),
         sphere_ids=ids("sphere", ns), box_ids=ids("box", nb), cyl_ids=ids("cylinder", nc),
     )
 

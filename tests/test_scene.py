@@ -6,6 +6,7 @@ import copy
 import json
 import math
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -260,6 +261,13 @@ def test_scene_arrays_padding_masks_and_values():
     assert np.all(np.abs(arr.spheres[5:, :3]) >= 100) and np.all(np.abs(arr.boxes_pos[1:]) >= 100)
     assert np.all(np.abs(arr.cyl_pos[1:]) >= 100) and np.all(arr.boxes_half[1:] > 0) and np.all(arr.cyl_size[1:] > 0)
     np.testing.assert_allclose(arr.boxes_rot[1:], np.broadcast_to(np.eye(3), (3, 3, 3)))
+    # host=True: numpy arrays with the same dtypes and values, and the same static ids
+    host = scene_arrays(scene, host=True)
+    assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(host))
+    assert (host.sphere_ids, host.box_ids, host.cyl_ids) == (arr.sphere_ids, arr.box_ids, arr.cyl_ids)
+    for a, b in zip(jax.tree.leaves(arr), jax.tree.leaves(host), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
 
 
 def test_scene_arrays_capacity():
