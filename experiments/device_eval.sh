@@ -44,8 +44,13 @@ lscpu > "$LOGDIR/lscpu.txt" 2>&1
 
 snapshot() {
     # shellcheck disable=SC2086  # SNAP is a list of paths
-    tar czf "$OUT/snap.tgz" $SNAP 2>/dev/null
+    tar czf "$OUT/.snap.tmp" $SNAP 2>/dev/null; mv -f "$OUT/.snap.tmp" "$OUT/snap.tgz"
 }
+# a snapshot every SNAP_EVERY s as well: a call cut short by the device's own limit (less device time
+# left than DEADLINE_S) keeps the records up to the last one (a torn last record line is dropped on resume)
+( while sleep "${SNAP_EVERY:-45}"; do snapshot; done ) &
+snapper=$!
+trap 'kill $snapper 2>/dev/null' EXIT
 # the Panda: all three families and every baseline; another arm: its spheres test set, GADGET and Bi-RRT
 envs() { [ "$1" = panda ] && echo all || echo spheres; }
 diff_methods() { [ "$1" = panda ] && echo gadget,gadget_nocbf,mpd || echo gadget; }
