@@ -10,6 +10,11 @@ import pytest  # noqa: E402
 
 from gadget_jax.robot import ROBOT_NAMES, Robot, load_robot  # noqa: E402
 
+# arms for the slow per-arm cross-checks (MJX, MuJoCo's collision verdicts): the Panda and the UR5
+# (the two chain types) run in `make test`, the Gen3 arms' cases in `make test-all`; every arm's FK
+# against MuJoCo's stays in the default suite (test_robot.test_fk_spheres_equals_mujoco)
+ARMS_DEFAULT_SUITE = [pytest.param(n, marks=pytest.mark.slow) if n.startswith("gen3") else n for n in ROBOT_NAMES]
+
 
 @pytest.fixture(scope="session")
 def robots() -> dict[str, Robot]:

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from experiments import bench_sampler
 from gadget_jax.guidance import GuideParams
 from gadget_jax.scene import atomic_write_text
 
 
+@pytest.mark.slow  # ~30 s of compiling for a benchmark harness (make bench), not the planner
 def test_partial_results_are_written_after_each_section(tmp_path):
     """`on_partial` sees the GADGET section, then each variant, before OMPL runs; the result names the
     CPU model, and the writer behind --out (`atomic_write_text`, creating the folder) leaves no

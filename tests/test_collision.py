@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import ARMS_DEFAULT_SUITE
 
 from gadget_jax.collision import (
     HostChecker,
@@ -56,12 +57,12 @@ def test_all_primitive_sdfs_equal_the_single_primitive_ones():
     pos, rot = _random_frames(key, 6)
     half = jax.random.uniform(jax.random.fold_in(key, 2), (6, 3), minval=0.02, maxval=0.3)
     pts = jax.random.uniform(jax.random.fold_in(key, 3), (4, 50, 3), minval=-0.8, maxval=0.8)  # batch dims
-    want = point_box_sdf(pts[..., None, :], pos, rot, half)  # (4, 50, 6)
+    want = jax.jit(point_box_sdf)(pts[..., None, :], pos, rot, half)  # (4, 50, 6); jitted: eager ops cost ~10 s
     assert float(jnp.mean(want < 0)) > 0.01  # some points inside
-    np.testing.assert_allclose(boxes_sdf(pts, pos, rot, half), want, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(boxes_sdf)(pts, pos, rot, half), want, atol=1e-6)
     rad, hl = half[:, 0], half[:, 1]
-    want = point_cylinder_sdf(pts[..., None, :], pos, rot, rad, hl)
-    np.testing.assert_allclose(cylinders_sdf(pts, pos, rot, rad, hl), want, atol=1e-6)
+    want = jax.jit(point_cylinder_sdf)(pts[..., None, :], pos, rot, rad, hl)
+    np.testing.assert_allclose(jax.jit(cylinders_sdf)(pts, pos, rot, rad, hl), want, atol=1e-6)
     # degenerate points (centre, on the axis) keep finite gradients
     for f, args in ((boxes_sdf, (half,)), (cylinders_sdf, (rad, hl))):
         g = jax.grad(lambda x, f=f, args=args: jnp.sum(f(x, pos, rot, *args)))(pos)
@@ -110,7 +111,7 @@ def _parity(robot, scene, num):
     return coll.mean()
 
 
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+@pytest.mark.parametrize("name", ARMS_DEFAULT_SUITE)
 def test_verdicts_and_distances_equal_mujoco(robots, name):
     rates = [_parity(robots[name], generate_scene(family, 11), 60) for family in FAMILIES]
     assert max(rates) > 0.0  # the comparison saw collisions, not only free states

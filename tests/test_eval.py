@@ -235,6 +235,7 @@ def test_diffusion_methods_plumbing(arm2, tmp_path, tiny_checkpoints):
 
 
 
+@pytest.mark.slow  # slow: ~30 s of compiling; --query-batch is the device runs' throughput path (the single-query path stays)
 def test_query_batch_records_match_single_queries_and_time_only_the_first(arm2, tmp_path, tiny_checkpoints):
     """--query-batch: the same verdicts as one query at a time; only problems < timed_first are timed,
     and the aggregate's T comes from them alone."""

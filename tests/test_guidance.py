@@ -193,7 +193,7 @@ def test_reach_candidates_cover_every_centre_within_reach():
     assert not np.any(np.asarray(guidance.reach_candidates(empty, jnp.asarray(q), jnp.asarray(reach))))
 
 
-@pytest.mark.parametrize("alpha", [1.0, 0.2])  # 0.2: the decay term keeps the full pass (same result by construction)
+@pytest.mark.parametrize("alpha", [1.0, pytest.param(0.2, marks=pytest.mark.slow)])  # 0.2: the decay term keeps the full pass (same result by construction)
 def test_pruned_pass_equals_the_full_pass(arm2, alpha):
     """With the reach grid the loss and gradient equal the full pass and the definition, over several
     chunks of candidates (more than PRUNE_CHUNK sphere centres near the voxels) and with NaN padding."""
@@ -296,7 +296,8 @@ def test_self_barrier_matches_the_check_distances(folded_ur5):
         assert np.array_equal(h < -1e-5, d < -1e-5)
 
 
-@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow), (1.0, 1), (1.0, 3)])
+@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow),
+                                            pytest.param(1.0, 1, marks=pytest.mark.slow), (1.0, 3)])
 def test_self_term_matches_the_definition(folded_ur5, alpha, substeps):
     ur5, x_t, x_prev, vox = folded_ur5
     g = G.replace(alpha_cbf=jnp.float32(alpha), lambda_self=jnp.float32(10.0))
@@ -314,6 +315,7 @@ def test_self_term_matches_the_definition(folded_ur5, alpha, substeps):
                                3.0 * loss, rtol=1e-5)
 
 
+@pytest.mark.slow  # lambda_self is off by default; the obstacle barrier's FD test stays in the default suite
 def test_self_grad_matches_finite_differences(folded_ur5):
     ur5, x_t, x_prev, vox = folded_ur5
     g = G.replace(alpha_cbf=jnp.float32(1.0), lambda_self=jnp.float32(1.0))
@@ -325,6 +327,7 @@ def test_self_grad_matches_finite_differences(folded_ur5):
         assert grad[k, j] == pytest.approx(fd, rel=3e-2, abs=1e-7), (k, j)
 
 
+@pytest.mark.slow  # slow: lambda_self is off by default (its definition test stays in the default suite)
 def test_self_steps_unfold_the_arm(folded_ur5):
     ur5, x_t, x_prev, _ = folded_ur5
     empty = VoxelSet.empty(N_MAX)  # no obstacles at all: only the self term acts
@@ -383,8 +386,10 @@ def test_state_reach_relaxes_linearly_to_the_end_clearance(arm2, goal_near_voxel
         np.testing.assert_allclose(r[-1, 3], d[1, 3], atol=1e-6)  # the goal sits exactly on its barrier
 
 
-@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow),  # the decay branch (slow)
-                                            (1.0, 3)])  # the pruned, densified one
+@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow),  # the decay branch
+                                            pytest.param(1.0, 3, marks=pytest.mark.slow)])  # the pruned, densified one
+# (both slow: end_taper is off by default; test_end_relaxation_removes_the_push_from_a_pinned_goal and
+# test_state_reach_relaxes_linearly_to_the_end_clearance stay in the default suite)
 def test_end_relaxed_loss_matches_the_definition(arm2, goal_near_voxel, alpha, substeps):
     x, vox = goal_near_voxel
     x_prev = x.at[1:-1].add(0.05)

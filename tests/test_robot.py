@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import ARMS_DEFAULT_SUITE
 
 from gadget_jax.errors import ConfigurationError, RobotError
 from gadget_jax.robot import (
@@ -45,7 +46,7 @@ def test_fk_spheres_equals_mujoco(robots, name):
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+@pytest.mark.parametrize("name", ARMS_DEFAULT_SUITE)
 def test_mjx_reference_equals_fast_fk(robots, name):
     robot = robots[name]
     qs = random_configs(robot, jax.random.key(1), 4)

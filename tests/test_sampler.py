@@ -116,6 +116,7 @@ def test_cond_only_equals_cfg_weight_zero_and_refuses_a_cfg_weight(tiny_model, a
     assert res.paths.shape == (cfg.num_samples, cfg.model.denoiser.horizon, 2)
 
 
+@pytest.mark.slow  # slow: test_guidance.test_pruned_pass_equals_the_full_pass checks the pruned barrier itself by default
 def test_pruned_cbf_pass_gives_the_same_paths(tiny_model, arm2, voxels, cfg):
     """cbf_prune (the CPU default) pairs only sphere centres near a voxel: the same paths as the full
     pass, with the CBF active (the paths differ from no CBF at all)."""
@@ -403,6 +404,7 @@ def test_smoothed_and_end_relaxed_cbf_keep_the_ends_and_shape_the_paths(tiny_mod
     assert violation(shaped) < 0.75 * violation(plain)  # less than the CBF alone (< 0.5, above): spread, clipped steps
 
 
+@pytest.mark.slow  # slow: check="device" is for GPUs and off by default
 def test_device_check_equals_the_host_check(arm2, one_sphere, voxels):
     """check="device" (one jitted call over a fixed budget of state slots) gives the host two-pass
     check's verdicts on straight, jumpy (a segment over MAX_SUBSTEPS x resolution) and over-budget
