@@ -114,11 +114,30 @@ def bench_host(num: int = 2000) -> dict:
 
     robot = load_robot("panda")
     out = {}
-    for family in ("spheres", "shelf"):
+    rng = np.random.default_rng(3)
+    lim = np.asarray(robot.q_limits, np.float64)
+    for family in ("spheres", "bin", "shelf"):
         hc = HostChecker(robot, generate_scene(family, 0))
         qs = np.asarray(random_configs(robot, jax.random.key(2), num), np.float64)
         r = _time(lambda h=hc, qs=qs: [h.is_valid(q) for q in qs], 3)
-        out[family] = {"us_per_state": r["median_s"] / num * 1e6}
+        # motions as OMPL's planners ask for them: from valid states, 0.3 rad long (30 states at 0.01 rad)
+        starts = qs[[h for h, ok in enumerate(hc.states_valid(qs)) if ok][: num // 10]]
+        step = rng.normal(size=starts.shape)
+        ends = np.clip(starts + 0.3 * step / np.abs(step).max(axis=1, keepdims=True), lim[:, 0], lim[:, 1])
+        c0 = hc.num_checks
+        rm = _time(lambda h=hc, m=(starts, ends): [h.motion_valid(a, b) for a, b in zip(*m)], 3)
+        states = (hc.num_checks - c0) / 4  # the warm-up call and 3 timed calls
+
+        def one_at_a_time(h=hc, m=(starts, ends)):  # the same motions state by state, stopping at the first invalid
+            for a, b in zip(*m):
+                n = max(1, int(np.ceil(np.max(np.abs(b - a)) / h.resolution - 1e-9)))
+                all(h.is_valid(a + (b - a) * (k / n)) for k in range(n + 1))
+
+        rl = _time(one_at_a_time, 3)
+        out[family] = {"us_per_state": r["median_s"] / num * 1e6, "motions": len(starts),
+                       "us_per_motion": rm["median_s"] / len(starts) * 1e6,
+                       "us_per_motion_state_by_state": rl["median_s"] / len(starts) * 1e6,
+                       "motion_us_per_state_checked": rm["median_s"] / states * 1e6}
     return out
 
 

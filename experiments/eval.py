@@ -565,7 +565,10 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     else:
         runner, config = None, {"kind": "ompl", **planner_config(method, s), "seed": s.seed,
                                 "seed_rule": "OMPL's global RNG seeded once per process with seed * 1000003 + its first problem index "
-                                "(so planner runs are not reproducible query by query)", "resolution": s.resolution}
+                                "(so planner runs are not reproducible query by query)", "resolution": s.resolution,
+                                # session 11: HostChecker checks motions in vectorised chunks (the same verdicts,
+                                # 2-5x faster on box scenes): time-capped planners find more, so a new config_id
+                                "checker": "vectorised motions"}
     config = {"method": method, "robot": robot.name, "problem_set": set_id, **config}
     cid = config_id(config)
     accepted = (cid, legacy_config_id(config))

@@ -353,6 +353,9 @@ def reference_check(robot: Robot, scene: Scene, qs, allowed_contacts: tuple[tupl
 # Host-side checker for sampling-based planners
 
 
+MOTION_CHUNK = 16  # states per vectorised pass of HostChecker.motion_valid
+
+
 class HostChecker:
     """Collision checks of single states and short motions with MuJoCo's C kinematics and numpy.
 
@@ -383,13 +386,20 @@ class HostChecker:
         self._cyl = (a.cyl_pos[a.cyl_mask].astype(np.float64), a.cyl_rot[a.cyl_mask].astype(np.float64),
                      a.cyl_size[a.cyl_mask].astype(np.float64))
         self._cyl_keep = ~allow.cylinders[:, a.cyl_mask]
-        # squared overlap thresholds; allowed pairs get -1 so that they never count
+        # every primitive frame in one matmul: local_b = (c - p_b) R_b = c R_b - p_b R_b, with the R_b side
+        # by side (3, 3 nb) and the offsets p_b R_b flattened (3 nb,)
+        self._box_frames = self._frames(*self._box[:2])
+        self._cyl_frames = self._frames(*self._cyl[:2])
+        # squared overlap thresholds (see _overlaps); allowed pairs get -1 so that they never count
+        self._box_r2 = np.where(self._box_keep, self.radii[:, None] ** 2, -1.0)
+        self._cyl_r2 = np.where(self._cyl_keep, self.radii[:, None] ** 2, -1.0)
+        # (S, S) self thresholds: (r_i + r_j)^2 on checked pairs, -1 elsewhere
+        self._self_r2 = np.full((robot.num_spheres, robot.num_spheres), -1.0)
+        self._self_r2[self.pair_i, self.pair_j] = self.pair_r**2
+        self._lo, self._hi = self.lim[:, 0] - 1e-6, self.lim[:, 1] + 1e-6
         self._sph_r2 = np.where(self._sph_keep, (self._sph[None, :, 3] + self.radii[:, None]) ** 2, -1.0)
         self._sph_c = np.ascontiguousarray(self._sph[:, :3])
         self._sph_sq = np.einsum("ij,ij->i", self._sph_c, self._sph_c)
-        # full (S, S) threshold matrix: (r_i + r_j)^2 on checked self pairs, -1 elsewhere
-        self._self_r2 = np.full((robot.num_spheres, robot.num_spheres), -1.0)
-        self._self_r2[self.pair_i, self.pair_j] = self.pair_r**2
 
     def sphere_centres(self, q) -> np.ndarray:
         self.data.qpos[:] = q
@@ -408,51 +418,88 @@ class HostChecker:
             dself = float(np.min(np.linalg.norm(c[self.pair_i] - c[self.pair_j], axis=-1) - self.pair_r))
         return min(d, self._primitive_distance(c)), dself
 
+    @staticmethod
+    def _frames(pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R side by side (3, 3 n), offsets p_b R_b (3 n,)) of n primitive frames (world-from-primitive)."""
+        return (np.ascontiguousarray(rot.transpose(1, 0, 2).reshape(3, -1)),
+                np.einsum("bj,bji->bi", pos, rot).reshape(-1))
+
+    def _local(self, c: np.ndarray, frames: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """Sphere centres c (..., S, 3) in every primitive's frame: (..., S, n, 3)."""
+        r, off = frames
+        return (c @ r - off).reshape(*c.shape[:-1], -1, 3)
+
     def _primitive_distance(self, c: np.ndarray) -> float:
         """Min signed distance of sphere centres c (S, 3) to the boxes and cylinders."""
         d = np.inf
         if len(self._box[0]):
-            pos, rot, half = self._box
-            local = np.einsum("bji,sbj->sbi", rot, c[:, None] - pos[None])
-            qv = np.abs(local) - half[None]
-            ds = np.linalg.norm(np.maximum(qv, 0), axis=-1) + np.minimum(qv.max(-1), 0) - self.radii[:, None]
+            qv = np.abs(self._local(c, self._box_frames)) - self._box[2]
+            ds = (np.sqrt(np.square(np.maximum(qv, 0.0)).sum(-1)) + np.minimum(qv.max(-1), 0.0)
+                  - self.radii[:, None])
             d = min(d, np.min(np.where(self._box_keep, ds, np.inf)))
         if len(self._cyl[0]):
-            pos, rot, size = self._cyl
-            local = np.einsum("bji,sbj->sbi", rot, c[:, None] - pos[None])
-            dd = np.stack([np.linalg.norm(local[..., :2], axis=-1) - size[None, :, 0],
-                           np.abs(local[..., 2]) - size[None, :, 1]], -1)
-            ds = np.minimum(dd.max(-1), 0) + np.linalg.norm(np.maximum(dd, 0), axis=-1) - self.radii[:, None]
+            local = self._local(c, self._cyl_frames)
+            size = self._cyl[2]
+            dr = np.sqrt(np.square(local[..., 0]) + np.square(local[..., 1])) - size[:, 0]
+            dz = np.abs(local[..., 2]) - size[:, 1]
+            ds = (np.minimum(np.maximum(dr, dz), 0.0)
+                  + np.sqrt(np.square(np.maximum(dr, 0.0)) + np.square(np.maximum(dz, 0.0))) - self.radii[:, None])
             d = min(d, np.min(np.where(self._cyl_keep, ds, np.inf)))
         return float(d)
 
+    def _overlaps(self, c: np.ndarray) -> np.ndarray:
+        """(n,) True where the spheres at centres c (n, S, 3) overlap an obstacle they may not touch or
+        a self pair. Squared-distance tests (no square roots but the cylinders' radial one); float64
+        keeps the cancellation error of |a|^2 + |b|^2 - 2 a.b at ~1e-16 m^2."""
+        bad = np.zeros(len(c), bool)
+        sq = np.einsum("nij,nij->ni", c, c)
+        if len(self._sph):  # overlap iff |c - s|^2 < (r + r_s)^2
+            d2 = sq[:, :, None] + self._sph_sq - 2.0 * (c @ self._sph_c.T)
+            bad |= (d2 < self._sph_r2).any(axis=(1, 2))
+        if len(self.pair_i):  # the full (S, S) matrix: one matmul beats gathering the pairs
+            d2 = sq[:, :, None] + sq[:, None, :] - 2.0 * (c @ c.transpose(0, 2, 1))
+            bad |= (d2 < self._self_r2).any(axis=(1, 2))
+        # outside a primitive its signed distance is |max(q, 0)| - r (inside it is negative), so a sphere
+        # overlaps exactly when |max(q, 0)|^2 < r^2 (r > 0); _box_r2 / _cyl_r2 hold -1 where allowed
+        if len(self._box[0]):
+            qv = np.abs(self._local(c, self._box_frames)) - self._box[2]
+            np.maximum(qv, 0.0, out=qv)
+            bad |= (np.einsum("nsbi,nsbi->nsb", qv, qv) < self._box_r2).any(axis=(1, 2))
+        if len(self._cyl[0]):
+            local = self._local(c, self._cyl_frames)
+            size = self._cyl[2]
+            dr = np.maximum(np.sqrt(np.square(local[..., 0]) + np.square(local[..., 1])) - size[:, 0], 0.0)
+            dz = np.maximum(np.abs(local[..., 2]) - size[:, 1], 0.0)
+            bad |= (dr * dr + dz * dz < self._cyl_r2).any(axis=(1, 2))
+        return bad
+
+    def states_valid(self, qs) -> np.ndarray:
+        """(n,) bool for states qs (n, dof): within limits and collision-free (`is_valid` of each, in
+        one vectorised pass after MuJoCo's kinematics of each state)."""
+        qs = np.asarray(qs, np.float64).reshape(-1, self.robot.dof)
+        self.num_checks += len(qs)
+        ok = ((qs >= self._lo) & (qs <= self._hi)).all(axis=1)
+        if not ok.any():
+            return ok
+        c = np.zeros((len(qs), len(self.geom_ids), 3))  # out-of-limit states keep zeros: invalid anyway
+        for k, q in enumerate(qs):
+            if ok[k]:
+                c[k] = self.sphere_centres(q)
+        return ok & ~self._overlaps(c)
+
     def is_valid(self, q) -> bool:
         """True if q is within limits and collision-free (same verdict as `check_paths`)."""
-        self.num_checks += 1
-        q = np.asarray(q, np.float64)
-        if np.any(q < self.lim[:, 0] - 1e-6) or np.any(q > self.lim[:, 1] + 1e-6):
-            return False
-        c = self.sphere_centres(q)
-        # squared-distance tests as |a|^2 + |b|^2 - 2 a.b (one small matmul each; float64 keeps the
-        # cancellation error ~1e-16 m^2): overlap iff |c1 - c2|^2 < (r1 + r2)^2
-        sq = np.einsum("ij,ij->i", c, c)
-        if len(self._sph):
-            d2 = sq[:, None] + self._sph_sq[None, :] - 2.0 * (c @ self._sph_c.T)
-            if (d2 < self._sph_r2).any():
-                return False
-        if len(self.pair_i):
-            d2 = sq[:, None] + sq[None, :] - 2.0 * (c @ c.T)
-            if (d2 < self._self_r2).any():
-                return False
-        return not ((len(self._box[0]) or len(self._cyl[0])) and self._primitive_distance(c) < 0.0)
+        return bool(self.states_valid(q)[0])
 
     def motion_valid(self, q0, q1) -> bool:
         """True if every state on the straight joint-space segment q0 -> q1 (checked at
-        `resolution`, endpoints included) is valid."""
+        `resolution`, endpoints included) is valid. States go through `states_valid` in chunks of
+        `MOTION_CHUNK`, from q0, stopping at the first chunk with an invalid state."""
         q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
         n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / self.resolution - 1e-9))
-        for k in range(n + 1):
-            if not self.is_valid(q0 + (q1 - q0) * (k / n)):
+        for lo in range(0, n + 1, MOTION_CHUNK):
+            f = np.arange(lo, min(lo + MOTION_CHUNK, n + 1)) / n
+            if not self.states_valid(q0 + (q1 - q0) * f[:, None]).all():
                 return False
         return True
 

@@ -190,6 +190,40 @@ def test_host_checker_equals_check_paths(panda):
     np.testing.assert_allclose(d[:, 1], np.asarray(dself).min(1), atol=1e-5)
 
 
+def test_host_checker_batches_states_and_chunks_motions(panda):
+    """states_valid (one vectorised pass) equals check_paths' waypoint verdicts on a scene with every
+    obstacle type and an allowed contact, out-of-limit states included; motion_valid (chunks of
+    MOTION_CHUNK states) equals every interpolated state's is_valid, over motions of 1 to 5 chunks."""
+    from gadget_jax.collision import MOTION_CHUNK
+
+    base = generate_scene("bin", 4).obstacles
+    scene = parse_scene({"obstacles": [
+        {"type": "cylinder", "name": "post", "position": [0.45, -0.2, 0.35], "quaternion": [0.9239, 0.3827, 0.0, 0.0],
+         "radius": 0.06, "half_length": 0.25},
+        {"type": "sphere", "name": "ball", "position": [0.3, 0.35, 0.55], "radius": 0.12}]})
+    scene = type(scene)(base + scene.obstacles)
+    allowed = (("link7", "ball"),)
+    hc = HostChecker(panda, scene, allowed)
+    lim = np.asarray(panda.q_limits)
+    qs = np.asarray(random_configs(panda, jax.random.key(9), 400), np.float64)
+    qs[::50, 0] = lim[0, 1] + 0.01  # out of limits
+    got = hc.states_valid(qs)
+    assert 0.2 < got.mean() < 0.9 and not got[::50].any()
+    res = check_paths(panda, scene, qs[:, None, :], allowed_contacts=allowed)
+    np.testing.assert_array_equal(~got, res.waypoint_collision[:, 0] | ~res.within_limits)
+    assert [hc.is_valid(q) for q in qs[:40]] == got[:40].tolist()
+    rng = np.random.default_rng(2)
+    verdicts = []
+    for k in range(40):
+        q0 = qs[k] if got[k] else qs[np.flatnonzero(got)[k]]
+        q1 = np.clip(q0 + rng.normal(0, 0.01 * MOTION_CHUNK * (1 + k % 5) / 2, panda.dof), lim[:, 0], lim[:, 1])
+        n = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / hc.resolution - 1e-9)))
+        want = all(hc.is_valid(q0 + (q1 - q0) * (i / n)) for i in range(n + 1))
+        assert hc.motion_valid(q0, q1) == want, k
+        verdicts.append(want)
+    assert 0 < sum(verdicts) < len(verdicts)  # both outcomes occur
+
+
 def test_check_paths_bad_input(arm2, one_sphere):
     with pytest.raises(ConfigurationError, match="expected shape"):
         check_paths(arm2, one_sphere, np.zeros((2, 5, 3)))
