@@ -12,7 +12,9 @@
 # ROBOTS (default panda): the Panda runs every family with gadget,gadget_nocbf,mpd and birrt,bitstar; the
 # zero-shot arms (gen3_7dof gen3_6dof ur5) run their spheres test set with gadget and birrt, the arms of one
 # round one after another. EVAL_OUT (default results/eval): where the records go (another preset needs its
-# own folder); OMPL=0 skips the planners; LOGDIR (default logs); SNAP: what $OUT/snap.tgz holds (default
+# own folder); OMPL=0 skips the planners (their rounds pass --restart-stale: records of an older planner
+# configuration, e.g. session 10's state-by-state motion checks, move aside and the baselines run again);
+# LOGDIR (default logs); SNAP: what $OUT/snap.tgz holds (default
 # "$EVAL_OUT results/device $LOGDIR").
 #
 #   ROBOTS="gen3_7dof gen3_6dof ur5" LOGDIR=logs_arms bash experiments/device_eval.sh
@@ -63,7 +65,7 @@ ompl_methods() { [ "$1" = panda ] && echo birrt,bitstar || echo birrt; }
         for robot in $ROBOTS; do
             JAX_PLATFORMS=cpu python3 -m experiments.eval --robot "$robot" --env "$(envs "$robot")" \
                 --method "$(ompl_methods "$robot")" --n "$n" --workers "$WORKERS" --out "$EVAL_OUT" \
-                --no-plot --quiet >> "$LOGDIR/eval_ompl.log" 2>&1
+                --restart-stale --no-plot --quiet >> "$LOGDIR/eval_ompl.log" 2>&1
             echo "ompl round $robot n=$n ended at $((SECONDS - t0)) s" >> "$LOGDIR/eval_ompl.log"
         done
     done

@@ -526,7 +526,8 @@ def _planner_outcomes(robot: Robot, problems: list[Problem], todo: list[int], me
 
 def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: pathlib.Path, s: EvalSettings, *,
                set_id: str, workers: int = 1, fresh: bool = False, progress: bool = True,
-               stop_after: int | None = None, query_batch: int = 1, timed_first: int = 100) -> dict[str, Any]:
+               stop_after: int | None = None, query_batch: int = 1, timed_first: int = 100,
+               restart_stale: bool = False) -> dict[str, Any]:
     """Evaluate one method on `problems`, appending to ``out_dir/<method>.jsonl``; resumes.
 
     Args:
@@ -538,6 +539,8 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         set_id: identifies the problem set (file hash): records of another set are not mixed in.
         workers: processes for the planners.
         fresh: delete existing records first.
+        restart_stale: existing records made with another configuration or problem set are moved aside
+            (to ``<method>.<their config_id>.stale.jsonl``) and the run starts over, instead of an error.
         progress: print progress.
         stop_after: stop after this many new records (tests: a simulated kill).
         query_batch: diffusion methods: problems with index >= `timed_first` run this many at a time
@@ -573,6 +576,13 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     cid = config_id(config)
     accepted = (cid, legacy_config_id(config))
     done = read_records(path, repair=True)
+    stale = next((r.get("config_id") for r in done if r.get("config_id") not in accepted), None)
+    if stale is not None and restart_stale:
+        aside = out_dir / f"{method}.{stale}.stale.jsonl"
+        os.replace(path, aside)  # kept, not deleted: a stale set is still a result of its own configuration
+        if progress:
+            print(f"[eval] {path}: records of another configuration ({stale}) moved to {aside.name}; starting over")
+        done = []
     for r in done:
         if r.get("config_id") not in accepted:
             raise GadgetError(f"{path} holds records made with another configuration or problem set "
@@ -917,6 +927,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="with --query-batch > 1: problems 0..N-1 still run one at a time and give the T statistics")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/eval"))
     ap.add_argument("--fresh", action="store_true", help="discard existing records of the selected runs")
+    ap.add_argument("--restart-stale", action="store_true",
+                    help="records made with another configuration are moved aside (<method>.<config_id>.stale.jsonl) "
+                         "and the run starts over (default: an error)")
     ap.add_argument("--aggregate-only", action="store_true",
                     help="run nothing: aggregate the records on disk into the summary, table and chart")
     ap.add_argument("--no-plot", action="store_true")
@@ -942,7 +955,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return evaluate(a.robot, problem_sets(a.robot, a.env, a.problems, a.name), methods, a.n, s, a.out,
                     workers=a.workers, fresh=a.fresh and not a.aggregate_only, plot=not a.no_plot,
                     progress=not a.quiet, stop_after=0 if a.aggregate_only else None,
-                    query_batch=a.query_batch, timed_first=a.timed_first, command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
+                    query_batch=a.query_batch, timed_first=a.timed_first, restart_stale=a.restart_stale, command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
 
 
 def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:
@@ -969,12 +982,13 @@ def apply_settings_file(s: EvalSettings, path: pathlib.Path) -> EvalSettings:
 def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: list[str], n: int, s: EvalSettings,
              out: pathlib.Path, *, workers: int = 1, fresh: bool = False, plot: bool = True, progress: bool = True,
              command: str = "", stop_after: int | None = None, robot: Robot | None = None, query_batch: int = 1,
-             timed_first: int = 100) -> dict[str, Any]:
+             timed_first: int = 100, restart_stale: bool = False) -> dict[str, Any]:
     """Run `methods` on the first `n` problems of each set, then aggregate (see the module docstring).
 
     Args:
         robot: the loaded arm named `robot_name`, to reuse (a freshly loaded `Robot` is a new static
             pytree field, so the jitted sampler would compile again); None loads it.
+        restart_stale: see `run_method`.
 
     Returns:
         The merged summary (also written to ``out``).
@@ -996,6 +1010,7 @@ def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: lis
         for m in methods:
             t0 = time.perf_counter()
             config = run_method(m, robot, problems, env_dir, s, set_id=sid, workers=workers, fresh=fresh,
+                                restart_stale=restart_stale and stop_after != 0,
                                 progress=progress, stop_after=stop_after, query_batch=query_batch,
                                 timed_first=timed_first)
             records = load_method_records(env_dir, m, len(problems))

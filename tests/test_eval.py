@@ -77,6 +77,18 @@ def test_other_config_is_refused_and_fresh_restarts(arm2, tmp_path):
         ev.run_method("linear", arm2, probs, tmp_path, S, set_id="other problems", progress=False)
     ev.run_method("linear", arm2, probs, tmp_path, S, set_id="other problems", progress=False, fresh=True)
     assert len(ev.read_records(tmp_path / "linear.jsonl")) == 2
+    # restart_stale: the other configuration's records move aside intact and the run starts over; a
+    # second run of the same configuration then resumes (nothing moved, nothing appended)
+    st = tmp_path / "stale"
+    st.mkdir()
+    (st / "linear.jsonl").write_bytes(before := (tmp_path / "linear.jsonl").read_bytes())
+    old_id = ev.read_records(st / "linear.jsonl")[0]["config_id"]
+    ev.run_method("linear", arm2, probs, st, S, set_id="third problems", progress=False, restart_stale=True)
+    assert (st / f"linear.{old_id}.stale.jsonl").read_bytes() == before
+    new = ev.read_records(st / "linear.jsonl")
+    assert len(new) == 2 and all(r["config_id"] != old_id for r in new)
+    ev.run_method("linear", arm2, probs, st, S, set_id="third problems", progress=False, restart_stale=True)
+    assert ev.read_records(st / "linear.jsonl") == new and len(list(st.glob("*.stale.jsonl"))) == 1
     # records timed on another machine are not resumed (but can be summarised)
     f = tmp_path / "linear.jsonl"
     f.write_text(f.read_text().replace(ev.device_tag("linear"), "another machine"))
