@@ -488,8 +488,13 @@ class HostChecker:
         return ok & ~self._overlaps(c)
 
     def is_valid(self, q) -> bool:
-        """True if q is within limits and collision-free (same verdict as `check_paths`)."""
-        return bool(self.states_valid(q)[0])
+        """True if q is within limits and collision-free (same verdict as `check_paths`): `states_valid`
+        of one state, without its batching (OMPL's state sampler calls this once per sample)."""
+        self.num_checks += 1
+        q = np.asarray(q, np.float64)
+        if (q < self._lo).any() or (q > self._hi).any():
+            return False
+        return not self._overlaps(self.sphere_centres(q)[None])[0]
 
     def motion_valid(self, q0, q1) -> bool:
         """True if every state on the straight joint-space segment q0 -> q1 (checked at
