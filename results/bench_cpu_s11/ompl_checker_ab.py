@@ -1,12 +1,28 @@
-import sys, time, json, numpy as np
+"""Planner A/B of the OMPL validity checker (session 11), run once per checkout.
+
+    PYTHONPATH=<checkout> python results/bench_cpu_s11/ompl_checker_ab.py <tag> [first] [count]
+
+RRTConnect (10 s cap) and BIT* (1 s) without simplification on Panda test problems first..first+count-1
+of each family (default 400, 30): share solved, median solve time and median state checks. Prints one line
+per family and planner (ompl_checker_ab.txt: 400, 10; ompl_checker_ab30.txt: 400, 30).
+"""
+
+import sys
+
+import numpy as np
+
 from gadget_jax.planners import plan_ompl
 from gadget_jax.robot import load_robot
 from gadget_jax.scene import load_problems
+
+tag = sys.argv[1]
+first, count = (int(a) for a in (sys.argv[2:4] + ["400", "30"][len(sys.argv[2:4]):]))
 robot = load_robot("panda")
-out = {}
 for fam in ("shelf", "bin", "spheres"):
-    probs = load_problems(f"data/testsets/panda_{fam}.json")[400:410]   # beyond the first 400 (not used for tuning)
-    for planner, tl in (("rrtconnect", 10.0), ("bitstar", 1.0)):
-        rs = [plan_ompl(robot, p.scene, p.q_start, p.q_goal, planner, time_limit=tl, allowed_contacts=p.allowed_contacts, seed=0 if k == 0 else None, simplify=False) for k, p in enumerate(probs)]
-        out[f"{fam}/{planner}"] = {"sr": float(np.mean([r.success for r in rs])), "solve_med": float(np.median([r.solve_time for r in rs])), "checks_med": float(np.median([r.num_checks for r in rs]))}
-        print(sys.argv[1], fam, planner, out[f"{fam}/{planner}"], flush=True)
+    probs = load_problems(f"data/testsets/panda_{fam}.json")[first:first + count]
+    for planner, limit in (("rrtconnect", 10.0), ("bitstar", 1.0)):
+        rs = [plan_ompl(robot, p.scene, p.q_start, p.q_goal, planner, time_limit=limit, allowed_contacts=p.allowed_contacts,
+                        seed=0 if k == 0 else None, simplify=False) for k, p in enumerate(probs)]
+        row = {"sr": float(np.mean([r.success for r in rs])), "solve_med": float(np.median([r.solve_time for r in rs])),
+               "checks_med": float(np.median([r.num_checks for r in rs]))}
+        print(tag, fam, planner, row, flush=True)
