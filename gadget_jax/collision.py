@@ -492,7 +492,7 @@ class HostChecker:
         of one state, without its batching (OMPL's state sampler calls this once per sample)."""
         self.num_checks += 1
         q = np.asarray(q, np.float64)
-        if (q < self._lo).any() or (q > self._hi).any():
+        if not ((q >= self._lo) & (q <= self._hi)).all():  # written so that NaN fails, as in states_valid
             return False
         return not self._overlaps(self.sphere_centres(q)[None])[0]
 

@@ -212,6 +212,8 @@ def test_host_checker_batches_states_and_chunks_motions(panda):
     res = check_paths(panda, scene, qs[:, None, :], allowed_contacts=allowed)
     np.testing.assert_array_equal(~got, res.waypoint_collision[:, 0] | ~res.within_limits)
     assert [hc.is_valid(q) for q in qs[:40]] == got[:40].tolist()
+    nan = np.where(np.arange(panda.dof) == 2, np.nan, qs[got][0])
+    assert not hc.is_valid(nan) and not hc.states_valid(nan[None])[0]  # NaN is never valid
     rng = np.random.default_rng(2)
     verdicts = []
     for k in range(40):
