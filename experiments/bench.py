@@ -130,8 +130,7 @@ def bench_host(num: int = 2000) -> dict:
 
         def one_at_a_time(h=hc, m=(starts, ends)):  # the same motions state by state, stopping at the first invalid
             for a, b in zip(*m):
-                n = max(1, int(np.ceil(np.max(np.abs(b - a)) / h.resolution - 1e-9)))
-                all(h.is_valid(a + (b - a) * (k / n)) for k in range(n + 1))
+                all(h.is_valid(q) for q in h.motion_states(a, b))
 
         rl = _time(one_at_a_time, 3)
         out[family] = {"us_per_state": r["median_s"] / num * 1e6, "motions": len(starts),

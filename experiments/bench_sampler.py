@@ -113,7 +113,7 @@ def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, pla
         ok.append(res.success)
         for k in parts:
             parts[k].append(res.timings[k] if k != "other_s" else  # plan's own bookkeeping and the bench's call
-                            dt - sum(res.timings[j] for j in ("ends_s", "ik_s", "voxelize_s", "sample_s", "check_s")))
+                            dt - sum(v for j, v in res.timings.items() if j != "total_s"))
         if res.success:
             lengths.append(res.path_length)
             clear.append(res.clearance)

@@ -429,19 +429,27 @@ class HostChecker:
         r, off = frames
         return (c @ r - off).reshape(*c.shape[:-1], -1, 3)
 
+    def _box_excess(self, c: np.ndarray) -> np.ndarray:
+        """|local| - half of sphere centres c (..., S, 3) in every box's frame: (..., S, nb, 3)."""
+        return np.abs(self._local(c, self._box_frames)) - self._box[2]
+
+    def _cyl_excess(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(radial, axial) excess of sphere centres c (..., S, 3) over every cylinder: two (..., S, nc)."""
+        local = self._local(c, self._cyl_frames)
+        size = self._cyl[2]
+        return (np.sqrt(np.square(local[..., 0]) + np.square(local[..., 1])) - size[:, 0],
+                np.abs(local[..., 2]) - size[:, 1])
+
     def _primitive_distance(self, c: np.ndarray) -> float:
         """Min signed distance of sphere centres c (S, 3) to the boxes and cylinders."""
         d = np.inf
         if len(self._box[0]):
-            qv = np.abs(self._local(c, self._box_frames)) - self._box[2]
+            qv = self._box_excess(c)
             ds = (np.sqrt(np.square(np.maximum(qv, 0.0)).sum(-1)) + np.minimum(qv.max(-1), 0.0)
                   - self.radii[:, None])
             d = min(d, np.min(np.where(self._box_keep, ds, np.inf)))
         if len(self._cyl[0]):
-            local = self._local(c, self._cyl_frames)
-            size = self._cyl[2]
-            dr = np.sqrt(np.square(local[..., 0]) + np.square(local[..., 1])) - size[:, 0]
-            dz = np.abs(local[..., 2]) - size[:, 1]
+            dr, dz = self._cyl_excess(c)
             ds = (np.minimum(np.maximum(dr, dz), 0.0)
                   + np.sqrt(np.square(np.maximum(dr, 0.0)) + np.square(np.maximum(dz, 0.0))) - self.radii[:, None])
             d = min(d, np.min(np.where(self._cyl_keep, ds, np.inf)))
@@ -462,14 +470,10 @@ class HostChecker:
         # outside a primitive its signed distance is |max(q, 0)| - r (inside it is negative), so a sphere
         # overlaps exactly when |max(q, 0)|^2 < r^2 (r > 0); _box_r2 / _cyl_r2 hold -1 where allowed
         if len(self._box[0]):
-            qv = np.abs(self._local(c, self._box_frames)) - self._box[2]
-            np.maximum(qv, 0.0, out=qv)
+            qv = np.maximum(self._box_excess(c), 0.0)
             bad |= (np.einsum("nsbi,nsbi->nsb", qv, qv) < self._box_r2).any(axis=(1, 2))
         if len(self._cyl[0]):
-            local = self._local(c, self._cyl_frames)
-            size = self._cyl[2]
-            dr = np.maximum(np.sqrt(np.square(local[..., 0]) + np.square(local[..., 1])) - size[:, 0], 0.0)
-            dz = np.maximum(np.abs(local[..., 2]) - size[:, 1], 0.0)
+            dr, dz = (np.maximum(e, 0.0) for e in self._cyl_excess(c))
             bad |= (dr * dr + dz * dz < self._cyl_r2).any(axis=(1, 2))
         return bad
 
@@ -496,17 +500,18 @@ class HostChecker:
             return False
         return not self._overlaps(self.sphere_centres(q)[None])[0]
 
-    def motion_valid(self, q0, q1) -> bool:
-        """True if every state on the straight joint-space segment q0 -> q1 (checked at
-        `resolution`, endpoints included) is valid. States go through `states_valid` in chunks of
-        `MOTION_CHUNK`, from q0, stopping at the first chunk with an invalid state."""
+    def motion_states(self, q0, q1) -> np.ndarray:
+        """The states `motion_valid` checks on the straight segment q0 -> q1: (n + 1, dof), endpoints
+        included, no joint stepping more than `resolution`."""
         q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
         n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / self.resolution - 1e-9))
-        for lo in range(0, n + 1, MOTION_CHUNK):
-            f = np.arange(lo, min(lo + MOTION_CHUNK, n + 1)) / n
-            if not self.states_valid(q0 + (q1 - q0) * f[:, None]).all():
-                return False
-        return True
+        return q0 + (q1 - q0) * (np.arange(n + 1) / n)[:, None]
+
+    def motion_valid(self, q0, q1) -> bool:
+        """True if every state of `motion_states(q0, q1)` is valid. They go through `states_valid` in
+        chunks of `MOTION_CHUNK`, from q0, stopping at the first chunk with an invalid state."""
+        states = self.motion_states(q0, q1)
+        return all(self.states_valid(states[lo:lo + MOTION_CHUNK]).all() for lo in range(0, len(states), MOTION_CHUNK))
 
     def path_valid(self, path) -> bool:
         """True if every waypoint and every segment of a (T, nq) path is valid at `resolution`."""

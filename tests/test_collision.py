@@ -219,7 +219,10 @@ def test_host_checker_batches_states_and_chunks_motions(panda):
     for k in range(40):
         q0 = qs[k] if got[k] else qs[np.flatnonzero(got)[k]]
         q1 = np.clip(q0 + rng.normal(0, 0.01 * MOTION_CHUNK * (1 + k % 5) / 2, panda.dof), lim[:, 0], lim[:, 1])
-        n = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / hc.resolution - 1e-9)))
+        n = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / hc.resolution - 1e-9)))  # written out: the oracle
+        states = hc.motion_states(q0, q1)
+        assert len(states) == n + 1 and np.max(np.abs(np.diff(states, axis=0))) <= hc.resolution + 1e-12
+        np.testing.assert_allclose(states[[0, -1]], [q0, q1], atol=1e-12)
         want = all(hc.is_valid(q0 + (q1 - q0) * (i / n)) for i in range(n + 1))
         assert hc.motion_valid(q0, q1) == want, k
         verdicts.append(want)
