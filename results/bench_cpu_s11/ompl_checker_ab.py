@@ -16,7 +16,8 @@ from gadget_jax.robot import load_robot
 from gadget_jax.scene import load_problems
 
 tag = sys.argv[1]
-first, count = (int(a) for a in (sys.argv[2:4] + ["400", "30"][len(sys.argv[2:4]):]))
+first = int(sys.argv[2]) if len(sys.argv) > 2 else 400
+count = int(sys.argv[3]) if len(sys.argv) > 3 else 30
 robot = load_robot("panda")
 for fam in ("shelf", "bin", "spheres"):
     probs = load_problems(f"data/testsets/panda_{fam}.json")[first:first + count]
