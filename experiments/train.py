@@ -30,6 +30,12 @@ False: no encoder, context from start and goal only), the prior of the MPD basel
 
     python -m experiments.train --data data/train --out checkpoints/mpd_panda --preset small --no-scene
 
+`--init-from <checkpoint>` fine-tunes: a fresh run whose weights start from that GADGET checkpoint's EMA
+weights (same model config) instead of a random init, e.g. the shipped sphere model on a mixed set:
+
+    python -m experiments.train --data data/train_mixed --out runs/gadget_mixed_ft --preset small \
+        --init-from checkpoints/gadget_panda --batch 128 --steps 2000 --lr 2e-4
+
 Presets (model + training): `small` for CPU (`make train`; ~0.5 s per batch of 64 on 2 cores, 2000
 steps by default), `full` for a GPU, `tiny` for tests. The horizon T and the point count N_max are
 taken from the dataset, the joint limits from `--robot`.
@@ -60,6 +66,7 @@ from gadget_jax.checkpoint import (
     restore_train_state,
     save,
 )
+from gadget_jax.checkpoint import load as load_checkpoint
 from gadget_jax.config import ModelConfig, TrainConfig, to_dict
 from gadget_jax.data import Batcher, Dataset, check_dataset, load_shards
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError
@@ -213,7 +220,8 @@ def plot_curves(csv_path: pathlib.Path, png_path: pathlib.Path, loss_title: str 
 
 
 def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str | os.PathLike, *,
-        progress: bool = True, require_resume: bool = False, stop_after: int | None = None) -> dict:
+        progress: bool = True, require_resume: bool = False, stop_after: int | None = None,
+        init_from: str | os.PathLike | None = None) -> dict:
     """Train (or resume) into `out_dir`. See the module docstring for what is written.
 
     Args:
@@ -225,6 +233,9 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
         require_resume: raise CheckpointError if there is no checkpoint to resume from.
         stop_after: stop once this many steps are done, without a final checkpoint (simulates a kill;
             used by the resume tests).
+        init_from: fine-tune: a GADGET checkpoint (run dir, its checkpoints/ or a step dir) whose EMA
+            weights start a fresh run instead of a random init; its ModelConfig must equal `cfg`. Used only
+            when `out_dir` holds no checkpoint yet (a resumed run continues from its own).
 
     Returns:
         Summary dict: start_step, end_step, last logged loss, parameter count, and the median over
@@ -232,7 +243,7 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
 
     Raises:
         ConfigurationError: batch not divisible by the device count, or data not matching the model.
-        CheckpointError: a checkpoint in `out_dir` saved with a different ModelConfig.
+        CheckpointError: a checkpoint in `out_dir` (or `init_from`) saved with a different ModelConfig.
         DatasetError: missing or malformed shards.
     """
     out = pathlib.Path(out_dir)
@@ -248,6 +259,11 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
         raise CheckpointError(f"--resume given but there is no finished checkpoint in {ckpt_dir}")
     if start is not None:  # a config mismatch is the most useful error: report it before anything else
         check_config(api.read_config(ckpt_dir), cfg, str(ckpt_dir / str(start)))
+    if init_from is not None and api.name != "gadget":
+        raise ConfigurationError(f"init_from (fine-tuning) is for GADGET checkpoints, not for model {api.name!r}")
+    init_params = None
+    if init_from is not None and start is None:
+        init_params, _ = load_checkpoint(init_from, expected_cfg=cfg)  # CheckpointError names the differing fields
     ds = data if isinstance(data, Dataset) else load_shards(data)
     check_dataset(ds, *api.dims(cfg), np.asarray(cfg.q_limits))
     curve_title = (f"{api.name}: {ds.num_examples} training trajectories, batch {tcfg.batch_size}, "
@@ -259,6 +275,8 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
     if start is not None:
         state = api.restore_train_state(ckpt_dir, cfg, tcfg, sharding=replicated)
         start = int(jax.device_get(state.step))
+    elif init_params is not None:
+        state = jax.device_put(init_train_state(cfg, tcfg, params=init_params), replicated)
     else:
         state = jax.device_put(api.init_train_state(cfg, tcfg), replicated)
     start_step = start or 0
@@ -267,8 +285,11 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
     if lead:
         record = {"model_family": api.name, "model": to_dict(cfg), "train": to_dict(tcfg), "devices": num_dev,
                   "data": "<in memory>" if isinstance(data, Dataset) else str(data)}
+        if init_from is not None:
+            record["init_from"] = str(init_from)
         (out / "config.json").write_text(json.dumps(record, indent=1))
-        what = f"resuming at step {start_step}" if start is not None else "starting"
+        what = (f"resuming at step {start_step}" if start is not None
+                else f"fine-tuning {init_from}" if init_from is not None else "starting")
         print(f"[train] {api.name} {what}: {param_count(state.params) / 1e6:.2f}M params, {ds.num_examples} trajectories "
               f"({ds.num_shards} shards), batch {tcfg.batch_size} over {num_dev} x {jax.devices()[0].device_kind}, "
               f"{tcfg.num_steps} steps -> {out}", flush=True)
@@ -347,6 +368,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-scene", action="store_true",
                     help="no scene conditioning: context from (q_start, q_goal) only (the MPD baseline's prior)")
     ap.add_argument("--resume", action="store_true", help="require a checkpoint in --out to resume from")
+    ap.add_argument("--init-from", type=pathlib.Path, default=None,
+                    help="fine-tune: start from this GADGET checkpoint's EMA weights (same model config; "
+                         "e.g. checkpoints/gadget_panda) instead of a random init")
     ap.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
@@ -365,7 +389,10 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         cfg, tcfg = baseline_configs_for(a.model, a.preset, a.robot, ds.horizon, ds.num_points, **overrides)
         default_out = pathlib.Path("runs") / f"{a.model}_{a.preset}"
-    return run(cfg, tcfg, ds, a.out or default_out, progress=not a.no_progress, require_resume=a.resume)
+    if a.init_from is not None and a.model != "gadget":
+        ap.error(f"--init-from is a GADGET option, not for --model {a.model}")
+    return run(cfg, tcfg, ds, a.out or default_out, progress=not a.no_progress, require_resume=a.resume,
+               init_from=a.init_from)
 
 
 if __name__ == "__main__":

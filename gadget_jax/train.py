@@ -105,14 +105,20 @@ def _add_masked_decayed_weights(weight_decay: float, mask: np.ndarray) -> optax.
     return optax.GradientTransformation(init, update)
 
 
-def init_train_state(cfg: ModelConfig, tcfg: TrainConfig) -> TrainState:
+def init_train_state(cfg: ModelConfig, tcfg: TrainConfig, params: Any = None) -> TrainState:
     """Fresh training state from `tcfg.seed` (parameters, EMA copy, optimiser state, base key).
 
     Not jitted as a whole: it calls the jitted `init_params` (compiled once per ModelConfig and shared
     with every other caller) and a small jitted optimiser init.
+
+    Args:
+        params: start from these parameters instead of a random init (fine-tuning: e.g. the EMA weights
+            of a shipped checkpoint, loaded with `checkpoint.load` for the same `cfg`); the EMA copy
+            starts from them too, the optimiser state and step are fresh.
     """
     init_key, rng = jax.random.split(jax.random.key(tcfg.seed))
-    params = init_params(cfg, init_key)
+    if params is None:
+        params = init_params(cfg, init_key)
     opt_state = jax.jit(make_optimizer(tcfg, params).init)(params)
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, ema_params=params, opt_state=opt_state,
                       rng=jax.random.key_data(rng))

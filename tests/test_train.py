@@ -7,6 +7,8 @@ since resuming replays the same data order and per-step keys through the same co
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import pathlib
 import signal
@@ -87,6 +89,23 @@ def test_resume_with_another_model_config_raises(uninterrupted, data_dir):
     with pytest.raises(CheckpointError, match=r"denoiser\.horizon: 16 != 32"):
         run(other, TCFG, load_shards(data_dir), out, progress=False)
     assert (out / "metrics.csv").read_text() == before  # nothing touched
+
+
+def test_init_from_fine_tunes_the_checkpoint_weights(uninterrupted, data_dir, tmp_path):
+    """--init-from: the run starts at the trained loss (not an untrained net's ~1), and its record names
+    the source; a checkpoint of another model config is refused before anything is written."""
+    src, _ = uninterrupted
+    trained = read_metrics(src / "metrics.csv")["loss"]
+    tcfg = dataclasses.replace(TCFG, num_steps=20, save_every=20)
+    out = tmp_path / "ft"
+    summary = run(CFG, tcfg, load_shards(data_dir), out, progress=False, init_from=src)
+    first = read_metrics(out / "metrics.csv")["loss"][0]
+    assert first < 0.5 * trained[0] and first < 2.0 * trained[-3:].mean(), (first, trained[0], trained[-3:])
+    assert summary["start_step"] == 0 and summary["end_step"] == 20
+    assert json.loads((out / "config.json").read_text())["init_from"] == str(src)
+    with pytest.raises(CheckpointError, match=r"denoiser\.horizon: 16 != 32"):
+        run(CFG.with_horizon(32), tcfg, load_shards(data_dir), tmp_path / "other", progress=False, init_from=src)
+    assert not (tmp_path / "other").exists()
 
 
 def test_require_resume_without_checkpoint_raises(data_dir, tmp_path):
