@@ -430,6 +430,12 @@ class NumpyHostChecker:
             dself = float(np.min(np.linalg.norm(c[self.pair_i] - c[self.pair_j], axis=-1) - self.pair_r))
         return min(d, self._primitive_distance(c)), dself
 
+    def scene_distances(self, qs) -> np.ndarray:
+        """(n,) min scene distance (m) of states qs (n, dof): `distances(q)[0]` of each (the compiled
+        `HostChecker` computes them in one loop)."""
+        qs = np.asarray(qs, np.float64).reshape(-1, self.robot.dof)
+        return np.array([self.distances(q)[0] for q in qs], np.float64)
+
     @staticmethod
     def _frames(pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(R side by side (3, 3 n), offsets p_b R_b (3 n,)) of n primitive frames (world-from-primitive)."""

@@ -13,6 +13,8 @@ computes it; tested equal to it to 1e-9 m), then overlap tests in float64 that s
 overlap: obstacle spheres (|c - s|^2 < (r + r_s)^2), boxes and cylinders (behind a bounding-sphere cull,
 the squared excess of the centre over the primitive in its frame < r^2, as `NumpyHostChecker._overlaps`),
 then the self pairs. A motion is interpolated inside the compiled code, so no Python runs per state.
+`scene_distances` gives many states' minimum signed distance to the obstacles (`NumpyHostChecker.distances`'
+scene distance, the same allowed contacts; tested equal to 1e-9 m) in one compiled loop.
 
 numba is a pinned dependency. Without it (e.g. a machine that installs only some carried wheels),
 `HostChecker` is `NumpyHostChecker` and importing this module warns once (RuntimeWarning): the same
@@ -289,6 +291,81 @@ def _motion(q0, q1, resolution, q, w, lim, body, sph, grp, osph, osph_r2, obox, 
     return True, n + 1
 
 
+@_njit
+def _box_sd(x, y, z, obox, o):
+    """Signed distance (m) of point (x, y, z) to box o: |max(e, 0)| + min(max_i e_i, 0), e = |local| - half."""
+    dx, dy, dz = x - obox[o, 0], y - obox[o, 1], z - obox[o, 2]
+    out2, inside = 0.0, -np.inf
+    for i in range(3):
+        v = abs(dx * obox[o, 3 + i] + dy * obox[o, 6 + i] + dz * obox[o, 9 + i]) - obox[o, 12 + i]
+        if v > 0.0:
+            out2 += v * v
+        if v > inside:
+            inside = v
+    return math.sqrt(out2) + (inside if inside < 0.0 else 0.0)
+
+
+@_njit
+def _cyl_sd(x, y, z, ocyl, o):
+    """Signed distance (m) of point (x, y, z) to cylinder o from its radial and axial excess (dr, dz):
+    min(max(dr, dz), 0) + |max((dr, dz), 0)|."""
+    dx, dy, dz = x - ocyl[o, 0], y - ocyl[o, 1], z - ocyl[o, 2]
+    lx = dx * ocyl[o, 3] + dy * ocyl[o, 6] + dz * ocyl[o, 9]
+    ly = dx * ocyl[o, 4] + dy * ocyl[o, 7] + dz * ocyl[o, 10]
+    lz = dx * ocyl[o, 5] + dy * ocyl[o, 8] + dz * ocyl[o, 11]
+    er = math.sqrt(lx * lx + ly * ly) - ocyl[o, 12]
+    ez = abs(lz) - ocyl[o, 13]
+    m = er if er > ez else ez
+    er, ez = max(er, 0.0), max(ez, 0.0)
+    return (m if m < 0.0 else 0.0) + math.sqrt(er * er + ez * ez)
+
+
+@_njit
+def _scene_distance(c, gc, sph, grp, grp_i, osph, osph_r2, obox, obox_r2, ocyl, ocyl_r2):
+    """Min signed distance (m) of the spheres at centres c (S, 3) to the obstacles they may not touch
+    (`NumpyHostChecker.distances`' scene distance; inf without any): per sphere and obstacle, |c - s| - r_s - r
+    for spheres and sd(c) - r for boxes and cylinders; pairs whose threshold is -1 (allowed) are skipped.
+
+    A body's spheres are skipped for an obstacle when their bounding sphere (centre gc, radius R) is
+    farther than the best distance so far by BOUND_SLACK: signed distances are 1-Lipschitz and
+    |c_s - centre| + r_s <= R, so each of them is >= sd(centre) - R and none can be smaller.
+    """
+    best = np.inf
+    for g in range(grp.shape[0]):
+        x, y, z, rg = gc[g, 0], gc[g, 1], gc[g, 2], grp[g, 3] + BOUND_SLACK
+        s0, s1 = grp_i[g, 1], grp_i[g, 2]
+        for o in range(osph.shape[0]):
+            dx, dy, dz = x - osph[o, 0], y - osph[o, 1], z - osph[o, 2]
+            if math.sqrt(dx * dx + dy * dy + dz * dz) - osph[o, 3] - rg >= best:
+                continue
+            for k in range(s0, s1):
+                if osph_r2[k, o] < 0.0:
+                    continue
+                dx, dy, dz = c[k, 0] - osph[o, 0], c[k, 1] - osph[o, 1], c[k, 2] - osph[o, 2]
+                d = math.sqrt(dx * dx + dy * dy + dz * dz) - osph[o, 3] - sph[k, 3]
+                if d < best:
+                    best = d
+        for o in range(obox.shape[0]):
+            if _box_sd(x, y, z, obox, o) - rg >= best:
+                continue
+            for k in range(s0, s1):
+                if obox_r2[k, o] < 0.0:
+                    continue
+                d = _box_sd(c[k, 0], c[k, 1], c[k, 2], obox, o) - sph[k, 3]
+                if d < best:
+                    best = d
+        for o in range(ocyl.shape[0]):
+            if _cyl_sd(x, y, z, ocyl, o) - rg >= best:
+                continue
+            for k in range(s0, s1):
+                if ocyl_r2[k, o] < 0.0:
+                    continue
+                d = _cyl_sd(c[k, 0], c[k, 1], c[k, 2], ocyl, o) - sph[k, 3]
+                if d < best:
+                    best = d
+    return best
+
+
 # entry points from Python: (states, fbuf, ibuf) and the scratch they allocate (thread-safe, ~0.1 us)
 
 
@@ -330,6 +407,18 @@ def _path_valid(path, resolution, fbuf, ibuf):
         if not ok:
             return False, total
     return True, total
+
+
+@_njit
+def _states_scene_distance(qs, fbuf, ibuf):
+    """(n,) `_scene_distance` of states qs (n, dof), limits not checked."""
+    _, body, sph, grp, osph, osph_r2, obox, obox_r2, ocyl, ocyl_r2, _, _, body_i, grp_i, _, _ = _blocks(fbuf, ibuf)
+    c, gc, xpos, xmat, r = _scratch(fbuf, ibuf)
+    out = np.empty(qs.shape[0])
+    for k in range(qs.shape[0]):
+        _kinematics(qs[k], body, body_i, sph, grp, grp_i, c, gc, xpos, xmat, r)
+        out[k] = _scene_distance(c, gc, sph, grp, grp_i, osph, osph_r2, obox, obox_r2, ocyl, ocyl_r2)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -385,6 +474,14 @@ class HostChecker(NumpyHostChecker):
         qs = qs.reshape(-1, self._dof)
         self.num_checks += len(qs)
         return _states_valid(qs, self._fbuf, self._ibuf)
+
+    def scene_distances(self, qs) -> np.ndarray:
+        """(n,) min scene distance (m) of states qs (n, dof) (or (dof,)): `distances(q)[0]` of each (the
+        same allowed contacts; limits not checked), in one compiled loop."""
+        qs = np.ascontiguousarray(qs, np.float64)
+        if qs.ndim not in (1, 2) or qs.shape[-1] != self._dof:
+            raise ConfigurationError(f"qs: expected shape (n, {self._dof}), got {qs.shape}")
+        return _states_scene_distance(qs.reshape(-1, self._dof), self._fbuf, self._ibuf)
 
     def motion_valid(self, q0, q1) -> bool:
         """True if every state of `motion_states(q0, q1)` is valid: checked from q0 in one compiled loop

@@ -96,6 +96,35 @@ def test_verdicts_equal_reference(panda):
         assert hc.path_valid(free[:1]) and not hc.path_valid(qs[7:8])
 
 
+def test_scene_distances_equal_reference(panda):
+    """The compiled batched scene distance equals the numpy checker's `distances(q)[0]` (MuJoCo kinematics)
+    to 1e-9 m on scenes with sphere, box and cylinder obstacles and an allowed contact that changes the
+    minimum, for random states (out of limits too: limits do not matter) and states near home whose
+    spheres touch or penetrate the allowed can; the numpy checker's batched method is its loop."""
+    kinds = {}
+    for base, seed in (("spheres", 4), ("shelf", 4)):
+        scene, allowed = _every_type(panda, base, seed)
+        kinds[base] = {type(o).__name__ for o in scene.obstacles}
+        hc, ref = hostcheck.HostChecker(panda, scene, allowed), NumpyHostChecker(panda, scene, allowed)
+        near_home = np.asarray(panda.q_home) + np.random.default_rng(seed).normal(0, 0.03, (60, panda.dof))
+        qs = np.concatenate([_states(panda, seed, 200), near_home])
+        qs[7, 2] = 0.0  # _states' NaN joint: distances are defined for finite states
+        want = np.array([ref.distances(q)[0] for q in qs])
+        got = hc.scene_distances(qs)
+        assert got.shape == (len(qs),) and (want < 0).any() and (want > 0).any()
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ref.scene_distances(qs), want, rtol=0, atol=0)
+        np.testing.assert_allclose(hc.scene_distances(qs[3]), want[3:4], rtol=0, atol=1e-9)
+        # the allowed contact is honoured: without it the can (which the fingers touch) sets the minimum of
+        # near-home states; it can only lower a distance
+        strict = hostcheck.HostChecker(panda, scene).scene_distances(near_home)
+        assert (strict <= want[-60:] + 1e-9).all() and (strict < want[-60:] - 1e-3).mean() > 0.5
+        np.testing.assert_allclose(strict, [NumpyHostChecker(panda, scene).distances(q)[0] for q in near_home],
+                                   rtol=0, atol=1e-9)
+    assert kinds["shelf"] == {"Sphere", "Box", "Cylinder"}
+    assert (hostcheck.HostChecker(panda, Scene(())).scene_distances(qs[:3]) == np.inf).all()
+
+
 def test_ur5_and_box_only_scene_equal_reference(robots):
     """A 6-dof arm (no allowed contact) on the bin scene (boxes only): states and motions."""
     robot = robots["ur5"]
@@ -117,6 +146,8 @@ def test_bad_input(panda):
         hc.is_valid(np.zeros(6))
     with pytest.raises(ConfigurationError, match="shape"):
         hc.states_valid(np.zeros((3, 8)))
+    with pytest.raises(ConfigurationError, match="shape"):
+        hc.scene_distances(np.zeros((3, 8)))
     with pytest.raises(ConfigurationError, match="q1"):
         hc.motion_valid(np.zeros(7), np.zeros((2, 7)))
     with pytest.raises(ConfigurationError, match="path"):

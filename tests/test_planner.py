@@ -15,7 +15,7 @@ import pytest
 from gadget_jax.collision import HostChecker
 from gadget_jax.errors import ConfigurationError, PlanningError
 from gadget_jax.guidance import GuideParams
-from gadget_jax.planner import GadgetPlan, PlanStatus, plan
+from gadget_jax.planner import GadgetPlan, PlanStatus, path_clearance, plan
 from gadget_jax.robot import fk_tcp
 from gadget_jax.sampler import SamplerConfig
 from gadget_jax.scene import Scene
@@ -46,6 +46,25 @@ def tcp_pose(arm2, q) -> tuple[np.ndarray, np.ndarray]:
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.asarray(rot, np.float64).reshape(-1))
     return np.asarray(pos, np.float64), quat
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_path_clearance_is_the_min_distance_over_the_checked_states(arm2, one_sphere, compiled):
+    """path_clearance equals the smallest `distances(q)[0]` over every segment's `motion_states` (the states
+    the checker checks) and the last waypoint, for the compiled checker and the numpy one; one waypoint is
+    its own distance."""
+    from gadget_jax.collision import NumpyHostChecker
+
+    hc = (HostChecker if compiled else NumpyHostChecker)(arm2, one_sphere, resolution=0.03)
+    rng = np.random.default_rng(0)
+    for num in (2, 3, 9):
+        path = np.cumsum(rng.normal(0, 0.2, (num, 2)), axis=0)
+        path[1] = path[0]  # a zero-length segment checks one state
+        states = np.concatenate([hc.motion_states(a, b)[:-1] for a, b in zip(path[:-1], path[1:])] + [path[-1:]])
+        want = min(NumpyHostChecker(arm2, one_sphere).distances(q)[0] for q in states)
+        assert path_clearance(hc, path) == pytest.approx(want, abs=1e-9)
+    assert path_clearance(hc, path[:1]) == pytest.approx(NumpyHostChecker(arm2, one_sphere).distances(path[0])[0],
+                                                         abs=1e-9)
 
 
 def test_plan_succeeds_where_every_path_is_valid(arm2, tiny_model, cfg):
