@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Generalist model, stage 2 (the next call on the same warm machine as device_generalist_data.sh): train on the
-# mixed shards in /tmp/mixed (STEPS, small preset, batch 512), then pure GADGET with the new model, the shipped
-# gadget_panda and gadget_panda with --n-max 2048 on every validation set (the model choice, results/model_choice).
+# mixed shards in /tmp/mixed (STEPS, small preset, batch 512), then experiments.model_choice (pure GADGET with the new
+# model, the shipped gadget_panda and gadget_panda with --n-max 2048) on every validation set into MC_OUT
+# (default results/model_choice_gpu; the CPU's records are in results/model_choice).
 #
 #   WHEELS=".carry/whl .carry/whl2" BUDGET=390 bash experiments/device_generalist_train.sh
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-420}; STEPS=${STEPS:-8000}
@@ -15,16 +16,13 @@ timeout "${TRAIN_LIMIT:-230}" python3 -m experiments.train --data /tmp/mixed --o
     --lr 7e-4 --steps "$STEPS" --save-every 2000 --log-every 100 --no-progress > "$L/train.log" 2>&1
 echo "train rc $? at $((SECONDS - T0)) s" >> "$L/train.log"
 tar czf "$OUT/gadget_mixed.tgz" -C /tmp gadget_mixed
-for f in ${VALS:-tabletop tabletop_under crate cage bookshelf shelf bin spheres}; do
-    for m in gadget_mixed gadget_panda gadget_panda_n2048; do
-        ck=/tmp/gadget_mixed; extra=""; [ $m != gadget_mixed ] && ck=checkpoints/gadget_panda
-        [ $m = gadget_panda_n2048 ] && extra="--n-max 2048"
-        left=$((BUDGET - 15 - (SECONDS - T0))); [ $left -gt 10 ] || break 2
-        timeout $left python3 -m experiments.eval --robot panda --problems "data/valsets/panda_$f.json" --name "$f" \
-            --method gadget --checkpoint "$ck" --settings experiments/presets/default.json --n 50 --query-batch 4 \
-            --timed-first 0 $extra --out "results/model_choice/$m" --no-plot --quiet >> "$L/val_eval.log" 2>&1
-        echo "val $m $f rc $? at $((SECONDS - T0)) s" >> "$L/val_eval.log"
-        (tar czf "$OUT/.v.tmp" results/model_choice "$L" 2>/dev/null; mv -f "$OUT/.v.tmp" "$OUT/val.tgz")
-    done
-done
+ln -sfn /tmp/gadget_mixed checkpoints/gadget_mixed  # experiments.model_choice's gadget_mixed
+MC=${MC_OUT:-results/model_choice_gpu}
+snap() { tar czf "$OUT/.v.tmp" "$MC" "$L" 2>/dev/null; mv -f "$OUT/.v.tmp" "$OUT/val.tgz"; }
+( while sleep 30; do snap; done ) & sp=$!
+left=$((BUDGET - 20 - (SECONDS - T0)))  # one process: the sampler compiles once per model (records resume)
+[ $left -gt 10 ] && timeout $left python3 -m experiments.model_choice --models gadget_mixed,gadget_panda,gadget_panda_n2048 \
+    --n 50 --out "$MC" > "$L/val_eval.log" 2>&1
+echo "model_choice rc $? at $((SECONDS - T0)) s" >> "$L/val_eval.log"
+kill $sp 2>/dev/null; snap
 ls -la "$OUT"
