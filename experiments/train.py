@@ -219,7 +219,7 @@ def plot_curves(csv_path: pathlib.Path, png_path: pathlib.Path, loss_title: str 
     os.replace(tmp, png_path)
 
 
-def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str | os.PathLike, *,
+def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike | list, out_dir: str | os.PathLike, *,
         progress: bool = True, require_resume: bool = False, stop_after: int | None = None,
         init_from: str | os.PathLike | None = None) -> dict:
     """Train (or resume) into `out_dir`. See the module docstring for what is written.
@@ -227,7 +227,7 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
     Args:
         cfg, tcfg: the model and training configs (a `ModelConfig` for GADGET, an `MPNetConfig` or
             `DP3Config` for a baseline: `model_api` picks the training functions).
-        data: a loaded `Dataset` or a folder of `shard_*.npz`.
+        data: a loaded `Dataset`, a folder of `shard_*.npz` or a list of such folders.
         out_dir: run directory.
         progress: show a tqdm bar (process 0 only).
         require_resume: raise CheckpointError if there is no checkpoint to resume from.
@@ -284,7 +284,8 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
     time_offset = _prepare_csv(csv_path, start) if lead else 0.0
     if lead:
         record = {"model_family": api.name, "model": to_dict(cfg), "train": to_dict(tcfg), "devices": num_dev,
-                  "data": "<in memory>" if isinstance(data, Dataset) else str(data)}
+                  "data": ("<in memory>" if isinstance(data, Dataset) else
+                           str(data) if isinstance(data, str | os.PathLike) else ",".join(map(str, data)))}
         if init_from is not None:
             record["init_from"] = str(init_from)
         (out / "config.json").write_text(json.dumps(record, indent=1))
@@ -352,7 +353,8 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike, out_dir: str 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description="Train the GADGET diffusion model (resumes from --out automatically).")
-    ap.add_argument("--data", type=pathlib.Path, default=pathlib.Path("data/train"), help="folder of shard_*.npz")
+    ap.add_argument("--data", default="data/train",
+                    help="folder of shard_*.npz, or several separated by commas (their shards in that order)")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="run directory (default runs/train_<preset>)")
     ap.add_argument("--model", choices=MODELS, default="gadget",
                     help="gadget (default) or one of the learned baselines: mpnet, dp3")
@@ -378,7 +380,7 @@ def main(argv: list[str] | None = None) -> dict:
         jax.distributed.initialize()
     if a.model != "gadget" and (a.no_scene or a.p_drop is not None):
         ap.error(f"--no-scene and --p-drop are GADGET options, not for --model {a.model}")
-    ds = load_shards(a.data)
+    ds = load_shards([pathlib.Path(d) for d in a.data.split(",") if d])
     overrides = dict(num_steps=a.steps, batch_size=a.batch, learning_rate=a.lr, save_every=a.save_every,
                      log_every=a.log_every, seed=a.seed)
     if a.model == "gadget":

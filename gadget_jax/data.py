@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -64,17 +64,23 @@ class Dataset:
         return int(self.voxels.shape[1])
 
 
-def load_shards(folder: str | os.PathLike) -> Dataset:
-    """Load and stack every `shard_*.npz` of `folder` (sorted by name).
+def load_shards(folder: str | os.PathLike | Sequence[str | os.PathLike]) -> Dataset:
+    """Load and stack every `shard_*.npz` of `folder` (sorted by name), or of several folders in the order
+    given (e.g. a dataset and a top-up generated with another `--seed-base`).
 
     Raises:
-        DatasetError: no shards, an unreadable shard, a missing array, or inconsistent shapes
-            (the message names the shard and the array).
+        DatasetError: a folder without shards, an unreadable shard, a missing array, or inconsistent
+            shapes (the message names the shard and the array).
     """
-    folder = pathlib.Path(folder)
-    files = sorted(folder.glob("shard_*.npz"))
-    if not files:
-        raise DatasetError(f"no shard_*.npz files in {folder} (generate a dataset first, e.g. `make data`)")
+    folders = [folder] if isinstance(folder, str | os.PathLike) else list(folder)
+    if not folders:
+        raise DatasetError("no dataset folder given")
+    files = []
+    for d in map(pathlib.Path, folders):
+        found = sorted(d.glob("shard_*.npz"))
+        if not found:
+            raise DatasetError(f"no shard_*.npz files in {d} (generate a dataset first, e.g. `make data`)")
+        files += found
     parts: dict[str, list[np.ndarray]] = {k: [] for k in REQUIRED_KEYS}
     num_scenes = 0
     ref = None

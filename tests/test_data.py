@@ -32,6 +32,22 @@ def test_load_stacks_shards_with_global_scene_index(folder):
     check_dataset(ds, 16, 7, 64, np.asarray(PANDA_Q_LIMITS))
 
 
+def test_several_folders_stack_in_order(folder, tmp_path):
+    """A dataset plus a top-up folder: the second folder's rows follow the first's, and its scene indices
+    point past the first folder's scenes at its own voxels; an empty folder in the list is an error."""
+    more = write_synthetic_shards(tmp_path / "more", num_shards=2, scenes_per_shard=3, per_scene=1, seed=7)
+    one, two = load_shards(folder), load_shards(more)
+    both = load_shards([folder, more])
+    assert (both.num_examples, both.num_shards) == (one.num_examples + two.num_examples, 5)
+    np.testing.assert_array_equal(both.paths, np.concatenate([one.paths, two.paths]))
+    np.testing.assert_array_equal(both.voxels[both.scene_index], np.concatenate(
+        [one.voxels[one.scene_index], two.voxels[two.scene_index]]))
+    assert both.scene_index[one.num_examples:].min() >= one.voxels.shape[0]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no shard_.*empty"):
+        load_shards([folder, tmp_path / "empty"])
+
+
 def test_batches_are_a_function_of_seed_and_step(folder):
     ds = load_shards(folder)
     M, B = ds.num_examples, 10
