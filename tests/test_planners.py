@@ -13,6 +13,7 @@ import pytest
 
 from gadget_jax.collision import HostChecker, check_paths
 from gadget_jax.errors import ConfigurationError, PlanningError
+from gadget_jax.planner import path_clearance
 from gadget_jax.planners import PLANNERS, path_length, plan_ompl, resample_path
 from gadget_jax.problems import sample_problem
 from gadget_jax.scene import parse_scene
@@ -28,7 +29,16 @@ ARM2_START, ARM2_GOAL = np.array([-0.8, 0.65]), np.array([1.8, 0.65])
 
 
 def _assert_solution(robot, scene, res, q_start, q_goal) -> None:
-    """A successful result: exact ends, valid polyline, valid 64-waypoint resampling."""
+    """A successful result: exact ends, length, and a polyline valid at every state OMPL's motion validator
+    checks (`HostChecker.motion_states` of each segment at the default resolution), where the JAX checker
+    `check_paths` agrees with the host checker's distances.
+
+    Only those states are guaranteed: OMPL's paths (BIT*'s and the simplifier's shortcuts) run tangent to
+    obstacles and may graze them by microns between checked states, so another discretisation of the same
+    polyline (e.g. `resample_path` to 64 waypoints, which make_data re-checks and drops if invalid) is
+    not asserted valid. Which path comes out depends on OMPL's process-global RNG, i.e. on the tests run
+    before: these properties hold for any solution.
+    """
     assert res.success, res.status
     assert res.path.ndim == 2 and res.path.shape[1] == robot.dof and len(res.path) >= 2
     np.testing.assert_array_equal(res.path[0], np.asarray(q_start, np.float64))
@@ -36,11 +46,17 @@ def _assert_solution(robot, scene, res, q_start, q_goal) -> None:
     assert res.path_length == pytest.approx(path_length(res.path))
     assert res.path_length >= np.linalg.norm(np.asarray(q_goal) - np.asarray(q_start)) - 1e-9
     assert res.num_checks > 0 and res.solve_time > 0
-    assert HostChecker(robot, scene).path_valid(res.path)
-    x = resample_path(res.path, HORIZON)
-    assert x.shape == (HORIZON, robot.dof)
-    out = check_paths(robot, scene, x)
-    assert out.valid, f"min distance {out.min_distance}"
+    hc = HostChecker(robot, scene)
+    assert hc.path_valid(res.path)
+    states = np.concatenate([hc.motion_states(a, b)[:-1] for a, b in zip(res.path[:-1], res.path[1:])]
+                            + [res.path[-1:]])
+    # padded with the goal to a power of two (one compilation for similar lengths); steps <= the
+    # resolution, so check_paths checks exactly these states
+    states = np.concatenate([states, np.repeat(states[-1:], (1 << (len(states) - 1).bit_length()) - len(states), 0)])
+    out = check_paths(robot, scene, states)
+    assert out.num_substeps == 1
+    # float32 (JAX) against float64 (host) distances, as test_collision.test_host_checker_equals_check_paths
+    assert float(out.min_scene_distance) == pytest.approx(path_clearance(hc, res.path), abs=1e-5)
 
 
 @pytest.mark.parametrize("planner", PLANNERS)
