@@ -182,14 +182,19 @@ def _box_excess2(x, y, z, obox, o):
 
 
 @_njit
-def _cyl_excess2(x, y, z, ocyl, o):
-    """Squared distance of point (x, y, z) to cylinder o (0 inside): radial and axial excess, clamped."""
+def _cyl_excess(x, y, z, ocyl, o):
+    """(radial, axial) excess (m) of point (x, y, z) over cylinder o: |local_xy| - radius, |local_z| - half."""
     dx, dy, dz = x - ocyl[o, 0], y - ocyl[o, 1], z - ocyl[o, 2]
     lx = dx * ocyl[o, 3] + dy * ocyl[o, 6] + dz * ocyl[o, 9]
     ly = dx * ocyl[o, 4] + dy * ocyl[o, 7] + dz * ocyl[o, 10]
     lz = dx * ocyl[o, 5] + dy * ocyl[o, 8] + dz * ocyl[o, 11]
-    er = math.sqrt(lx * lx + ly * ly) - ocyl[o, 12]
-    ez = abs(lz) - ocyl[o, 13]
+    return math.sqrt(lx * lx + ly * ly) - ocyl[o, 12], abs(lz) - ocyl[o, 13]
+
+
+@_njit
+def _cyl_excess2(x, y, z, ocyl, o):
+    """Squared distance of point (x, y, z) to cylinder o (0 inside): radial and axial excess, clamped."""
+    er, ez = _cyl_excess(x, y, z, ocyl, o)
     return (er * er if er > 0.0 else 0.0) + (ez * ez if ez > 0.0 else 0.0)
 
 
@@ -309,60 +314,57 @@ def _box_sd(x, y, z, obox, o):
 def _cyl_sd(x, y, z, ocyl, o):
     """Signed distance (m) of point (x, y, z) to cylinder o from its radial and axial excess (dr, dz):
     min(max(dr, dz), 0) + |max((dr, dz), 0)|."""
-    dx, dy, dz = x - ocyl[o, 0], y - ocyl[o, 1], z - ocyl[o, 2]
-    lx = dx * ocyl[o, 3] + dy * ocyl[o, 6] + dz * ocyl[o, 9]
-    ly = dx * ocyl[o, 4] + dy * ocyl[o, 7] + dz * ocyl[o, 10]
-    lz = dx * ocyl[o, 5] + dy * ocyl[o, 8] + dz * ocyl[o, 11]
-    er = math.sqrt(lx * lx + ly * ly) - ocyl[o, 12]
-    ez = abs(lz) - ocyl[o, 13]
+    er, ez = _cyl_excess(x, y, z, ocyl, o)
     m = er if er > ez else ez
     er, ez = max(er, 0.0), max(ez, 0.0)
     return (m if m < 0.0 else 0.0) + math.sqrt(er * er + ez * ez)
 
 
+SD_SPHERE, SD_BOX, SD_CYLINDER = 0, 1, 2  # `_obstacle_sd`'s kinds
+
+
+@_njit
+def _obstacle_sd(x, y, z, prim, o, kind):
+    """Signed distance (m) of point (x, y, z) to obstacle o of `prim` (osph, obox or ocyl, by `kind`)."""
+    if kind == SD_BOX:
+        return _box_sd(x, y, z, prim, o)
+    if kind == SD_CYLINDER:
+        return _cyl_sd(x, y, z, prim, o)
+    dx, dy, dz = x - prim[o, 0], y - prim[o, 1], z - prim[o, 2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz) - prim[o, 3]
+
+
+@_njit
+def _group_distance(best, c, gc, sph, grp, grp_i, g, prim, prim_r2, kind):
+    """min(best, signed distance (m) of group g's spheres to the obstacles of `prim` they may not touch).
+
+    The group is skipped for an obstacle when its bounding sphere (centre gc, radius R) is farther than
+    `best` by BOUND_SLACK: signed distances are 1-Lipschitz and |c_s - centre| + r_s <= R, so each of its
+    spheres is >= sd(centre) - R away and none can be nearer.
+    """
+    rg = grp[g, 3] + BOUND_SLACK
+    for o in range(prim.shape[0]):
+        if _obstacle_sd(gc[g, 0], gc[g, 1], gc[g, 2], prim, o, kind) - rg >= best:
+            continue
+        for k in range(grp_i[g, 1], grp_i[g, 2]):
+            if prim_r2[k, o] < 0.0:  # allowed
+                continue
+            d = _obstacle_sd(c[k, 0], c[k, 1], c[k, 2], prim, o, kind) - sph[k, 3]
+            if d < best:
+                best = d
+    return best
+
+
 @_njit
 def _scene_distance(c, gc, sph, grp, grp_i, osph, osph_r2, obox, obox_r2, ocyl, ocyl_r2):
     """Min signed distance (m) of the spheres at centres c (S, 3) to the obstacles they may not touch
-    (`NumpyHostChecker.distances`' scene distance; inf without any): per sphere and obstacle, |c - s| - r_s - r
-    for spheres and sd(c) - r for boxes and cylinders; pairs whose threshold is -1 (allowed) are skipped.
-
-    A body's spheres are skipped for an obstacle when their bounding sphere (centre gc, radius R) is
-    farther than the best distance so far by BOUND_SLACK: signed distances are 1-Lipschitz and
-    |c_s - centre| + r_s <= R, so each of them is >= sd(centre) - R and none can be smaller.
-    """
+    (`NumpyHostChecker.distances`' scene distance; inf without any): per sphere and obstacle, sd(c) - r, with
+    sd = |c - s| - r_s for spheres; pairs whose threshold is -1 (allowed) are skipped."""
     best = np.inf
     for g in range(grp.shape[0]):
-        x, y, z, rg = gc[g, 0], gc[g, 1], gc[g, 2], grp[g, 3] + BOUND_SLACK
-        s0, s1 = grp_i[g, 1], grp_i[g, 2]
-        for o in range(osph.shape[0]):
-            dx, dy, dz = x - osph[o, 0], y - osph[o, 1], z - osph[o, 2]
-            if math.sqrt(dx * dx + dy * dy + dz * dz) - osph[o, 3] - rg >= best:
-                continue
-            for k in range(s0, s1):
-                if osph_r2[k, o] < 0.0:
-                    continue
-                dx, dy, dz = c[k, 0] - osph[o, 0], c[k, 1] - osph[o, 1], c[k, 2] - osph[o, 2]
-                d = math.sqrt(dx * dx + dy * dy + dz * dz) - osph[o, 3] - sph[k, 3]
-                if d < best:
-                    best = d
-        for o in range(obox.shape[0]):
-            if _box_sd(x, y, z, obox, o) - rg >= best:
-                continue
-            for k in range(s0, s1):
-                if obox_r2[k, o] < 0.0:
-                    continue
-                d = _box_sd(c[k, 0], c[k, 1], c[k, 2], obox, o) - sph[k, 3]
-                if d < best:
-                    best = d
-        for o in range(ocyl.shape[0]):
-            if _cyl_sd(x, y, z, ocyl, o) - rg >= best:
-                continue
-            for k in range(s0, s1):
-                if ocyl_r2[k, o] < 0.0:
-                    continue
-                d = _cyl_sd(c[k, 0], c[k, 1], c[k, 2], ocyl, o) - sph[k, 3]
-                if d < best:
-                    best = d
+        best = _group_distance(best, c, gc, sph, grp, grp_i, g, osph, osph_r2, SD_SPHERE)
+        best = _group_distance(best, c, gc, sph, grp, grp_i, g, obox, obox_r2, SD_BOX)
+        best = _group_distance(best, c, gc, sph, grp, grp_i, g, ocyl, ocyl_r2, SD_CYLINDER)
     return best
 
 
