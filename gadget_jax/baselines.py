@@ -4,7 +4,7 @@ initialisation, training state, the optimiser step and checkpoints.
 The GADGET network keeps its own versions (`gadget_jax.model.init_params`, `gadget_jax.train`,
 `gadget_jax.checkpoint`), which are tied to `ModelConfig`. The baselines reuse their generic parts
 (`TrainState`, `make_optimizer`, `ema_update`, `learning_rate_schedule`, the orbax manager and
-`checkpoint.save`) and add what depends on the model's config type:
+`checkpoint.save`, `read_config_json`, `restore_item`) and add what depends on the model's config type:
 
 * every baseline config carries a constant `model` field ("mpnet" or "dp3"), saved in the
   checkpoint's `model_config` item; `read_config` dispatches on it, so a GADGET checkpoint (no such
@@ -16,7 +16,6 @@ The GADGET network keeps its own versions (`gadget_jax.model.init_params`, `gadg
 from __future__ import annotations
 
 import importlib
-import json
 import math
 import os
 from collections.abc import Callable
@@ -26,10 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from flax import traverse_util
 
-from gadget_jax.checkpoint import check_config, resolve
+from gadget_jax.checkpoint import check_config, read_config_json, resolve, restore_item
 from gadget_jax.config import TrainConfig, from_dict
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError
 from gadget_jax.train import TrainState, ema_update, learning_rate_schedule, make_optimizer
@@ -116,30 +114,17 @@ def read_config(path: str | os.PathLike, kind: str | None = None) -> Any:
         CheckpointError: missing or unreadable config, no baseline checkpoint (e.g. a GADGET one), or
             another baseline than `kind`.
     """
-    root, step = resolve(path)
-    f = root / str(step) / "model_config" / "metadata"
-    try:
-        d = json.loads(f.read_text())
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{root / str(step)}: cannot read model_config ({e})") from e
+    d, where = read_config_json(path)
     saved = d.get("model") if isinstance(d, dict) else None
     if saved not in KINDS:
-        raise CheckpointError(f"{root / str(step)}: not a baseline checkpoint (model_config has no 'model' field in "
+        raise CheckpointError(f"{where}: not a baseline checkpoint (model_config has no 'model' field in "
                               f"{sorted(KINDS)}; a GADGET checkpoint?)")
     if kind is not None and saved != kind:
-        raise CheckpointError(f"{root / str(step)}: holds a {saved} model, {kind} was requested")
+        raise CheckpointError(f"{where}: holds a {saved} model, {kind} was requested")
     try:
         return from_dict(config_class(saved), d)
     except GadgetError as e:
-        raise CheckpointError(f"{root / str(step)}: invalid {saved} model_config ({e})") from e
-
-
-def _restore(path: os.PathLike, abstract: Any) -> Any:
-    try:
-        with ocp.StandardCheckpointer() as ckptr:
-            return ckptr.restore(path, abstract)
-    except Exception as e:  # orbax/tensorstore raise many types for missing or damaged files
-        raise CheckpointError(f"{path}: cannot restore ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"{where}: invalid {saved} model_config ({e})") from e
 
 
 def load(path: str | os.PathLike, kind: str | None = None) -> tuple[Any, Any]:
@@ -149,10 +134,11 @@ def load(path: str | os.PathLike, kind: str | None = None) -> tuple[Any, Any]:
         CheckpointError: see `read_config`, or missing / corrupt weights.
     """
     root, step = resolve(path)
-    cfg = read_config(root / str(step), kind)
+    where = root / str(step)
+    cfg = read_config(where, kind)
     module = importlib.import_module(KINDS[cfg.model][0])
     abstract = jax.eval_shape(lambda: module.init_params(cfg, jax.random.key(0)))
-    return _restore(root / str(step) / "params_ema", abstract), cfg
+    return restore_item(where, "params_ema", abstract), cfg
 
 
 def restore_train_state(path: str | os.PathLike, cfg: Any, tcfg: TrainConfig,
@@ -163,12 +149,11 @@ def restore_train_state(path: str | os.PathLike, cfg: Any, tcfg: TrainConfig,
         CheckpointError: missing / corrupt checkpoint or a config mismatch (fields listed).
     """
     root, step = resolve(path)
-    check_config(read_config(root / str(step), cfg.model), cfg, str(root / str(step)))
+    where = root / str(step)
+    check_config(read_config(where, cfg.model), cfg, str(where))
     module = importlib.import_module(KINDS[cfg.model][0])
     abstract = jax.eval_shape(lambda: module.init_train_state(cfg, tcfg))
-    if sharding is not None:
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract)
-    return _restore(root / str(step) / "train_state", abstract)
+    return restore_item(where, "train_state", abstract, sharding)
 
 
 load_baseline = load  # the package-level name (`gadget_jax.load` is GADGET's `checkpoint.load`)

@@ -92,22 +92,32 @@ def _finished(step_dir: pathlib.Path) -> bool:
     return (step_dir / "model_config" / "metadata").is_file() and (step_dir / "params_ema" / "_METADATA").is_file()
 
 
+def read_config_json(path: str | os.PathLike) -> tuple[Any, pathlib.Path]:
+    """(the JSON saved as `model_config` in a checkpoint, its `<step>/` directory), for any path `resolve`
+    accepts; GADGET's `read_model_config` and the baselines' `baselines.read_config` parse it.
+
+    Raises:
+        CheckpointError: no checkpoint, or a missing or unreadable config.
+    """
+    root, step = resolve(path)
+    where = root / str(step)
+    try:
+        return json.loads((where / "model_config" / "metadata").read_text()), where
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{where}: cannot read model_config ({e})") from e
+
+
 def read_model_config(path: str | os.PathLike) -> ModelConfig:
     """The `ModelConfig` saved in a checkpoint (any path `resolve` accepts).
 
     Raises:
         CheckpointError: missing, unreadable or invalid config.
     """
-    root, step = resolve(path)
-    f = root / str(step) / "model_config" / "metadata"
-    try:
-        d = json.loads(f.read_text())
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{root / str(step)}: cannot read model_config ({e})") from e
+    d, where = read_config_json(path)
     try:
         return from_dict(ModelConfig, d)
     except GadgetError as e:
-        raise CheckpointError(f"{root / str(step)}: invalid model_config ({e})") from e
+        raise CheckpointError(f"{where}: invalid model_config ({e})") from e
 
 
 def check_config(saved: ModelConfig, expected: ModelConfig, where: str) -> None:
@@ -118,16 +128,24 @@ def check_config(saved: ModelConfig, expected: ModelConfig, where: str) -> None:
                               f"(saved != requested): " + "; ".join(diffs))
 
 
-def _restore(root: pathlib.Path, step: int, name: str, abstract: Any) -> Any:
-    """Restore one pytree item of a step (shapes, dtypes and shardings from `abstract`)."""
-    path = root / str(step) / name
+def restore_item(step_dir: pathlib.Path, name: str, abstract: Any,
+                 sharding: jax.sharding.Sharding | None = None) -> Any:
+    """Restore one pytree item (`params_ema`, `train_state`) of a `<step>/` directory: shapes and dtypes
+    from `abstract`, every array placed on `sharding` (default device if None).
+
+    Raises:
+        CheckpointError: the item is missing or cannot be restored.
+    """
+    if sharding is not None:
+        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract)
+    path = step_dir / name
     if not path.is_dir():
-        raise CheckpointError(f"{root / str(step)}: no {name} item")
+        raise CheckpointError(f"{step_dir}: no {name} item")
     try:
         with ocp.StandardCheckpointer() as ckptr:
             return ckptr.restore(path, abstract)
     except Exception as e:  # orbax/tensorstore raise many types for missing or damaged files
-        raise CheckpointError(f"{root / str(step)}: cannot restore {name} ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"{step_dir}: cannot restore {name} ({type(e).__name__}: {e})") from e
 
 
 def load(path: str | os.PathLike, expected_cfg: ModelConfig | None = None) -> tuple[Any, ModelConfig]:
@@ -144,11 +162,12 @@ def load(path: str | os.PathLike, expected_cfg: ModelConfig | None = None) -> tu
         CheckpointError: missing or corrupt checkpoint, or a config mismatch (fields listed).
     """
     root, step = resolve(path)
-    cfg = read_model_config(root / str(step))
+    where = root / str(step)
+    cfg = read_model_config(where)
     if expected_cfg is not None:
-        check_config(cfg, expected_cfg, str(root / str(step)))
+        check_config(cfg, expected_cfg, str(where))
     abstract = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
-    return _restore(root, step, "params_ema", abstract), cfg
+    return restore_item(where, "params_ema", abstract), cfg
 
 
 def restore_train_state(path: str | os.PathLike, cfg: ModelConfig, tcfg: TrainConfig,
@@ -165,8 +184,7 @@ def restore_train_state(path: str | os.PathLike, cfg: ModelConfig, tcfg: TrainCo
         CheckpointError: missing/corrupt checkpoint or a ModelConfig mismatch.
     """
     root, step = resolve(path)
-    check_config(read_model_config(root / str(step)), cfg, str(root / str(step)))
+    where = root / str(step)
+    check_config(read_model_config(where), cfg, str(where))
     abstract = jax.eval_shape(lambda: init_train_state(cfg, tcfg))
-    if sharding is not None:
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract)
-    return _restore(root, step, "train_state", abstract)
+    return restore_item(where, "train_state", abstract, sharding)
