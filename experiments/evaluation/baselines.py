@@ -10,7 +10,7 @@
   methods (a query that compiled is run again with the same key).
 * ``dp3``: `gadget_jax.dp3.sample_dp3` with ``--dp3-checkpoint`` (default ``checkpoints/dp3_panda``),
   ``--samples`` trajectories per query (the same count as the other diffusion methods), checked by
-  the samplers' batched check; the record is a diffusion record (`methods._sample_record`: the
+  the samplers' batched check; the record is a diffusion record (`methods.timed_sample_record`: the
   shortest free sample is returned). T = sampling + check, as for GADGET.
 
 The paper's numbers for both (GADGET paper, Table 1, Panda): `PAPER_BASELINES`.
@@ -28,13 +28,12 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import time
 from collections.abc import Callable
 from typing import Any
 
 import jax
 
-from experiments.evaluation.methods import _sample_record, planner_record, watch_compiles
+from experiments.evaluation.methods import planner_record, timed_sample_record, timed_voxels, watch_compiles
 from experiments.evaluation.records import load_method_records
 from experiments.evaluation.settings import ENVS, EvalSettings
 from gadget_jax import baselines, metrics
@@ -42,7 +41,6 @@ from gadget_jax.config import to_dict
 from gadget_jax.errors import CheckpointError, PlanningError
 from gadget_jax.robot import Robot
 from gadget_jax.scene import Problem
-from gadget_jax.voxels import scene_voxels
 
 BASELINE_METHODS = ("mpnet", "dp3")
 DEFAULT_MPNET_CHECKPOINT = pathlib.Path("checkpoints/mpnet_panda")
@@ -86,9 +84,7 @@ def baseline_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callabl
                       check="returned polyline resampled to max(64, K) waypoints, check_paths")
 
         def run(index: int, prob: Problem) -> dict[str, Any]:
-            t0 = time.perf_counter()
-            voxels = scene_voxels(prob.scene, n_max=n_points)
-            voxelize_s = time.perf_counter() - t0
+            voxels, voxelize_s = timed_voxels(prob, n_points)
             key = jax.random.fold_in(base_key, index)
 
             def once():
@@ -125,26 +121,14 @@ def baseline_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callabl
                   check="every sample, the samplers' batched check (check_paths rules)")
 
     def run_dp3(index: int, prob: Problem) -> dict[str, Any]:
-        t0 = time.perf_counter()
-        voxels = scene_voxels(prob.scene, n_max=n_points)
-        voxelize_s = time.perf_counter() - t0
+        voxels, voxelize_s = timed_voxels(prob, n_points)
         key = jax.random.fold_in(base_key, index)
 
         def once():
             return sample_dp3(params, cfg, robot, voxels, prob.q_start, prob.q_goal, key, s.samples, scene=prob.scene,
                               allowed_contacts=prob.allowed_contacts, resolution=s.resolution)
 
-        res, compiled = watch_compiles(once)
-        compile_s, again = None, 0
-        if compiled:
-            first = res.timings.sample_s + res.timings.check_s
-            res, again = watch_compiles(once)
-            compile_s = max(0.0, first - res.timings.sample_s - res.timings.check_s)
-        rec = _sample_record(res, prob)
-        rec.update(time_s=res.timings.sample_s + res.timings.check_s, sample_s=res.timings.sample_s,
-                   check_s=res.timings.check_s, voxelize_s=voxelize_s, compile_s=compile_s,
-                   compiled_in_timed_run=bool(again))
-        return rec
+        return timed_sample_record(once, prob, voxelize_s)
 
     return run_dp3, record
 

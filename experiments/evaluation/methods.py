@@ -29,7 +29,7 @@ from gadget_jax.sampler import (
     sample_paths_batch,
 )
 from gadget_jax.scene import Problem, parse_problem
-from gadget_jax.voxels import scene_voxels
+from gadget_jax.voxels import VoxelSet, scene_voxels
 
 
 def _metric_fields(m: metrics.QueryMetrics, num_waypoints: int) -> dict[str, Any]:
@@ -138,26 +138,14 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
     base_key = jax.random.key(s.seed)
 
     def run(index: int, prob: Problem) -> dict[str, Any]:
-        t0 = time.perf_counter()
-        voxels = scene_voxels(prob.scene, n_max=n_points)
-        voxelize_s = time.perf_counter() - t0
+        voxels, voxelize_s = timed_voxels(prob, n_points)
         key = jax.random.fold_in(base_key, index)
 
         def once():
             return sample_paths(params, robot, voxels, prob.q_start, prob.q_goal, key, cfg, guide, scene=prob.scene,
                                 allowed_contacts=prob.allowed_contacts, resolution=s.resolution)
 
-        res, compiled = watch_compiles(once)
-        compile_s, again = None, 0
-        if compiled:  # the run included JIT compilation (new shapes): time a second, identical run
-            first = res.timings.sample_s + res.timings.check_s
-            res, again = watch_compiles(once)
-            compile_s = max(0.0, first - res.timings.sample_s - res.timings.check_s)
-        rec = _sample_record(res, prob)
-        rec.update(time_s=res.timings.sample_s + res.timings.check_s, sample_s=res.timings.sample_s,
-                   check_s=res.timings.check_s, voxelize_s=voxelize_s, compile_s=compile_s,
-                   compiled_in_timed_run=bool(again))
-        return rec
+        return timed_sample_record(once, prob, voxelize_s)
 
     def run_batch(indices: list[int], probs: list[Problem], query_batch: int) -> list[dict[str, Any]]:
         """Records of `probs` sampled `query_batch` at a time (untimed: see the module docstring)."""
@@ -204,6 +192,31 @@ def guide_record(guide: GuideParams) -> dict[str, float]:
         if d[k] == 0.0:
             del d[k]
     return d
+
+
+def timed_voxels(prob: Problem, n_points: int) -> tuple[VoxelSet, float]:
+    """(the problem scene's `scene_voxels` with `n_points` slots, the seconds it took)."""
+    t0 = time.perf_counter()
+    voxels = scene_voxels(prob.scene, n_max=n_points)
+    return voxels, time.perf_counter() - t0
+
+
+def timed_sample_record(once: Callable[[], Any], prob: Problem, voxelize_s: float) -> dict[str, Any]:
+    """The record of a sampling query: `once()` returns its `SampleResult`; T = sampling + check.
+
+    A call that included JIT compilation (new shapes) is timed again by a second, identical call, whose
+    result is kept (compile_s: the difference; compiled_in_timed_run: the second call compiled too)."""
+    res, compiled = watch_compiles(once)
+    compile_s, again = None, 0
+    if compiled:
+        first = res.timings.sample_s + res.timings.check_s
+        res, again = watch_compiles(once)
+        compile_s = max(0.0, first - res.timings.sample_s - res.timings.check_s)
+    rec = _sample_record(res, prob)
+    rec.update(time_s=res.timings.sample_s + res.timings.check_s, sample_s=res.timings.sample_s,
+               check_s=res.timings.check_s, voxelize_s=voxelize_s, compile_s=compile_s,
+               compiled_in_timed_run=bool(again))
+    return rec
 
 
 def _sample_record(res, prob: Problem) -> dict[str, Any]:
