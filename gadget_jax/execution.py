@@ -25,7 +25,7 @@ import numpy as np
 
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot import Robot
-from gadget_jax.scene import OBSTACLE_GROUP, Box, Scene, Sphere, obstacle_body_name
+from gadget_jax.scene import OBSTACLE_GROUP, Scene, add_obstacle_bodies
 from gadget_jax.timing import Trajectory
 
 # position-servo gains per joint: the Panda's from mujoco_menagerie's actuators (robot_facts panda.json,
@@ -96,17 +96,7 @@ def execution_model(robot: Robot, scene: Scene, kp=None, kv=None) -> mujoco.MjMo
         if effort is not None:
             act.forcelimited = True
             act.forcerange = [-effort[j], effort[j]]
-    for o, name in zip(scene.obstacles, scene.obstacle_names(), strict=True):
-        body = spec.worldbody.add_body(name=obstacle_body_name(name), pos=list(o.position),
-                                       quat=list(getattr(o, "quaternion", (1.0, 0.0, 0.0, 0.0))))
-        if isinstance(o, Sphere):
-            gtype, size = mujoco.mjtGeom.mjGEOM_SPHERE, [o.radius, 0, 0]
-        elif isinstance(o, Box):
-            gtype, size = mujoco.mjtGeom.mjGEOM_BOX, list(o.half_extents)
-        else:
-            gtype, size = mujoco.mjtGeom.mjGEOM_CYLINDER, [o.radius, o.half_length, 0]
-        body.add_geom(name=name, type=gtype, size=size, group=OBSTACLE_GROUP, contype=1, conaffinity=1,
-                      rgba=[0.3, 0.5, 0.8, 1.0])
+    add_obstacle_bodies(spec, scene)
     return spec.compile()
 
 

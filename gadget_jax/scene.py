@@ -437,6 +437,22 @@ def obstacle_body_name(name: str) -> str:
     return f"obstacle/{name}"
 
 
+def add_obstacle_bodies(spec: mujoco.MjSpec, scene: Scene) -> None:
+    """Add every obstacle to `spec` as a geom named after it (group `OBSTACLE_GROUP`, colliding with
+    everything) on its own static world body ``obstacle/<name>``."""
+    for o, name in zip(scene.obstacles, scene.obstacle_names(), strict=True):
+        body = spec.worldbody.add_body(name=obstacle_body_name(name), pos=list(o.position),
+                                       quat=list(getattr(o, "quaternion", (1.0, 0.0, 0.0, 0.0))))
+        if isinstance(o, Sphere):
+            gtype, size = mujoco.mjtGeom.mjGEOM_SPHERE, [o.radius, 0, 0]
+        elif isinstance(o, Box):
+            gtype, size = mujoco.mjtGeom.mjGEOM_BOX, list(o.half_extents)
+        else:
+            gtype, size = mujoco.mjtGeom.mjGEOM_CYLINDER, [o.radius, o.half_length, 0]
+        body.add_geom(name=name, type=gtype, size=size, group=OBSTACLE_GROUP, contype=1, conaffinity=1,
+                      rgba=[0.3, 0.5, 0.8, 1.0])
+
+
 def scene_model(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str, str], ...] = ()) -> mujoco.MjModel:
     """The robot plus the scene as one MuJoCo model (via MjSpec).
 
@@ -455,17 +471,7 @@ def scene_model(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str, s
     clash = sorted(set(names) & robot_geoms) + sorted(n for n in names if obstacle_body_name(n) in robot.body_names)
     if clash:
         raise SceneError(f"obstacle names {clash} clash with geom or body names of robot {robot.name!r}; rename them")
-    for o, name in zip(scene.obstacles, names, strict=True):
-        body = spec.worldbody.add_body(name=obstacle_body_name(name), pos=list(o.position),
-                                       quat=list(getattr(o, "quaternion", (1.0, 0.0, 0.0, 0.0))))
-        if isinstance(o, Sphere):
-            gtype, size = mujoco.mjtGeom.mjGEOM_SPHERE, [o.radius, 0, 0]
-        elif isinstance(o, Box):
-            gtype, size = mujoco.mjtGeom.mjGEOM_BOX, list(o.half_extents)
-        else:
-            gtype, size = mujoco.mjtGeom.mjGEOM_CYLINDER, [o.radius, o.half_length, 0]
-        body.add_geom(name=name, type=gtype, size=size, group=OBSTACLE_GROUP, contype=1, conaffinity=1,
-                      rgba=[0.3, 0.5, 0.8, 1.0])
+    add_obstacle_bodies(spec, scene)
     for body_name, obstacle in allowed_contacts:
         if body_name not in robot.body_names:
             raise SceneError(f"allowed contact names robot body {body_name!r}; bodies: {robot.body_names[1:]}")
