@@ -21,11 +21,39 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from experiments.plan import add_sampler_args, draw_plan, load_model_or_exit, sampler_from_args, summary_line
 
+if TYPE_CHECKING:
+    from gadget_jax.guidance import GuideParams
+    from gadget_jax.planner import GadgetModel
+    from gadget_jax.robot import Robot
+    from gadget_jax.sampler import SamplerConfig
+    from gadget_jax.scene import Problem
+
 CPU_STEPS = 10
 CPU_CBF_STEPS = 3
+
+
+def demo_problem(args: argparse.Namespace, model: GadgetModel) -> tuple[Robot, Problem, SamplerConfig, GuideParams]:
+    """(robot, problem, SamplerConfig, GuideParams) of the demo: the Panda, the shelf scene of ``--seed`` with a
+    `sample_problem` goal in a compartment, and the sampler of the arguments; on a CPU without --num-steps,
+    `CPU_STEPS` steps with CBF at the last `CPU_CBF_STEPS` (written into `args`). Shared with
+    `experiments.video`."""
+    import jax
+
+    from gadget_jax.problems import sample_problem
+    from gadget_jax.robot import load_robot
+    from gadget_jax.scenegen import generate_scene_with_regions
+
+    if jax.default_backend() == "cpu" and args.num_steps is None:
+        args.num_steps, args.cbf_last_steps = CPU_STEPS, CPU_CBF_STEPS
+    robot = load_robot("panda")
+    scene, regions = generate_scene_with_regions("shelf", args.seed)
+    pr = sample_problem(robot, scene, args.seed, regions)
+    cfg, guide = sampler_from_args(args, model)
+    return robot, pr, cfg, guide
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,16 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from gadget_jax.planner import plan
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.robot import load_robot
-    from gadget_jax.scenegen import generate_scene_with_regions
 
-    if jax.default_backend() == "cpu" and args.num_steps is None:
-        args.num_steps, args.cbf_last_steps = CPU_STEPS, CPU_CBF_STEPS
-    robot = load_robot("panda")
-    scene, regions = generate_scene_with_regions("shelf", args.seed)
-    pr = sample_problem(robot, scene, args.seed, regions)
-    cfg, guide = sampler_from_args(args, model)
+    robot, pr, cfg, guide = demo_problem(args, model)
+    scene = pr.scene
     key = jax.random.key(args.seed)
     t = time.perf_counter()
     plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=key, check=args.check)  # compiles

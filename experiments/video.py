@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from experiments.plan import add_sampler_args, load_model_or_exit, sampler_from_args
+from experiments.plan import add_sampler_args, load_model_or_exit
 
 OUT = pathlib.Path("docs/figures/studies/video_demo.gif")
 
@@ -124,20 +124,14 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from experiments.demo import CPU_CBF_STEPS, CPU_STEPS
+    from experiments.demo import demo_problem
     from gadget_jax.execution import execute, execution_model
     from gadget_jax.planner import plan
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.robot import fk_tcp, load_robot
-    from gadget_jax.scenegen import generate_scene_with_regions
+    from gadget_jax.robot import fk_tcp
     from gadget_jax.timing import joint_limits, time_parameterise
 
-    if jax.default_backend() == "cpu" and args.num_steps is None:
-        args.num_steps, args.cbf_last_steps = CPU_STEPS, CPU_CBF_STEPS
-    robot = load_robot("panda")
-    scene, regions = generate_scene_with_regions("shelf", args.seed)
-    pr = sample_problem(robot, scene, args.seed, regions)
-    cfg, guide = sampler_from_args(args, model)
+    robot, pr, cfg, guide = demo_problem(args, model)
+    scene = pr.scene
     res = plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=jax.random.key(args.seed),
                check=args.check)
     if not res.success:
