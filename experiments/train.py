@@ -221,7 +221,7 @@ def plot_curves(csv_path: pathlib.Path, png_path: pathlib.Path, loss_title: str 
 
 def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike | list, out_dir: str | os.PathLike, *,
         progress: bool = True, require_resume: bool = False, stop_after: int | None = None,
-        init_from: str | os.PathLike | None = None) -> dict:
+        init_from: str | os.PathLike | None = None, data_label: str | None = None) -> dict:
     """Train (or resume) into `out_dir`. See the module docstring for what is written.
 
     Args:
@@ -236,6 +236,8 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike | list, out_di
         init_from: fine-tune: a GADGET checkpoint (run dir, its checkpoints/ or a step dir) whose EMA
             weights start a fresh run instead of a random init; its ModelConfig must equal `cfg`. Used only
             when `out_dir` holds no checkpoint yet (a resumed run continues from its own).
+        data_label: what `config.json` names as the data when `data` is a loaded `Dataset` (the CLI
+            passes its --data).
 
     Returns:
         Summary dict: start_step, end_step, last logged loss, parameter count, and the median over
@@ -284,7 +286,7 @@ def run(cfg, tcfg: TrainConfig, data: Dataset | str | os.PathLike | list, out_di
     time_offset = _prepare_csv(csv_path, start) if lead else 0.0
     if lead:
         record = {"model_family": api.name, "model": to_dict(cfg), "train": to_dict(tcfg), "devices": num_dev,
-                  "data": ("<in memory>" if isinstance(data, Dataset) else
+                  "data": ((data_label or "<in memory>") if isinstance(data, Dataset) else
                            str(data) if isinstance(data, str | os.PathLike) else ",".join(map(str, data)))}
         if init_from is not None:
             record["init_from"] = str(init_from)
@@ -394,7 +396,7 @@ def main(argv: list[str] | None = None) -> dict:
     if a.init_from is not None and a.model != "gadget":
         ap.error(f"--init-from is a GADGET option, not for --model {a.model}")
     return run(cfg, tcfg, ds, a.out or default_out, progress=not a.no_progress, require_resume=a.resume,
-               init_from=a.init_from)
+               init_from=a.init_from, data_label=a.data)
 
 
 if __name__ == "__main__":

@@ -98,11 +98,12 @@ def test_init_from_fine_tunes_the_checkpoint_weights(uninterrupted, data_dir, tm
     trained = read_metrics(src / "metrics.csv")["loss"]
     tcfg = dataclasses.replace(TCFG, num_steps=20, save_every=20)
     out = tmp_path / "ft"
-    summary = run(CFG, tcfg, load_shards(data_dir), out, progress=False, init_from=src)
+    summary = run(CFG, tcfg, load_shards(data_dir), out, progress=False, init_from=src, data_label=str(data_dir))
     first = read_metrics(out / "metrics.csv")["loss"][0]
     assert first < 0.5 * trained[0] and first < 2.0 * trained[-3:].mean(), (first, trained[0], trained[-3:])
     assert summary["start_step"] == 0 and summary["end_step"] == 20
-    assert json.loads((out / "config.json").read_text())["init_from"] == str(src)
+    record = json.loads((out / "config.json").read_text())
+    assert record["init_from"] == str(src) and record["data"] == str(data_dir)
     with pytest.raises(CheckpointError, match=r"denoiser\.horizon: 16 != 32"):
         run(CFG.with_horizon(32), tcfg, load_shards(data_dir), tmp_path / "other", progress=False, init_from=src)
     assert not (tmp_path / "other").exists()
