@@ -82,7 +82,7 @@ def summarize(out: pathlib.Path, models: list[str], families: list[str], n: int)
     ranking = []
     for m, rows in complete.items():
         mean = float(np.mean([rows[f]["sr"] for f in families]))
-        worst_paper = (min(rows[f]["sr"] - ref[f]["sr"] for f in ENVS if f in families) if ref else 0.0)
+        worst_paper = min((rows[f]["sr"] - ref[f]["sr"] for f in ENVS if f in families and ref), default=0.0)
         ranking.append({"model": m, "mean_sr": mean, "eligible": worst_paper >= -PAPER_TOLERANCE - 1e-9,
                         "worst_paper_delta": worst_paper})
     ranking.sort(key=lambda r: -r["mean_sr"])

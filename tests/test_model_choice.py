@@ -44,6 +44,8 @@ def test_incomplete_candidates_are_not_chosen(tmp_path):
     assert [r["model"] for r in t["ranking"]] == ["gadget_panda"] and t["choice"] == "gadget_panda"
     t = mc.summarize(tmp_path, ["gadget_panda"], FAMS, 25)  # fewer records than asked for: no choice
     assert t["choice"] is None
+    t = mc.summarize(tmp_path, ["gadget_panda"], ["tabletop", "cage"], 20)  # no paper family among them
+    assert t["choice"] == "gadget_panda" and t["ranking"][0]["worst_paper_delta"] == 0.0
 
 
 def test_bad_arguments_are_typed_errors(tmp_path):
