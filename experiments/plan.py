@@ -42,7 +42,8 @@ def load_model_or_exit(path: str | pathlib.Path) -> GadgetModel:
         return load_model(path)
     except CheckpointError as e:
         sys.exit(f"error: cannot load the GADGET checkpoint at {path}: {e}\n"
-                 f"Train one with `make train` (it is written to {DEFAULT_CHECKPOINT}), or pass --checkpoint.")
+                 "The shipped ones are checkpoints/gadget_panda and checkpoints/gadget_mixed; `make train` writes "
+                 "runs/train_small (pass it with --checkpoint).")
 
 
 def add_sampler_args(ap: argparse.ArgumentParser) -> None:
