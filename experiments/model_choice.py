@@ -23,16 +23,16 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 from typing import Any
 
 import numpy as np
 
 from experiments import eval as eval_cli
+from experiments.cli import run_main
 from experiments.evaluation.records import read_records
 from experiments.evaluation.settings import ENVS, TASK_ENVS
 from gadget_jax import metrics
-from gadget_jax.errors import ConfigurationError, GadgetError
+from gadget_jax.errors import ConfigurationError
 from gadget_jax.scene import atomic_write_text
 
 # name -> (checkpoint, n_max or None for the checkpoint's own 1,024)
@@ -150,8 +150,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except GadgetError as e:
-        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
-        sys.exit(2)
+    run_main(main)
