@@ -116,7 +116,8 @@ def render(table: dict[str, Any]) -> str:
     devices = sorted({d for rows in table["models"].values() for r in rows.values() for d in r["timed_on"]})
     lines += ["", f"Devices: {', '.join(devices) or '-'}. Rule (module docstring): highest mean SR over the "
               f"families, none more than {100 * PAPER_TOLERANCE:.0f} points below gadget_panda on spheres / bin / shelf.",
-              f"Choice: **{table['choice'] or 'none (no complete candidate)'}**."]
+              f"The rule's pick at n = {table['n_requested']}: **{table['choice'] or 'none (no complete candidate)'}** "
+              "(what `plan` loads is `gadget_jax.planner.DEFAULT_CHECKPOINT`; the README says why)."]
     return "\n".join(lines) + "\n"
 
 

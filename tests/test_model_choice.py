@@ -33,7 +33,7 @@ def test_highest_mean_sr_wins_unless_it_drops_a_paper_family(tmp_path):
     assert rank["gadget_mixed"]["mean_sr"] > rank["gadget_panda_n2048"]["mean_sr"] > rank["gadget_panda"]["mean_sr"]
     assert not rank["gadget_mixed"]["eligible"] and rank["gadget_panda_n2048"]["eligible"]
     assert t["choice"] == "gadget_panda_n2048"
-    assert "Choice: **gadget_panda_n2048**" in mc.render(t)
+    assert "pick at n = 20: **gadget_panda_n2048**" in mc.render(t)
 
 
 def test_incomplete_candidates_are_not_chosen(tmp_path):
