@@ -525,6 +525,16 @@ class NumpyHostChecker:
         n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / self.resolution - 1e-9))
         return q0 + (q1 - q0) * (np.arange(n + 1) / n)[:, None]
 
+    def path_states(self, path) -> np.ndarray:
+        """Every state `path_valid` checks on a (T, nq) path, in order: each segment's `motion_states` without
+        its end, then the last waypoint (the same floats, built in one numpy pass)."""
+        p = np.asarray(path, np.float64)
+        d = np.diff(p, axis=0)
+        n = np.maximum(1, np.ceil(np.abs(d).max(axis=1, initial=0.0) / self.resolution - 1e-9)).astype(np.int64)
+        seg = np.repeat(np.arange(len(d)), n)
+        i = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
+        return np.concatenate([p[seg] + d[seg] * (i / n[seg])[:, None], p[-1:]])
+
     def motion_valid(self, q0, q1) -> bool:
         """True if every state of `motion_states(q0, q1)` is valid. They go through `states_valid` in
         chunks of `MOTION_CHUNK`, from q0, stopping at the first chunk with an invalid state."""

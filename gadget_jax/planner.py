@@ -344,16 +344,7 @@ def path_length(path: np.ndarray) -> float:
 
 def path_clearance(checker: HostChecker, path: np.ndarray) -> float:
     """Smallest scene distance (m) over a path's waypoints and the states `checker` checks on its segments."""
-    p = np.asarray(path, np.float64)
-    # every segment's `motion_states` but its end, then the last waypoint: p_k + (p_k+1 - p_k) i / n_k,
-    # i < n_k, built in one pass (the same floats as motion_states; a Python loop over segments costs more
-    # than the compiled distances)
-    d = np.diff(p, axis=0)
-    n = np.maximum(1, np.ceil(np.abs(d).max(axis=1, initial=0.0) / checker.resolution - 1e-9)).astype(np.int64)
-    seg = np.repeat(np.arange(len(d)), n)
-    i = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
-    states = np.concatenate([p[seg] + d[seg] * (i / n[seg])[:, None], p[-1:]])
-    return float(checker.scene_distances(states).min())
+    return float(checker.scene_distances(checker.path_states(path)).min())
 
 
 def rng_for(key: jax.Array) -> np.random.Generator:

@@ -51,8 +51,8 @@ def tcp_pose(arm2, q) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("compiled", [True, False])
 def test_path_clearance_is_the_min_distance_over_the_checked_states(arm2, one_sphere, compiled):
     """path_clearance equals the smallest `distances(q)[0]` over every segment's `motion_states` (the states
-    the checker checks) and the last waypoint, for the compiled checker and the numpy one; one waypoint is
-    its own distance."""
+    the checker checks) and the last waypoint, which `path_states` lists, for the compiled checker and the
+    numpy one; one waypoint is its own distance."""
     from gadget_jax.collision import NumpyHostChecker
 
     hc = (HostChecker if compiled else NumpyHostChecker)(arm2, one_sphere, resolution=0.03)
@@ -61,6 +61,7 @@ def test_path_clearance_is_the_min_distance_over_the_checked_states(arm2, one_sp
         path = np.cumsum(rng.normal(0, 0.2, (num, 2)), axis=0)
         path[1] = path[0]  # a zero-length segment checks one state
         states = np.concatenate([hc.motion_states(a, b)[:-1] for a, b in zip(path[:-1], path[1:])] + [path[-1:]])
+        np.testing.assert_array_equal(hc.path_states(path), states)  # the same floats, in order
         want = min(NumpyHostChecker(arm2, one_sphere).distances(q)[0] for q in states)
         assert path_clearance(hc, path) == pytest.approx(want, abs=1e-9)
     assert path_clearance(hc, path[:1]) == pytest.approx(NumpyHostChecker(arm2, one_sphere).distances(path[0])[0],
