@@ -29,7 +29,7 @@ from gadget_jax.errors import ConfigurationError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.robot import Robot
 from gadget_jax.sampler import SamplerConfig, denoise, resolve_guide, validate_query
-from gadget_jax.scene import Scene, SceneArrays, scene_arrays
+from gadget_jax.scene import Scene, SceneArrays, default_capacity, scene_arrays
 from gadget_jax.verify import _check_samples_device
 from gadget_jax.voxels import VoxelSet
 
@@ -67,9 +67,8 @@ def fused_inputs(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str, 
 
 def batch_capacity(scenes: Sequence[Scene]) -> tuple[int, int, int]:
     """One (spheres, boxes, cylinders) capacity that holds every scene of a batch (each type's largest bucket)."""
-    caps = [scene_arrays(s, host=True) for s in scenes]
-    return (max(a.spheres.shape[0] for a in caps), max(a.boxes_pos.shape[0] for a in caps),
-            max(a.cyl_pos.shape[0] for a in caps))
+    caps = [default_capacity(s) for s in scenes]
+    return tuple(max(c[k] for c in caps) for k in range(3))
 
 
 def plan_on_device(params, robot: Robot, voxels: VoxelSet, arrays: SceneArrays, allow: AllowMask, q_start: jax.Array,

@@ -370,14 +370,21 @@ def quat_to_mat_np(q) -> np.ndarray:
     ])
 
 
+def default_capacity(scene: Scene) -> tuple[int, int, int]:
+    """`scene_arrays`' default (spheres, boxes, cylinders) slots: each count rounded up to a power of two of at
+    least 4, 0 for a type the scene lacks (consumers reduce with initial=inf)."""
+    counts = [sum(1 for o in scene.obstacles if o.type == k) for k in OBSTACLE_TYPES]
+    return tuple(_bucket(c, 4) if c else 0 for c in counts)
+
+
 def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None, *, host: bool = False) -> SceneArrays:
     """Pack a scene into `SceneArrays`.
 
     Args:
         scene: the scene.
-        capacity: (spheres, boxes, cylinders) slots; default: each count rounded up to a power of
-            two (at least 4; 0 for a type the scene lacks), so jitted consumers recompile only when
-            a bucket changes.
+        capacity: (spheres, boxes, cylinders) slots; default `default_capacity`: each count rounded up
+            to a power of two (at least 4; 0 for a type the scene lacks), so jitted consumers recompile
+            only when a bucket changes.
         host: numpy arrays (the same float32 values) instead of JAX arrays, for host-side consumers
             (`collision.HostChecker`): no transfer to the device and back.
 
@@ -386,9 +393,7 @@ def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None, *, 
     """
     groups = {k: [(i, o) for i, o in enumerate(scene.obstacles) if o.type == k] for k in OBSTACLE_TYPES}
     if capacity is None:
-        # an absent type gets no slots at all (consumers reduce with initial=inf), a present one a
-        # power-of-two bucket of at least 4
-        capacity = tuple(_bucket(len(groups[k]), 4) if groups[k] else 0 for k in OBSTACLE_TYPES)
+        capacity = default_capacity(scene)
     if (not isinstance(capacity, tuple | list) or len(capacity) != 3
             or not all(isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= 0 for c in capacity)):
         raise SceneError(f"capacity must be 3 non-negative ints (spheres, boxes, cylinders), got {capacity!r}")

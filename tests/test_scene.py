@@ -291,6 +291,16 @@ def test_scene_arrays_capacity():
     assert bool(arr.sphere_mask.all()) and int(arr.cyl_mask.sum()) == 1
     empty = scene_arrays(Scene())
     assert empty.spheres.shape == (0, 4) and empty.boxes_pos.shape == (0, 3)  # absent types get no slots
+    # the default capacity is what scene_arrays packs without one; a batch's is each type's largest
+    from gadget_jax.fused import batch_capacity
+    from gadget_jax.scene import default_capacity
+
+    five = Scene(tuple(Sphere((0.5 + 0.1 * k, 0.0, 0.5), 0.05) for k in range(5)))
+    for sc in (scene, Scene(), five):
+        a = scene_arrays(sc)
+        assert default_capacity(sc) == (a.spheres.shape[0], a.boxes_pos.shape[0], a.cyl_pos.shape[0])
+    assert (default_capacity(scene), default_capacity(five)) == ((4, 4, 4), (8, 0, 0))
+    assert batch_capacity([scene, Scene(), five]) == (8, 4, 4)
     with pytest.raises(SceneError, match="too many sphere obstacles: 2 > capacity 1"):
         scene_arrays(scene, capacity=(1, 4, 4))
     with pytest.raises(SceneError, match="too many cylinder obstacles"):
