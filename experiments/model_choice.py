@@ -29,7 +29,7 @@ import numpy as np
 
 from experiments import eval as eval_cli
 from experiments.cli import run_main
-from experiments.evaluation.records import read_records
+from experiments.evaluation.records import load_method_records
 from experiments.evaluation.settings import ENVS, TASK_ENVS
 from gadget_jax import metrics
 from gadget_jax.errors import ConfigurationError
@@ -63,13 +63,13 @@ def run_model(name: str, out: pathlib.Path, families: list[str], n: int, valsets
 
 
 def summarize(out: pathlib.Path, models: list[str], families: list[str], n: int) -> dict[str, Any]:
-    """SR (Wilson 95 %), CI, PL and T p50 per (model, family) over the first n problems all models hold."""
+    """SR (Wilson 95 %), CI, PL and T p50 per (model, family) over the records of its first n problems, and the
+    rule's ranking of the candidates that hold all n of every family."""
     table: dict[str, Any] = {"n_requested": n, "settings": SETTINGS, "families": families, "models": {}}
     for m in models:
         rows = {}
         for fam in families:
-            path = out / m / f"panda_{fam}" / "gadget.jsonl"
-            recs = [r for r in read_records(path) if r["index"] < n] if path.exists() else []
+            recs = load_method_records(out / m / f"panda_{fam}", "gadget", n)
             if recs:
                 agg = metrics.aggregate(recs)
                 rows[fam] = {"n": len(recs), "sr": agg["sr"], "sr_ci95": agg["sr_ci95"], "ci": agg["ci"],

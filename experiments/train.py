@@ -393,8 +393,6 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         cfg, tcfg = baseline_configs_for(a.model, a.preset, a.robot, ds.horizon, ds.num_points, **overrides)
         default_out = pathlib.Path("runs") / f"{a.model}_{a.preset}"
-    if a.init_from is not None and a.model != "gadget":
-        ap.error(f"--init-from is a GADGET option, not for --model {a.model}")
     return run(cfg, tcfg, ds, a.out or default_out, progress=not a.no_progress, require_resume=a.resume,
                init_from=a.init_from, data_label=a.data)
 
