@@ -113,6 +113,7 @@ from experiments.evaluation.records import (
     legacy_config_id,
     load_method_records,
     read_records,
+    record_file,
 )
 from experiments.evaluation.run import (
     device_tag,
@@ -152,7 +153,7 @@ __all__ = [
     "TIMING_METHOD", "EvalSettings", "append_record", "apply_settings_file", "config_id", "device_tag",
     "devices_record", "diffusion_method", "evaluate", "file_id", "gadget_guide", "guide_record",
     "legacy_config_id", "linear_method", "testset_file", "load_method_records", "main", "mpd_guide", "plan_problem",
-    "planner_config", "planner_record", "plot_bars", "problem_sets", "read_records", "render_robot_table",
+    "planner_config", "planner_record", "plot_bars", "problem_sets", "read_records", "record_file", "render_robot_table",
     "render_tables", "run_method", "summarize_method", "update_summary", "watch_compiles",
 ]
 

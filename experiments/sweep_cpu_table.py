@@ -23,7 +23,7 @@ def rows_of(folder: pathlib.Path, label: str, n: int) -> list[dict]:
     rows = []
     for env in ENVS:
         d = folder / f"panda_{env}"
-        if not (d / "gadget.jsonl").exists():
+        if not ev.record_file(d, "gadget").exists():
             continue
         a = ev.summarize_method(ev.load_method_records(d, "gadget", n))
         rows.append({"tag": label, "method": "gadget", "env": env, "n": a["n"], "sr": a["sr"], "ci": a["ci"],

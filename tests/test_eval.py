@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import pathlib
 
@@ -121,11 +122,15 @@ def test_other_config_is_refused_and_fresh_restarts(arm2, tmp_path):
     (st / "linear.jsonl").write_bytes(before := (tmp_path / "linear.jsonl").read_bytes())
     old_id = ev.read_records(st / "linear.jsonl")[0]["config_id"]
     ev.run_method("linear", arm2, probs, st, S, set_id="third problems", progress=False, restart_stale=True)
-    assert (st / f"linear.{old_id}.stale.jsonl").read_bytes() == before
+    aside = st / f"linear.{old_id}.stale.jsonl.gz"
+    assert gzip.decompress(aside.read_bytes()) == before
+    assert ev.read_records(aside) == [json.loads(line) for line in before.splitlines()]
+    with pytest.raises(GadgetError, match="read-only archive"):
+        ev.read_records(aside, repair=True)
     new = ev.read_records(st / "linear.jsonl")
     assert len(new) == 2 and all(r["config_id"] != old_id for r in new)
     ev.run_method("linear", arm2, probs, st, S, set_id="third problems", progress=False, restart_stale=True)
-    assert ev.read_records(st / "linear.jsonl") == new and len(list(st.glob("*.stale.jsonl"))) == 1
+    assert ev.read_records(st / "linear.jsonl") == new and len(list(st.glob("*.stale.jsonl.gz"))) == 1
     # records timed on another machine are not resumed (but can be summarised)
     f = tmp_path / "linear.jsonl"
     f.write_text(f.read_text().replace(ev.device_tag("linear"), "another machine"))

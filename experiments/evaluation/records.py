@@ -3,6 +3,7 @@ the successes in a compressed sidecar beside each record file (for `experiments.
 
 from __future__ import annotations
 
+import gzip
 import hashlib
 import json
 import os
@@ -19,16 +20,21 @@ def read_records(path: pathlib.Path, repair: bool = False) -> list[dict[str, Any
     """Records of a JSONL file; a torn last line (a kill mid-write) is dropped.
 
     Args:
-        path: the file (missing = no records).
+        path: the file (missing = no records); a name ending in ``.gz`` is a gzip-compressed archive of
+            one (records moved aside by ``--restart-stale``, ``results/archive``), read but never written.
         repair: also fix the file for appending: cut a torn last line off, or end a complete last
             record that lacks its newline.
 
     Raises:
-        GadgetError: a line that is not JSON before the last one (corruption, not a torn write).
+        GadgetError: a line that is not JSON before the last one (corruption, not a torn write), or
+            ``repair`` of a compressed archive.
     """
     if not path.exists():
         return []
-    data = path.read_bytes()
+    compressed = path.name.endswith(".gz")
+    if compressed and repair:
+        raise GadgetError(f"{path}: compressed records are a read-only archive; gunzip it to append to it")
+    data = gzip.decompress(path.read_bytes()) if compressed else path.read_bytes()
     records: list[dict[str, Any]] = []
     pos, torn, unterminated = 0, False, False
     while pos < len(data):
@@ -86,10 +92,27 @@ def legacy_config_id(config: dict[str, Any]) -> str:
 
 
 
+def record_file(out_dir: pathlib.Path, method: str) -> pathlib.Path:
+    """A method's record file in a folder: ``<method>.jsonl``, or its archive ``<method>.jsonl.gz`` where
+    only that exists (``results/archive``)."""
+    path = out_dir / f"{method}.jsonl"
+    archived = out_dir / f"{method}.jsonl.gz"
+    return archived if not path.exists() and archived.exists() else path
+
+
+def move_aside(path: pathlib.Path, aside: pathlib.Path) -> None:
+    """Compress the record file ``path`` into ``aside`` (a ``.jsonl.gz`` name; written whole, then renamed)
+    and remove ``path``: the records stay intact, readable by `read_records`."""
+    tmp = aside.with_name(f".{aside.name}.tmp")
+    tmp.write_bytes(gzip.compress(path.read_bytes(), mtime=0))
+    os.replace(tmp, aside)
+    path.unlink()
+
+
 def load_method_records(out_dir: pathlib.Path, method: str, n: int) -> list[dict[str, Any]]:
-    """The records of problems 0..n-1 (first record per index), sorted by index."""
+    """The records of problems 0..n-1 (first record per index), sorted by index (from `record_file`)."""
     by_index: dict[int, dict] = {}
-    for r in read_records(out_dir / f"{method}.jsonl"):
+    for r in read_records(record_file(out_dir, method)):
         if r["index"] < n:
             by_index.setdefault(r["index"], r)
     return [by_index[i] for i in sorted(by_index)]
@@ -103,9 +126,10 @@ def load_method_records(out_dir: pathlib.Path, method: str, n: int) -> list[dict
 
 
 def paths_file(records_path: pathlib.Path) -> pathlib.Path:
-    """The sidecar of a record file: ``<method>.jsonl`` -> ``<method>.paths.npz``."""
+    """The sidecar of a record file: ``<method>.jsonl`` (or ``.jsonl.gz``) -> ``<method>.paths.npz``."""
     name = records_path.name
-    stem = name[: -len(".jsonl")] if name.endswith(".jsonl") else records_path.stem
+    suffix = next((x for x in (".jsonl.gz", ".jsonl") if name.endswith(x)), None)
+    stem = name[: -len(suffix)] if suffix else records_path.stem
     return records_path.with_name(f"{stem}.paths.npz")
 
 

@@ -27,6 +27,7 @@ from experiments.evaluation.records import (
     config_id,
     legacy_config_id,
     load_method_records,
+    move_aside,
     paths_file,
     read_paths,
     read_records,
@@ -73,7 +74,7 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         workers: processes for the planners.
         fresh: delete existing records first.
         restart_stale: existing records made with another configuration or problem set are moved aside
-            (to ``<method>.<their config_id>.stale.jsonl``) and the run starts over, instead of an error.
+            (compressed, to ``<method>.<their config_id>.stale.jsonl.gz``) and the run starts over, instead of an error.
         progress: print progress.
         stop_after: stop after this many new records (tests: a simulated kill); 0 (--aggregate-only) also
             accepts records of another configuration (nothing runs), naming their ids in the returned
@@ -124,8 +125,8 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     done = read_records(path, repair=True)
     stale = next((r.get("config_id") for r in done if r.get("config_id") not in accepted), None)
     if stale is not None and restart_stale:
-        aside = out_dir / f"{method}.{stale}.stale.jsonl"
-        os.replace(path, aside)  # kept, not deleted: a stale set is still a result of its own configuration
+        aside = out_dir / f"{method}.{stale}.stale.jsonl.gz"
+        move_aside(path, aside)  # kept, compressed, not deleted: a stale set is still a result of its own configuration
         if sidecar.exists():
             os.replace(sidecar, paths_file(aside))
         if progress:
