@@ -8,6 +8,11 @@
 # access whose Python has JAX but lacks the rest (build the folders elsewhere with `pip download`), e.g.
 #
 #   WHEELS=".carry/whl .carry/whl2" bash experiments/device_eval.sh
+#
+# Option: SITE_TAR=<a .tar.xz of an unpacked site-packages folder> unpacks it into SITE instead (smaller than the
+# wheels: xz, and without what the runs never import, e.g. MuJoCo's docs and headers and MJX's test data), e.g.
+#
+#   SITE_TAR=.carry/site312.tar.xz bash experiments/device_eval.sh
 
 # install_wheels DEST FOLDER...: every *.whl of the folders into DEST (offline, no dependencies)
 install_wheels() {
@@ -23,7 +28,10 @@ install_wheels() {
 # device_env: set up PYTHONPATH (and the wheels, if WHEELS is set) and fail fast (status 3) when the
 # package, MuJoCo or OMPL does not import
 device_env() {
-    if [ -n "${WHEELS:-}" ]; then
+    if [ -n "${SITE_TAR:-}" ]; then
+        mkdir -p "${SITE:-/tmp/site}" && tar xJf "$SITE_TAR" -C "${SITE:-/tmp/site}" || return 1
+        export PYTHONPATH=${SITE:-/tmp/site}:$PWD
+    elif [ -n "${WHEELS:-}" ]; then
         # shellcheck disable=SC2086  # WHEELS is a list of folders
         install_wheels "${SITE:-/tmp/site}" $WHEELS || return 1
         export PYTHONPATH=${SITE:-/tmp/site}:$PWD

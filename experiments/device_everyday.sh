@@ -20,7 +20,7 @@ fi
 ENVL=$(for f in $FAMS; do { [ -f "data/testsets/panda_$f.json" ] || [ -f "data/testsets/panda_$f.json.gz" ]; } && printf "%s," "$f"; done); ENVL=${ENVL%,}
 [ -n "$ENVL" ] || { echo "no everyday test set finished"; exit 4; }
 left=$((BUDGET - (SECONDS - T0)))
-unset WHEELS
+unset WHEELS SITE_TAR
 PANDA_ENVS=$ENVL PANDA_DIFF=gadget,gadget_recover PANDA_OMPL=birrt EVAL_OUT=results/everyday/test OMPL=1 WORKERS=${WORKERS:-8} \
     BENCH=0 ROUNDS="${ROUNDS:-100 200}" QUERY_BATCH=4 DEADLINE_S=$left EVAL_UNTIL=$((left - 25)) LOGDIR=$L \
     SNAP="results/everyday/test $L" OUT=$OUT bash experiments/device_eval.sh

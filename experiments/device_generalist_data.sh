@@ -20,7 +20,7 @@ FAM=${FAM:-spheres:0.4,bin:0.1,shelf:0.1,tabletop:0.1,tabletop_under:0.075,crate
 dg=$!
 if grep -q "H100" "$L/gpu.txt"; then
     left=$((BUDGET - 60 - (SECONDS - T0)))
-    unset WHEELS
+    unset WHEELS SITE_TAR
     OMPL=0 BENCH=0 ROUNDS=1000 QUERY_BATCH=4 DEADLINE_S=$left EVAL_UNTIL=$((left - 20)) LOGDIR=$L/table1 \
         SNAP="results/eval $L" OUT=$OUT bash experiments/device_eval.sh
 fi
