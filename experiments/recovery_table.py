@@ -2,6 +2,7 @@
 
     python -m experiments.recovery_table results/everyday/test                    # every family found there
     python -m experiments.recovery_table results/everyday/test --envs tabletop,cage --n 200
+    python -m experiments.recovery_table results/everyday/test_gpu/gadget_mixed --birrt-from results/everyday/test_cpu
 
 Reads ``<folder>/<robot>_<env>/<method>.jsonl`` (records of `experiments.eval`), keeps for each family the
 first n problems that every method has (the largest common prefix, or ``--n``), and writes
@@ -41,12 +42,15 @@ def pure_from_recover(r: dict[str, Any]) -> dict[str, Any]:
             "d_min": None, "free_share": None}
 
 
-def common_records(folder: pathlib.Path, methods: tuple[str, ...], n: int | None) -> dict[str, list[dict]]:
+def common_records(folder: pathlib.Path, methods: tuple[str, ...], n: int | None,
+                   elsewhere: dict[str, pathlib.Path] | None = None) -> dict[str, list[dict]]:
     """Each method's records of problems 0 .. k-1, k = the largest prefix all of them hold (at most `n`).
-    Without ``gadget.jsonl``, pure GADGET's records are derived from ``gadget_recover.jsonl`` (`pure_from_recover`)."""
+    Without ``gadget.jsonl``, pure GADGET's records are derived from ``gadget_recover.jsonl`` (`pure_from_recover`).
+    ``elsewhere`` maps a method to another folder of the same family that holds its records (e.g. Bi-RRT run
+    once on the CPU beside GADGET runs of several models)."""
     by_method = {}
     for m in methods:
-        path = folder / f"{m}.jsonl"
+        path = (elsewhere or {}).get(m, folder) / f"{m}.jsonl"
         by_method[m] = {r["index"]: r for r in read_records(path)} if path.exists() else {}
     if not by_method.get("gadget") and by_method.get("gadget_recover") and "gadget" in methods:
         by_method["gadget"] = {i: pure_from_recover(r) for i, r in by_method["gadget_recover"].items()}
@@ -72,13 +76,14 @@ def recovery_row(recover: list[dict], pure: list[dict]) -> dict[str, Any]:
             "t_ratio": t_rec / t_pure if both and t_pure else None, "recovered_stage_times": stage}
 
 
-def summarize_folder(out: pathlib.Path, robot: str, envs: list[str], n: int | None) -> dict[str, Any]:
-    table: dict[str, Any] = {"robot": robot, "envs": {}}
+def summarize_folder(out: pathlib.Path, robot: str, envs: list[str], n: int | None,
+                     baseline: pathlib.Path | None = None) -> dict[str, Any]:
+    table: dict[str, Any] = {"robot": robot, "envs": {}, "birrt_from": str(baseline or out)}
     for env in envs:
         folder = out / f"{robot}_{env}"
         if not folder.is_dir():
             continue
-        recs = common_records(folder, METHODS, n)
+        recs = common_records(folder, METHODS, n, {"birrt": baseline / f"{robot}_{env}"} if baseline else None)
         k = len(next(iter(recs.values())))
         if k == 0:
             continue
@@ -118,7 +123,8 @@ def render(table: dict[str, Any]) -> str:
         lines.append(f"| {env} | {sh} | {tr} | {st} |")
     devices = sorted({d for e in table["envs"].values() for m in METHODS for d in e["methods"][m]["timed_on"]})
     derived = [env for env, e in table["envs"].items() if e.get("pure_derived")]
-    lines += ["", f"Devices: {', '.join(devices) or '-'}. Every method on the same first n problems of each family; "
+    lines += ["", f"Devices: {', '.join(devices) or '-'}. Bi-RRT's records from `{table.get('birrt_from', '-')}`. "
+              "Every method on the same first n problems of each family; "
               "T over successes (GADGET's T from its single-query records; the batched ones are untimed)."]
     if derived:
         lines.append(f"GADGET (pure) in {', '.join(derived)}: from the gadget_recover records' diffusion stage (the same "
@@ -133,10 +139,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--robot", default="panda")
     ap.add_argument("--envs", default=None, help="comma-separated families (default: every family in the folder)")
     ap.add_argument("--n", type=int, default=None, help="at most this many problems per family")
+    ap.add_argument("--birrt-from", type=pathlib.Path, default=None,
+                    help="read Bi-RRT's records from <this>/<robot>_<env>/ instead (the same test problems)")
     a = ap.parse_args(argv)
+    if a.birrt_from is not None and not a.birrt_from.is_dir():
+        sys.exit(f"recovery_table: --birrt-from {a.birrt_from} is not a folder")
     envs = a.envs.split(",") if a.envs else [e for e in ENVS + TASK_ENVS if (a.folder / f"{a.robot}_{e}").is_dir()]
     try:
-        table = summarize_folder(a.folder, a.robot, envs, a.n)
+        table = summarize_folder(a.folder, a.robot, envs, a.n, a.birrt_from)
     except GadgetError as e:
         sys.exit(f"recovery_table: {e}")
     if not table["envs"]:

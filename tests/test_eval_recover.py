@@ -128,6 +128,14 @@ def test_recovery_table_uses_the_common_problems_and_counts_the_stages(tmp_path)
     assert r["shares"] == pytest.approx({"diffusion": 2 / 3, "repaired": 1 / 3, "fallback": 0.0, "none": 0.0})
     assert r["paired_timed"] == 2 and r["t_ratio"] == pytest.approx(1.5)
     assert (tmp_path / "table_recovery_panda.md").read_text().count("| cage (3) |") == 3
+    # --birrt-from: Bi-RRT's records of another folder (one run beside several models' folders); read instead of the folder's
+    other = tmp_path / "cpu" / "panda_cage"
+    other.mkdir(parents=True)
+    (other / "birrt.jsonl").write_text("".join(json.dumps(rec(i, False, 1.0)) + "\n" for i in range(4)))
+    (folder / "birrt.jsonl").unlink()
+    elsewhere = rt.main([str(tmp_path), "--birrt-from", str(tmp_path / "cpu")])
+    assert elsewhere["envs"]["cage"]["methods"]["birrt"]["sr"] == 0.0 and elsewhere["envs"]["cage"]["n"] == 3
+    assert elsewhere["birrt_from"] == str(tmp_path / "cpu")
 
 
 def test_n_max_widens_the_encoder_and_cbf_without_new_parameters(arm2, tmp_path, tiny_gadget):
