@@ -3,6 +3,7 @@
     python -m experiments.ablate_cbf                                   # full n (1000): a GPU job
     python -m experiments.ablate_cbf --n 10 --round 5                  # CPU smoke (hours on 2 cores at n = 20)
     python -m experiments.ablate_cbf --aggregate-only                  # figure and table from the records
+    python -m experiments.ablate_cbf --n 100 --round 25 --query-batch 8 --timed-first 20   # a GPU call
 
 Every cell (eps, alpha_cbf) runs GADGET on the first ``--n`` problems of the Panda sphere test set
 (``data/testsets/panda_spheres.json``) with the recommended sampler setting (``--settings``, default
@@ -70,8 +71,11 @@ def check_grid(eps: tuple[float, ...], alphas: tuple[float, ...]) -> None:
 
 
 def run_grid(robot, problems, set_id: str, s: EvalSettings, eps: tuple[float, ...], alphas: tuple[float, ...],
-             out: pathlib.Path, n: int, round_size: int, progress: bool = True) -> None:
-    """Fill every cell up to `n` problems, `round_size` problems per cell per round (resumes)."""
+             out: pathlib.Path, n: int, round_size: int, progress: bool = True, query_batch: int = 1,
+             timed_first: int = 100) -> None:
+    """Fill every cell up to `n` problems, `round_size` problems per cell per round (resumes). `query_batch` and
+    `timed_first` as in `run_method`: problems from index `timed_first` on run `query_batch` at a time (the
+    same samples as one at a time; their records carry no T)."""
     cells = [(e, a) for e in eps for a in alphas]
     t0 = time.perf_counter()
     for upto in range(min(round_size, n), n + round_size, round_size):
@@ -79,7 +83,7 @@ def run_grid(robot, problems, set_id: str, s: EvalSettings, eps: tuple[float, ..
         for k, (e, a) in enumerate(cells):
             cell_s = dataclasses.replace(s, eps=e, alpha_cbf=a)
             run_method("gadget", robot, problems[:upto], out / "cells" / cell_name(e, a), cell_s, set_id=set_id,
-                       progress=False)
+                       progress=False, query_batch=query_batch, timed_first=timed_first)
             if progress:
                 print(f"[ablate_cbf] round to n = {upto}: cell {k + 1}/{len(cells)} ({cell_name(e, a)}) done, "
                       f"{time.perf_counter() - t0:.0f} s", flush=True)
@@ -109,10 +113,12 @@ def render_table(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [f"# CBF ablation: GADGET on {meta['problems']} (first n problems, the same in every row)", "",
              f"Command: `{meta['command']}`; device {meta['device']}; settings {meta['settings_file']} except eps and "
              f"alpha_cbf; {meta['date']}.", "",
-             "Records made by (results/studies/ablate_cbf/runs.txt; each resumes the last):", "",
+             f"Records made by ({meta.get('out', 'results/studies/ablate_cbf')}/runs.txt; each resumes the last):", "",
              *[f"    {line}" for line in meta["runs"]], "",
              "SR [%] (95 % Wilson), PL [rad] and d_min [cm] mean over successes, CI [%] waypoints in collision over "
-             "all samples, T [s] mean over successes (CPU timings shared with other jobs: indicative only).", "",
+             "all samples, T [s] mean over the timed successes (the first --timed-first problems of a cell, each run "
+             "alone" + ("; CPU timings shared with other jobs: indicative only" if "cpu" in meta["device"].lower() else "")
+             + ").", "",
              "| eps [m] | alpha_cbf | n | SR [%] | SR 95 % | PL [rad] | d_min [cm] | CI [%] | T [s] |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
@@ -167,10 +173,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=None, help="override the settings' samples per query")
     ap.add_argument("--out", type=pathlib.Path, default=OUT)
     ap.add_argument("--aggregate-only", action="store_true", help="run nothing: figure and table from the records")
+    ap.add_argument("--query-batch", type=int, default=1,
+                    help="problems from --timed-first on run this many per sampler call (a GPU's throughput)")
+    ap.add_argument("--timed-first", type=int, default=100, help="the first this many run one at a time, timed")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
-    if a.n < 1 or a.round < 1:
-        ap.error(f"--n and --round must be >= 1, got {a.n} and {a.round}")
+    if a.n < 1 or a.round < 1 or a.query_batch < 1 or a.timed_first < 0:
+        ap.error(f"--n, --round and --query-batch must be >= 1 and --timed-first >= 0, got {a.n}, {a.round}, "
+                 f"{a.query_batch} and {a.timed_first}")
     try:
         check_grid(a.eps, a.alpha_cbf)
         s = apply_settings_file(EvalSettings(), a.settings)
@@ -190,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"{' '.join(sys.argv[1:] if argv is None else argv)}\n")
 
             run_grid(load_robot(robots[0]), problems, set_id, s, a.eps, a.alpha_cbf, a.out, len(problems), a.round,
-                     progress=not a.quiet)
+                     progress=not a.quiet, query_batch=a.query_batch, timed_first=a.timed_first)
     except GadgetError as e:
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
@@ -207,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"problems": str(a.problems), "problem_set_id": set_id, "settings_file": str(a.settings),
             "settings": dataclasses.asdict(s), "device": ", ".join(devices), "devices_this_run": dev,
             "command": "python -m experiments.ablate_cbf " + " ".join(sys.argv[1:] if argv is None else argv),
-            "date": time.strftime("%Y-%m-%d", time.gmtime()), "default_eps": 0.02,
+            "date": time.strftime("%Y-%m-%d", time.gmtime()), "default_eps": 0.02, "out": str(a.out),
             "default_alpha_cbf": DEFAULT_ALPHA_CBF,
             "runs": (a.out / "runs.txt").read_text().splitlines() if (a.out / "runs.txt").exists() else []}
     a.out.mkdir(parents=True, exist_ok=True)

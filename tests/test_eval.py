@@ -423,3 +423,25 @@ def test_every_preset_is_a_valid_settings_file(name):
     assert json.loads(path.read_text()).get("note"), f"{name}: a preset says what it is for"
     g = ev.gadget_guide(s)
     assert float(g.lambda_cbf) > 0.0  # GADGET with the CBF on
+
+
+def test_ablate_cbf_cells_hold_their_own_eps_alpha_and_resume(arm2, tmp_path, tiny_checkpoints):
+    """experiments.ablate_cbf: every cell runs the same problems with its own (eps, alpha_cbf) in the records'
+    configuration, rounds fill every cell before any gets more, and a rerun resumes without new records."""
+    from experiments import ablate_cbf as ab
+
+    probs = _problems(arm2)[-2:]
+    s = dataclasses.replace(S, samples=2, steps=2, checkpoint=tiny_checkpoints["gadget"])
+    ab.run_grid(arm2, probs, "t", s, (0.01, 0.02), (0.5,), tmp_path, n=2, round_size=1, progress=False)
+    cells = [tmp_path / "cells" / ab.cell_name(e, 0.5) for e in (0.01, 0.02)]
+    recs = [ev.read_records(c / "gadget.jsonl") for c in cells]
+    assert [[r["index"] for r in rs] for rs in recs] == [[0, 1], [0, 1]]
+    assert recs[0][0]["config_id"] != recs[1][0]["config_id"]
+    before = [(c / "gadget.jsonl").read_bytes() for c in cells]
+    ab.run_grid(arm2, probs, "t", s, (0.01, 0.02), (0.5,), tmp_path, n=2, round_size=2, progress=False)
+    assert [(c / "gadget.jsonl").read_bytes() for c in cells] == before
+    rows = ab.collect(tmp_path, (0.01, 0.02), (0.5,), 2)
+    assert [(r["eps"], r["n"]) for r in rows] == [(0.01, 2), (0.02, 2)]
+    with pytest.raises(SystemExit) as e:
+        ab.main(["--query-batch", "0", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
