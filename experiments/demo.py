@@ -1,6 +1,6 @@
 """`make demo`: plan with GADGET and the committed checkpoint on a generated shelf scene.
 
-    python -m experiments.demo [--seed 0] [--checkpoint checkpoints/gadget_panda] [--png demo.png]
+    python -m experiments.demo [--seed 0] [--checkpoint checkpoints/gadget_mixed] [--png demo.png]
 
 Generates a shelf scene (`generate_scene_with_regions("shelf", seed)`), samples a problem with a
 goal inside a shelf compartment (`sample_problem`), plans on the Panda with the checkpoint (a first,

@@ -42,7 +42,9 @@ from gadget_jax.sampler import CHECK_MODES, SamplerConfig, SampleResult, check_p
 from gadget_jax.scene import Scene, quat_to_mat_np
 from gadget_jax.voxels import VoxelSet, scene_voxels
 
-DEFAULT_CHECKPOINT = pathlib.Path("checkpoints/gadget_panda")  # relative to the repository root
+# relative to the repository root; the generalist, chosen on the validation sets by experiments/model_choice.py
+# (results/model_choice/table.md, README "Which model plan loads"); checkpoints/gadget_panda is the paper-faithful one
+DEFAULT_CHECKPOINT = pathlib.Path("checkpoints/gadget_mixed")
 
 
 @dataclasses.dataclass(frozen=True)
