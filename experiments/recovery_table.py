@@ -2,7 +2,7 @@
 
     python -m experiments.recovery_table results/everyday/test                    # every family found there
     python -m experiments.recovery_table results/everyday/test --envs tabletop,cage --n 200
-    python -m experiments.recovery_table results/everyday/test_gpu/gadget_mixed --birrt-from results/everyday/test_cpu
+    python -m experiments.recovery_table results/everyday/test_cpu_mixed --birrt-from results/everyday/test_cpu,results/eval
 
 Reads ``<folder>/<robot>_<env>/<method>.jsonl`` (records of `experiments.eval`), keeps for each family the
 first n problems that every method has (the largest common prefix, or ``--n``), and writes
@@ -76,14 +76,24 @@ def recovery_row(recover: list[dict], pure: list[dict]) -> dict[str, Any]:
             "t_ratio": t_rec / t_pure if both and t_pure else None, "recovered_stage_times": stage}
 
 
+def birrt_folder(out: pathlib.Path, robot: str, env: str, baselines: list[pathlib.Path]) -> pathlib.Path:
+    """Where a family's Bi-RRT records are: the first of `baselines` that holds ``<robot>_<env>/birrt.jsonl``, else
+    the family's own folder under `out`."""
+    for b in baselines:
+        if (b / f"{robot}_{env}" / "birrt.jsonl").exists():
+            return b / f"{robot}_{env}"
+    return out / f"{robot}_{env}"
+
+
 def summarize_folder(out: pathlib.Path, robot: str, envs: list[str], n: int | None,
-                     baseline: pathlib.Path | None = None) -> dict[str, Any]:
-    table: dict[str, Any] = {"robot": robot, "envs": {}, "birrt_from": str(baseline or out)}
+                     baselines: list[pathlib.Path] | None = None) -> dict[str, Any]:
+    table: dict[str, Any] = {"robot": robot, "envs": {}}
     for env in envs:
         folder = out / f"{robot}_{env}"
         if not folder.is_dir():
             continue
-        recs = common_records(folder, METHODS, n, {"birrt": baseline / f"{robot}_{env}"} if baseline else None)
+        bfolder = birrt_folder(out, robot, env, baselines or [])
+        recs = common_records(folder, METHODS, n, {"birrt": bfolder})
         k = len(next(iter(recs.values())))
         if k == 0:
             continue
@@ -91,7 +101,8 @@ def summarize_folder(out: pathlib.Path, robot: str, envs: list[str], n: int | No
         for m, r in recs.items():
             row[m]["timed_on"] = sorted({x["device"] for x in r if x.get("device")})
         row["recovery"] = recovery_row(recs["gadget_recover"], recs["gadget"])
-        table["envs"][env] = {"n": k, "methods": row, "pure_derived": any(r.get("derived") for r in recs["gadget"])}
+        table["envs"][env] = {"n": k, "methods": row, "pure_derived": any(r.get("derived") for r in recs["gadget"]),
+                              "birrt_from": str(bfolder)}
     return table
 
 
@@ -123,7 +134,8 @@ def render(table: dict[str, Any]) -> str:
         lines.append(f"| {env} | {sh} | {tr} | {st} |")
     devices = sorted({d for e in table["envs"].values() for m in METHODS for d in e["methods"][m]["timed_on"]})
     derived = [env for env, e in table["envs"].items() if e.get("pure_derived")]
-    lines += ["", f"Devices: {', '.join(devices) or '-'}. Bi-RRT's records from `{table.get('birrt_from', '-')}`. "
+    sources = sorted({str(pathlib.Path(e["birrt_from"]).parent) for e in table["envs"].values()})
+    lines += ["", f"Devices: {', '.join(devices) or '-'}. Bi-RRT's records from {', '.join(f'`{x}`' for x in sources)}. "
               "Every method on the same first n problems of each family; "
               "T over successes (GADGET's T from its single-query records; the batched ones are untimed)."]
     if derived:
@@ -139,14 +151,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--robot", default="panda")
     ap.add_argument("--envs", default=None, help="comma-separated families (default: every family in the folder)")
     ap.add_argument("--n", type=int, default=None, help="at most this many problems per family")
-    ap.add_argument("--birrt-from", type=pathlib.Path, default=None,
-                    help="read Bi-RRT's records from <this>/<robot>_<env>/ instead (the same test problems)")
+    ap.add_argument("--birrt-from", default=None,
+                    help="comma-separated folders: a family's Bi-RRT records come from the first that holds "
+                         "<folder>/<robot>_<env>/birrt.jsonl (the same test problems), else from the family's own folder")
     a = ap.parse_args(argv)
-    if a.birrt_from is not None and not a.birrt_from.is_dir():
-        sys.exit(f"recovery_table: --birrt-from {a.birrt_from} is not a folder")
+    baselines = [pathlib.Path(x) for x in a.birrt_from.split(",")] if a.birrt_from else []
+    missing = [str(b) for b in baselines if not b.is_dir()]
+    if missing:
+        sys.exit(f"recovery_table: --birrt-from: not a folder: {', '.join(missing)}")
     envs = a.envs.split(",") if a.envs else [e for e in ENVS + TASK_ENVS if (a.folder / f"{a.robot}_{e}").is_dir()]
     try:
-        table = summarize_folder(a.folder, a.robot, envs, a.n, a.birrt_from)
+        table = summarize_folder(a.folder, a.robot, envs, a.n, baselines)
     except GadgetError as e:
         sys.exit(f"recovery_table: {e}")
     if not table["envs"]:

@@ -135,7 +135,13 @@ def test_recovery_table_uses_the_common_problems_and_counts_the_stages(tmp_path)
     (folder / "birrt.jsonl").unlink()
     elsewhere = rt.main([str(tmp_path), "--birrt-from", str(tmp_path / "cpu")])
     assert elsewhere["envs"]["cage"]["methods"]["birrt"]["sr"] == 0.0 and elsewhere["envs"]["cage"]["n"] == 3
-    assert elsewhere["birrt_from"] == str(tmp_path / "cpu")
+    assert elsewhere["envs"]["cage"]["birrt_from"] == str(other)
+    # several folders: the first that holds the family's records
+    (tmp_path / "none").mkdir()
+    both = rt.main([str(tmp_path), "--birrt-from", f"{tmp_path / 'none'},{tmp_path / 'cpu'}"])
+    assert both["envs"]["cage"]["birrt_from"] == str(other)
+    with pytest.raises(SystemExit, match="not a folder"):
+        rt.main([str(tmp_path), "--birrt-from", str(tmp_path / "missing")])
 
 
 def test_n_max_widens_the_encoder_and_cbf_without_new_parameters(arm2, tmp_path, tiny_gadget):
