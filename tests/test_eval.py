@@ -427,7 +427,7 @@ def test_every_preset_is_a_valid_settings_file(name):
 
 def test_ablate_cbf_cells_hold_their_own_eps_alpha_and_resume(arm2, tmp_path, tiny_checkpoints):
     """experiments.ablate_cbf: every cell runs the same problems with its own (eps, alpha_cbf) in the records'
-    configuration, rounds fill every cell before any gets more, and a rerun resumes without new records."""
+    configuration, a rerun with other rounds resumes without new records, and a bad --query-batch exits 2."""
     from experiments import ablate_cbf as ab
 
     probs = _problems(arm2)[-2:]
