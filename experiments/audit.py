@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.evaluation.records import paths_file, read_paths, read_records
+from experiments.evaluation.records import paths_file, read_paths, read_records, record_file
 from experiments.evaluation.run import file_id
 from gadget_jax.collision import DEFAULT_RESOLUTION, reference_check
 from gadget_jax.errors import ConfigurationError, GadgetError
@@ -80,8 +80,11 @@ def audit_path(robot: Robot, prob: Problem, path: np.ndarray, resolution: float 
 
 
 def _method_files(env_dir: pathlib.Path) -> list[pathlib.Path]:
-    """The current record files of an environment folder (not the ``.stale.jsonl`` ones set aside)."""
-    return sorted(f for f in env_dir.glob("*.jsonl") if f.name.count(".") == 1)
+    """The current record files of an environment folder, plain or packed (`record_file`; not the
+    ``.stale.jsonl.gz`` ones set aside)."""
+    methods = sorted({f.name.split(".")[0] for f in env_dir.glob("*.jsonl*")
+                      if f.name.count(".") == 1 or (f.name.count(".") == 2 and f.name.endswith(".jsonl.gz"))})
+    return [record_file(env_dir, m) for m in methods]
 
 
 def audit_folder(folder: pathlib.Path, resolution: float = DEFAULT_RESOLUTION, progress: bool = True,
@@ -131,7 +134,7 @@ def audit_folder(folder: pathlib.Path, resolution: float = DEFAULT_RESOLUTION, p
             for rec_file in _method_files(env_dir):
                 records = read_records(rec_file)
                 paths = read_paths(paths_file(rec_file))
-                row = {"summary": str(summ), "robot": robot_name, "env": env, "method": rec_file.stem,
+                row = {"summary": str(summ), "robot": robot_name, "env": env, "method": rec_file.name.split(".")[0],
                        "records": len(records), "claimed": 0, "audited": 0, "false": 0, "unauditable": 0,
                        "reason": None, "claims": []}
                 for r in records:

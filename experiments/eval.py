@@ -112,8 +112,10 @@ from experiments.evaluation.records import (
     config_id,
     legacy_config_id,
     load_method_records,
+    pack_records,
     read_records,
     record_file,
+    unpack_records,
 )
 from experiments.evaluation.run import (
     device_tag,
@@ -152,9 +154,10 @@ __all__ = [
     "LOCATION_KEYS", "METHODS", "PAPER", "PAPER_ROBOTS_SR", "PLANNER_METHODS", "PLANNER_WAYPOINTS", "TESTSETS",
     "TIMING_METHOD", "EvalSettings", "append_record", "apply_settings_file", "config_id", "device_tag",
     "devices_record", "diffusion_method", "evaluate", "file_id", "gadget_guide", "guide_record",
-    "legacy_config_id", "linear_method", "testset_file", "load_method_records", "main", "mpd_guide", "plan_problem",
+    "legacy_config_id", "linear_method", "testset_file", "load_method_records", "main", "mpd_guide", "pack_records",
+    "plan_problem",
     "planner_config", "planner_record", "plot_bars", "problem_sets", "read_records", "record_file", "render_robot_table",
-    "render_tables", "run_method", "summarize_method", "update_summary", "watch_compiles",
+    "render_tables", "run_method", "summarize_method", "unpack_records", "update_summary", "watch_compiles",
 ]
 
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.evaluation.records import read_records
+from experiments.evaluation.records import read_records, record_file
 from experiments.evaluation.settings import ENVS, LABELS, TASK_ENVS
 from gadget_jax import metrics
 from gadget_jax.errors import GadgetError
@@ -50,8 +50,8 @@ def common_records(folder: pathlib.Path, methods: tuple[str, ...], n: int | None
     once on the CPU beside GADGET runs of several models)."""
     by_method = {}
     for m in methods:
-        path = (elsewhere or {}).get(m, folder) / f"{m}.jsonl"
-        by_method[m] = {r["index"]: r for r in read_records(path)} if path.exists() else {}
+        path = record_file((elsewhere or {}).get(m, folder), m)
+        by_method[m] = {r["index"]: r for r in read_records(path)}
     if not by_method.get("gadget") and by_method.get("gadget_recover") and "gadget" in methods:
         by_method["gadget"] = {i: pure_from_recover(r) for i, r in by_method["gadget_recover"].items()}
     k = 0
@@ -80,7 +80,7 @@ def birrt_folder(out: pathlib.Path, robot: str, env: str, baselines: list[pathli
     """Where a family's Bi-RRT records are: the first of `baselines` that holds ``<robot>_<env>/birrt.jsonl``, else
     the family's own folder under `out`."""
     for b in baselines:
-        if (b / f"{robot}_{env}" / "birrt.jsonl").exists():
+        if record_file(b / f"{robot}_{env}", "birrt").exists():
             return b / f"{robot}_{env}"
     return out / f"{robot}_{env}"
 

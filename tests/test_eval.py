@@ -103,6 +103,33 @@ def test_success_paths_sidecar_resumes_with_the_records(arm2, tmp_path):
     assert sorted(read_paths(paths_file(tmp_path / "a" / "linear.jsonl"))) == [0]
 
 
+def test_packed_records_are_read_resumed_and_never_lost(arm2, tmp_path):
+    """`experiments.pack_records`: a packed record set reads the same, --aggregate-only summarises it without
+    touching it, a run unpacks it and appends (the earlier records kept byte for byte), and packing over a
+    packed file that holds more problems is refused."""
+    from experiments import audit, pack_records
+
+    probs = _problems(arm2)
+    ev.run_method("linear", arm2, probs, tmp_path, S, set_id="t", progress=False, stop_after=3)
+    plain = tmp_path / "linear.jsonl"
+    before, agg = plain.read_bytes(), _agg(tmp_path, "linear", 3)
+    assert pack_records.main([str(tmp_path)]) == 0
+    packed = tmp_path / "linear.jsonl.gz"
+    assert not plain.exists() and gzip.decompress(packed.read_bytes()) == before
+    assert _agg(tmp_path, "linear", 3) == agg
+    assert audit._method_files(tmp_path) == [packed]
+    ev.run_method("linear", arm2, probs, tmp_path, S, set_id="t", progress=False, stop_after=0)
+    assert not plain.exists() and gzip.decompress(packed.read_bytes()) == before
+    ev.run_method("linear", arm2, probs, tmp_path, S, set_id="t", progress=False)
+    assert not packed.exists() and plain.read_bytes().startswith(before)
+    assert [r["index"] for r in ev.read_records(plain)] == list(range(len(probs)))
+    ev.pack_records(plain)
+    (tmp_path / "linear.jsonl").write_bytes(before)  # a copy holding fewer problems than the packed set
+    with pytest.raises(GadgetError, match="would lose them"):
+        ev.pack_records(plain)
+    assert pack_records.main(["--unpack", str(tmp_path)]) == 0 and packed.exists()  # both kept: nothing merged
+
+
 def test_other_config_is_refused_and_fresh_restarts(arm2, tmp_path):
     probs = _problems(arm2)[:2]
     ev.run_method("linear", arm2, probs, tmp_path, S, set_id="t", progress=False)
@@ -395,7 +422,7 @@ def test_default_preset_still_resumes_the_committed_records(robots):
     """The committed Table 1 records (results/table1/cpu_n50, commit af32f54) were made with the default preset:
     guidance fields added since (self term, end relaxation) must leave its config_id as it was."""
     root = pathlib.Path(__file__).resolve().parents[1]
-    rec = json.loads((root / "results/table1/cpu_n50/panda_shelf/gadget.jsonl").read_text().splitlines()[0])
+    rec = ev.read_records(ev.record_file(root / "results/table1/cpu_n50/panda_shelf", "gadget"))[0]
     s = ev.apply_settings_file(S, root / "experiments/presets/default.json")
     _, config = ev.diffusion_method("gadget", robots["panda"], s)
     stored = json.loads((root / "results/table1/cpu_n50/summary_panda.json").read_text())

@@ -93,11 +93,47 @@ def legacy_config_id(config: dict[str, Any]) -> str:
 
 
 def record_file(out_dir: pathlib.Path, method: str) -> pathlib.Path:
-    """A method's record file in a folder: ``<method>.jsonl``, or its archive ``<method>.jsonl.gz`` where
-    only that exists (``results/archive``)."""
+    """A method's record file in a folder: ``<method>.jsonl``, or its packed form ``<method>.jsonl.gz``
+    where only that exists (`pack_records`; ``results/archive``)."""
     path = out_dir / f"{method}.jsonl"
     archived = out_dir / f"{method}.jsonl.gz"
     return archived if not path.exists() and archived.exists() else path
+
+
+def pack_records(path: pathlib.Path) -> pathlib.Path:
+    """Compress the record file ``<method>.jsonl`` into ``<method>.jsonl.gz`` beside it (gzip, mtime 0: the
+    same records, the same bytes) and remove it; every reader goes through `record_file` and reads either,
+    and `unpack_records` restores it before a run appends. An existing packed file is replaced only when
+    the plain one holds all of its problems (e.g. records unpacked, extended elsewhere and copied back).
+    Returns the packed file.
+
+    Raises:
+        GadgetError: not a ``.jsonl`` file, a corrupt one, or a packed file holding problems it lacks.
+    """
+    if not path.name.endswith(".jsonl"):
+        raise GadgetError(f"{path}: not a .jsonl record file")
+    plain = {r["index"] for r in read_records(path)}  # a corrupt file stays as it is, where it can be repaired
+    packed = path.with_name(path.name + ".gz")
+    lost = {r["index"] for r in read_records(packed)} - plain
+    if lost:
+        raise GadgetError(f"{packed} holds records of problems that {path.name} lacks (e.g. {min(lost)}); "
+                          f"packing would lose them: merge the two first")
+    move_aside(path, packed)
+    return packed
+
+
+def unpack_records(path: pathlib.Path) -> bool:
+    """Before appending to ``<method>.jsonl``: where only its packed form ``<method>.jsonl.gz`` exists, write
+    it back decompressed (whole, then renamed) and remove the packed file, so that a resumed run keeps every
+    earlier record. Returns whether it unpacked."""
+    packed = path.with_name(path.name + ".gz")
+    if path.exists() or not packed.exists():
+        return False
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(gzip.decompress(packed.read_bytes()))
+    os.replace(tmp, path)
+    packed.unlink()
+    return True
 
 
 def move_aside(path: pathlib.Path, aside: pathlib.Path) -> None:

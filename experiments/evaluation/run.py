@@ -31,6 +31,8 @@ from experiments.evaluation.records import (
     paths_file,
     read_paths,
     read_records,
+    record_file,
+    unpack_records,
     write_paths,
 )
 from experiments.evaluation.settings import (
@@ -99,7 +101,10 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     sidecar = paths_file(path)
     if fresh:
         path.unlink(missing_ok=True)
+        path.with_name(path.name + ".gz").unlink(missing_ok=True)
         sidecar.unlink(missing_ok=True)
+    elif stop_after != 0:
+        unpack_records(path)  # packed records (pack_records) resume like plain ones
     if method == "gadget_recover":
         from experiments.evaluation.recover import recover_method
 
@@ -122,7 +127,8 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     config = {"method": method, "robot": robot.name, "problem_set": set_id, **config}
     cid = config_id(config)
     accepted = (cid, legacy_config_id(config))
-    done = read_records(path, repair=True)
+    held = record_file(out_dir, method)  # packed only with --aggregate-only (a run unpacked it above)
+    done = read_records(held, repair=not held.name.endswith(".gz"))
     stale = next((r.get("config_id") for r in done if r.get("config_id") not in accepted), None)
     if stale is not None and restart_stale:
         aside = out_dir / f"{method}.{stale}.stale.jsonl.gz"
@@ -288,7 +294,7 @@ def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: lis
                                 timed_first=timed_first)
             records = load_method_records(env_dir, m, len(problems))
             results[env][m] = {"aggregate": summarize_method(records), "config": config, "devices": devices,
-                               "records": str(env_dir / f"{m}.jsonl"), "wall_s_this_run": time.perf_counter() - t0}
+                               "records": str(record_file(env_dir, m)), "wall_s_this_run": time.perf_counter() - t0}
     info = {"devices": devices, "command": command, "settings": dataclasses.asdict(s),
             "envs": env_info, "wall_s_last_run": time.perf_counter() - t_all}
     summary = update_summary(out, robot_name, results, info, plot=plot)
