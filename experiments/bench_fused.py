@@ -19,6 +19,7 @@ import json
 import pathlib
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -29,8 +30,13 @@ def _stats(ts: list[float]) -> dict[str, float]:
 
 
 def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), steps: int = 10, cbf_last: int = 5,
-                checkpoint: str = "checkpoints/gadget_panda") -> dict[str, Any]:
-    """Run the benchmark (module docstring); returns a JSON-able dict."""
+                checkpoint: str = "checkpoints/gadget_panda",
+                on_update: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run the benchmark (module docstring); returns a JSON-able dict.
+
+    `on_update` receives the result so far after the latency part and after each Q (a run cut short keeps
+    what it measured); a Q whose call runs out of device memory is recorded as such and the next one runs.
+    """
     import jax
     import jax.numpy as jnp
 
@@ -70,23 +76,36 @@ def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), ste
         res = plan(robot, pr.scene, pr.q_start, pr.q_goal, **kw)
         host_t.append(res.timings["total_s"])
         host_ok.append(res.success)
-    throughput = {}
+        print(f"[bench_fused] latency {i + 1}/{len(probs)}: fused {dt * 1e3:.1f} ms, host "
+              f"{host_t[-1] * 1e3:.1f} ms", file=sys.stderr, flush=True)
+    fused, host = _stats(fused_t), _stats(host_t)
+    throughput: dict[str, Any] = {}
+    result = {"devices": [str(d) for d in jax.devices()], "setting": {"num_steps": steps, "cbf_last_steps": cbf_last,
+              "cbf_substeps": 2, "num_samples": cfg.num_samples, "checkpoint": checkpoint},
+              "problems": len(probs), "fused": fused | {"success_rate": float(np.mean(fused_ok))},
+              "host_plan": host | {"success_rate": float(np.mean(host_ok))},
+              "latency_ratio_host_over_fused": host["median_s"] / fused["median_s"], "throughput": throughput}
+    if on_update is not None:
+        on_update(result)
     for q in batches:
         idx = [i % len(probs) for i in range(q)]
         args = ([probs[i].scene for i in idx], [vox[i] for i in idx], [probs[i].q_start for i in idx],
                 [probs[i].q_goal for i in idx], [keys[i] for i in idx], cfg, guide)
         kw = {"allowed_contacts": [probs[i].allowed_contacts for i in idx]}
-        plan_many(model.params, robot, *args, **kw)  # warm-up
-        t = time.perf_counter()
-        out = plan_many(model.params, robot, *args, **kw)
-        wall = time.perf_counter() - t
-        throughput[str(q)] = {"wall_s": wall, "plans_per_s": q / wall, "verified": int((out.best >= 0).sum())}
-    fused, host = _stats(fused_t), _stats(host_t)
-    return {"devices": [str(d) for d in jax.devices()], "setting": {"num_steps": steps, "cbf_last_steps": cbf_last,
-            "cbf_substeps": 2, "num_samples": cfg.num_samples, "checkpoint": checkpoint},
-            "problems": len(probs), "fused": fused | {"success_rate": float(np.mean(fused_ok))},
-            "host_plan": host | {"success_rate": float(np.mean(host_ok))},
-            "latency_ratio_host_over_fused": host["median_s"] / fused["median_s"], "throughput": throughput}
+        try:
+            plan_many(model.params, robot, *args, **kw)  # warm-up
+            t = time.perf_counter()
+            out = plan_many(model.params, robot, *args, **kw)
+            wall = time.perf_counter() - t
+            throughput[str(q)] = {"wall_s": wall, "plans_per_s": q / wall, "verified": int((out.best >= 0).sum())}
+        except jax.errors.JaxRuntimeError as e:
+            if "RESOURCE_EXHAUSTED" not in str(e):
+                raise
+            throughput[str(q)] = {"error": "out of device memory", "detail": str(e).splitlines()[0][:300]}
+        print(f"[bench_fused] Q = {q}: {throughput[str(q)]}", file=sys.stderr, flush=True)
+        if on_update is not None:
+            on_update(result)
+    return result
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -104,13 +123,15 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(f"--batches: comma-separated integers, got {a.batches!r}")
     if a.num_problems < 1 or any(b < 1 for b in batches):
         ap.error("--num-problems and every --batches value must be >= 1")
-    res = bench_fused(a.num_problems, batches, a.steps, a.cbf_last, a.checkpoint)
-    text = json.dumps(res, indent=1)
-    if a.out is not None:
-        tmp = a.out.with_name(f".{a.out.name}.tmp")
-        tmp.write_text(text)
-        tmp.replace(a.out)
-    print(text)
+    def write(res: dict[str, Any]) -> None:
+        if a.out is not None:
+            tmp = a.out.with_name(f".{a.out.name}.tmp")
+            tmp.write_text(json.dumps(res, indent=1))
+            tmp.replace(a.out)
+
+    res = bench_fused(a.num_problems, batches, a.steps, a.cbf_last, a.checkpoint, on_update=write)
+    write(res)
+    print(json.dumps(res, indent=1))
 
 
 if __name__ == "__main__":

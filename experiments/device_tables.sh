@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # One device call: the GPU measurements of the tables, in the order of JOBS (each capped, records resume):
-#   fused   experiments.bench_fused at the validated latency setting (10 steps, CBF at the last 5) for Q = 1, 16, 64,
-#           256, then at the recommended one (K = 100, CBF at the last 10) -> results/device/bench_fused_*.json
-#   ablate  the CBF grid (experiments.ablate_cbf, n = ABL_N per cell, batched) -> results/studies/ablate_cbf_gpu
+#   fused   experiments.bench_fused at the validated latency setting (10 steps, CBF at the last 5) for Q = FUSED_BATCHES
+#           (1,16,64,256), then at the recommended one (K = 100, CBF at the last 10) -> results/device/bench_fused_*.json;
+#           FUSED_SETS="fast10 default" picks them; each JSON is rewritten after every stage, a Q out of memory is noted
+#   ablate  the CBF grid (experiments.ablate_cbf, n = ABL_N per cell, ABL_QB queries a call: 1 by default, since 16
+#           queries of the K = 100 setting asked the H100 for 141 GiB on 2026-12-22) -> results/studies/ablate_cbf_gpu
 #   table1  Table 1's diffusion rows (gadget, gadget_nocbf, mpd) on TABLE_ENVS to n = 1000 -> results/eval
 # $OUT/snap.tgz (records, benches, logs) is rewritten every 30 s and at the end.
 #
@@ -24,15 +26,17 @@ for job in ${JOBS:-fused ablate table1}; do
     [ "$(left)" -gt 30 ] || break
     case $job in
     fused)
+        case " ${FUSED_SETS:-fast10 default} " in *" fast10 "*)
         timeout "$(cap "${FUSED_LIMIT:-150}")" python3 -m experiments.bench_fused --num-problems "${FUSED_N:-32}" \
-            --batches 1,16,64,256 --steps 10 --cbf-last 5 --out results/device/bench_fused_fast10.json > "$L/fused_fast10.log" 2>&1
-        echo "fused fast10 rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+            --batches "${FUSED_BATCHES:-1,16,64,256}" --steps 10 --cbf-last 5 --out results/device/bench_fused_fast10.json > "$L/fused_fast10.log" 2>&1
+        echo "fused fast10 rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;; esac
+        case " ${FUSED_SETS:-fast10 default} " in *" default "*)
         timeout "$(cap "${FUSED_LIMIT:-150}")" python3 -m experiments.bench_fused --num-problems 16 \
             --batches 1,16,64 --steps 100 --cbf-last 10 --out results/device/bench_fused_default.json > "$L/fused_default.log" 2>&1
-        echo "fused default rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;;
+        echo "fused default rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;; esac ;;
     ablate)
         timeout "$(cap "${ABL_LIMIT:-240}")" python3 -m experiments.ablate_cbf --n "${ABL_N:-100}" --round 25 \
-            --query-batch 16 --timed-first 10 --out "$ABL_OUT" --quiet > "$L/ablate.log" 2>&1
+            --query-batch "${ABL_QB:-1}" --timed-first 10 --out "$ABL_OUT" --quiet > "$L/ablate.log" 2>&1
         echo "ablate rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;;
     table1)
         timeout "$(cap "${TABLE_LIMIT:-400}")" python3 -m experiments.eval --robot panda --env "${TABLE_ENVS:-bin,shelf}" \

@@ -325,10 +325,19 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         if not (recover and hc is not None):
             return done(PlanStatus.SUCCESS, msg, qg, res)
         t = time.perf_counter()
-        path = recovery_stages.finish_path(hc, res.best_path, len(res.best_path), rng_for(key), rcfg,
-                                             shortcut_checker(rcfg))
+        # the valid samples, shortest first; the host check has the last word (a sample the sampler's float32
+        # check passed at a hair's breadth may fail it: then the next one, then the recovery stages)
+        for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
+            path = recovery_stages.finish_path(hc, res.paths[i], res.paths.shape[1], rng_for(key), rcfg,
+                                                 shortcut_checker(rcfg))
+            if path is not None:
+                timings["shortcut_s"] = time.perf_counter() - t
+                note = "" if i == res.best else f"; sample {i}: the shorter valid ones failed the host check"
+                return done(PlanStatus.SUCCESS, msg + note + ("; shortcut" if rcfg.shortcut else ""), qg, res, path,
+                            "diffusion")
         timings["shortcut_s"] = time.perf_counter() - t
-        return done(PlanStatus.SUCCESS, msg + ("; shortcut" if rcfg.shortcut else ""), qg, res, path, "diffusion")
+        return _recover(hc, res, qs, qg, key, t0 + time_budget, rcfg, timings, done,
+                        f"{msg}, but none passed the host check", shortcut_checker, plan_checker)
     none_valid = f"none of the {len(res.valid)} samples is collision-free"
     if not recover:
         return done(PlanStatus.NO_VALID_SAMPLE, none_valid, qg, res)
@@ -385,6 +394,8 @@ def _recover(hc: HostChecker, res: SampleResult, qs: np.ndarray, qg: np.ndarray,
         source = "fallback"
         notes.append("RRTConnect fallback")
     t = time.perf_counter()
-    path = recovery_stages.finish_path(hc, path, num_wp, np.random.default_rng(seed), rcfg, shortcut_checker(rcfg))
-    timings["shortcut_s"] = time.perf_counter() - t
-    return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), qg, res, path, source)
+    finished = recovery_stages.finish_path(hc, path, num_wp, np.random.default_rng(seed), rcfg, shortcut_checker(rcfg))
+    timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + time.perf_counter() - t
+    if finished is None:  # repair and fallback return only paths that passed hc.path_valid
+        raise PlanningError(f"recovery: the {source} path failed its final check (please report this)")
+    return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), qg, res, finished, source)

@@ -263,26 +263,32 @@ def margin_checker(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str
 
 
 def finish_path(checker: HostChecker, path: np.ndarray, num_waypoints: int, rng: np.random.Generator,
-                cfg: RecoveryConfig, shortcut_checker: HostChecker | None = None) -> np.ndarray:
-    """Shortcut a valid path (when `cfg.shortcut`, with shortcuts held to `cfg.shortcut_margin`) and lay it
-    out on at least `num_waypoints` points of the same polyline (`resample_path` keeps every vertex),
-    checked whole once more with `checker`. `shortcut_checker` (e.g. `margin_checker`) judges the
-    shortcuts; None = `checker`.
+                cfg: RecoveryConfig, shortcut_checker: HostChecker | None = None) -> np.ndarray | None:
+    """Shortcut a path (when `cfg.shortcut`, with shortcuts held to `cfg.shortcut_margin`) and lay it out on at
+    least `num_waypoints` points of the same polyline (`resample_path` keeps every vertex), checked whole once
+    more with `checker`. `shortcut_checker` (e.g. `margin_checker`) judges the shortcuts; None = `checker`.
 
-    Raises:
-        PlanningError: the final check failed (a bug: every accepted segment was checked).
+    A check at a fixed resolution is discrete: laying a segment out on other points moves the states it checks,
+    and a state between the old ones can touch an obstacle that the old ones missed (by well under a
+    millimetre). So the candidates are tried in order, and the first that passes the check is returned: the
+    shortcut path laid out, the shortcut path as it is, the input laid out, the input as it is.
+
+    Returns:
+        The finished (K, dof) path, valid under `checker`; None when no candidate passes, which happens only
+        when the input itself fails `checker` (e.g. a sample that another check, at another precision,
+        accepted at a hair's breadth).
     """
-    from gadget_jax.errors import PlanningError
     from gadget_jax.planners import resample_path
 
     p = np.asarray(path, np.float64)
-    if cfg.shortcut:
-        p = shortcut(checker if shortcut_checker is None else shortcut_checker, p, rng, cfg)
-    if len(p) <= num_waypoints:
-        p = resample_path(p, num_waypoints)
-    if not checker.path_valid(p):
-        raise PlanningError("recovery: the finished path failed its final check (please report this)")
-    return p
+    short = shortcut(checker if shortcut_checker is None else shortcut_checker, p, rng, cfg) if cfg.shortcut else p
+    candidates = [short, p] if cfg.shortcut else [p]
+    for c in candidates:
+        laid = resample_path(c, num_waypoints) if len(c) <= num_waypoints else c
+        for q in (laid, c) if laid is not c else (c,):
+            if checker.path_valid(q):
+                return q
+    return None
 
 
 def seed_from(key_data: np.ndarray) -> int:
