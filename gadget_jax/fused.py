@@ -28,7 +28,7 @@ from gadget_jax.collision import DEFAULT_RESOLUTION, AllowMask, allow_mask
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.guidance import GuideParams
 from gadget_jax.robot import Robot
-from gadget_jax.sampler import SamplerConfig, denoise, resolve_guide, validate_query
+from gadget_jax.sampler import SamplerConfig, batch_cbf_config, denoise, resolve_guide, validate_query
 from gadget_jax.scene import Scene, SceneArrays, default_capacity, scene_arrays
 from gadget_jax.verify import _check_samples_device
 from gadget_jax.voxels import VoxelSet
@@ -103,6 +103,7 @@ def fused_plan_batch(params, robot: Robot, voxels: VoxelSet, arrays: SceneArrays
     """`plan_on_device` for Q queries (vmap; every argument but params, robot, guide, cfg, resolution has a
     leading query axis). Jitted: inputs placed with a query-axis sharding (`shard_queries`) keep it, so the
     queries run spread over the devices."""
+    cfg = batch_cbf_config(cfg, q_start.shape[0])  # bounded CBF memory for many queries
     one = lambda v, a, m, qs, qg, k: plan_on_device(params, robot, v, a, m, qs, qg, k, guide, cfg, resolution)  # noqa: E731
     return jax.vmap(one)(voxels, arrays, allow, q_start, q_goal, keys)
 

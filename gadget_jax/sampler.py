@@ -99,7 +99,8 @@ from gadget_jax.voxels import VoxelSet
 # the checks live in gadget_jax.verify; re-exported because callers import them from here
 __all__ = [
     "RECOMMENDED_CBF_ITERS", "RECOMMENDED_CBF_LAST_STEPS", "RECOMMENDED_CBF_SUBSTEPS", "RECOMMENDED_LAMBDA_CFG",
-    "SampleResult", "SamplerConfig", "Timings", "denoise", "denoise_batch", "resolve_guide", "respaced_schedule",
+    "SampleResult", "SamplerConfig", "Timings", "batch_cbf_config", "denoise", "denoise_batch", "resolve_guide",
+    "respaced_schedule",
     "sample_paths", "sample_paths_batch", "validate_query", "CHECK_MODES", "DENSE_CHUNK", "DEVICE_CHECK_CHUNK",
     "MAX_SUBSTEPS", "STATE_CALLS", "_check_samples", "check_paths_voxels", "check_samples", "check_samples_device",
     "path_lengths", "segment_states",
@@ -325,6 +326,18 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     return unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
 
 
+def batch_cbf_config(cfg: SamplerConfig, num_queries: int) -> SamplerConfig:
+    """The setting for `num_queries` queries in one call: where `cfg.cbf_batch_size` is None on an accelerator
+    (all B samples' CBF pass at once), the samples per `lax.map` chunk become max(1, B // num_queries), so
+    that the queries together hold no more (sphere, voxel) pairs at once than one query does. Without it,
+    16 queries at K = 100 asked an H100 for 141 GiB, and 16 fused queries at 10 steps for 43 GiB
+    (2026-12-22, `results/device/tables_2026-12-22`). The same samples up to float rounding; on CPUs,
+    and where `cfg.cbf_batch_size` is set, `cfg` as it is."""
+    if cfg.cbf_batch_size is not None or num_queries <= 1 or jax.default_backend() == "cpu":
+        return cfg
+    return dataclasses.replace(cfg, cbf_batch_size=max(1, cfg.num_samples // num_queries))
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def denoise_batch(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: jax.Array, keys: jax.Array,
                   guide: GuideParams, cfg: SamplerConfig) -> jax.Array:
@@ -340,6 +353,7 @@ def denoise_batch(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_
     Returns:
         (Q, B, T, dof) joint paths, rad.
     """
+    cfg = batch_cbf_config(cfg, q_start.shape[0])
     return jax.vmap(lambda v, qs, qg, k: denoise(params, robot, v, qs, qg, k, guide, cfg))(voxels, q_start, q_goal, keys)
 
 

@@ -239,6 +239,29 @@ def test_sample_paths_batch_matches_single_queries(tiny_model, arm2, voxels, cfg
     assert denoise_batch._cache_size() == n  # the 1-query batch is padded to the compiled 2
 
 
+def test_batched_queries_bound_the_cbf_chunk_on_accelerators(tiny_model, arm2, voxels, cfg, monkeypatch):
+    """`batch_cbf_config`: on an accelerator Q queries get max(1, B // Q) samples per CBF chunk (so Q queries
+    hold no more pairs at once than one), nothing changes on CPUs or where the chunk is set, and the
+    chunked CBF pass gives the same samples as the whole-batch one."""
+    from gadget_jax import sampler as sm
+
+    assert sm.batch_cbf_config(cfg, 16) is cfg  # CPU
+    monkeypatch.setattr(sm.jax, "default_backend", lambda: "gpu")
+    big = dataclasses.replace(cfg, num_samples=30)
+    assert sm.batch_cbf_config(big, 1) is big
+    assert sm.batch_cbf_config(big, 4).cbf_batch_size == 7 and sm.batch_cbf_config(big, 256).cbf_batch_size == 1
+    fixed = dataclasses.replace(big, cbf_batch_size=5)
+    assert sm.batch_cbf_config(fixed, 64) is fixed
+    monkeypatch.undo()
+    g = GuideParams.create(lambda_cfg=1.0, eps=0.05)
+    whole = dataclasses.replace(cfg, cbf_batch_size=cfg.num_samples)
+    chunked = dataclasses.replace(cfg, cbf_batch_size=1)
+    key = jax.random.key(3)
+    a = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, whole, g, resolution=0.5)
+    b = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, chunked, g, resolution=0.5)
+    np.testing.assert_allclose(a.paths, b.paths, atol=1e-4)
+
+
 def test_sample_paths_batch_rejects_bad_input(tiny_model, arm2, voxels, cfg):
     key = jax.random.key(0)
     with pytest.raises(ConfigurationError, match="2 voxel sets but 1 starts"):
