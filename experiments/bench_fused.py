@@ -15,6 +15,7 @@ verified when its best sample passed the device check.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -30,7 +31,7 @@ def _stats(ts: list[float]) -> dict[str, float]:
 
 
 def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), steps: int = 10, cbf_last: int = 5,
-                checkpoint: str = "checkpoints/gadget_panda",
+                checkpoint: str = "checkpoints/gadget_panda", cbf_prune: bool | None = None,
                 on_update: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run the benchmark (module docstring); returns a JSON-able dict.
 
@@ -50,6 +51,7 @@ def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), ste
 
     robot, model = load_robot("panda"), load_model(checkpoint)
     cfg = SamplerConfig.recommended(model.cfg, num_steps=steps, cbf_last_steps=cbf_last, cbf_substeps=2)
+    cfg = dataclasses.replace(cfg, cbf_prune=cbf_prune)
     guide = GuideParams.create(lambda_cfg=0.0) if cfg.cond_only else GuideParams.create()
     probs = bench_problems(robot, num_problems)
     n = model.cfg.encoder.num_points
@@ -81,7 +83,8 @@ def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), ste
     fused, host = _stats(fused_t), _stats(host_t)
     throughput: dict[str, Any] = {}
     result = {"devices": [str(d) for d in jax.devices()], "setting": {"num_steps": steps, "cbf_last_steps": cbf_last,
-              "cbf_substeps": 2, "num_samples": cfg.num_samples, "checkpoint": checkpoint},
+              "cbf_substeps": 2, "num_samples": cfg.num_samples, "checkpoint": checkpoint,
+              "cbf_prune": "auto (on for CPUs)" if cbf_prune is None else cbf_prune},
               "problems": len(probs), "fused": fused | {"success_rate": float(np.mean(fused_ok))},
               "host_plan": host | {"success_rate": float(np.mean(host_ok))},
               "latency_ratio_host_over_fused": host["median_s"] / fused["median_s"], "throughput": throughput}
@@ -115,6 +118,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--cbf-last", type=int, default=5)
     ap.add_argument("--checkpoint", default="checkpoints/gadget_panda")
+    ap.add_argument("--cbf-prune", choices=("auto", "on", "off"), default="auto",
+                    help="the CBF pass over the sphere centres near a voxel only (SamplerConfig.cbf_prune; auto: on for CPUs)")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     a = ap.parse_args(argv)
     try:
@@ -129,7 +134,8 @@ def main(argv: list[str] | None = None) -> None:
             tmp.write_text(json.dumps(res, indent=1))
             tmp.replace(a.out)
 
-    res = bench_fused(a.num_problems, batches, a.steps, a.cbf_last, a.checkpoint, on_update=write)
+    res = bench_fused(a.num_problems, batches, a.steps, a.cbf_last, a.checkpoint,
+                      {"auto": None, "on": True, "off": False}[a.cbf_prune], on_update=write)
     write(res)
     print(json.dumps(res, indent=1))
 

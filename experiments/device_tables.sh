@@ -2,7 +2,7 @@
 # One device call: the GPU measurements of the tables, in the order of JOBS (each capped, records resume):
 #   fused   experiments.bench_fused at the validated latency setting (10 steps, CBF at the last 5) for Q = FUSED_BATCHES
 #           (1,16,64,256), then at the recommended one (K = 100, CBF at the last 10) -> results/device/bench_fused_*.json;
-#           FUSED_SETS="fast10 default" picks them; each JSON is rewritten after every stage, a Q out of memory is noted
+#           FUSED_SETS="fast10 default" picks them; FUSED_PRUNE=on|off|auto and FUSED_TAG (a file-name suffix) for fast10; each JSON is rewritten after every stage, a Q out of memory is noted
 #   ablate  the CBF grid (experiments.ablate_cbf, n = ABL_N per cell, ABL_QB queries a call: 1 by default, since 16
 #           queries of the K = 100 setting asked the H100 for 141 GiB on 2026-12-22) -> results/studies/ablate_cbf_gpu
 #   table1  Table 1's diffusion rows (gadget, gadget_nocbf, mpd) on TABLE_ENVS to n = 1000 -> results/eval
@@ -28,7 +28,8 @@ for job in ${JOBS:-fused ablate table1}; do
     fused)
         case " ${FUSED_SETS:-fast10 default} " in *" fast10 "*)
         timeout "$(cap "${FUSED_LIMIT:-150}")" python3 -m experiments.bench_fused --num-problems "${FUSED_N:-32}" \
-            --batches "${FUSED_BATCHES:-1,16,64,256}" --steps 10 --cbf-last 5 --out results/device/bench_fused_fast10.json > "$L/fused_fast10.log" 2>&1
+            --batches "${FUSED_BATCHES:-1,16,64,256}" --steps 10 --cbf-last 5 --cbf-prune "${FUSED_PRUNE:-auto}" \
+            --out "results/device/bench_fused_fast10${FUSED_TAG:-}.json" > "$L/fused_fast10${FUSED_TAG:-}.log" 2>&1
         echo "fused fast10 rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;; esac
         case " ${FUSED_SETS:-fast10 default} " in *" default "*)
         timeout "$(cap "${FUSED_LIMIT:-150}")" python3 -m experiments.bench_fused --num-problems 16 \
