@@ -145,6 +145,25 @@ def test_shortcuts_never_cut_through_an_allowed_contact(arm2):
     assert strict.path_valid(kept) and allowed.path_valid(kept)
 
 
+def test_finish_path_never_returns_a_path_that_fails_its_check(arm2):
+    """A check at a fixed resolution is discrete: a segment valid at its own states can fail once laid out on
+    more points (a 5 mm ball between the states of a 2 rad sweep checked at 0.5 rad, met by the states of
+    the 4-point layout). finish_path then returns the path as it was checked (before 4c34e3b it raised
+    PlanningError, as on an H100 crate query on 2026-12-22), and None for a path that fails the check itself."""
+    scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.0955, -0.02955, 0.1],
+                                        "radius": 0.005}]})
+    hc = HostChecker(arm2, scene, resolution=0.5)
+    sweep = np.array([[-1.0, 0.0], [1.0, 0.0]])
+    assert hc.path_valid(sweep) and not hc.path_valid(resample_path(sweep, 4))
+    for cfg in (RecoveryConfig(), RecoveryConfig(shortcut=False)):
+        out = finish_path(hc, sweep, 4, np.random.default_rng(0), cfg)
+        assert out is not None and hc.path_valid(out)
+        np.testing.assert_array_equal(out, sweep)
+    fine = HostChecker(arm2, scene, resolution=0.01)
+    assert not fine.path_valid(sweep)
+    assert finish_path(fine, sweep, 4, np.random.default_rng(0), RecoveryConfig()) is None
+
+
 def test_rank_prefers_fewer_stretches(panda, shelf_case):
     prob, hc, line = shelf_case
     free = resample_path(np.stack([prob.q_start, prob.q_start]), len(line))
