@@ -282,6 +282,13 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
             return None
         return recovery_stages.margin_checker(robot, scene_or_voxels, (), resolution, rc.shortcut_margin)
 
+    def keep_checker() -> HostChecker:
+        """The checker of the repair and fallback stages: the robot's spheres grown by
+        `recovery.KEEP_MARGIN` (allowed contacts kept), where the start and goal are valid under it; else `hc`."""
+        keep = recovery_stages.margin_checker(robot, scene_or_voxels, allowed_contacts, resolution,
+                                              recovery_stages.KEEP_MARGIN)
+        return keep if keep.is_valid(qs) and keep.is_valid(qg) else hc
+
     def plan_checker(rc: RecoveryConfig) -> HostChecker | None:
         """The checker RRTConnect plans with in the repair and fallback stages: spheres grown by `rc.plan_margin`."""
         if rc.plan_margin == 0.0:
@@ -337,7 +344,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
                             "diffusion")
         timings["shortcut_s"] = time.perf_counter() - t
         return _recover(hc, res, qs, qg, key, t0 + time_budget, rcfg, timings, done,
-                        f"{msg}, but none passed the host check", shortcut_checker, plan_checker)
+                        f"{msg}, but none passed the host check", shortcut_checker, plan_checker, keep_checker())
     none_valid = f"none of the {len(res.valid)} samples is collision-free"
     if not recover:
         return done(PlanStatus.NO_VALID_SAMPLE, none_valid, qg, res)
@@ -345,7 +352,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         return done(PlanStatus.NO_VALID_SAMPLE, none_valid + " (recovery needs a Scene: voxel input has no exact "
                                                              "scene to plan in)", qg, res)
     return _recover(hc, res, qs, qg, key, t0 + time_budget, rcfg, timings, done, none_valid, shortcut_checker,
-                    plan_checker)
+                    plan_checker, keep_checker())
 
 
 def path_length(path: np.ndarray) -> float:
@@ -365,18 +372,19 @@ def rng_for(key: jax.Array) -> np.random.Generator:
 
 def _recover(hc: HostChecker, res: SampleResult, qs: np.ndarray, qg: np.ndarray, key: jax.Array, deadline: float,
              rcfg: RecoveryConfig, timings: dict[str, float], done, none_valid: str, shortcut_checker,
-             plan_checker) -> GadgetPlan:
-    """The recovery stages of `plan` after no sample was valid: repair, then fallback, then shortcut."""
+             plan_checker, keep: HostChecker) -> GadgetPlan:
+    """The recovery stages of `plan` after no sample was valid: repair, then fallback (both judged by `keep`: `hc`
+    with `recovery.KEEP_MARGIN`), then shortcut and the final check (`hc`)."""
     seed = recovery_stages.seed_from(np.asarray(jax.random.key_data(key)))
     num_wp = res.paths.shape[1]
     wide = plan_checker(rcfg)
     path, source, notes = None, None, []
     t = time.perf_counter()
-    ranked = recovery_stages.rank_for_repair(hc, res.paths, res.collision_intensity, rcfg)
+    ranked = recovery_stages.rank_for_repair(keep, res.paths, res.collision_intensity, rcfg)
     for n, (i, stretches) in enumerate(ranked):
         if recovery_stages.remaining(deadline) <= 0:
             break
-        path = recovery_stages.repair(hc, res.paths[i], stretches, deadline, rcfg, seed + 101 * n, wide)
+        path = recovery_stages.repair(keep, res.paths[i], stretches, deadline, rcfg, seed + 101 * n, wide)
         if path is not None:
             source = "repaired"
             notes.append(f"sample {i} repaired ({len(stretches)} colliding stretch{'es' if len(stretches) > 1 else ''})")
@@ -386,7 +394,7 @@ def _recover(hc: HostChecker, res: SampleResult, qs: np.ndarray, qg: np.ndarray,
         notes.append(f"repair failed on {len(ranked)} sample(s)" if ranked else "no sample fit for repair")
         t = time.perf_counter()
         left = recovery_stages.remaining(deadline)
-        path = recovery_stages.fallback(hc, qs, qg, left, seed, wide)
+        path = recovery_stages.fallback(keep, qs, qg, left, seed, wide)
         timings["fallback_s"] = time.perf_counter() - t
         if path is None:
             return done(PlanStatus.NO_VALID_SAMPLE, f"{none_valid}; {notes[0]}; RRTConnect found no path in the "

@@ -130,6 +130,15 @@ def padded(stretches: list[tuple[int, int]], valid: np.ndarray, pad: int) -> lis
     return out
 
 
+# m: the clearance a sample's kept parts must have in the repair stage. The host checks in float64, `check_paths` in
+# float32 (on GPUs with other rounding again), so a segment that grazes an obstacle by less than float32's error can
+# pass one and fail the other: on an H100 on 2026-12-22 (commit ba7e34b, numpy host checker), 3 of 800 recovered
+# queries kept a sample segment the host passed and the evaluation's float32 re-check failed by one segment
+# (results/everyday/test_gpu/gadget_mixed: shelf 54, tabletop_under 92, cage 85). With this margin such a segment
+# counts as colliding and is replanned (with `RecoveryConfig.plan_margin`); far above float32's ~1e-6 m on a 1 m arm.
+KEEP_MARGIN = 1e-4
+
+
 def _planner_for(checker: HostChecker, wide: HostChecker | None, q0: np.ndarray, q1: np.ndarray) -> HostChecker:
     """`wide` where both ends are valid under it, else `checker`."""
     return wide if wide is not None and wide.is_valid(q0) and wide.is_valid(q1) else checker
@@ -301,5 +310,5 @@ def remaining(deadline: float) -> float:
     return max(0.0, deadline - time.perf_counter())
 
 
-__all__ = ["SOURCES", "RecoveryConfig", "colliding_stretches", "padded", "repair", "shortcut", "rank_for_repair", "fallback",
+__all__ = ["KEEP_MARGIN", "SOURCES", "RecoveryConfig", "colliding_stretches", "padded", "repair", "shortcut", "rank_for_repair", "fallback",
            "margin_checker", "finish_path", "seed_from", "remaining"]

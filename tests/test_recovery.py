@@ -164,6 +164,33 @@ def test_finish_path_never_returns_a_path_that_fails_its_check(arm2):
     assert finish_path(fine, sweep, 4, np.random.default_rng(0), RecoveryConfig()) is None
 
 
+def test_repair_replans_segments_that_graze_closer_than_the_keep_margin(arm2):
+    """A sample segment that clears an obstacle by less than `KEEP_MARGIN` passes the float64 host check but can
+    fail a float32 re-check: under plan's repair checker (`margin_checker` with KEEP_MARGIN) it is a colliding
+    stretch, and the repaired path clears the obstacle by at least KEEP_MARGIN at every checked state."""
+    import time
+
+    from gadget_jax.recovery import KEEP_MARGIN
+
+    path = resample_path(np.array([[-1.2, 0.4], [1.2, 0.4]]), 16)
+
+    def ball(r):
+        return parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.75, 0.0, 0.1], "radius": r}]})
+
+    probe = HostChecker(arm2, ball(0.02))
+    gap = float(probe.scene_distances(probe.path_states(path)).min())
+    assert gap > 0.01  # the ball is beside the sweep; grow it until the sweep grazes it by 0.3 KEEP_MARGIN
+    scene = ball(0.02 + gap - 0.3 * KEEP_MARGIN)
+    hc = HostChecker(arm2, scene)
+    keep = margin_checker(arm2, scene, (), hc.resolution, KEEP_MARGIN)
+    assert hc.path_valid(path) and not keep.path_valid(path)
+    assert colliding_stretches(hc, path) == [] and colliding_stretches(keep, path)
+    out = repair(keep, path, colliding_stretches(keep, path), time.perf_counter() + 10.0,
+                 RecoveryConfig(stretch_time=2.0), seed=1)
+    assert out is not None and hc.path_valid(out)
+    assert float(hc.scene_distances(hc.path_states(out)).min()) >= KEEP_MARGIN - 1e-9
+
+
 def test_rank_prefers_fewer_stretches(panda, shelf_case):
     prob, hc, line = shelf_case
     free = resample_path(np.stack([prob.q_start, prob.q_start]), len(line))
