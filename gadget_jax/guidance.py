@@ -248,6 +248,7 @@ def voxel_radius(voxel_size: float) -> float:
 # and compacting them without scatters saved none either).
 REACH_GRID_CELLS = 32  # cells per axis (cubic cells: the longest side of the box / this)
 PRUNE_CHUNK = 256  # candidate sphere centres per pass of the pruned barrier
+ROW_CHUNK = 2048  # sphere centres per pass of the pruned barrier's h_t branch (alpha_cbf < 1; `_violation_terms_rows`)
 _REACH_SLACK = 1e-4  # m, covers the float32 rounding of the d2 formula at the reach boundary
 
 
@@ -439,13 +440,34 @@ def _violation_terms_pruned(c_prev, points, weight, rad2, cand):
     return jax.lax.fori_loop(0, (count + C - 1) // C, chunk, zero)
 
 
+def _violation_terms_rows(c_t, c_prev, points, weight, rad2, decay):
+    """`_violation_terms` (with h_t) `rows` rows at a time (`lax.map`), so that its (rows, N) temporaries, not
+    (M, N), are what a caller's vmap multiplies. Padding rows sit at the origin with rad2 = -1, where
+    (1 - alpha) h_t - h_prev = -alpha (1 + d2) <= 0: no violation, no gradient."""
+    M, rows = c_prev.shape[0], ROW_CHUNK
+    if M <= rows:
+        return _violation_terms(c_t, c_prev, points, weight, rad2, decay, use_t=True)
+    n = -(-M // rows)
+    pad = n * rows - M
+    ct = jnp.pad(c_t, ((0, pad), (0, 0))).reshape(n, rows, 3)
+    cp = jnp.pad(c_prev, ((0, pad), (0, 0))).reshape(n, rows, 3)
+    r2 = jnp.pad(rad2, (0, pad), constant_values=-1.0).reshape(n, rows)
+    loss, s_u, s_uo = jax.lax.map(lambda a: _violation_terms(a[0], a[1], points, weight, a[2], decay, use_t=True),
+                                  (ct, cp, r2))
+    return jnp.sum(loss), s_u.reshape(-1)[:M], s_uo.reshape(-1, 3)[:M]
+
+
 def _violation_fwd(c_t, c_prev, points, weight, rad2, decay, cand=None):
     # alpha = 1 (the default) makes h_t drop out: the branch skips its (M, N) pass. Each branch holds the
     # whole pass, so it fuses as one (a select instead only if a caller vmaps over guidance settings).
+    # XLA sizes the memory of both branches, taken or not: with pruning (many queries at once, where the
+    # pruned branch is small) the h_t branch runs `ROW_CHUNK` rows at a time, so that it does not set the size.
     args = (c_t, c_prev, points, weight, rad2, decay)
-    no_t = ((lambda: _violation_terms(*args, use_t=False)) if cand is None
-            else (lambda: _violation_terms_pruned(c_prev, points, weight, rad2, cand)))
-    loss, s_u, s_uo = jax.lax.cond(decay == 0, no_t, lambda: _violation_terms(*args, use_t=True))
+    if cand is None:
+        no_t, with_t = (lambda: _violation_terms(*args, use_t=False)), (lambda: _violation_terms(*args, use_t=True))
+    else:
+        no_t, with_t = (lambda: _violation_terms_pruned(c_prev, points, weight, rad2, cand)), (lambda: _violation_terms_rows(*args))
+    loss, s_u, s_uo = jax.lax.cond(decay == 0, no_t, with_t)
     return loss, (c_prev, s_u, s_uo)
 
 

@@ -223,6 +223,29 @@ def test_pruned_pass_equals_the_full_pass(arm2, alpha):
     assert float(guidance.cbf_loss(arm2, x_t, x_prev, empty, g, egrid)) == 0.0
 
 
+def test_pruned_pass_with_decay_runs_in_row_chunks_and_equals_the_full_pass(arm2, monkeypatch):
+    """With the reach grid and alpha_cbf < 1 the h_t pass runs ROW_CHUNK sphere centres at a time (its memory,
+    not the whole (M, N) pairs, is what a batch of queries multiplies): loss and gradient equal the one-pass
+    full computation, with a padded last chunk and NaN voxel padding."""
+    monkeypatch.setattr(guidance, "ROW_CHUNK", 100)
+    rng = np.random.default_rng(2)
+    T = 80
+    x_prev = jnp.asarray(rng.uniform(-1.5, 1.5, (T, 2)), jnp.float32)
+    x_t = x_prev + 0.05
+    centres = np.asarray(fk_path(arm2, x_prev)).reshape(-1, 3)
+    assert len(centres) % 100 != 0 and len(centres) > 300  # several chunks, the last one padded
+    near = centres[rng.choice(len(centres), 40, replace=False)] + rng.normal(0, 0.03, (40, 3))
+    vox = make_voxels(near.astype(np.float32), n_max=64, fill=np.nan)
+    g = G.replace(alpha_cbf=jnp.float32(0.3), eps=jnp.float32(0.05))
+    grid = guidance.reach_grid(vox, guidance.max_reach(arm2, vox, g))
+    full = (arm2, x_t, x_prev, vox, g)
+    assert float(cbf_loss(*full)) > 0.0
+    chunked = jax.jit(lambda a, b: guidance.cbf_loss(arm2, a, b, vox, g, grid))
+    chunked_grad = jax.jit(jax.grad(lambda a, b: guidance.cbf_loss(arm2, a, b, vox, g, grid), argnums=1))
+    np.testing.assert_allclose(chunked(x_t, x_prev), cbf_loss(*full), rtol=2e-5)
+    np.testing.assert_allclose(chunked_grad(x_t, x_prev), cbf_grad(*full), rtol=1e-4, atol=1e-9)
+
+
 def test_substeps_put_the_barrier_between_waypoints(arm2):
     """A path whose waypoints all keep clear of a voxel but whose middle segment sweeps the outer
     sphere through it: no violation at substeps = 1, a violation with interior states (substeps = 4
