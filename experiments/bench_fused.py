@@ -32,7 +32,7 @@ def _stats(ts: list[float]) -> dict[str, float]:
 
 def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), steps: int = 10, cbf_last: int = 5,
                 checkpoint: str = "checkpoints/gadget_panda", cbf_prune: bool | None = None,
-                on_update: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+                ompl_time_limit: float = 1.0, on_update: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run the benchmark (module docstring); returns a JSON-able dict.
 
     `on_update` receives the result so far after the latency part and after each Q (a run cut short keeps
@@ -41,7 +41,7 @@ def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), ste
     import jax
     import jax.numpy as jnp
 
-    from experiments.bench_sampler import bench_problems
+    from experiments.bench_sampler import bench_problems, rrtconnect_reference
     from gadget_jax.fused import fused_inputs, fused_plan, plan_many
     from gadget_jax.guidance import GuideParams
     from gadget_jax.planner import load_model, plan
@@ -88,6 +88,8 @@ def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), ste
               "problems": len(probs), "fused": fused | {"success_rate": float(np.mean(fused_ok))},
               "host_plan": host | {"success_rate": float(np.mean(host_ok))},
               "latency_ratio_host_over_fused": host["median_s"] / fused["median_s"], "throughput": throughput}
+    if ompl_time_limit:  # the same-run classical reference (one core)
+        result["rrtconnect"] = rrtconnect_reference(robot, probs, ompl_time_limit)
     if on_update is not None:
         on_update(result)
     for q in batches:
@@ -120,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", default="checkpoints/gadget_panda")
     ap.add_argument("--cbf-prune", choices=("auto", "on", "off"), default="auto",
                     help="the CBF pass over the sphere centres near a voxel only (SamplerConfig.cbf_prune; auto: on for CPUs)")
+    ap.add_argument("--ompl-time-limit", type=float, default=1.0,
+                    help="the same-run RRTConnect reference's time cap, s (simplified, one core); 0 skips it")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     a = ap.parse_args(argv)
     try:
@@ -128,6 +132,8 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(f"--batches: comma-separated integers, got {a.batches!r}")
     if a.num_problems < 1 or any(b < 1 for b in batches):
         ap.error("--num-problems and every --batches value must be >= 1")
+    if a.ompl_time_limit < 0:
+        ap.error(f"--ompl-time-limit must be >= 0 (0 skips the reference), got {a.ompl_time_limit}")
     def write(res: dict[str, Any]) -> None:
         if a.out is not None:
             tmp = a.out.with_name(f".{a.out.name}.tmp")
@@ -135,7 +141,7 @@ def main(argv: list[str] | None = None) -> None:
             tmp.replace(a.out)
 
     res = bench_fused(a.num_problems, batches, a.steps, a.cbf_last, a.checkpoint,
-                      {"auto": None, "on": True, "off": False}[a.cbf_prune], on_update=write)
+                      {"auto": None, "on": True, "off": False}[a.cbf_prune], a.ompl_time_limit, on_update=write)
     write(res)
     print(json.dumps(res, indent=1))
 

@@ -150,7 +150,6 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     from gadget_jax.guidance import GuideParams
     from gadget_jax.model import init_params
     from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, load_model, plan
-    from gadget_jax.planners import plan_ompl
     from gadget_jax.robot import load_robot
     from gadget_jax.sampler import SamplerConfig
 
@@ -199,9 +198,17 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
 
     if not ompl_time_limit:  # 0: no planner baseline (e.g. a second check mode on problems already timed)
         return result(gadget, timed_variants, None)
+    return result(gadget, timed_variants, rrtconnect_reference(robot, problems, ompl_time_limit, seed))
+
+
+def rrtconnect_reference(robot, problems, time_limit: float, seed: int = 0) -> dict[str, Any]:
+    """RRTConnect (`plan_ompl`, simplified) on `problems` in this process, one core: latency (solve plus
+    simplify) and solve-only statistics, SR and median path length, the same-run reference of the benchmarks."""
+    from gadget_jax.planners import plan_ompl
+
     o_lat, o_solve, o_ok, o_len = [], [], [], []
     for k, pr in enumerate(problems):
-        r = plan_ompl(robot, pr.scene, pr.q_start, pr.q_goal, "rrtconnect", time_limit=ompl_time_limit,
+        r = plan_ompl(robot, pr.scene, pr.q_start, pr.q_goal, "rrtconnect", time_limit=time_limit,
                       allowed_contacts=pr.allowed_contacts,
                       seed=seed if k == 0 else None)  # OMPL's RNG is process-global: seed once
         o_lat.append(r.solve_time + r.simplify_time)
@@ -209,9 +216,8 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
         o_ok.append(r.success)
         if r.success:
             o_len.append(r.path_length)
-    rrt = {"latency_s": _stats(o_lat), "solve_only_s": _stats(o_solve), "success_rate": float(np.mean(o_ok)),
-           "path_length_median": float(np.median(o_len)) if o_len else None, "time_limit_s": ompl_time_limit}
-    return result(gadget, timed_variants, rrt)
+    return {"latency_s": _stats(o_lat), "solve_only_s": _stats(o_solve), "success_rate": float(np.mean(o_ok)),
+            "path_length_median": float(np.median(o_len)) if o_len else None, "time_limit_s": time_limit}
 
 
 def main(argv: list[str] | None = None) -> None:
