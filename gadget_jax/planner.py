@@ -334,9 +334,15 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         t = time.perf_counter()
         # the valid samples, shortest first; the host check has the last word (a sample the sampler's float32
         # check passed at a hair's breadth may fail it: then the next one, then the recovery stages)
+        # a shortcut or re-laid path must clear the obstacles by KEEP_MARGIN at the host's states (so that a float32
+        # re-check agrees: tabletop 84 of results/everyday/test_cpu failed it by a hair, commit 5c3f3f6); else the
+        # sample goes out as sampled, which both checks passed
+        keep = keep_checker()
         for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
-            path = recovery_stages.finish_path(hc, res.paths[i], res.paths.shape[1], rng_for(key), rcfg,
+            path = recovery_stages.finish_path(keep, res.paths[i], res.paths.shape[1], rng_for(key), rcfg,
                                                  shortcut_checker(rcfg))
+            if path is None and hc.path_valid(res.paths[i]):
+                path = np.asarray(res.paths[i], np.float64)
             if path is not None:
                 timings["shortcut_s"] = time.perf_counter() - t
                 note = "" if i == res.best else f"; sample {i}: the shorter valid ones failed the host check"
