@@ -170,6 +170,17 @@ def env_arg(value: str) -> str:
                                      f"{', '.join(ENVS + TASK_ENVS)} (comma-separated)")
 
 
+def indices_arg(value: str) -> list[int]:
+    """--only: comma-separated non-negative problem indices (argparse type)."""
+    try:
+        out = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        out = []
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated problem indices >= 0 (e.g. 8,85), got {value!r}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description="GADGET Table 1 benchmark (resumable). See the module docstring.")
     ap.add_argument("--robot", default="panda", choices=ROBOT_NAMES)
@@ -181,6 +192,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(DEFAULT_METHODS)}; "
                          f"mpd is skipped when its checkpoint is missing unless named explicitly)")
     ap.add_argument("--n", type=int, default=1000, help="first n problems of each set")
+    ap.add_argument("--only", type=indices_arg, default=None,
+                    help="comma-separated problem indices (< --n) to run alone, each with its own key as in a full run "
+                         "(e.g. rerun a run's failures into another --out)")
     ap.add_argument("--samples", type=int, default=EvalSettings.samples, help="diffusion samples per query")
     ap.add_argument("--seed", type=int, default=EvalSettings.seed)
     ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps (default: the K training steps)")
@@ -261,7 +275,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return evaluate(a.robot, problem_sets(a.robot, a.env, a.problems, a.name), methods, a.n, s, a.out,
                     workers=a.workers, fresh=a.fresh and not a.aggregate_only, plot=not a.no_plot,
                     progress=not a.quiet, stop_after=0 if a.aggregate_only else None,
-                    query_batch=a.query_batch, timed_first=a.timed_first, restart_stale=a.restart_stale, command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
+                    query_batch=a.query_batch, timed_first=a.timed_first, restart_stale=a.restart_stale, only=a.only,
+                    command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
 
 
 

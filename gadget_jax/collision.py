@@ -535,6 +535,27 @@ class NumpyHostChecker:
         i = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
         return np.concatenate([p[seg] + d[seg] * (i / n[seg])[:, None], p[-1:]])
 
+    def batch_states(self, path) -> np.ndarray:
+        """The states `check_paths` checks on this (T, nq) path alone: every segment cut into the same
+        power-of-two number of sub-segments (`substeps_for`), waypoints included (float64). A coarser power
+        of two gives a subset of them, so a batch that holds this path checks these states too."""
+        p = np.asarray(path, np.float64)
+        if len(p) == 1:
+            return p
+        n = substeps_for(p, self.resolution)
+        seg = p[:-1, None, :] + (np.arange(n) / n)[None, :, None] * np.diff(p, axis=0)[:, None, :]
+        return np.concatenate([seg.reshape(-1, p.shape[1]), p[-1:]])
+
+    def path_valid_strict(self, path) -> bool:
+        """`path_valid`, and every state of `batch_states` valid too: the path passes this checker's motion
+        check and (up to float32 rounding) a `check_paths` of it alone. The two discretise a segment
+        differently, and a state of one between two of the other can touch an obstacle that both of the
+        other's miss (by well under a millimetre): a path handed to a user must pass both."""
+        if not self.path_valid(path):
+            return False
+        states = self.batch_states(path)
+        return all(self.states_valid(states[lo:lo + MOTION_CHUNK]).all() for lo in range(0, len(states), MOTION_CHUNK))
+
     def motion_valid(self, q0, q1) -> bool:
         """True if every state of `motion_states(q0, q1)` is valid. They go through `states_valid` in
         chunks of `MOTION_CHUNK`, from q0, stopping at the first chunk with an invalid state."""

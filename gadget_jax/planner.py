@@ -341,7 +341,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
             path = recovery_stages.finish_path(keep, res.paths[i], res.paths.shape[1], rng_for(key), rcfg,
                                                  shortcut_checker(rcfg))
-            if path is None and hc.path_valid(res.paths[i]):
+            if path is None and hc.path_valid_strict(res.paths[i]):
                 path = np.asarray(res.paths[i], np.float64)
             if path is not None:
                 timings["shortcut_s"] = time.perf_counter() - t
@@ -385,6 +385,13 @@ def _recover(hc: HostChecker, res: SampleResult, qs: np.ndarray, qg: np.ndarray,
     num_wp = res.paths.shape[1]
     wide = plan_checker(rcfg)
     path, source, notes = None, None, []
+    def finish(path: np.ndarray) -> np.ndarray | None:
+        """The shortcut, laid-out path under `hc`'s strict check (`finish_path`), timed as the shortcut stage."""
+        t = time.perf_counter()
+        out = recovery_stages.finish_path(hc, path, num_wp, np.random.default_rng(seed), rcfg, shortcut_checker(rcfg))
+        timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + time.perf_counter() - t
+        return out
+
     t = time.perf_counter()
     ranked = recovery_stages.rank_for_repair(keep, res.paths, res.collision_intensity, rcfg)
     for n, (i, stretches) in enumerate(ranked):
@@ -396,20 +403,24 @@ def _recover(hc: HostChecker, res: SampleResult, qs: np.ndarray, qg: np.ndarray,
             notes.append(f"sample {i} repaired ({len(stretches)} colliding stretch{'es' if len(stretches) > 1 else ''})")
             break
     timings["repair_s"] = time.perf_counter() - t
-    if path is None:
-        notes.append(f"repair failed on {len(ranked)} sample(s)" if ranked else "no sample fit for repair")
+    # repair and fallback keep KEEP_MARGIN at `keep`'s states; the final check adds `check_paths`' states, which
+    # such a path can fail only where `keep` fell back to `hc` (ends within the margin): then the next stage runs
+    finished = None if path is None else finish(path)
+    if path is not None and finished is None:
+        notes.append("the repaired path failed the final check at check_paths' states")
+    if finished is None:
+        if path is None:
+            notes.append(f"repair failed on {len(ranked)} sample(s)" if ranked else "no sample fit for repair")
         t = time.perf_counter()
         left = recovery_stages.remaining(deadline)
         path = recovery_stages.fallback(keep, qs, qg, left, seed, wide)
         timings["fallback_s"] = time.perf_counter() - t
-        if path is None:
-            return done(PlanStatus.NO_VALID_SAMPLE, f"{none_valid}; {notes[0]}; RRTConnect found no path in the "
+        finished = None if path is None else finish(path)
+        if finished is None:
+            why = ("RRTConnect found no path" if path is None else
+                   "RRTConnect's path failed the final check at check_paths' states")
+            return done(PlanStatus.NO_VALID_SAMPLE, f"{none_valid}; {'; '.join(notes)}; {why} in the "
                                                     f"{left:.2f} s left of the time budget", qg, res)
         source = "fallback"
         notes.append("RRTConnect fallback")
-    t = time.perf_counter()
-    finished = recovery_stages.finish_path(hc, path, num_wp, np.random.default_rng(seed), rcfg, shortcut_checker(rcfg))
-    timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + time.perf_counter() - t
-    if finished is None:  # repair and fallback return only paths that passed hc.path_valid
-        raise PlanningError(f"recovery: the {source} path failed its final check (please report this)")
     return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), qg, res, finished, source)

@@ -179,8 +179,9 @@ def resample_path(path: np.ndarray, num_waypoints: int) -> np.ndarray:
     if len(seg) <= n_seg:
         share = seg / total * n_seg
         counts = np.maximum(1, np.floor(share).astype(int))
-        while counts.sum() > n_seg:  # the minimum of one per segment overshot: take from the largest
-            counts[np.argmax(counts - share)] -= 1
+        while counts.sum() > n_seg:  # the minimum of one per segment overshot: take from a segment with more than one
+            over = np.flatnonzero(counts > 1)  # (never from one of one: that would drop a vertex and cut its corner)
+            counts[over[np.argmax((counts - share)[over])]] -= 1
         remainder = share - counts
         for k in np.argsort(-remainder)[: n_seg - counts.sum()]:
             counts[k] += 1

@@ -275,17 +275,19 @@ def finish_path(checker: HostChecker, path: np.ndarray, num_waypoints: int, rng:
                 cfg: RecoveryConfig, shortcut_checker: HostChecker | None = None) -> np.ndarray | None:
     """Shortcut a path (when `cfg.shortcut`, with shortcuts held to `cfg.shortcut_margin`) and lay it out on at
     least `num_waypoints` points of the same polyline (`resample_path` keeps every vertex), checked whole once
-    more with `checker`. `shortcut_checker` (e.g. `margin_checker`) judges the shortcuts; None = `checker`.
+    more with `checker.path_valid_strict`. `shortcut_checker` (e.g. `margin_checker`) judges the shortcuts;
+    None = `checker`.
 
     A check at a fixed resolution is discrete: laying a segment out on other points moves the states it checks,
     and a state between the old ones can touch an obstacle that the old ones missed (by well under a
-    millimetre). So the candidates are tried in order, and the first that passes the check is returned: the
-    shortcut path laid out, the shortcut path as it is, the input laid out, the input as it is.
+    millimetre). So the candidates are tried in order, and the first that passes the strict check (this
+    checker's states and those of `check_paths` of the path alone) is returned: the shortcut path laid out,
+    the shortcut path as it is, the input laid out, the input as it is.
 
     Returns:
-        The finished (K, dof) path, valid under `checker`; None when no candidate passes, which happens only
-        when the input itself fails `checker` (e.g. a sample that another check, at another precision,
-        accepted at a hair's breadth).
+        The finished (K, dof) path, valid under the strict check; None when no candidate passes, which happens
+        only when the input itself fails it (e.g. a sample that another check, at another precision or on
+        other states, accepted at a hair's breadth).
     """
     from gadget_jax.planners import resample_path
 
@@ -295,7 +297,7 @@ def finish_path(checker: HostChecker, path: np.ndarray, num_waypoints: int, rng:
     for c in candidates:
         laid = resample_path(c, num_waypoints) if len(c) <= num_waypoints else c
         for q in (laid, c) if laid is not c else (c,):
-            if checker.path_valid(q):
+            if checker.path_valid_strict(q):
                 return q
     return None
 

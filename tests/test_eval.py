@@ -19,7 +19,7 @@ from gadget_jax.model import GadgetNet, example_inputs, init_params
 from gadget_jax.scene import Problem, parse_scene
 
 S = ev.EvalSettings()
-TIMING = ("time", "time_all", "compile_s", "sample_s", "check_s", "voxelize_s", "solve_s", "simplify_s")
+TIMING = ("time", "time_s", "time_all", "compile_s", "sample_s", "check_s", "voxelize_s", "solve_s", "simplify_s")
 
 
 def _problems(arm2) -> list[Problem]:
@@ -69,6 +69,24 @@ def test_stop_and_resume_equals_uninterrupted(arm2, tmp_path):
     assert len(ev.read_records(tmp_path / "b" / "linear.jsonl")) == 2
     ev.run_method("linear", arm2, probs, tmp_path / "b", S, set_id="t", progress=False)
     assert _agg(tmp_path / "b", "linear", len(probs)) == _agg(tmp_path / "a", "linear", len(probs))
+
+
+def test_only_runs_the_named_problems_with_their_own_records(arm2, tmp_path):
+    """`only` (--only) runs just those indices, and each record equals the full run's record of that index;
+    an index outside the set is a ConfigurationError that names the allowed range."""
+    probs = _problems(arm2)
+    ev.run_method("linear", arm2, probs, tmp_path / "a", S, set_id="t", progress=False)
+    ev.run_method("linear", arm2, probs, tmp_path / "b", S, set_id="t", progress=False, only=[4, 1, 4])
+    full = {r["index"]: r for r in ev.read_records(tmp_path / "a" / "linear.jsonl")}
+    part = ev.read_records(tmp_path / "b" / "linear.jsonl")
+    assert [r["index"] for r in part] == [1, 4]
+    for r in part:
+        assert {k: v for k, v in r.items() if k not in TIMING} == {k: v for k, v in full[r["index"]].items()
+                                                                   if k not in TIMING}
+    with pytest.raises(ConfigurationError, match=r"0\.\.5"):
+        ev.run_method("linear", arm2, probs, tmp_path / "c", S, set_id="t", progress=False, only=[6])
+    with pytest.raises(SystemExit):
+        ev.main(["--only", "3,x", "--method", "linear"])
 
 
 def test_success_paths_sidecar_resumes_with_the_records(arm2, tmp_path):

@@ -152,6 +152,23 @@ def test_resample_keeps_vertices_and_ends(num_vertices):
         np.testing.assert_array_equal(x, poly)
 
 
+@pytest.mark.parametrize("num_vertices", [10, 40, 64])
+def test_resample_keeps_every_vertex_of_uneven_segments(num_vertices):
+    """Segments of very different lengths (a shortcut path: a few long chords and many short steps) make the
+    one-sub-segment minimum overshoot; the excess must come off the long segments, never drop a vertex. With as
+    many vertices as waypoints the path comes back unchanged (a check of the returned path checks that path)."""
+    rng = np.random.default_rng(num_vertices)
+    steps = rng.normal(size=(num_vertices - 1, 7)) * np.where(rng.random(num_vertices - 1) < 0.2, 1.0, 0.01)[:, None]
+    poly = np.concatenate([np.zeros((1, 7)), np.cumsum(steps, axis=0)])
+    x = resample_path(poly, HORIZON)
+    assert x.shape == (HORIZON, 7)
+    idx = [int(np.nonzero(np.all(x == v, axis=1))[0][0]) for v in poly]
+    assert idx == sorted(idx) and len(set(idx)) == num_vertices
+    assert path_length(x) == pytest.approx(path_length(poly), rel=1e-12)
+    if num_vertices == HORIZON:
+        np.testing.assert_array_equal(x, poly)
+
+
 def test_resample_more_vertices_than_waypoints():
     poly = np.asarray(jax.random.uniform(jax.random.key(1), (200, 3)), np.float64)
     x = resample_path(poly, 16)

@@ -145,6 +145,33 @@ def test_shortcuts_never_cut_through_an_allowed_contact(arm2):
     assert strict.path_valid(kept) and allowed.path_valid(kept)
 
 
+def test_a_returned_path_passes_check_paths_of_it_alone(arm2):
+    """HostChecker steps a segment in ceil(step / resolution) parts, `check_paths` in a power of two for the
+    whole path: a 1 mm ball at q1 = -0.25 lies between the host's states of a 1.5 rad sweep checked at 0.5 rad
+    (-1, -0.5, 0, 0.5) and on one of check_paths' (-1, -0.625, -0.25, 0.125, 0.5). `path_valid_strict` checks
+    both sets (the float32 verdict of tabletop 84 of results/everyday/test_cpu), and finish_path returns only
+    such paths."""
+    import jax.numpy as jnp
+
+    from gadget_jax.collision import interpolate_path
+
+    probe = HostChecker(arm2, parse_scene({"obstacles": []}))
+    tip = probe.sphere_centres(np.array([-0.25, 0.0]))[3]
+    radial = np.r_[tip[:2] / np.linalg.norm(tip[:2]), 0.0]
+    ball = tip + radial * (float(arm2.sphere_radius[3]) + 0.001)  # overlaps the tip sphere by 1 mm
+    scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": ball.tolist(), "radius": 0.002}]})
+    hc = HostChecker(arm2, scene, resolution=0.5)
+    sweep = np.array([[-1.0, 0.0], [0.5, 0.0]])
+    np.testing.assert_allclose(hc.batch_states(sweep), np.asarray(interpolate_path(jnp.asarray(sweep), 4)), atol=1e-7)
+    assert hc.path_valid(sweep)  # the host's own states miss the ball
+    assert not check_paths(arm2, scene, sweep, resolution=0.5).valid
+    assert not hc.path_valid_strict(sweep)
+    assert finish_path(hc, sweep, 2, np.random.default_rng(0), RecoveryConfig(shortcut=False)) is None
+    out = finish_path(hc, sweep, 4, np.random.default_rng(0), RecoveryConfig(shortcut=False))
+    assert out is not None and hc.path_valid_strict(out)  # laid out on 4 points: both sets step 0.5 rad
+    assert check_paths(arm2, scene, out, resolution=0.5).valid
+
+
 def test_finish_path_never_returns_a_path_that_fails_its_check(arm2):
     """A check at a fixed resolution is discrete: a segment valid at its own states can fail once laid out on
     more points (a 5 mm ball between the states of a 2 rad sweep checked at 0.5 rad, met by the states of

@@ -9,6 +9,7 @@ import os
 import pathlib
 import platform
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -56,7 +57,7 @@ PATH_FLUSH_S = 10.0  # the longest a finished record waits for its path to reach
 def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: pathlib.Path, s: EvalSettings, *,
                set_id: str, workers: int = 1, fresh: bool = False, progress: bool = True,
                stop_after: int | None = None, query_batch: int = 1, timed_first: int = 100,
-               restart_stale: bool = False) -> dict[str, Any]:
+               restart_stale: bool = False, only: Sequence[int] | None = None) -> dict[str, Any]:
     """Evaluate one method on `problems`, appending to ``out_dir/<method>.jsonl``; resumes.
 
     The returned path of every success goes to the sidecar ``out_dir/<method>.paths.npz`` (`paths_file`),
@@ -84,6 +85,7 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         query_batch: diffusion methods: problems with index >= `timed_first` run this many at a time
             (throughput; untimed records, module docstring); 1 = every query alone and timed.
         timed_first: see `query_batch`.
+        only: run just these problem indices (each with its own key, as in a full run); None runs them all.
 
     Returns:
         The method's configuration record (for the summary).
@@ -96,6 +98,11 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         raise ConfigurationError(f"unknown method {method!r}; allowed: {METHODS}")
     if query_batch < 1 or timed_first < 0:
         raise ConfigurationError(f"query_batch must be >= 1 and timed_first >= 0, got {query_batch}, {timed_first}")
+    if only is not None:
+        bad = sorted({i for i in only if not 0 <= i < len(problems)})
+        if bad:
+            raise ConfigurationError(f"problem indices {bad} are outside this set's first {len(problems)} "
+                                     f"(allowed: 0..{len(problems) - 1}; raise --n)")
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{method}.jsonl"
     sidecar = paths_file(path)
@@ -148,7 +155,7 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         raise GadgetError(f"{path} holds records made with another configuration or problem set "
                           f"({others[0]} != {cid}); rerun with --fresh, --restart-stale or another --out")
     have = {r["index"] for r in done}
-    todo = [i for i in range(len(problems)) if i not in have]
+    todo = [i for i in (range(len(problems)) if only is None else sorted(set(only))) if i not in have]
     if stop_after is not None:
         todo = todo[:stop_after]
     device = device_tag(method)
@@ -261,13 +268,13 @@ def file_id(path: pathlib.Path) -> str:
 def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: list[str], n: int, s: EvalSettings,
              out: pathlib.Path, *, workers: int = 1, fresh: bool = False, plot: bool = True, progress: bool = True,
              command: str = "", stop_after: int | None = None, robot: Robot | None = None, query_batch: int = 1,
-             timed_first: int = 100, restart_stale: bool = False) -> dict[str, Any]:
+             timed_first: int = 100, restart_stale: bool = False, only: Sequence[int] | None = None) -> dict[str, Any]:
     """Run `methods` on the first `n` problems of each set, then aggregate (see the module docstring).
 
     Args:
         robot: the loaded arm named `robot_name`, to reuse (a freshly loaded `Robot` is a new static
             pytree field, so the jitted sampler would compile again); None loads it.
-        restart_stale: see `run_method`.
+        restart_stale, only: see `run_method` (`only` applies to every set).
 
     Returns:
         The merged summary (also written to ``out``).
@@ -291,7 +298,7 @@ def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: lis
             config = run_method(m, robot, problems, env_dir, s, set_id=sid, workers=workers, fresh=fresh,
                                 restart_stale=restart_stale and stop_after != 0,
                                 progress=progress, stop_after=stop_after, query_batch=query_batch,
-                                timed_first=timed_first)
+                                timed_first=timed_first, only=only)
             records = load_method_records(env_dir, m, len(problems))
             results[env][m] = {"aggregate": summarize_method(records), "config": config, "devices": devices,
                                "records": str(record_file(env_dir, m)), "wall_s_this_run": time.perf_counter() - t0}
