@@ -86,7 +86,8 @@ BASELINE_TRAIN = {
     ("mpnet", "full"): TrainConfig(batch_size=256, num_steps=100_000, learning_rate=5e-4, warmup_steps=1000,
                                    save_every=5000, log_every=100),
     ("dp3", "tiny"): TrainConfig(batch_size=16, num_steps=300, warmup_steps=20, save_every=100, learning_rate=1e-3),
-    ("dp3", "small"): TrainConfig(batch_size=32, num_steps=600, learning_rate=1e-3, warmup_steps=50,
+    # 2400 steps: at 600 (the preset of 2026-12-18) the loss was still falling and samples jumped off their ends
+    ("dp3", "small"): TrainConfig(batch_size=32, num_steps=2400, learning_rate=1e-3, warmup_steps=100,
                                   save_every=100, log_every=10),
     ("dp3", "full"): TrainConfig(batch_size=128, num_steps=231_000, learning_rate=1e-4, warmup_steps=500,
                                  weight_decay=1e-6, ema_decay=0.9999, save_every=5000, log_every=100),

@@ -490,3 +490,15 @@ def test_ablate_cbf_cells_hold_their_own_eps_alpha_and_resume(arm2, tmp_path, ti
     with pytest.raises(SystemExit) as e:
         ab.main(["--query-batch", "0", "--out", str(tmp_path / "x")])
     assert e.value.code == 2
+
+
+def test_baseline_records_name_the_weights_they_ran():
+    """A retrained MPNet / DP3 checkpoint at the same path and step must not resume another network's records:
+    the configuration holds a digest of the weights, which one changed value changes."""
+    from experiments.evaluation.baselines import params_digest
+
+    a = {"dense": {"kernel": np.arange(6, dtype=np.float32).reshape(2, 3), "bias": np.zeros(3, np.float32)}}
+    b = jax.tree.map(np.copy, a)
+    assert params_digest(a) == params_digest(b)
+    b["dense"]["kernel"][1, 2] += 1e-3
+    assert params_digest(a) != params_digest(b)

@@ -26,12 +26,14 @@ step; DP3: the share of collision-free samples).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import pathlib
 from collections.abc import Callable
 from typing import Any
 
 import jax
+import numpy as np
 
 from experiments.evaluation.methods import planner_record, timed_sample_record, timed_voxels, watch_compiles
 from experiments.evaluation.records import load_method_records
@@ -62,6 +64,15 @@ def _load(method: str, path: str) -> tuple[Any, Any, pathlib.Path, int]:
     return params, cfg, root, step
 
 
+def params_digest(params: Any) -> str:
+    """sha256 (12 hex) of a parameter tree's arrays in tree order: a retrained checkpoint at the same path and
+    step gets another configuration id, so its records never resume another network's."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(params):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:12]
+
+
 def baseline_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callable[[int, Problem], dict], dict[str, Any]]:
     """The runner and configuration record of ``mpnet`` or ``dp3``.
 
@@ -73,7 +84,8 @@ def baseline_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callabl
     n_points = cfg.encoder.num_points if method == "mpnet" else cfg.num_points
     base_key = jax.random.key(s.seed)
     record: dict[str, Any] = {"kind": method, "checkpoint": str(path), "checkpoint_step": step,
-                              "checkpoint_dir": str(root), "model": to_dict(cfg), "seed": s.seed,
+                              "checkpoint_dir": str(root), "params_sha256": params_digest(params),
+                              "model": to_dict(cfg), "seed": s.seed,
                               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
 
     if method == "mpnet":
