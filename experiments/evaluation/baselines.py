@@ -1,4 +1,4 @@
-"""The learned baselines of the paper's Table 1 as benchmark methods: ``mpnet`` and ``dp3`` (issue 20).
+"""The learned baselines of the paper's Table 1 as benchmark methods: ``mpnet`` and ``dp3``.
 
 * ``mpnet``: `gadget_jax.mpnet_planner.plan_mpnet` with the checkpoint ``--mpnet-checkpoint``
   (default ``checkpoints/mpnet_panda``) and the planner's default budgets (`MPNetPlannerConfig`),
