@@ -551,16 +551,17 @@ class NumpyHostChecker:
         check and (up to float32 rounding) a `check_paths` of it alone. The two discretise a segment
         differently, and a state of one between two of the other can touch an obstacle that both of the
         other's miss (by well under a millimetre): a path handed to a user must pass both."""
-        if not self.path_valid(path):
-            return False
-        states = self.batch_states(path)
+        return self.path_valid(path) and self._all_valid(self.batch_states(path))
+
+    def _all_valid(self, states: np.ndarray) -> bool:
+        """True if every state is valid: `states_valid` in chunks of `MOTION_CHUNK`, in order, stopping at the
+        first chunk with an invalid state."""
         return all(self.states_valid(states[lo:lo + MOTION_CHUNK]).all() for lo in range(0, len(states), MOTION_CHUNK))
 
     def motion_valid(self, q0, q1) -> bool:
         """True if every state of `motion_states(q0, q1)` is valid. They go through `states_valid` in
         chunks of `MOTION_CHUNK`, from q0, stopping at the first chunk with an invalid state."""
-        states = self.motion_states(q0, q1)
-        return all(self.states_valid(states[lo:lo + MOTION_CHUNK]).all() for lo in range(0, len(states), MOTION_CHUNK))
+        return self._all_valid(self.motion_states(q0, q1))
 
     def path_valid(self, path) -> bool:
         """True if every waypoint and every segment of a (T, nq) path is valid at `resolution`."""

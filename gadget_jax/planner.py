@@ -334,9 +334,10 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         t = time.perf_counter()
         # the valid samples, shortest first; the host check has the last word (a sample the sampler's float32
         # check passed at a hair's breadth may fail it: then the next one, then the recovery stages)
-        # a shortcut or re-laid path must clear the obstacles by KEEP_MARGIN at the host's states (so that a float32
-        # re-check agrees: tabletop 84 of results/everyday/test_cpu failed it by a hair, commit 5c3f3f6); else the
-        # sample goes out as sampled, which both checks passed
+        # a shortcut or re-laid path must clear the obstacles by KEEP_MARGIN at the host's states and pass the strict
+        # check (`HostChecker.path_valid_strict`: also check_paths' states; tabletop 84 of results/everyday/test_cpu
+        # failed a check of the returned path by a hair before 672dcaf); else the sample goes out as sampled, if it
+        # passes the strict check itself
         keep = keep_checker()
         for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
             path = recovery_stages.finish_path(keep, res.paths[i], res.paths.shape[1], rng_for(key), rcfg,
@@ -385,6 +386,7 @@ def _recover(hc: HostChecker, res: SampleResult, qs: np.ndarray, qg: np.ndarray,
     num_wp = res.paths.shape[1]
     wide = plan_checker(rcfg)
     path, source, notes = None, None, []
+
     def finish(path: np.ndarray) -> np.ndarray | None:
         """The shortcut, laid-out path under `hc`'s strict check (`finish_path`), timed as the shortcut stage."""
         t = time.perf_counter()
