@@ -38,8 +38,8 @@ from experiments.eval import (
     summarize_method,
 )
 from gadget_jax.errors import ConfigurationError, GadgetError
-from gadget_jax.guidance import DEFAULT_ALPHA_CBF, GuideParams
-from gadget_jax.scene import atomic_write_text, load_problems
+from gadget_jax.sampling.cbf import DEFAULT_ALPHA_CBF, GuideParams
+from gadget_jax.scene.files import atomic_write_text, load_problems
 
 DEFAULT_EPS = (0.005, 0.01, 0.02, 0.04)  # m; the default 0.02 (GuideParams.create) in the middle
 DEFAULT_ALPHAS = (0.1, 0.25, 0.5, 0.75, 1.0)  # alpha_cbf in (0, 1]; the default 1.0 is the upper end
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigurationError(f"{a.problems}: expected problems of one robot, got {robots}")
         set_id = file_id(a.problems)
         if not a.aggregate_only:
-            from gadget_jax.robot import load_robot
+            from gadget_jax.robot.arm import load_robot
 
             a.out.mkdir(parents=True, exist_ok=True)
             with (a.out / "runs.txt").open("a") as f:  # which commands made the records (the table lists them)

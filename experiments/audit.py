@@ -12,7 +12,7 @@ record with ``success`` true is audited on the path the method returned (the sid
 * its first and last waypoints are the problem's start and goal (within `END_TOL` rad),
 * every waypoint lies within the joint limits (the sampler's 1e-6 rad tolerance),
 * every state of the polyline densified so that no joint moves more than ``--resolution`` (default
-  0.01 rad, as the benchmark) between consecutive states is free by `gadget_jax.collision.reference_check`:
+  0.01 rad, as the benchmark) between consecutive states is free by `gadget_jax.check.device.reference_check`:
   ``mj_collision`` on the combined robot + scene model (`gadget_jax.scene.scene_model`, whose
   ``<exclude>`` entries carry the problem's allowed contacts).
 
@@ -34,10 +34,11 @@ import numpy as np
 
 from experiments.evaluation.records import paths_file, read_paths, read_records, record_file
 from experiments.evaluation.run import file_id
-from gadget_jax.collision import DEFAULT_RESOLUTION, reference_check
+from gadget_jax.check.device import DEFAULT_RESOLUTION
+from gadget_jax.check.reference import reference_check
 from gadget_jax.errors import ConfigurationError, GadgetError
-from gadget_jax.robot import ROBOT_NAMES, Robot, load_robot
-from gadget_jax.scene import Problem, atomic_write_text, load_problems
+from gadget_jax.robot.arm import ROBOT_NAMES, Robot, load_robot
+from gadget_jax.scene.files import Problem, atomic_write_text, load_problems
 
 END_TOL = 1e-4  # rad: a returned path's ends vs the problem's start and goal (float32 storage rounds at ~1e-7)
 LIMIT_TOL = 1e-6  # rad: as the sampler's and check_paths' limit test

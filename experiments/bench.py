@@ -52,7 +52,7 @@ def _time(fn, repeats: int) -> dict[str, float]:
 
 def _smooth_paths(robot, key, num: int, horizon: int) -> np.ndarray:
     """Straight start-goal lines plus a smooth bump: realistic per-step joint motion (~0.05 rad)."""
-    from gadget_jax.robot import random_configs
+    from gadget_jax.robot.arm import random_configs
 
     k1, k2, k3 = jax.random.split(key, 3)
     a, b = random_configs(robot, k1, num), random_configs(robot, k2, num)
@@ -63,7 +63,7 @@ def _smooth_paths(robot, key, num: int, horizon: int) -> np.ndarray:
 
 
 def bench_fk(repeats: int = 20, mjx_states: int = 64) -> dict:
-    from gadget_jax.robot import fk_spheres, fk_spheres_mjx, load_robot, random_configs
+    from gadget_jax.robot.arm import fk_spheres, fk_spheres_mjx, load_robot, random_configs
 
     robot = load_robot("panda")
     q = random_configs(robot, jax.random.key(0), 30 * 64)
@@ -81,9 +81,10 @@ def bench_fk(repeats: int = 20, mjx_states: int = 64) -> dict:
 
 
 def bench_check(repeats: int = 10, mjx: bool = False) -> dict:
-    from gadget_jax.collision import check_paths, check_states_mjx, interpolate_path, substeps_for
-    from gadget_jax.robot import load_robot
-    from gadget_jax.scenegen import generate_scene
+    from gadget_jax.check.device import check_paths, interpolate_path, substeps_for
+    from gadget_jax.check.reference import check_states_mjx
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene.generate import generate_scene
 
     robot = load_robot("panda")
     out = {}
@@ -124,10 +125,10 @@ def bench_host(num: int = 1000, num_motions: int = 100, repeats: int = 7, scenes
     """
     from ompl import base as ob
 
-    from gadget_jax.collision import HostChecker, NumpyHostChecker
-    from gadget_jax.hostcheck import COMPILED
-    from gadget_jax.robot import load_robot, random_configs
-    from gadget_jax.scene import load_problems
+    from gadget_jax.check.host import COMPILED, HostChecker
+    from gadget_jax.check.host_numpy import NumpyHostChecker
+    from gadget_jax.robot.arm import load_robot, random_configs
+    from gadget_jax.scene.files import load_problems
 
     robot = load_robot("panda")
     lim = np.asarray(robot.q_limits, np.float64)
@@ -200,7 +201,7 @@ def bench_host(num: int = 1000, num_motions: int = 100, repeats: int = 7, scenes
         row["speedup_motion_cpu"] = row["numpy"]["motion_cpu_ms"]["median"] / row["compiled"]["motion_cpu_ms"]["median"]
         row["valid_share"] = float(valid.mean())
         out[family] = row
-    # the Python side of OMPL's validity callback (gadget_jax.planners: a lambda that reads the state's
+    # the Python side of OMPL's validity callback (gadget_jax.planning.ompl: a lambda that reads the state's
     # joints into a list for is_valid), called from Python on an OMPL state, beside is_valid on an array
     space = ob.RealVectorStateSpace(robot.dof)
     state = space.allocState()

@@ -1,4 +1,4 @@
-"""Benchmark of the fused planner (`gadget_jax.fused`): latency of one call from query to verified path, and
+"""Benchmark of the fused planner (`gadget_jax.sampling.device_plan`): latency of one call from query to verified path, and
 verified plans per second for Q queries in one sharded call, beside the host-checked `plan` (recover=False)
 on the same problems in the same run. Devices and setting are named in the result.
 
@@ -42,12 +42,12 @@ def bench_fused(num_problems: int = 8, batches: tuple[int, ...] = (1, 4, 8), ste
     import jax.numpy as jnp
 
     from experiments.bench_sampler import bench_problems, rrtconnect_reference
-    from gadget_jax.fused import fused_inputs, fused_plan, plan_many
-    from gadget_jax.guidance import GuideParams
-    from gadget_jax.planner import load_model, plan
-    from gadget_jax.robot import load_robot
-    from gadget_jax.sampler import SamplerConfig
-    from gadget_jax.voxels import scene_voxels
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.planning.plan import load_model, plan
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.sampling.cbf import GuideParams
+    from gadget_jax.sampling.device_plan import fused_inputs, fused_plan, plan_many
+    from gadget_jax.sampling.reverse import SamplerConfig
 
     robot, model = load_robot("panda"), load_model(checkpoint)
     cfg = SamplerConfig.recommended(model.cfg, num_steps=steps, cbf_last_steps=cbf_last, cbf_substeps=2)

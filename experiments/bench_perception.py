@@ -19,20 +19,11 @@ import argparse
 import statistics
 import time
 
-from gadget_jax.perception import (
-    DEFAULT_GRID,
-    DEFAULT_RIG,
-    analytic_occupancy,
-    carve,
-    carving_metrics,
-    ray_model,
-    render_rig,
-    scene_voxels,
-    surface_mask,
-    visible_surface,
-)
-from gadget_jax.robot import load_robot
-from gadget_jax.scenegen import FAMILIES, generate_scene
+from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
+from gadget_jax.perception.carving import carve, carving_metrics, visible_surface
+from gadget_jax.perception.voxels import DEFAULT_GRID, analytic_occupancy, scene_voxels, surface_mask
+from gadget_jax.robot.arm import load_robot
+from gadget_jax.scene.generate import FAMILIES, generate_scene
 
 
 def bench_family(robot, family: str, num_scenes: int) -> dict[str, float]:

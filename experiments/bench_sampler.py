@@ -41,14 +41,14 @@ import numpy as np
 
 from experiments.machine import cpu_model
 from experiments.plan import last_steps_arg
-from gadget_jax.sampler import (
-    CHECK_MODES,
+from gadget_jax.check.samples import CHECK_MODES
+from gadget_jax.sampling.reverse import (
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
     RECOMMENDED_CBF_SUBSTEPS,
     RECOMMENDED_LAMBDA_CFG,
 )
-from gadget_jax.scene import atomic_write_text
+from gadget_jax.scene.files import atomic_write_text
 
 TEST_SETS = ("data/testsets/panda_shelf.json", "data/testsets/panda_bin.json", "data/testsets/panda_spheres.json")
 GENERATED_SEED_BASE = 10_000_000
@@ -64,9 +64,9 @@ def _stats(xs: list[float]) -> dict[str, float]:
 
 def bench_problems(robot, num_problems: int, problems_path: str | None = None) -> list:
     """The benchmark's problems (see the module docstring)."""
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.scene import load_problems
-    from gadget_jax.scenegen import generate_scene_with_regions
+    from gadget_jax.planning.problems import sample_problem
+    from gadget_jax.scene.files import load_problems
+    from gadget_jax.scene.generate import generate_scene_with_regions
 
     if problems_path:
         return load_problems(problems_path)[:num_problems]
@@ -146,12 +146,12 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
     each variant; ``rrtconnect`` is None until its section ends), so a run cut by a deadline keeps them."""
     import jax
 
-    from gadget_jax.config import ModelConfig
-    from gadget_jax.guidance import GuideParams
-    from gadget_jax.model import init_params
-    from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, load_model, plan
-    from gadget_jax.robot import load_robot
-    from gadget_jax.sampler import SamplerConfig
+    from gadget_jax.model.config import ModelConfig
+    from gadget_jax.model.network import init_params
+    from gadget_jax.planning.plan import DEFAULT_CHECKPOINT, GadgetModel, load_model, plan
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.sampling.cbf import GuideParams
+    from gadget_jax.sampling.reverse import SamplerConfig
 
     print(f"jax.devices(): {jax.devices()}", file=sys.stderr)
     robot = load_robot(robot_name)
@@ -204,7 +204,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
 def rrtconnect_reference(robot, problems, time_limit: float, seed: int = 0) -> dict[str, Any]:
     """RRTConnect (`plan_ompl`, simplified) on `problems` in this process, one core: latency (solve plus
     simplify) and solve-only statistics, SR and median path length, the same-run reference of the benchmarks."""
-    from gadget_jax.planners import plan_ompl
+    from gadget_jax.planning.ompl import plan_ompl
 
     o_lat, o_solve, o_ok, o_len = [], [], [], []
     for k, pr in enumerate(problems):

@@ -16,9 +16,9 @@ import time
 import jax
 import numpy as np
 
-from gadget_jax.config import ModelConfig, TrainConfig
-from gadget_jax.model import param_count
-from gadget_jax.train import Batch, init_train_state, step_key, train_step
+from gadget_jax.model.config import ModelConfig, TrainConfig
+from gadget_jax.model.network import param_count
+from gadget_jax.model.train import Batch, init_train_state, step_key, train_step
 
 
 def _fake_batch(cfg: ModelConfig, batch_size: int, seed: int = 0) -> Batch:

@@ -26,11 +26,11 @@ from typing import TYPE_CHECKING
 from experiments.plan import add_sampler_args, draw_plan, load_model_or_exit, sampler_from_args, summary_line
 
 if TYPE_CHECKING:
-    from gadget_jax.guidance import GuideParams
-    from gadget_jax.planner import GadgetModel
-    from gadget_jax.robot import Robot
-    from gadget_jax.sampler import SamplerConfig
-    from gadget_jax.scene import Problem
+    from gadget_jax.planning.plan import GadgetModel
+    from gadget_jax.robot.arm import Robot
+    from gadget_jax.sampling.cbf import GuideParams
+    from gadget_jax.sampling.reverse import SamplerConfig
+    from gadget_jax.scene.files import Problem
 
 CPU_STEPS = 10
 CPU_CBF_STEPS = 3
@@ -43,9 +43,9 @@ def demo_problem(args: argparse.Namespace, model: GadgetModel) -> tuple[Robot, P
     `experiments.video`."""
     import jax
 
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.robot import load_robot
-    from gadget_jax.scenegen import generate_scene_with_regions
+    from gadget_jax.planning.problems import sample_problem
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene.generate import generate_scene_with_regions
 
     if jax.default_backend() == "cpu" and args.num_steps is None:
         args.num_steps, args.cbf_last_steps = CPU_STEPS, CPU_CBF_STEPS
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from gadget_jax.planner import plan
+    from gadget_jax.planning.plan import plan
 
     robot, pr, cfg, guide = demo_problem(args, model)
     scene = pr.scene

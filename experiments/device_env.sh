@@ -39,7 +39,7 @@ device_env() {
         export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
     fi
     export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-    python3 -c "import gadget_jax.robot, gadget_jax.collision, experiments.eval, ompl" || {
+    python3 -c "import gadget_jax.robot, gadget_jax.check.device, experiments.eval, ompl" || {
         echo "import check failed (see above): install the package (pip install -e \".[cuda]\") or pass" \
              "WHEELS=\"<folders of offline wheels>\" (experiments/device_env.sh)" >&2
         return 3

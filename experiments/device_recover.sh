@@ -3,7 +3,7 @@
 # diffusion stage being the same samples and check) for each model of MODELS on the Panda test sets of FAMS, in
 # rounds of ROUNDS (every model and family gets problems 0..n-1 before any gets more), into
 # EVAL_OUT/<model>/panda_<family>/ (default results/everyday/test_gpu; records resume). The recovery stages run on
-# the machine's CPU (its HostChecker: numba if installed, else the numpy checker, which gadget_jax.hostcheck
+# the machine's CPU (its HostChecker: numba if installed, else the numpy checker, which gadget_jax.check.host
 # warns of at import, in the eval logs; the records do not name it).
 # $OUT/snap.tgz (records and logs) is rewritten every 30 s and at the end.
 #

@@ -5,7 +5,7 @@
 
 Scenes: the first ``--n`` distinct scenes of every ``data/testsets/<robot>_*.json`` family file
 (``spheres``, ``bin``, ``shelf`` and any newer family found there; ``--families`` restricts them),
-voxelised as in training (`gadget_jax.voxels.scene_voxels`, N = the encoder's points) and encoded by
+voxelised as in training (`gadget_jax.perception.voxels.scene_voxels`, N = the encoder's points) and encoded by
 the checkpoint's PointNet (`GadgetNet.encode`). The codes (D = the latent size) are embedded in 2-D by
 scikit-learn's t-SNE (``--perplexity``, PCA initialisation, ``--seed``).
 
@@ -28,7 +28,7 @@ import numpy as np
 
 from experiments.eval import file_id
 from gadget_jax.errors import GadgetError
-from gadget_jax.scene import atomic_write_text, load_problems
+from gadget_jax.scene.files import atomic_write_text, load_problems
 
 TESTSETS = pathlib.Path("data/testsets")
 OUT = pathlib.Path("results/studies/embeddings")
@@ -66,8 +66,8 @@ def encode_scenes(model, scenes: list, batch: int = 64) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
-    from gadget_jax.model import GadgetNet
-    from gadget_jax.voxels import scene_voxels
+    from gadget_jax.model.network import GadgetNet
+    from gadget_jax.perception.voxels import scene_voxels
 
     net = GadgetNet(model.cfg)
     enc = jax.jit(lambda p, m: net.apply({"params": model.params}, p, m, method=GadgetNet.encode))

@@ -14,11 +14,11 @@ Methods (``--method``, comma-separated; default all but ``linear``):
 
 * ``gadget``: the checkpoint (``--checkpoint``) with CFG (``--lambda-cfg``) and CBF shaping
   (``--lambda-cbf``, ``--eps``, ``--alpha-cbf``, ``--max-step``; defaults: those of
-  `gadget_jax.guidance`) at the last ``--cbf-last-steps`` reverse steps (``all`` = every step, as in
+  `gadget_jax.sampling.cbf`) at the last ``--cbf-last-steps`` reverse steps (``all`` = every step, as in
   the paper) with ``--cbf-iters`` gradient iterations each (defaults: `SamplerConfig.recommended`,
   chosen on the validation sets), ``--samples`` paths per query. ``--settings FILE`` takes all of
   these from a sweep's ``best.json`` (`experiments.sweep_guidance`).
-* ``gadget_recover``: `gadget_jax.planner.plan` with recovery (not in the paper; `gadget_jax.recovery`):
+* ``gadget_recover``: `gadget_jax.planning.plan.plan` with recovery (not in the paper; `gadget_jax.planning.recovery`):
   the same samples as ``gadget``; when none is valid, the best samples' colliding stretches are replanned
   with RRTConnect, then RRTConnect from start to goal in the time left of ``--recover-budget`` s; every
   returned path is shortcut. Records say which stage served (``source``) and each stage's time;
@@ -42,8 +42,8 @@ Methods (``--method``, comma-separated; default all but ``linear``):
   --model mpnet|dp3``; ``--mpnet-checkpoint``, ``--dp3-checkpoint``); not in the default list. See
   `experiments.evaluation.baselines` and docs/baselines.md.
 
-Metrics: `gadget_jax.metrics` (definitions there and in docs/EVAL.md). Every path is checked with
-`gadget_jax.collision.check_paths` rules at 0.01 rad: the diffusion samples by `sample_paths`'
+Metrics: `gadget_jax.check.metrics` (definitions there and in docs/EVAL.md). Every path is checked with
+`gadget_jax.check.device.check_paths` rules at 0.01 rad: the diffusion samples by `sample_paths`'
 batched check, a planner's returned path resampled to ``max(64, K)`` waypoints on the same polyline
 (so CI counts 64 waypoints per planner path, like one diffusion sample).
 
@@ -146,8 +146,8 @@ from experiments.evaluation.settings import (
 from experiments.evaluation.tables import plot_bars, render_robot_table, render_tables
 from experiments.plan import last_steps_arg
 from gadget_jax.errors import GadgetError
-from gadget_jax.robot import ROBOT_NAMES
-from gadget_jax.sampler import RECOMMENDED_CBF_SUBSTEPS
+from gadget_jax.robot.arm import ROBOT_NAMES
+from gadget_jax.sampling.reverse import RECOMMENDED_CBF_SUBSTEPS
 
 __all__ = [
     "DEFAULT_CHECKPOINT", "DEFAULT_METHODS", "DEFAULT_MPD_CHECKPOINT", "DIFFUSION_METHODS", "ENVS", "LABELS",
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          f"validation sets; 1 = the waypoints only, as in the paper)")
     ap.add_argument("--cbf-last-steps", type=last_steps_arg, default=EvalSettings.cbf_last_steps,
                     help="apply GADGET's CBF only at the last this many reverse steps, or 'all' (the paper) "
-                         f"(default {EvalSettings.cbf_last_steps}: gadget_jax.sampler.RECOMMENDED_CBF_LAST_STEPS)")
+                         f"(default {EvalSettings.cbf_last_steps}: gadget_jax.sampling.reverse.RECOMMENDED_CBF_LAST_STEPS)")
     ap.add_argument("--settings", type=pathlib.Path, default=None,
                     help="JSON object of EvalSettings fields (e.g. a sweep's best.json 'settings'); its values "
                          "override the corresponding flags")

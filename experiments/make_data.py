@@ -101,7 +101,7 @@ def parse_families(text: str) -> tuple[tuple[str, float], ...]:
         ConfigurationError: an unknown family, a repeated one, or a weight that is not a number > 0.
     """
     from gadget_jax.errors import ConfigurationError
-    from gadget_jax.scenegen import ALL_FAMILIES
+    from gadget_jax.scene.generate import ALL_FAMILIES
 
     out: list[tuple[str, float]] = []
     for item in (t.strip() for t in text.split(",") if t.strip()):
@@ -132,13 +132,13 @@ def build_shard(cfg: DataConfig, k: int) -> dict[str, np.ndarray]:
     at num_scenes)."""
     from ompl import util as ou
 
-    from gadget_jax.collision import HostChecker
+    from gadget_jax.check.host import HostChecker
     from gadget_jax.errors import PlanningError
-    from gadget_jax.planners import path_length, plan_ompl, resample_path
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.robot import load_robot
-    from gadget_jax.scenegen import generate_scene_with_regions, start_mode
-    from gadget_jax.voxels import DEFAULT_GRID, analytic_occupancy, occupancy_to_voxel_set, surface_mask
+    from gadget_jax.perception.voxels import DEFAULT_GRID, analytic_occupancy, occupancy_to_voxel_set, surface_mask
+    from gadget_jax.planning.ompl import path_length, plan_ompl, resample_path
+    from gadget_jax.planning.problems import sample_problem
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene.generate import generate_scene_with_regions, start_mode
 
     ou.RNG.setSeed(1 + (cfg.seed_base + k) % (2**31 - 2))  # fresh process per shard (see module doc)
     robot = load_robot(cfg.robot)
@@ -222,8 +222,8 @@ def build_shard(cfg: DataConfig, k: int) -> dict[str, np.ndarray]:
 def verify_shard(path: pathlib.Path, robot) -> int:
     """Re-check every trajectory of a shard with the JAX `check_paths` (0.01 rad); drop (and record)
     any it rejects by rewriting the shard atomically. Returns the number dropped."""
-    from gadget_jax.collision import check_paths
-    from gadget_jax.scene import parse_scene
+    from gadget_jax.check.device import check_paths
+    from gadget_jax.scene.files import parse_scene
 
     with np.load(path, allow_pickle=False) as z:
         out = {k: z[k] for k in z.files}
@@ -263,8 +263,8 @@ def strip_voxels(src: pathlib.Path, dst: pathlib.Path) -> None:
 def restore_voxels(path: pathlib.Path, n_max: int) -> bool:
     """Recompute `voxels`/`voxel_mask` of a stripped shard from its `scene_json` (analytic
     voxelisation, deterministic). Returns False if the shard already had them."""
-    from gadget_jax.scene import parse_scene
-    from gadget_jax.voxels import scene_voxels
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.scene.files import parse_scene
 
     with np.load(path, allow_pickle=False) as z:
         out = {k: z[k] for k in z.files}
@@ -279,11 +279,11 @@ def restore_voxels(path: pathlib.Path, n_max: int) -> bool:
 
 def voxel_stats(families: list[str], num: int, seed_base: int = TRAIN_SEED_BASE,
                 n_max: int = DataConfig.n_max) -> dict:
-    """Surface voxels per scene (`gadget_jax.voxels.surface_mask` of the analytic occupancy on the
+    """Surface voxels per scene (`gadget_jax.perception.voxels.surface_mask` of the analytic occupancy on the
     default grid, what `scene_voxels` packs before cutting to `n_max`) of scene seeds
     ``seed_base + [0, num)`` of each family: median, p95, max, and how many scenes exceed `n_max`."""
-    from gadget_jax.scenegen import generate_scene
-    from gadget_jax.voxels import DEFAULT_GRID, analytic_occupancy, surface_mask
+    from gadget_jax.perception.voxels import DEFAULT_GRID, analytic_occupancy, surface_mask
+    from gadget_jax.scene.generate import generate_scene
 
     out = {"grid": dataclasses.asdict(DEFAULT_GRID), "n_max": n_max, "scenes_per_family": num,
            "first_seed": seed_base, "machine": cpu_description(), "families": {}}
@@ -393,7 +393,7 @@ def run(cfg: DataConfig, out: pathlib.Path, workers: int, command: str, shards: 
                 bar.set_postfix_str(f"shard {k} {dt:.0f}s")
                 bar.update()
     wall = time.perf_counter() - t0 if todo else None
-    from gadget_jax.robot import load_robot
+    from gadget_jax.robot.arm import load_robot
 
     robot = load_robot(cfg.robot)
     present = [k for k in range(cfg.num_shards) if shard_path(out, k).exists()]
@@ -428,7 +428,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.voxel_stats is not None:
         from gadget_jax.errors import ConfigurationError
-        from gadget_jax.scenegen import ALL_FAMILIES
+        from gadget_jax.scene.generate import ALL_FAMILIES
 
         try:
             names = [f for f, _ in parse_families(args.families)] if args.families else list(ALL_FAMILIES)

@@ -6,7 +6,7 @@
 Sets (`TEST_SETS`): ``spheres``, ``bin`` and ``shelf`` on the Panda, ``spheres`` on each of
 gen3_7dof, gen3_6dof and ur5, and the task families ``tabletop``, ``tabletop_under``, ``crate``,
 ``cage`` and ``bookshelf`` on the Panda (grasp goals with ``allowed_contacts``; starts half random,
-half ready-like, `gadget_jax.scenegen.start_mode`). One problem per scene. Set ``s`` draws scene seeds
+half ready-like, `gadget_jax.scene.generate.start_mode`). One problem per scene. Set ``s`` draws scene seeds
 ``TEST_SEED_BASE + s.offset, +1, ...`` (training uses seeds below `TEST_SEED_BASE`; offsets are
 1e6 apart so the sets never share a scene) and keeps the first `n` seeds for which
 `sample_problem(robot, scene, scene_seed * 1000, regions)` succeeds (``scene_seed * 1000`` is
@@ -105,7 +105,7 @@ _ROBOTS: dict[str, Any] = {}  # per worker process: robots load once (MJX put_mo
 
 
 def _robot(name: str):
-    from gadget_jax.robot import load_robot
+    from gadget_jax.robot.arm import load_robot
 
     if name not in _ROBOTS:
         _ROBOTS[name] = load_robot(name)
@@ -131,8 +131,8 @@ def build_chunk(ts: TestSet, k: int) -> dict[str, Any]:
         ``{"scene_seed", "reason"}``.
     """
     from gadget_jax.errors import PlanningError
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.scenegen import GoalRegion, generate_scene_with_regions, start_mode
+    from gadget_jax.planning.problems import sample_problem
+    from gadget_jax.scene.generate import GoalRegion, generate_scene_with_regions, start_mode
 
     t0 = time.perf_counter()
     robot = _robot(ts.robot)
@@ -185,7 +185,7 @@ def _write_atomic_bytes(path: pathlib.Path, data: bytes) -> None:
 
 
 def _ik_default(name: str) -> float:
-    from gadget_jax.problems import solve_ik
+    from gadget_jax.robot.ik import solve_ik
 
     return float(inspect.signature(solve_ik).parameters[name].default)
 
@@ -241,7 +241,7 @@ def merge_set(out: pathlib.Path, ts: TestSet, n: int) -> dict[str, Any]:
     Returns:
         the set's card entry (counts, failures among the seeds used, seed range, CPU time).
     """
-    from gadget_jax.scene import parse_problem
+    from gadget_jax.scene.files import parse_problem
 
     problems, failures, cpu = [], [], 0.0
     k = 0
@@ -294,12 +294,14 @@ def verify_set(path: pathlib.Path, ts: TestSet) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
 
-    from gadget_jax.collision import HostChecker, check_paths
+    from gadget_jax.check.device import check_paths
+    from gadget_jax.check.host import HostChecker
     from gadget_jax.errors import ConfigurationError
-    from gadget_jax.problems import MIN_SEPARATION, grasp_contacts
-    from gadget_jax.robot import fk_tcp, validate_configs
-    from gadget_jax.scene import load_problems, quat_to_mat_np
-    from gadget_jax.scenegen import GraspTarget, generate_scene_with_regions
+    from gadget_jax.planning.problems import MIN_SEPARATION, grasp_contacts
+    from gadget_jax.robot.arm import fk_tcp, validate_configs
+    from gadget_jax.scene.arrays import quat_to_mat_np
+    from gadget_jax.scene.files import load_problems
+    from gadget_jax.scene.generate import GraspTarget, generate_scene_with_regions
 
     robot = _robot(ts.robot)
     tcp = jax.jit(lambda q: fk_tcp(robot, q))
@@ -374,7 +376,8 @@ def verify_set(path: pathlib.Path, ts: TestSet) -> dict[str, Any]:
 
 def _outside(o, p: np.ndarray) -> float:
     """Distance (m) of the point p (3,) outside an upright box or cylinder obstacle (0 inside)."""
-    from gadget_jax.scene import Box, quat_to_mat_np
+    from gadget_jax.scene.arrays import quat_to_mat_np
+    from gadget_jax.scene.primitives import Box
 
     local = (p - np.asarray(o.position)) @ quat_to_mat_np(o.quaternion)
     if isinstance(o, Box):

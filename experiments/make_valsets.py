@@ -28,8 +28,8 @@ import time
 from experiments.machine import cpu_description
 from experiments.make_data import TEST_SEED_BASE
 from experiments.make_testsets import CHUNK, TestSet, build_chunk
-from gadget_jax.robot import ROBOT_NAMES
-from gadget_jax.scene import atomic_write_text, parse_problem, save_problems
+from gadget_jax.robot.arm import ROBOT_NAMES
+from gadget_jax.scene.files import atomic_write_text, parse_problem, save_problems
 
 VAL_SEED_BASE = 20_000_000
 FAMILY_OFFSETS = {"spheres": 0, "bin": 1_000_000, "shelf": 2_000_000, "tabletop": 3_000_000,

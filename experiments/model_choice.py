@@ -31,9 +31,9 @@ from experiments import eval as eval_cli
 from experiments.cli import run_main
 from experiments.evaluation.records import load_method_records
 from experiments.evaluation.settings import ENVS, TASK_ENVS
-from gadget_jax import metrics
+from gadget_jax.check import metrics
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.scene import atomic_write_text
+from gadget_jax.scene.files import atomic_write_text
 
 # name -> (checkpoint, n_max or None for the checkpoint's own 1,024)
 MODELS: dict[str, tuple[str, int | None]] = {
@@ -117,7 +117,7 @@ def render(table: dict[str, Any]) -> str:
     lines += ["", f"Devices: {', '.join(devices) or '-'}. Rule (module docstring): highest mean SR over the "
               f"families, none more than {100 * PAPER_TOLERANCE:.0f} points below gadget_panda on spheres / bin / shelf.",
               f"The rule's pick at n = {table['n_requested']}: **{table['choice'] or 'none (no complete candidate)'}** "
-              "(what `plan` loads is `gadget_jax.planner.DEFAULT_CHECKPOINT`; the README says why)."]
+              "(what `plan` loads is `gadget_jax.planning.plan.DEFAULT_CHECKPOINT`; the README says why)."]
     return "\n".join(lines) + "\n"
 
 

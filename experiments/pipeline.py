@@ -3,7 +3,7 @@
     python -m experiments.pipeline                              # bin scene, 50 trajectories (the paper's count)
     python -m experiments.pipeline --num-samples 10 --out /tmp/pipe     # CPU smoke
 
-1. Scan: an end-effector depth camera (`gadget_jax.twin.ee_camera`, posed by the arm's FK) takes one depth
+1. Scan: an end-effector depth camera (`gadget_jax.perception.twin.ee_camera`, posed by the arm's FK) takes one depth
    image from each of several arm configurations (`scan_configurations`: IK to viewpoints around the
    scene's goal region, or each shelf compartment, kept if valid; `VIEWS`) of a generated ``--family`` scene (``--scene-seed``); the depth is
    carved into the 3 cm voxel grid (`gadget_jax.perception.carve`).
@@ -14,8 +14,8 @@
    (encoder input: the carved voxels; checks: the twin's boxes). Trajectory k is the k-th sample of every
    leg; it is *planned* if all three are valid on the twin.
 4. Execute: each planned trajectory is time-parameterised leg by leg within the arm's velocity and
-   acceleration limits (`gadget_jax.timing`, at rest at every cycle waypoint) and executed in MuJoCo physics
-   (`mj_step`) on the TRUE scene with position actuators (`gadget_jax.execution`); a trajectory is
+   acceleration limits (`gadget_jax.sim.timing`, at rest at every cycle waypoint) and executed in MuJoCo physics
+   (`mj_step`) on the TRUE scene with position actuators (`gadget_jax.sim.execution`); a trajectory is
    *executed without contact* if no robot geom touched an obstacle at any step.
 
 Sampler: as `experiments.plan` (flags shared); on a CPU, unless ``--num-steps`` is given, the demo's CPU
@@ -39,7 +39,7 @@ import numpy as np
 
 from experiments.plan import add_sampler_args, load_model_or_exit, sampler_from_args, settings_dict
 from gadget_jax.errors import GadgetError, PlanningError
-from gadget_jax.scene import atomic_write_text
+from gadget_jax.scene.files import atomic_write_text
 
 OUT = pathlib.Path("results/studies/pipeline")
 MAX_DRAWS = 20
@@ -50,7 +50,7 @@ VIEWS = {"bin": (0.55, 55.0, 70.0), "shelf": (0.45, 10.0, 60.0)}
 
 def _cycle(robot, scene, regions, twin_valid, seed: int):
     """(start, intermediate, target, draws): the first draw whose three configurations are valid on the twin."""
-    from gadget_jax.problems import sample_problem
+    from gadget_jax.planning.problems import sample_problem
 
     for k in range(MAX_DRAWS):
         p1 = sample_problem(robot, scene, seed * 1000 + 2 * k, regions)
@@ -65,12 +65,12 @@ def scan_and_plan(args, robot, model, cfg, guide) -> dict:
     """Stages 1-3; returns the arrays saved in plan.npz."""
     import jax
 
-    from gadget_jax.collision import HostChecker
-    from gadget_jax.perception import carved_voxels
-    from gadget_jax.planner import plan
-    from gadget_jax.scenegen import generate_scene_with_regions
-    from gadget_jax.twin import scan, scan_configurations, twin_scene, viewpoints
-    from gadget_jax.voxels import DEFAULT_GRID, analytic_occupancy, surface_mask
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.perception.carving import carved_voxels
+    from gadget_jax.perception.twin import scan, scan_configurations, twin_scene, viewpoints
+    from gadget_jax.perception.voxels import DEFAULT_GRID, analytic_occupancy, surface_mask
+    from gadget_jax.planning.plan import plan
+    from gadget_jax.scene.generate import generate_scene_with_regions
 
     t0 = time.perf_counter()
     scene, regions = generate_scene_with_regions(args.family, args.scene_seed)
@@ -116,8 +116,8 @@ def scan_and_plan(args, robot, model, cfg, guide) -> dict:
 
 def execute_one(robot, m, paths_k: np.ndarray) -> dict:
     """Time-parameterise the three legs of one trajectory and execute them in physics."""
-    from gadget_jax.execution import execute
-    from gadget_jax.timing import concatenate, joint_limits, max_deviation, time_parameterise
+    from gadget_jax.sim.execution import execute
+    from gadget_jax.sim.timing import concatenate, joint_limits, max_deviation, time_parameterise
 
     v_max, a_max = joint_limits(robot.name, robot.dof)
     legs = [time_parameterise(p, v_max, a_max) for p in paths_k]
@@ -144,9 +144,9 @@ def draw(png: pathlib.Path, robot, data: dict, records: list[dict], title: str) 
     import matplotlib.pyplot as plt
 
     from experiments.plotting import draw_scene, draw_voxels, set_equal_aspect
-    from gadget_jax.robot import fk_tcp
-    from gadget_jax.scene import parse_scene
-    from gadget_jax.voxels import DEFAULT_GRID
+    from gadget_jax.perception.voxels import DEFAULT_GRID
+    from gadget_jax.robot.arm import fk_tcp
+    from gadget_jax.scene.files import parse_scene
 
     scene, twin = parse_scene(json.loads(str(data["scene"]))), parse_scene(json.loads(str(data["twin"])))
     tcp = jax.jit(jax.vmap(lambda q: fk_tcp(robot, q)[0]))
@@ -201,9 +201,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from experiments.demo import CPU_CBF_STEPS, CPU_STEPS
     from experiments.eval import append_record, devices_record, read_records
-    from gadget_jax.execution import execution_model
-    from gadget_jax.robot import load_robot
-    from gadget_jax.scene import parse_scene
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene.files import parse_scene
+    from gadget_jax.sim.execution import execution_model
 
     if jax.default_backend() == "cpu" and args.num_steps is None:
         args.num_steps, args.cbf_last_steps = CPU_STEPS, CPU_CBF_STEPS

@@ -21,19 +21,20 @@ import sys
 
 import numpy as np
 
+from gadget_jax.check.samples import CHECK_MODES
 from gadget_jax.errors import CheckpointError, GadgetError
-from gadget_jax.guidance import GuideParams
-from gadget_jax.planner import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
-from gadget_jax.robot import Robot, fk_spheres, fk_tcp, load_robot
-from gadget_jax.sampler import (
-    CHECK_MODES,
+from gadget_jax.planning.plan import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
+from gadget_jax.robot.arm import Robot, fk_spheres, fk_tcp, load_robot
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.reverse import (
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
     RECOMMENDED_CBF_SUBSTEPS,
     RECOMMENDED_LAMBDA_CFG,
     SamplerConfig,
 )
-from gadget_jax.scene import Problem, Scene, load_problems
+from gadget_jax.scene.files import Problem, load_problems
+from gadget_jax.scene.primitives import Scene
 
 
 def load_model_or_exit(path: str | pathlib.Path) -> GadgetModel:

@@ -10,7 +10,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from gadget_jax.scene import Box, Cylinder, Scene, Sphere, quat_to_mat_np
+from gadget_jax.scene.arrays import quat_to_mat_np
+from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
 
 OBSTACLE_COLOR = "tab:blue"
 ROBOT_COLOR = "tab:orange"

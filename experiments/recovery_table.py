@@ -24,9 +24,9 @@ import numpy as np
 
 from experiments.evaluation.records import read_records, record_file
 from experiments.evaluation.settings import ENVS, LABELS, TASK_ENVS
-from gadget_jax import metrics
+from gadget_jax.check import metrics
 from gadget_jax.errors import GadgetError
-from gadget_jax.scene import atomic_write_text
+from gadget_jax.scene.files import atomic_write_text
 
 METHODS = ("gadget", "gadget_recover", "birrt")
 SOURCES = ("diffusion", "repaired", "fallback")

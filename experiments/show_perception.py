@@ -15,21 +15,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.plotting import draw_scene, draw_voxels, set_equal_aspect  # noqa: E402
-from gadget_jax.cameras import CameraConfig  # noqa: E402
-from gadget_jax.perception import (  # noqa: E402
-    DEFAULT_GRID,
-    analytic_occupancy,
-    carve,
-    carving_metrics,
-    ray_model,
-    render_rig,
-    ring_rig,
-    surface_mask,
-    true_indices,
-    visible_surface,
-)
-from gadget_jax.robot import ROBOT_NAMES, load_robot  # noqa: E402
-from gadget_jax.scenegen import FAMILIES, generate_scene  # noqa: E402
+from gadget_jax.perception.cameras import CameraConfig, ray_model, render_rig, ring_rig
+from gadget_jax.perception.carving import carve, carving_metrics, visible_surface
+from gadget_jax.perception.voxels import DEFAULT_GRID, analytic_occupancy, surface_mask, true_indices
+from gadget_jax.robot.arm import ROBOT_NAMES, load_robot
+from gadget_jax.scene.generate import FAMILIES, generate_scene
 
 
 def draw_camera(ax, cam: CameraConfig, depth: float = 0.35, color: str = "k") -> None:

@@ -22,9 +22,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.plotting import draw_box, draw_cylinder, draw_scene, draw_spheres, set_equal_aspect  # noqa: E402
-from gadget_jax.robot import ROBOT_NAMES, fk_spheres, load_robot  # noqa: E402
-from gadget_jax.scene import Box, Cylinder, Scene  # noqa: E402
-from gadget_jax.scenegen import ALL_FAMILIES, GoalRegion, generate_scene_with_regions, start_mode  # noqa: E402
+from gadget_jax.robot.arm import ROBOT_NAMES, fk_spheres, load_robot
+from gadget_jax.scene.generate import ALL_FAMILIES, GoalRegion, generate_scene_with_regions, start_mode
+from gadget_jax.scene.primitives import Box, Cylinder, Scene
 
 START_COLOR, GOAL_COLOR, HOME_COLOR, GRASPED_COLOR = "tab:orange", "tab:purple", "tab:orange", "tab:red"
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
         poses.append((np.asarray(robot.q_home), HOME_COLOR, "home (orange)"))
         what = f"{args.robot} at home (orange)"
     else:
-        from gadget_jax.problems import sample_problem
+        from gadget_jax.planning.problems import sample_problem
 
         prob = sample_problem(robot, scene, args.seed * 1000, targets, start=start_mode(args.family))
         meta = dict(prob.meta)

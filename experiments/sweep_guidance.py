@@ -29,8 +29,8 @@ import pathlib
 
 from experiments import eval as ev
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.guidance import DEFAULT_LAMBDA_CBF
-from gadget_jax.robot import ROBOT_NAMES, load_robot
+from gadget_jax.robot.arm import ROBOT_NAMES, load_robot
+from gadget_jax.sampling.cbf import DEFAULT_LAMBDA_CBF
 
 
 def _floats(text: str) -> list[float]:

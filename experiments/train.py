@@ -19,7 +19,7 @@ its leading axis, the state replicated. The same code runs on one device, severa
 (`--distributed` calls `jax.distributed.initialize()`; each process loads its slice of each batch).
 
 `--model mpnet|dp3` trains one of the paper's learned baselines on the same shards instead of GADGET
-(`gadget_jax.mpnet`, `gadget_jax.dp3`; their configs and presets live there, their checkpoints hold
+(`gadget_jax.baselines.mpnet`, `gadget_jax.baselines.dp3`; their configs and presets live there, their checkpoints hold
 the same items and load with `gadget_jax.baselines.load`):
 
     python -m experiments.train --model mpnet --data data/train --out checkpoints/mpnet_panda --preset small
@@ -56,8 +56,9 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from gadget_jax import baselines
-from gadget_jax.checkpoint import (
+from gadget_jax.baselines import registry as baselines
+from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError
+from gadget_jax.model.checkpoint import (
     CHECKPOINT_SUBDIR,
     check_config,
     latest_step,
@@ -66,12 +67,11 @@ from gadget_jax.checkpoint import (
     restore_train_state,
     save,
 )
-from gadget_jax.checkpoint import load as load_checkpoint
-from gadget_jax.config import ModelConfig, TrainConfig, to_dict
-from gadget_jax.data import Batcher, Dataset, check_dataset, load_shards
-from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError
-from gadget_jax.model import param_count
-from gadget_jax.train import init_train_state, step_key, train_step
+from gadget_jax.model.checkpoint import load as load_checkpoint
+from gadget_jax.model.config import ModelConfig, TrainConfig, to_dict
+from gadget_jax.model.data import Batcher, Dataset, check_dataset, load_shards
+from gadget_jax.model.network import param_count
+from gadget_jax.model.train import init_train_state, step_key, train_step
 
 PRESETS = ("tiny", "small", "full")
 MODELS = ("gadget", "mpnet", "dp3")
@@ -105,7 +105,7 @@ def configs_for(preset: str, robot: str, horizon: int, num_points: int, **train_
         horizon, num_points: the dataset's T and N_max.
         **train_overrides: TrainConfig fields to override (None values are ignored).
     """
-    from gadget_jax.robot import load_robot
+    from gadget_jax.robot.arm import load_robot
 
     cfg = getattr(ModelConfig, preset)().with_robot(robot, np.asarray(load_robot(robot).q_limits)).with_horizon(horizon)
     cfg = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, num_points=num_points))
@@ -120,7 +120,7 @@ def baseline_configs_for(model: str, preset: str, robot: str, horizon: int, num_
                          **train_overrides) -> tuple:
     """Model and training configs of a baseline ("mpnet" or "dp3") preset, for a robot and a dataset's T
     and N_max (the baseline's `robot`, `q_limits`, `dof`, `horizon` and point count are set from them)."""
-    from gadget_jax.robot import load_robot
+    from gadget_jax.robot.arm import load_robot
 
     cls = baselines.config_class(model)
     cfg = getattr(cls, preset)()

@@ -6,8 +6,8 @@
 
 The demo problem (`experiments.demo`: shelf scene ``--seed``, `sample_problem` goal in a compartment) is
 planned with GADGET (on a CPU the demo's CPU sampler setting), the best path is time-parameterised within
-the arm's limits (`gadget_jax.timing`) and executed with position actuators in physics on the scene
-(`gadget_jax.execution`). Frames show the executed arm; the planned TCP path is drawn as a line of
+the arm's limits (`gadget_jax.sim.timing`) and executed with position actuators in physics on the scene
+(`gadget_jax.sim.execution`). Frames show the executed arm; the planned TCP path is drawn as a line of
 markers. Rendering: MuJoCo's offscreen renderer (`mujoco.Renderer`; the OpenGL back end is chosen by
 ``MUJOCO_GL``: ``egl`` on a GPU, ``osmesa`` on a CPU), or, when it cannot start (or with
 ``--renderer matplotlib``), matplotlib 3-D frames of the collision spheres. The output names the renderer
@@ -79,7 +79,7 @@ def render_matplotlib(robot, scene, states: np.ndarray, tcp_path: np.ndarray, wi
     import matplotlib.pyplot as plt
 
     from experiments.plotting import draw_scene, draw_spheres, set_equal_aspect
-    from gadget_jax.robot import fk_spheres
+    from gadget_jax.robot.arm import fk_spheres
 
     spheres = jax.jit(jax.vmap(lambda q: fk_spheres(robot, q)))(np.asarray(states, np.float32))
     radii = np.asarray(robot.sphere_radius)
@@ -125,10 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from experiments.demo import demo_problem
-    from gadget_jax.execution import execute, execution_model
-    from gadget_jax.planner import plan
-    from gadget_jax.robot import fk_tcp
-    from gadget_jax.timing import joint_limits, time_parameterise
+    from gadget_jax.planning.plan import plan
+    from gadget_jax.robot.arm import fk_tcp
+    from gadget_jax.sim.execution import execute, execution_model
+    from gadget_jax.sim.timing import joint_limits, time_parameterise
 
     robot, pr, cfg, guide = demo_problem(args, model)
     scene = pr.scene

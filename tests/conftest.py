@@ -8,7 +8,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")  # before jax is imported: tests a
 
 import pytest  # noqa: E402
 
-from gadget_jax.robot import ROBOT_NAMES, Robot, load_robot  # noqa: E402
+from gadget_jax.robot.arm import ROBOT_NAMES, Robot, load_robot
 
 # arms for the slow per-arm cross-checks (MJX, MuJoCo's collision verdicts): the Panda and the UR5
 # (the two chain types) run in `make test`, the Gen3 arms' cases in `make test-all`; every arm's FK
@@ -40,7 +40,7 @@ def arm2() -> Robot:
 @pytest.fixture(scope="session")
 def one_sphere():
     """A scene with one sphere obstacle in the arm2 workspace."""
-    from gadget_jax.scene import parse_scene
+    from gadget_jax.scene.files import parse_scene
 
     return parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.35, 0.25, 0.1], "radius": 0.08}]})
 
@@ -48,12 +48,12 @@ def one_sphere():
 @pytest.fixture(scope="session")
 def tiny_model():
     """A randomly initialised tiny GADGET network (`ModelConfig.tiny()`: 7 dof, T = 16, 64 points,
-    K = 20), as a `gadget_jax.planner.GadgetModel`. Random weights: for sampler plumbing tests only."""
+    K = 20), as a `gadget_jax.planning.plan.GadgetModel`. Random weights: for sampler plumbing tests only."""
     import jax
 
-    from gadget_jax.config import ModelConfig
-    from gadget_jax.model import init_params
-    from gadget_jax.planner import GadgetModel
+    from gadget_jax.model.config import ModelConfig
+    from gadget_jax.model.network import init_params
+    from gadget_jax.planning.plan import GadgetModel
 
     cfg = ModelConfig.tiny()
     return GadgetModel(params=init_params(cfg, jax.random.key(0)), cfg=cfg)

@@ -12,7 +12,7 @@ import pathlib
 
 import numpy as np
 
-from gadget_jax.config import PANDA_Q_LIMITS
+from gadget_jax.model.config import PANDA_Q_LIMITS
 
 
 def synthetic_arrays(rng: np.random.Generator, num_scenes: int, per_scene: int, horizon: int, n_max: int,

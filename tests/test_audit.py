@@ -11,7 +11,7 @@ from experiments import audit
 from experiments import eval as ev
 from experiments.evaluation.records import paths_file, read_paths, write_paths
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.scene import Problem, parse_scene, save_problems
+from gadget_jax.scene.files import Problem, parse_scene, save_problems
 
 S = ev.EvalSettings()
 

@@ -7,8 +7,8 @@ import json
 import pytest
 
 from experiments import bench_sampler
-from gadget_jax.guidance import GuideParams
-from gadget_jax.scene import atomic_write_text
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.scene.files import atomic_write_text
 
 
 @pytest.mark.slow  # ~30 s of compiling for a benchmark harness (make bench), not the planner

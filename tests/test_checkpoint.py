@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax import checkpoint as ckpt
-from gadget_jax.config import ModelConfig, TrainConfig, diff_configs, from_dict, to_dict
 from gadget_jax.errors import CheckpointError, GadgetError
-from gadget_jax.train import init_train_state
+from gadget_jax.model import checkpoint as ckpt
+from gadget_jax.model.config import ModelConfig, TrainConfig, diff_configs, from_dict, to_dict
+from gadget_jax.model.train import init_train_state
 
 CFG = ModelConfig.tiny()
 TCFG = TrainConfig(batch_size=16, num_steps=300, save_every=100, warmup_steps=20)

@@ -8,18 +8,15 @@ import numpy as np
 import pytest
 from conftest import ARMS_DEFAULT_SUITE
 
-from gadget_jax.collision import (
-    HostChecker,
-    check_paths,
-    check_states_mjx,
-    reference_check,
-    state_distances,
-)
+from gadget_jax.check.device import check_paths, state_distances
+from gadget_jax.check.geometry import boxes_sdf, cylinders_sdf, point_box_sdf, point_cylinder_sdf, point_sphere_sdf
+from gadget_jax.check.host import HostChecker
+from gadget_jax.check.reference import check_states_mjx, reference_check
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.geometry import boxes_sdf, cylinders_sdf, point_box_sdf, point_cylinder_sdf, point_sphere_sdf
-from gadget_jax.robot import ROBOT_NAMES, random_configs
-from gadget_jax.scene import parse_scene, scene_arrays
-from gadget_jax.scenegen import FAMILIES, generate_scene
+from gadget_jax.robot.arm import ROBOT_NAMES, random_configs
+from gadget_jax.scene.arrays import scene_arrays
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.generate import FAMILIES, generate_scene
 
 EYE = jnp.eye(3)
 
@@ -196,7 +193,7 @@ def test_host_checker_batches_states_and_chunks_motions(panda, checker):
     allowed contact, out-of-limit states included; motion_valid equals every interpolated state's
     is_valid, over motions of 1 to 5 of the numpy checker's chunks (MOTION_CHUNK states). For both
     checkers: the compiled HostChecker and its reference NumpyHostChecker."""
-    from gadget_jax.collision import MOTION_CHUNK, NumpyHostChecker
+    from gadget_jax.check.host_numpy import MOTION_CHUNK, NumpyHostChecker
 
     base = generate_scene("bin", 4).obstacles
     scene = parse_scene({"obstacles": [

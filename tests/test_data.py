@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from synthetic import synthetic_arrays, write_synthetic_shards
 
-from gadget_jax.config import PANDA_Q_LIMITS
-from gadget_jax.data import Batcher, DatasetError, batch_indices, check_dataset, epoch_permutation, load_shards
 from gadget_jax.errors import ConfigurationError
+from gadget_jax.model.config import PANDA_Q_LIMITS
+from gadget_jax.model.data import Batcher, DatasetError, batch_indices, check_dataset, epoch_permutation, load_shards
 
 
 @pytest.fixture(scope="module")

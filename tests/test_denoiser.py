@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax.config import PANDA_Q_LIMITS, DenoiserConfig, ModelConfig
-from gadget_jax.denoiser import mish, timestep_embedding
 from gadget_jax.errors import ConfigurationError, GadgetError
-from gadget_jax.model import GadgetNet, init_params
-from gadget_jax.normalize import normalize, pin_ends, unnormalize
+from gadget_jax.model.config import PANDA_Q_LIMITS, DenoiserConfig, ModelConfig
+from gadget_jax.model.denoiser import mish, timestep_embedding
+from gadget_jax.model.network import GadgetNet, init_params
+from gadget_jax.model.normalize import normalize, pin_ends, unnormalize
 
 CFG = ModelConfig.tiny()
 NET = GadgetNet(CFG)

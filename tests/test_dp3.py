@@ -10,13 +10,21 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax.collision import check_paths
-from gadget_jax.config import TrainConfig
-from gadget_jax.dp3 import DP3Config, DP3Encoder, ddim_timesteps, dp3_loss, init_train_state, sample_dp3, train_step
+from gadget_jax.baselines.dp3 import (
+    DP3Config,
+    DP3Encoder,
+    ddim_timesteps,
+    dp3_loss,
+    init_train_state,
+    sample_dp3,
+    train_step,
+)
+from gadget_jax.check.device import check_paths
 from gadget_jax.errors import ConfigurationError, SceneError
-from gadget_jax.scene import parse_scene
-from gadget_jax.train import Batch
-from gadget_jax.voxels import scene_voxels
+from gadget_jax.model.config import TrainConfig
+from gadget_jax.model.train import Batch
+from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.scene.files import parse_scene
 
 BALL = {"type": "sphere", "name": "ball", "position": [0.4, 0.25, 0.1], "radius": 0.06}
 START, GOAL = np.array([-0.8, 0.65]), np.array([1.8, 0.65])

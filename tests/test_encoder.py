@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax.config import EncoderConfig
-from gadget_jax.encoder import PointNet, masked_max
 from gadget_jax.errors import SceneError
+from gadget_jax.model.config import EncoderConfig
+from gadget_jax.model.encoder import PointNet, masked_max
 
 CFG = EncoderConfig(num_points=64, hidden=(16, 32), latent_dim=16)
 NET = PointNet(CFG)

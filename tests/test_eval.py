@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from experiments import eval as ev
-from gadget_jax.config import ModelConfig
 from gadget_jax.errors import CheckpointError, ConfigurationError, GadgetError
-from gadget_jax.model import GadgetNet, example_inputs, init_params
-from gadget_jax.scene import Problem, parse_scene
+from gadget_jax.model.config import ModelConfig
+from gadget_jax.model.network import GadgetNet, example_inputs, init_params
+from gadget_jax.scene.files import Problem, parse_scene
 
 S = ev.EvalSettings()
 TIMING = ("time", "time_s", "time_all", "compile_s", "sample_s", "check_s", "voxelize_s", "solve_s", "simplify_s")
@@ -296,9 +296,9 @@ def test_problem_sets_and_cli_errors(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_checkpoints(tmp_path_factory):
     """Random-weight tiny checkpoints: a scene-conditioned one (GADGET) and a scene-free one (MPD)."""
-    from gadget_jax import checkpoint as ckpt
-    from gadget_jax.config import TrainConfig
-    from gadget_jax.train import init_train_state
+    from gadget_jax.model import checkpoint as ckpt
+    from gadget_jax.model.config import TrainConfig
+    from gadget_jax.model.train import init_train_state
 
     root = tmp_path_factory.mktemp("ckpt")
     tcfg = TrainConfig(batch_size=16, num_steps=10, save_every=10, warmup_steps=2)
@@ -411,7 +411,7 @@ def test_sweep_table_marks_the_best_and_averages_sr():
 
 
 def test_guide_record_keeps_old_ids_while_the_self_term_is_off():
-    from gadget_jax.guidance import GuideParams
+    from gadget_jax.sampling.cbf import GuideParams
 
     off = ev.guide_record(GuideParams.create(lambda_cfg=0.0))
     assert set(off) == {"lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step"}  # the keys before ca13cbf
@@ -426,7 +426,7 @@ def test_guide_record_keeps_old_ids_while_the_self_term_is_off():
 
 
 def test_guide_record_keeps_old_ids_while_the_end_relaxation_is_off():
-    from gadget_jax.guidance import GuideParams
+    from gadget_jax.sampling.cbf import GuideParams
 
     assert "end_taper" not in ev.guide_record(GuideParams.create(lambda_cfg=0.0))
     assert ev.guide_record(GuideParams.create(lambda_cfg=0.0, end_taper=3.0))["end_taper"] == 3.0

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from experiments import eval as ev
-from gadget_jax.collision import check_paths
-from gadget_jax.config import ModelConfig
+from gadget_jax.check.device import check_paths
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.scene import Problem, parse_scene
+from gadget_jax.model.config import ModelConfig
+from gadget_jax.scene.files import Problem, parse_scene
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -24,9 +24,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def tiny_gadget(tmp_path_factory) -> str:
     """A random-weight tiny scene-conditioned checkpoint."""
-    from gadget_jax import checkpoint as ckpt
-    from gadget_jax.config import TrainConfig
-    from gadget_jax.train import init_train_state
+    from gadget_jax.model import checkpoint as ckpt
+    from gadget_jax.model.config import TrainConfig
+    from gadget_jax.model.train import init_train_state
 
     root = tmp_path_factory.mktemp("ckpt") / "gadget"
     tcfg = TrainConfig(batch_size=16, num_steps=10, save_every=10, warmup_steps=2)
@@ -80,7 +80,7 @@ def test_first_eval_in_a_fresh_clone_runs_and_leaves_committed_records_alone(tmp
 
 def test_a_compressed_problem_file_keeps_its_set_id(tmp_path):
     """Records name their problem set by `file_id`: gzipping a test set must not orphan its records."""
-    from gadget_jax.scene import load_problems, save_problems
+    from gadget_jax.scene.files import load_problems, save_problems
 
     probs = load_problems(REPO / "data" / "valsets" / "panda_shelf.json")[:3]
     (tmp_path / "a").mkdir()

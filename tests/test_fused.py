@@ -1,4 +1,4 @@
-"""The fused planner (gadget_jax.fused): one jitted call from query to the best verified sample. Its verdicts,
+"""The fused planner (gadget_jax.sampling.device_plan): one jitted call from query to the best verified sample. Its verdicts,
 clearances and choice equal sample_paths' host check for the same key; a batch equals its queries run alone
 (verdicts and choice; paths up to the batched network's float rounding); sharding the batch over several
 (virtual CPU) devices changes nothing."""
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.fused import fused_inputs, fused_plan, plan_many, shard_queries
-from gadget_jax.guidance import GuideParams
-from gadget_jax.sampler import SamplerConfig, sample_paths
-from gadget_jax.scene import parse_scene
-from gadget_jax.voxels import scene_voxels
+from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.device_plan import fused_inputs, fused_plan, plan_many, shard_queries
+from gadget_jax.sampling.reverse import SamplerConfig, sample_paths
+from gadget_jax.scene.files import parse_scene
 
 Q_START = np.array([0.3, -0.5], np.float32)
 Q_GOAL = np.array([-1.2, 1.0], np.float32)
@@ -84,13 +84,13 @@ def test_a_batch_equals_its_queries_alone(arm2, tiny_model, cfg):
 
 SHARD_SCRIPT = textwrap.dedent("""
     import os, numpy as np, jax
-    from gadget_jax.config import ModelConfig
-    from gadget_jax.model import init_params
-    from gadget_jax.fused import plan_many
-    from gadget_jax.robot import load_robot
-    from gadget_jax.sampler import SamplerConfig
-    from gadget_jax.scene import parse_scene
-    from gadget_jax.voxels import scene_voxels
+    from gadget_jax.model.config import ModelConfig
+    from gadget_jax.model.network import init_params
+    from gadget_jax.sampling.device_plan import plan_many
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.sampling.reverse import SamplerConfig
+    from gadget_jax.scene.files import parse_scene
+    from gadget_jax.perception.voxels import scene_voxels
     assert len(jax.devices()) == 4, jax.devices()
     robot = load_robot(os.path.join("tests", "assets", "arm2.xml"))
     mcfg = ModelConfig.tiny()

@@ -9,11 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax import collision, guidance
+from gadget_jax.check import device as collision
+from gadget_jax.check import voxels as check_voxels
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.guidance import GuideParams, clip_step, voxel_radius
-from gadget_jax.robot import fk_spheres
-from gadget_jax.voxels import VoxelSet
+from gadget_jax.perception.voxels import VoxelSet
+from gadget_jax.robot.arm import fk_spheres
+from gadget_jax.sampling import cbf as guidance
+from gadget_jax.sampling.cbf import GuideParams, clip_step, voxel_radius
 
 # jitted once here: eager JAX dispatches op by op, which is slow through the unrolled FK
 cbf_barrier = jax.jit(guidance.cbf_barrier)
@@ -21,7 +23,7 @@ cbf_grad = jax.jit(guidance.cbf_grad)
 cbf_loss = jax.jit(guidance.cbf_loss)
 cbf_loss_reference = jax.jit(guidance.cbf_loss_reference)
 cbf_step = jax.jit(guidance.cbf_step)
-sphere_voxel_distances = jax.jit(guidance.sphere_voxel_distances)
+sphere_voxel_distances = jax.jit(check_voxels.sphere_voxel_distances)
 cbf_grad_reference = jax.jit(jax.grad(guidance.cbf_loss_reference, argnums=2))
 cbf_grad_x_t = jax.jit(jax.grad(guidance.cbf_loss, argnums=1))
 fk = jax.jit(fk_spheres)
@@ -274,7 +276,7 @@ def test_substeps_put_the_barrier_between_waypoints(arm2):
 
 
 # ---------------------------------------------------------------------------------------------
-# Self-collision barrier (GuideParams.lambda_self; module docstring of gadget_jax.guidance)
+# Self-collision barrier (GuideParams.lambda_self; module docstring of gadget_jax.sampling.cbf)
 
 self_barrier = jax.jit(guidance.self_barrier)
 self_distances = jax.jit(lambda robot, q: collision.self_distances(robot, fk_spheres(robot, q)))
@@ -373,7 +375,7 @@ def test_guide_params_reject_bad_values(kw):
 
 
 # ---------------------------------------------------------------------------------------------
-# End relaxation (GuideParams.end_taper; module docstring of gadget_jax.guidance)
+# End relaxation (GuideParams.end_taper; module docstring of gadget_jax.sampling.cbf)
 
 state_reach = jax.jit(guidance.state_reach, static_argnums=4)
 

@@ -11,12 +11,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from gadget_jax import hostcheck
-from gadget_jax.collision import NumpyHostChecker
+from gadget_jax.check import host as hostcheck
+from gadget_jax.check.host_numpy import NumpyHostChecker
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.robot import ROBOT_NAMES, random_configs
-from gadget_jax.scene import Scene, parse_scene
-from gadget_jax.scenegen import generate_scene
+from gadget_jax.robot.arm import ROBOT_NAMES, random_configs
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.generate import generate_scene
+from gadget_jax.scene.primitives import Scene
 
 
 def _states(robot, key: int, num: int) -> np.ndarray:

@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 
 from experiments.make_data import DataConfig, parse_families, restore_voxels, run, shard_path, shard_plan, strip_voxels
-from gadget_jax.collision import HostChecker, check_paths
+from gadget_jax.check.device import check_paths
+from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.problems import gripper_bodies
-from gadget_jax.scene import parse_scene
-from gadget_jax.scenegen import generate_scene, generate_scene_with_regions
+from gadget_jax.robot.ik import gripper_bodies
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.generate import generate_scene, generate_scene_with_regions
 
 CFG = DataConfig(num_scenes=2, shard_size=1)  # the real settings, two scenes
 TIMINGS = ("plan_time", "simplify_time", "demo_time", "demo_cpu_time")  # measurements: differ between runs

@@ -1,4 +1,4 @@
-"""Benchmark metrics (`gadget_jax.metrics`) on hand-built arm2 cases with known verdicts."""
+"""Benchmark metrics (`gadget_jax.check.metrics`) on hand-built arm2 cases with known verdicts."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from gadget_jax import metrics
-from gadget_jax.collision import check_paths
-from gadget_jax.scene import parse_scene
+from gadget_jax.check import metrics
+from gadget_jax.check.device import check_paths
+from gadget_jax.scene.files import parse_scene
 
 EMPTY = parse_scene({"obstacles": []})
 # a small ball on the circle swept by link2's sphere at j2 = 0: both waypoints clear, the motion not

@@ -10,17 +10,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax import baselines
-from gadget_jax.checkpoint import make_manager, save
-from gadget_jax.collision import HostChecker, check_paths
-from gadget_jax.config import TrainConfig
+from gadget_jax.baselines import registry as baselines
+from gadget_jax.baselines.mpnet import MPNetConfig, init_train_state, mpnet_loss, train_step, training_pairs
+from gadget_jax.baselines.mpnet_plan import MPNetPlannerConfig, lazy_contract, plan_mpnet
+from gadget_jax.check.device import check_paths
+from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import CheckpointError, ConfigurationError, PlanningError, SceneError
-from gadget_jax.mpnet import MPNetConfig, init_train_state, mpnet_loss, train_step, training_pairs
-from gadget_jax.mpnet_planner import MPNetPlannerConfig, lazy_contract, plan_mpnet
-from gadget_jax.planners import resample_path
-from gadget_jax.scene import parse_scene
-from gadget_jax.train import Batch
-from gadget_jax.voxels import scene_voxels
+from gadget_jax.model.checkpoint import make_manager, save
+from gadget_jax.model.config import TrainConfig
+from gadget_jax.model.train import Batch
+from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.planning.ompl import resample_path
+from gadget_jax.scene.files import parse_scene
 
 # as tests/test_planners.py: the ball blocks arm2's straight sweep at q2 = 0.65
 BALL = {"type": "sphere", "name": "ball", "position": [0.4, 0.25, 0.1], "radius": 0.06}

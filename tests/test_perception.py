@@ -11,39 +11,44 @@ import pytest
 import trimesh
 
 from gadget_jax.errors import GadgetError, SceneError
-from gadget_jax.perception import (
-    DEFAULT_GRID,
+from gadget_jax.perception.cameras import (
     DEFAULT_RIG,
-    FREE,
-    OCCUPIED,
-    UNKNOWN,
     CameraConfig,
     RigConfig,
-    VoxelGrid,
-    VoxelSet,
-    _free_counts,
-    analytic_occupancy,
     backproject,
-    carve,
-    carve_scene,
-    carved_voxels,
-    evaluate_carving,
-    load_mesh,
-    mesh_occupancy,
-    obstacle_voxels,
-    occupancy_to_voxel_set,
     ray_model,
     render_depth,
     render_rig,
     ring_rig,
+)
+from gadget_jax.perception.carving import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    _free_counts,
+    carve,
+    carve_scene,
+    carved_voxels,
+    evaluate_carving,
+)
+from gadget_jax.perception.voxels import (
+    DEFAULT_GRID,
+    VoxelGrid,
+    VoxelSet,
+    analytic_occupancy,
+    load_mesh,
+    mesh_occupancy,
+    obstacle_voxels,
+    occupancy_to_voxel_set,
     scene_voxels,
     surface_mask,
     to_voxel_set,
     voxels_from_mesh,
     voxels_from_points,
 )
-from gadget_jax.scene import Box, Cylinder, Scene, Sphere, quat_to_mat_np
-from gadget_jax.scenegen import FAMILIES, generate_scene
+from gadget_jax.scene.arrays import quat_to_mat_np
+from gadget_jax.scene.generate import FAMILIES, generate_scene
+from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
 
 ROT = (math.cos(0.3), 0.6 * math.sin(0.3), 0.8 * math.sin(0.3), 0.0)  # a generic rotation
 

@@ -1,4 +1,4 @@
-"""Scan -> twin -> time parameterisation -> physics execution (gadget_jax.twin, timing, execute)."""
+"""Scan -> twin -> time parameterisation -> physics execution (gadget_jax.perception.twin, timing, execute)."""
 
 from __future__ import annotations
 
@@ -6,13 +6,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from gadget_jax.cameras import backproject, ray_model, render_depth
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.execution import execute, execution_model
-from gadget_jax.scene import Box, Scene, Sphere
-from gadget_jax.timing import concatenate, joint_limits, max_deviation, time_parameterise
-from gadget_jax.twin import ee_camera, inside_boxes, merge_boxes, scan, tcp_pose, twin_scene
-from gadget_jax.voxels import DEFAULT_GRID
+from gadget_jax.perception.cameras import backproject, ray_model, render_depth
+from gadget_jax.perception.twin import ee_camera, inside_boxes, merge_boxes, scan, tcp_pose, twin_scene
+from gadget_jax.perception.voxels import DEFAULT_GRID
+from gadget_jax.scene.primitives import Box, Scene, Sphere
+from gadget_jax.sim.execution import execute, execution_model
+from gadget_jax.sim.timing import concatenate, joint_limits, max_deviation, time_parameterise
 
 
 def _configs(robot, num: int, seed: int = 0) -> np.ndarray:

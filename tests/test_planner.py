@@ -12,14 +12,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from gadget_jax.collision import HostChecker
+from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError, PlanningError
-from gadget_jax.guidance import GuideParams
-from gadget_jax.planner import GadgetPlan, PlanStatus, path_clearance, plan
-from gadget_jax.robot import fk_tcp
-from gadget_jax.sampler import SamplerConfig
-from gadget_jax.scene import Scene
-from gadget_jax.voxels import scene_voxels
+from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.planning.plan import GadgetPlan, PlanStatus, path_clearance, plan
+from gadget_jax.robot.arm import fk_tcp
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene.primitives import Scene
 
 Q_START = np.array([0.3, -0.5], np.float32)
 Q_GOAL = np.array([-1.2, 1.0], np.float32)
@@ -53,7 +53,7 @@ def test_path_clearance_is_the_min_distance_over_the_checked_states(arm2, one_sp
     """path_clearance equals the smallest `distances(q)[0]` over every segment's `motion_states` (the states
     the checker checks) and the last waypoint, which `path_states` lists, for the compiled checker and the
     numpy one; one waypoint is its own distance."""
-    from gadget_jax.collision import NumpyHostChecker
+    from gadget_jax.check.host_numpy import NumpyHostChecker
 
     hc = (HostChecker if compiled else NumpyHostChecker)(arm2, one_sphere, resolution=0.03)
     rng = np.random.default_rng(0)
@@ -147,7 +147,7 @@ def test_malformed_input_raises(arm2, tiny_model, cfg):
 def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2):
     from experiments import demo
     from experiments import plan as plan_cli
-    from gadget_jax.scene import Problem, save_problems
+    from gadget_jax.scene.files import Problem, save_problems
 
     problem = str(tmp_path / "problem.json")
     save_problems([Problem(robot=arm2.xml_path, scene=Scene(), q_start=(0.0, 0.0), q_goal=(0.5, 0.5))], problem)

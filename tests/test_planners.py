@@ -11,13 +11,14 @@ import jax
 import numpy as np
 import pytest
 
-from gadget_jax.collision import HostChecker, check_paths
+from gadget_jax.check.device import check_paths
+from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError, PlanningError
-from gadget_jax.planner import path_clearance
-from gadget_jax.planners import PLANNERS, path_length, plan_ompl, resample_path
-from gadget_jax.problems import sample_problem
-from gadget_jax.scene import parse_scene
-from gadget_jax.scenegen import generate_scene
+from gadget_jax.planning.ompl import PLANNERS, path_length, plan_ompl, resample_path
+from gadget_jax.planning.plan import path_clearance
+from gadget_jax.planning.problems import sample_problem
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.generate import generate_scene
 
 HORIZON = 64
 
@@ -82,7 +83,7 @@ def test_panda_spheres_scene(panda, planner):
 def test_start_and_goal_at_joint_limits_plan(panda):
     """A start or goal that `validate_configs` accepts is plannable, also exactly at a joint limit given in
     float64 (OMPL's bounds are the float32 limits, a hair inside: Panda joint 2 at 1.7628 rad)."""
-    from gadget_jax.scene import Scene
+    from gadget_jax.scene.primitives import Scene
 
     lim = np.asarray(panda.q_limits, np.float64)
     qs, qg = np.array(panda.q_home, np.float64), np.array(panda.q_home, np.float64)

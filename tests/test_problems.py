@@ -13,12 +13,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax.collision import HostChecker, check_paths
+from gadget_jax.check.device import check_paths
+from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError, PlanningError
-from gadget_jax.problems import MIN_SEPARATION, READY_NOISE, grasp_contacts, gripper_bodies, sample_problem, solve_ik
-from gadget_jax.robot import fk_tcp, random_configs, validate_configs
-from gadget_jax.scene import parse_scene, quat_to_mat_np
-from gadget_jax.scenegen import GoalRegion, generate_scene, generate_scene_with_regions
+from gadget_jax.planning.problems import MIN_SEPARATION, READY_NOISE, grasp_contacts, sample_problem
+from gadget_jax.robot.arm import fk_tcp, random_configs, validate_configs
+from gadget_jax.robot.ik import gripper_bodies, solve_ik
+from gadget_jax.scene.arrays import quat_to_mat_np
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.generate import GoalRegion, generate_scene, generate_scene_with_regions
 
 _IK = inspect.signature(solve_ik).parameters
 POS_TOL, ROT_TOL = _IK["pos_tol"].default, _IK["rot_tol"].default  # m, rad

@@ -1,4 +1,4 @@
-"""Recovery in `plan` (gadget_jax.recovery): colliding stretches equal the per-segment check, repaired and
+"""Recovery in `plan` (gadget_jax.planning.recovery): colliding stretches equal the per-segment check, repaired and
 fallback paths pass `check_paths` and MuJoCo's own collision at 0.01 rad, shortcuts keep paths valid and
 never longer, and `plan` reports the source and stage times; `recover=False` stays the pure planner."""
 
@@ -7,11 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gadget_jax.collision import HostChecker, check_paths, reference_check
+from gadget_jax.check.device import check_paths
+from gadget_jax.check.host import HostChecker
+from gadget_jax.check.reference import reference_check
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.planner import PlanStatus, path_clearance, plan
-from gadget_jax.planners import resample_path
-from gadget_jax.recovery import (
+from gadget_jax.planning.ompl import resample_path
+from gadget_jax.planning.plan import PlanStatus, path_clearance, plan
+from gadget_jax.planning.recovery import (
     RecoveryConfig,
     colliding_stretches,
     finish_path,
@@ -21,8 +23,8 @@ from gadget_jax.recovery import (
     repair,
     shortcut,
 )
-from gadget_jax.sampler import SamplerConfig
-from gadget_jax.scene import load_problems, parse_scene
+from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene.files import load_problems, parse_scene
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +131,7 @@ def test_shortcuts_keep_the_margin(panda, shelf_case):
 def test_shortcuts_never_cut_through_an_allowed_contact(arm2):
     """A grasped object's contact is allowed along the path, but a strict shortcut checker keeps a path that
     went around it from being straightened through it (the allowed checker alone would)."""
-    from gadget_jax.planners import plan_ompl
+    from gadget_jax.planning.ompl import plan_ompl
 
     scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.4, 0.25, 0.1], "radius": 0.06}]})
     q0, q1 = np.array([-0.8, 0.65]), np.array([1.8, 0.65])
@@ -153,7 +155,7 @@ def test_a_returned_path_passes_check_paths_of_it_alone(arm2):
     such paths."""
     import jax.numpy as jnp
 
-    from gadget_jax.collision import interpolate_path
+    from gadget_jax.check.device import interpolate_path
 
     probe = HostChecker(arm2, parse_scene({"obstacles": []}))
     tip = probe.sphere_centres(np.array([-0.25, 0.0]))[3]
@@ -197,7 +199,7 @@ def test_repair_replans_segments_that_graze_closer_than_the_keep_margin(arm2):
     stretch, and the repaired path clears the obstacle by at least KEEP_MARGIN at every checked state."""
     import time
 
-    from gadget_jax.recovery import KEEP_MARGIN
+    from gadget_jax.planning.recovery import KEEP_MARGIN
 
     path = resample_path(np.array([[-1.2, 0.4], [1.2, 0.4]]), 16)
 

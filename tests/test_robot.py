@@ -10,7 +10,7 @@ import pytest
 from conftest import ARMS_DEFAULT_SUITE
 
 from gadget_jax.errors import ConfigurationError, RobotError
-from gadget_jax.robot import (
+from gadget_jax.robot.arm import (
     ROBOT_NAMES,
     fk_spheres,
     fk_spheres_mjx,

@@ -10,13 +10,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax import guidance
-from gadget_jax.config import ModelConfig
 from gadget_jax.errors import ConfigurationError, SceneError
-from gadget_jax.guidance import GuideParams
-from gadget_jax.model import GadgetNet
-from gadget_jax.normalize import normalize, pin_ends, unnormalize
-from gadget_jax.sampler import (
+from gadget_jax.model.config import ModelConfig
+from gadget_jax.model.network import GadgetNet
+from gadget_jax.model.normalize import normalize, pin_ends, unnormalize
+from gadget_jax.model.schedule import make_schedule, posterior_mean, predict_x0
+from gadget_jax.perception.voxels import VoxelSet
+from gadget_jax.sampling import cbf as guidance
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.reverse import (
     SamplerConfig,
     denoise,
     denoise_batch,
@@ -24,8 +26,6 @@ from gadget_jax.sampler import (
     sample_paths,
     sample_paths_batch,
 )
-from gadget_jax.schedule import make_schedule, posterior_mean, predict_x0
-from gadget_jax.voxels import VoxelSet
 
 Q_START = np.array([0.3, -0.5], np.float32)
 Q_GOAL = np.array([-1.2, 1.0], np.float32)
@@ -200,10 +200,10 @@ def test_respaced_schedule():
 @pytest.mark.slow
 def test_panda_real_size_shelf(panda):
     """The real-size path: Panda (61 spheres), `ModelConfig.small()`, 1024 shelf voxels, T = 64."""
-    from gadget_jax.model import init_params
-    from gadget_jax.problems import sample_problem
-    from gadget_jax.scenegen import generate_scene_with_regions
-    from gadget_jax.voxels import scene_voxels
+    from gadget_jax.model.network import init_params
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.planning.problems import sample_problem
+    from gadget_jax.scene.generate import generate_scene_with_regions
 
     mc = ModelConfig.small()
     scene, regions = generate_scene_with_regions("shelf", 0)
@@ -243,7 +243,7 @@ def test_batched_queries_bound_the_cbf_chunk_on_accelerators(tiny_model, arm2, v
     """`batch_cbf_config`: on an accelerator Q queries get max(1, B // Q) samples per CBF chunk (so Q queries
     hold no more pairs at once than one), nothing changes on CPUs or where the chunk is set, and the
     chunked CBF pass gives the same samples as the whole-batch one."""
-    from gadget_jax import sampler as sm
+    from gadget_jax.sampling import reverse as sm
 
     assert sm.batch_cbf_config(cfg, 16) is cfg  # CPU
     monkeypatch.setattr(sm.jax, "default_backend", lambda: "gpu")

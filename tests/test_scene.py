@@ -12,26 +12,19 @@ import numpy as np
 import pytest
 
 from gadget_jax.errors import SceneError
-from gadget_jax.scene import (
-    MAX_OBSTACLES,
-    OBSTACLE_GROUP,
-    Box,
-    Cylinder,
+from gadget_jax.scene.arrays import quat_to_mat_np, scene_arrays
+from gadget_jax.scene.files import (
     Problem,
-    Scene,
-    Sphere,
     load_problems,
     load_scene,
-    obstacle_body_name,
     parse_obstacle,
     parse_problem,
     parse_scene,
-    quat_to_mat_np,
     save_problems,
     save_scene,
-    scene_arrays,
-    scene_model,
 )
+from gadget_jax.scene.mjcf import obstacle_body_name, scene_model
+from gadget_jax.scene.primitives import MAX_OBSTACLES, OBSTACLE_GROUP, Box, Cylinder, Scene, Sphere
 
 Q45 = (math.cos(math.pi / 8), 0.0, 0.0, math.sin(math.pi / 8))  # 45 deg about z
 Q_ODD = tuple(float(x) for x in np.array([0.3, -0.5, 0.7, 0.2]) / np.linalg.norm([0.3, -0.5, 0.7, 0.2]))
@@ -292,8 +285,8 @@ def test_scene_arrays_capacity():
     empty = scene_arrays(Scene())
     assert empty.spheres.shape == (0, 4) and empty.boxes_pos.shape == (0, 3)  # absent types get no slots
     # the default capacity is what scene_arrays packs without one; a batch's is each type's largest
-    from gadget_jax.fused import batch_capacity
-    from gadget_jax.scene import default_capacity
+    from gadget_jax.sampling.device_plan import batch_capacity
+    from gadget_jax.scene.arrays import default_capacity
 
     five = Scene(tuple(Sphere((0.5 + 0.1 * k, 0.0, 0.5), 0.05) for k in range(5)))
     for sc in (scene, Scene(), five):

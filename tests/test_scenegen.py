@@ -8,9 +8,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from gadget_jax import scenegen as sg
 from gadget_jax.errors import SceneError
-from gadget_jax.scene import Box, Cylinder, Scene, Sphere, parse_scene, quat_to_mat_np, scene_model
+from gadget_jax.scene import generate as sg
+from gadget_jax.scene.arrays import quat_to_mat_np
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.mjcf import scene_model
+from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
 
 NUM_SEEDS = 200
 

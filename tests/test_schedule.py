@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax.config import DiffusionConfig
-from gadget_jax.schedule import (
+from gadget_jax.model.config import DiffusionConfig
+from gadget_jax.model.schedule import (
     cosine_alphas_cumprod,
     make_schedule,
     posterior_mean,

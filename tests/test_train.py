@@ -23,11 +23,11 @@ import pytest
 from synthetic import write_synthetic_shards
 
 from experiments.train import configs_for, read_metrics, run
-from gadget_jax import checkpoint as ckpt
-from gadget_jax.config import ModelConfig, TrainConfig
-from gadget_jax.data import load_shards
 from gadget_jax.errors import CheckpointError
-from gadget_jax.train import ema_update, learning_rate_schedule
+from gadget_jax.model import checkpoint as ckpt
+from gadget_jax.model.config import ModelConfig, TrainConfig
+from gadget_jax.model.data import load_shards
+from gadget_jax.model.train import ema_update, learning_rate_schedule
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESUME_ATOL = 1e-6
@@ -163,7 +163,7 @@ def test_sigkill_and_rerun_matches_uninterrupted(uninterrupted, data_dir, tmp_pa
 DATA_PARALLEL_SCRIPT = """
 import sys, jax, numpy as np
 from experiments.train import configs_for, run, read_metrics
-from gadget_jax.data import load_shards
+from gadget_jax.model.data import load_shards
 from gadget_jax.errors import ConfigurationError
 assert jax.device_count() == 2, jax.devices()
 cfg, tcfg = configs_for("tiny", "panda", horizon=16, num_points=64, num_steps=40, save_every=20)

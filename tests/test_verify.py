@@ -1,4 +1,4 @@
-"""gadget_jax.verify: the host two-pass check equals check_paths (also across long segments), per-segment
+"""gadget_jax.check.samples: the host two-pass check equals check_paths (also across long segments), per-segment
 substeps meet the resolution, a collision between free waypoints is caught, one compilation per capacity
 bucket, check="shortest" finds the same best path, and the device check equals the host check."""
 
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gadget_jax.voxels import VoxelSet
+from gadget_jax.perception.voxels import VoxelSet
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +23,8 @@ def voxels() -> VoxelSet:
 
 
 def test_two_pass_check_agrees_with_check_paths(arm2, one_sphere, voxels):
-    from gadget_jax.collision import check_paths
-    from gadget_jax.verify import check_samples
+    from gadget_jax.check.device import check_paths
+    from gadget_jax.check.samples import check_samples
 
     # straight lines from one start (check_samples takes each segment at its own substep count,
     # check_paths all at the longest one's power of two: other states, the same resolution)
@@ -54,7 +54,7 @@ def test_segment_states_meet_the_resolution():
     most the resolution in every joint, also across a single segment of over MAX_SUBSTEPS x resolution,
     the states lie on their segments, and a path over the budget of (T - 1) x MAX_SUBSTEPS states gets
     none (`over`)."""
-    from gadget_jax.verify import MAX_SUBSTEPS, segment_states
+    from gadget_jax.check.samples import MAX_SUBSTEPS, segment_states
 
     rng = np.random.default_rng(3)
     paths = np.cumsum(rng.normal(0, 0.05, (4, 12, 4)), axis=1).astype(np.float32)
@@ -80,8 +80,8 @@ def test_segment_states_meet_the_resolution():
 
 def test_check_samples_catches_a_collision_between_free_waypoints(arm2, one_sphere, voxels):
     """A two-waypoint path whose ends are free but whose segment sweeps the arm through the ball."""
-    from gadget_jax.collision import check_paths
-    from gadget_jax.verify import check_samples
+    from gadget_jax.check.device import check_paths
+    from gadget_jax.check.samples import check_samples
 
     angles = np.linspace(-np.pi, np.pi, 181, dtype=np.float32)
     single = np.stack([angles, np.ones_like(angles)], axis=1)[:, None, :].repeat(2, axis=1)
@@ -100,9 +100,9 @@ def test_check_samples_catches_a_collision_between_free_waypoints(arm2, one_sphe
 def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
     """Scenes with other obstacle counts or orders in one capacity bucket reuse the compiled check
     (the obstacle ids are static reporting fields and must not reach the jit cache key)."""
-    from gadget_jax.collision import _check_paths_jit, _check_states_jit
-    from gadget_jax.scene import parse_scene
-    from gadget_jax.verify import check_samples
+    from gadget_jax.check.device import _check_paths_jit, _check_states_jit
+    from gadget_jax.check.samples import check_samples
+    from gadget_jax.scene.files import parse_scene
 
     def scene(n, offset):
         return parse_scene({"obstacles": [{"type": "sphere", "position": [0.3 + 0.05 * i + offset, 0.4, 0.1],
@@ -121,8 +121,8 @@ def test_check_samples_compiles_once_per_capacity_bucket(arm2, voxels):
 
 
 def test_shortest_check_finds_the_same_best_path_with_less_checking(arm2, one_sphere, voxels):
-    from gadget_jax.collision import check_paths
-    from gadget_jax.verify import DENSE_CHUNK, _check_samples, path_lengths
+    from gadget_jax.check.device import check_paths
+    from gadget_jax.check.samples import DENSE_CHUNK, _check_samples, path_lengths
 
     s = np.array([0.0, 0.3])
     ends = np.array([[1.5, 0.3], [1.5, -1.2], [-1.5, 1.0], [0.5, 1.8], [1.2, -1.5], [-1.5, -1.5],
@@ -146,7 +146,7 @@ def test_device_check_equals_the_host_check(arm2, one_sphere, voxels):
     """check="device" (one jitted call over a fixed budget of state slots) gives the host two-pass
     check's verdicts on straight, jumpy (a segment over MAX_SUBSTEPS x resolution) and over-budget
     paths, against a scene and against voxels, with the dense distances of the survivors."""
-    from gadget_jax.verify import check_samples, check_samples_device
+    from gadget_jax.check.samples import check_samples, check_samples_device
 
     s = np.array([0.0, 0.3])
     ends = np.array([[1.5, 0.3], [1.5, -1.2], [-1.5, 1.0], [0.5, 1.8], [1.2, -1.5], [-1.5, -1.5]])

@@ -8,8 +8,8 @@ from typing import Any
 
 from experiments.evaluation.settings import ENVS, PAPER
 from experiments.evaluation.tables import plot_bars, render_robot_table, render_tables
-from gadget_jax import metrics
-from gadget_jax.scene import atomic_write_text
+from gadget_jax.check import metrics
+from gadget_jax.scene.files import atomic_write_text
 
 
 def summarize_method(records: list[dict[str, Any]]) -> dict[str, Any]:

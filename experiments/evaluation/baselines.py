@@ -1,6 +1,6 @@
 """The learned baselines of the paper's Table 1 as benchmark methods: ``mpnet`` and ``dp3``.
 
-* ``mpnet``: `gadget_jax.mpnet_planner.plan_mpnet` with the checkpoint ``--mpnet-checkpoint``
+* ``mpnet``: `gadget_jax.baselines.mpnet_plan.plan_mpnet` with the checkpoint ``--mpnet-checkpoint``
   (default ``checkpoints/mpnet_panda``) and the planner's default budgets (`MPNetPlannerConfig`),
   key = fold_in(key(seed), problem index). Its returned polyline is checked like a planner's
   (`methods.planner_record`: resampled to max(64, K) waypoints on the same polyline, `check_paths`
@@ -8,7 +8,7 @@
   claim and that check. T = the query's wall time (scene encoding, Pnet steps, HostChecker checks),
   the voxelisation separately (``voxelize_s``), JIT compilation excluded as for the diffusion
   methods (a query that compiled is run again with the same key).
-* ``dp3``: `gadget_jax.dp3.sample_dp3` with ``--dp3-checkpoint`` (default ``checkpoints/dp3_panda``),
+* ``dp3``: `gadget_jax.baselines.dp3.sample_dp3` with ``--dp3-checkpoint`` (default ``checkpoints/dp3_panda``),
   ``--samples`` trajectories per query (the same count as the other diffusion methods), checked by
   the samplers' batched check; the record is a diffusion record (`methods.timed_sample_record`: the
   shortest free sample is returned). T = sampling + check, as for GADGET.
@@ -38,11 +38,12 @@ import numpy as np
 from experiments.evaluation.methods import planner_record, timed_sample_record, timed_voxels, watch_compiles
 from experiments.evaluation.records import load_method_records
 from experiments.evaluation.settings import ENVS, EvalSettings
-from gadget_jax import baselines, metrics
-from gadget_jax.config import to_dict
+from gadget_jax.baselines import registry as baselines
+from gadget_jax.check import metrics
 from gadget_jax.errors import CheckpointError, PlanningError
-from gadget_jax.robot import Robot
-from gadget_jax.scene import Problem
+from gadget_jax.model.config import to_dict
+from gadget_jax.robot.arm import Robot
+from gadget_jax.scene.files import Problem
 
 BASELINE_METHODS = ("mpnet", "dp3")
 DEFAULT_MPNET_CHECKPOINT = pathlib.Path("checkpoints/mpnet_panda")
@@ -53,7 +54,7 @@ PAPER_BASELINES = {"mpnet": {"spheres": 53.8, "bin": 38.7, "shelf": 35.1},
 
 
 def _load(method: str, path: str) -> tuple[Any, Any, pathlib.Path, int]:
-    from gadget_jax.checkpoint import resolve
+    from gadget_jax.model.checkpoint import resolve
 
     if not pathlib.Path(path).is_dir():
         raise CheckpointError(f"--method {method} needs a checkpoint at {path}, which does not exist. Train it with "
@@ -89,7 +90,7 @@ def baseline_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callabl
                               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution}
 
     if method == "mpnet":
-        from gadget_jax.mpnet_planner import MPNetPlannerConfig, plan_mpnet
+        from gadget_jax.baselines.mpnet_plan import MPNetPlannerConfig, plan_mpnet
 
         pcfg = MPNetPlannerConfig()
         record.update(planner=to_dict(pcfg), variant="pure (no classical fallback)",
@@ -127,7 +128,7 @@ def baseline_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callabl
 
         return run, record
 
-    from gadget_jax.dp3 import sample_dp3
+    from gadget_jax.baselines.dp3 import sample_dp3
 
     record.update(samples=s.samples, sampler=f"DDIM eta 0, {cfg.inference_steps} steps, no guidance",
                   check="every sample, the samplers' batched check (check_paths rules)")

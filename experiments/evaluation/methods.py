@@ -16,20 +16,17 @@ import jax
 import numpy as np
 
 from experiments.evaluation.settings import PLANNER_WAYPOINTS, EvalSettings
-from gadget_jax import checkpoint, metrics
-from gadget_jax.collision import check_paths
-from gadget_jax.config import to_dict
+from gadget_jax.check import metrics
+from gadget_jax.check.device import check_paths
+from gadget_jax.check.samples import MAX_SUBSTEPS
 from gadget_jax.errors import CheckpointError, ConfigurationError, PlanningError
-from gadget_jax.guidance import DEFAULT_LAMBDA_CBF, GuideParams
-from gadget_jax.robot import Robot, load_robot
-from gadget_jax.sampler import (
-    MAX_SUBSTEPS,
-    SamplerConfig,
-    sample_paths,
-    sample_paths_batch,
-)
-from gadget_jax.scene import Problem, parse_problem
-from gadget_jax.voxels import VoxelSet, scene_voxels
+from gadget_jax.model import checkpoint
+from gadget_jax.model.config import to_dict
+from gadget_jax.perception.voxels import VoxelSet, scene_voxels
+from gadget_jax.robot.arm import Robot, load_robot
+from gadget_jax.sampling.cbf import DEFAULT_LAMBDA_CBF, GuideParams
+from gadget_jax.sampling.reverse import SamplerConfig, sample_paths, sample_paths_batch
+from gadget_jax.scene.files import Problem, parse_problem
 
 
 def _metric_fields(m: metrics.QueryMetrics, num_waypoints: int) -> dict[str, Any]:
@@ -89,7 +86,7 @@ def with_voxel_capacity(mcfg, n_max: int | None):
     """The model config with the encoder (and so the CBF) given `n_max` voxel slots instead of the trained
     `num_points` (None: unchanged). The PointNet is a per-point MLP and a masked max-pool, so its parameters
     do not depend on N: a scene with more surface voxels than the trained N can be seen whole instead of
-    subsampled (`gadget_jax.voxels.to_voxel_set`)."""
+    subsampled (`gadget_jax.perception.voxels.to_voxel_set`)."""
     if n_max is None or n_max == mcfg.encoder.num_points:
         return mcfg
     if n_max < 1:
@@ -237,7 +234,7 @@ def _sample_record(res, prob: Problem) -> dict[str, Any]:
 def _check_one(robot: Robot, prob: Problem, path: np.ndarray, resolution: float):
     """Check a (K, dof) polyline on max(PLANNER_WAYPOINTS, K) waypoints of the same polyline."""
     k = max(PLANNER_WAYPOINTS, 1 << (len(path) - 1).bit_length())
-    from gadget_jax.planners import resample_path  # OMPL is imported only for the planner methods
+    from gadget_jax.planning.ompl import resample_path
 
     dense = resample_path(path, k)  # K <= k: every vertex kept, the polyline is unchanged
     res = check_paths(robot, prob.scene, dense[None].astype(np.float32), resolution=resolution,
@@ -264,7 +261,7 @@ def plan_problem(robot: Robot, prob: Problem, index: int, method: str, s: EvalSe
     _OMPL_SEEDED.append(True)
     t0 = time.perf_counter()
     try:
-        from gadget_jax.planners import plan_ompl
+        from gadget_jax.planning.ompl import plan_ompl
 
         r = plan_ompl(robot, prob.scene, prob.q_start, prob.q_goal, allowed_contacts=prob.allowed_contacts,
                       resolution=s.resolution, seed=seed, **kw)

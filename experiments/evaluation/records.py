@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from gadget_jax import metrics
+from gadget_jax.check import metrics
 from gadget_jax.errors import GadgetError
 
 

@@ -1,5 +1,5 @@
-"""The ``gadget_recover`` method: `gadget_jax.planner.plan` with recovery on (repair, RRTConnect fallback,
-shortcutting; `gadget_jax.recovery`), the same checkpoint, sampler setting and key as ``gadget``.
+"""The ``gadget_recover`` method: `gadget_jax.planning.plan.plan` with recovery on (repair, RRTConnect fallback,
+shortcutting; `gadget_jax.planning.recovery`), the same checkpoint, sampler setting and key as ``gadget``.
 
 Its record says which stage served the query (``source``: diffusion / repaired / fallback) and the time of
 each stage, and the pure planner's outcome on the same samples (``pure_success``, ``pure_time_s``,
@@ -29,11 +29,12 @@ from experiments.evaluation.methods import (
     with_voxel_capacity,
 )
 from experiments.evaluation.settings import EvalSettings
-from gadget_jax import checkpoint, metrics
-from gadget_jax.planner import GadgetModel, plan
-from gadget_jax.recovery import RecoveryConfig
-from gadget_jax.robot import Robot
-from gadget_jax.scene import Problem
+from gadget_jax.check import metrics
+from gadget_jax.model import checkpoint
+from gadget_jax.planning.plan import GadgetModel, plan
+from gadget_jax.planning.recovery import RecoveryConfig
+from gadget_jax.robot.arm import Robot
+from gadget_jax.scene.files import Problem
 
 STAGE_KEYS = ("sample_s", "check_s", "repair_s", "fallback_s", "shortcut_s")
 

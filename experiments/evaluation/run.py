@@ -48,8 +48,8 @@ from experiments.evaluation.settings import (
 from experiments.evaluation.tables import render_tables
 from experiments.machine import cpu_model
 from gadget_jax.errors import ConfigurationError, GadgetError
-from gadget_jax.robot import Robot, load_robot
-from gadget_jax.scene import Problem, load_problems
+from gadget_jax.robot.arm import Robot, load_robot
+from gadget_jax.scene.files import Problem, load_problems
 
 PATH_FLUSH_S = 10.0  # the longest a finished record waits for its path to reach the sidecar, s
 

@@ -7,7 +7,7 @@ import json
 import pathlib
 
 from gadget_jax.errors import ConfigurationError
-from gadget_jax.sampler import (
+from gadget_jax.sampling.reverse import (
     RECOMMENDED_CBF_ITERS,
     RECOMMENDED_CBF_LAST_STEPS,
     RECOMMENDED_CBF_SUBSTEPS,
@@ -15,7 +15,7 @@ from gadget_jax.sampler import (
 )
 
 ENVS = ("spheres", "bin", "shelf")  # the paper's families (Table 1; --env all)
-# everyday task families with grasp goals (gadget_jax.scenegen.TASK_FAMILIES; --env everyday)
+# everyday task families with grasp goals (gadget_jax.scene.generate.TASK_FAMILIES; --env everyday)
 TASK_ENVS = ("tabletop", "tabletop_under", "crate", "cage", "bookshelf")
 METHODS = ("gadget", "gadget_recover", "gadget_nocbf", "mpd", "mpnet", "dp3", "birrt", "bitstar", "linear")
 DEFAULT_METHODS = ("gadget", "gadget_nocbf", "mpd", "birrt", "bitstar")

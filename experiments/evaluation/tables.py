@@ -7,7 +7,7 @@ import pathlib
 from typing import Any
 
 from experiments.evaluation.settings import LABELS, METHODS, PAPER, PAPER_ROBOTS_SR
-from gadget_jax.robot import ROBOT_NAMES
+from gadget_jax.robot.arm import ROBOT_NAMES
 
 
 def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:

@@ -1,0 +1,272 @@
+"""The JAX checker: robot collision spheres against a scene's primitives and against the robot
+itself, as pure, batched, differentiable signed distances (`gadget_jax.check.geometry`).
+
+`check_paths` / `state_distances` are the production path on every device. The same rules have a
+host backend for single states and motions (`gadget_jax.check.host`, compiled; its numpy reference
+`gadget_jax.check.host_numpy`) and two independent references (`gadget_jax.check.reference`: MJX and
+MuJoCo's C collision); the checked pairs are the robot's spheres vs obstacle primitives and the sphere
+pairs that MuJoCo would test for self-collision (`Robot.self_pairs`).
+
+A configuration is in collision when any checked pair has signed distance < 0. Spheres of bodies
+welded to the world (the base) are checked against obstacles here, which MuJoCo's own pipeline
+skips (it never collides two world-welded bodies); the scene generators keep obstacles clear of
+the base, so the verdicts agree on generated scenes.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from gadget_jax.check.geometry import boxes_sdf, cylinders_sdf, point_sphere_sdf, safe_norm
+from gadget_jax.errors import ConfigurationError
+from gadget_jax.robot.arm import Robot, fk_spheres, validate_configs
+from gadget_jax.scene.arrays import SceneArrays, scene_arrays
+from gadget_jax.scene.primitives import Scene
+
+DEFAULT_RESOLUTION = 0.01  # rad: no joint moves more than this between two checked states
+
+
+@struct.dataclass
+class AllowMask:
+    """Sphere-vs-obstacle-slot pairs that are allowed to touch (True = not checked)."""
+
+    spheres: jax.Array  # (S, Ns) bool
+    boxes: jax.Array  # (S, Nb) bool
+    cylinders: jax.Array  # (S, Nc) bool
+
+
+def allow_mask(robot: Robot, scene: Scene, arrays: SceneArrays,
+               allowed_contacts: tuple[tuple[str, str], ...] = (), *, host: bool = False) -> AllowMask:
+    """Build the `AllowMask` for (robot body name, obstacle name) pairs (numpy arrays with `host`)."""
+    names = scene.obstacle_names()
+    body_of = np.asarray(robot.sphere_body)
+    out = []
+    for ids in (arrays.sphere_ids, arrays.box_ids, arrays.cyl_ids):
+        m = np.zeros((robot.num_spheres, len(ids)), bool)
+        for body_name, obstacle in allowed_contacts:
+            if body_name not in robot.body_names:
+                raise ConfigurationError(f"allowed contact names robot body {body_name!r}; bodies: {robot.body_names[1:]}")
+            if obstacle not in names:
+                raise ConfigurationError(f"allowed contact names obstacle {obstacle!r}, not in the scene {names}")
+            b = robot.body_names.index(body_name)
+            o = names.index(obstacle)
+            for slot, idx in enumerate(ids):
+                if idx == o:
+                    m[body_of == b, slot] = True
+        out.append(m if host else jnp.asarray(m))
+    return AllowMask(*out)
+
+
+def scene_check_inputs(robot: Robot, scene: Scene | SceneArrays,
+                       allowed_contacts: tuple[tuple[str, str], ...] = ()) -> tuple[SceneArrays, AllowMask]:
+    """(arrays, allow mask) of a Scene with its allowed contacts, or of SceneArrays (no contacts allowed).
+
+    Raises:
+        ConfigurationError: allowed_contacts given with SceneArrays (they name obstacles, which arrays lack).
+    """
+    if isinstance(scene, Scene):
+        arrays = scene_arrays(scene)
+        return arrays, allow_mask(robot, scene, arrays, allowed_contacts)
+    if allowed_contacts:
+        raise ConfigurationError("allowed_contacts needs the Scene (obstacle names), not SceneArrays")
+    return scene, no_allow_mask(robot, scene)
+
+
+def no_allow_mask(robot: Robot, arrays: SceneArrays) -> AllowMask:
+    s = robot.num_spheres
+    return AllowMask(jnp.zeros((s, arrays.spheres.shape[0]), bool), jnp.zeros((s, arrays.boxes_pos.shape[0]), bool),
+                     jnp.zeros((s, arrays.cyl_pos.shape[0]), bool))
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure JAX distances
+
+
+def sphere_scene_distances(centres: jax.Array, radii: jax.Array, arrays: SceneArrays,
+                           allow: AllowMask | None = None) -> jax.Array:
+    """Signed distance of each robot sphere to its nearest obstacle, (S,) m (+inf for no obstacle).
+
+    Args:
+        centres: (S, 3) sphere centres; radii: (S,).
+        arrays: the scene; allow: pairs to skip.
+    """
+    d_s = point_sphere_sdf(centres[:, None, :], arrays.spheres[None, :, :3], arrays.spheres[None, :, 3]) - radii[:, None]
+    d_b = boxes_sdf(centres, arrays.boxes_pos, arrays.boxes_rot, arrays.boxes_half) - radii[:, None]
+    d_c = cylinders_sdf(centres, arrays.cyl_pos, arrays.cyl_rot, arrays.cyl_size[:, 0], arrays.cyl_size[:, 1]) \
+        - radii[:, None]
+    keep_s, keep_b, keep_c = arrays.sphere_mask[None], arrays.box_mask[None], arrays.cyl_mask[None]
+    if allow is not None:
+        keep_s, keep_b, keep_c = keep_s & ~allow.spheres, keep_b & ~allow.boxes, keep_c & ~allow.cylinders
+    inf = jnp.inf
+    # initial=inf: a type with no slots (capacity 0) contributes +inf
+    return jnp.minimum(jnp.minimum(jnp.min(jnp.where(keep_s, d_s, inf), axis=1, initial=inf),
+                                   jnp.min(jnp.where(keep_b, d_b, inf), axis=1, initial=inf)),
+                       jnp.min(jnp.where(keep_c, d_c, inf), axis=1, initial=inf))
+
+
+def self_distances(robot: Robot, centres: jax.Array) -> jax.Array:
+    """Signed distance of every self-collision sphere pair, (P,) m.
+
+    The differences c_i - c_j of all P pairs come from one (P, S) x (S, 3) product with a +-1
+    selection matrix (exact: one rounding, as a direct subtraction): gathering c_i and c_j per state
+    costs ~5x more on CPU under vmap (measured 32 vs 6.5 us a Panda state, 704 pairs; the (3, P) layout
+    keeps the norm over contiguous rows).
+    """
+    i, j = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
+    sel = self_pair_selection(robot, centres.dtype)
+    d = jnp.matmul(centres.T, sel.T, precision=jax.lax.Precision.HIGHEST)  # (3, P) c_i - c_j
+    return safe_norm(d, axis=0) - (robot.sphere_radius[i] + robot.sphere_radius[j])
+
+
+def self_pair_selection(robot: Robot, dtype=jnp.float32) -> jax.Array:
+    """(P, S) matrix with +1 at (p, i_p) and -1 at (p, j_p) for the self pairs (i_p, j_p): sel @ centres
+    gives every pair's c_i - c_j in one product (`self_distances`, `guidance.self_barrier`), whose
+    backward pass is a product too (a gather's is a scatter-add, slow on CPU)."""
+    s = jnp.arange(robot.num_spheres)
+    i, j = robot.self_pairs[:, :1], robot.self_pairs[:, 1:]
+    return ((s == i).astype(dtype) - (s == j).astype(dtype))
+
+
+def state_distances(robot: Robot, arrays: SceneArrays, q: jax.Array,
+                    allow: AllowMask | None = None) -> tuple[jax.Array, jax.Array]:
+    """(per-sphere scene distance (S,), self-pair distance (P,)) for one configuration q (nq,)."""
+    c = fk_spheres(robot, q)
+    return sphere_scene_distances(c, robot.sphere_radius, arrays, allow), self_distances(robot, c)
+
+
+def state_mins(robot: Robot, arrays: SceneArrays, q: jax.Array,
+               allow: AllowMask | None = None) -> tuple[jax.Array, jax.Array]:
+    """(smallest signed distance over scene and self pairs, over scene pairs only) for q (nq,), m."""
+    d_scene, d_self = state_distances(robot, arrays, q, allow)
+    m = jnp.min(d_scene)
+    return (jnp.minimum(m, jnp.min(d_self)) if d_self.shape[0] else m), m
+
+
+def state_min_distance(robot: Robot, arrays: SceneArrays, q: jax.Array, allow: AllowMask | None = None) -> jax.Array:
+    """Smallest signed distance over all checked pairs (scene and self) for q (nq,); < 0 = collision."""
+    return state_mins(robot, arrays, q, allow)[0]
+
+
+@struct.dataclass
+class CheckResult:
+    """Per-path collision verdicts (numpy or JAX arrays)."""
+
+    valid: jax.Array  # (B,) bool: within limits and no collision at any checked state
+    waypoint_collision: jax.Array  # (B, T) bool: the waypoint itself is in collision
+    segment_collision: jax.Array  # (B, T-1) bool: some state on segment [k, k+1] is in collision
+    within_limits: jax.Array  # (B,) bool
+    min_distance: jax.Array  # (B,) m: smallest signed distance over scene and self pairs, all states
+    min_scene_distance: jax.Array  # (B,) m: clearance to obstacles only, all states
+    num_substeps: int = struct.field(pytree_node=False, default=1)
+
+
+def interpolate_path(x: jax.Array, num_substeps: int) -> jax.Array:
+    """(T, nq) -> ((T-1) * num_substeps + 1, nq): linear interpolation, waypoints included."""
+    s = jnp.arange(num_substeps, dtype=x.dtype) / num_substeps  # (n,)
+    seg = x[:-1, None, :] + s[None, :, None] * (x[1:] - x[:-1])[:, None, :]  # (T-1, n, nq)
+    return jnp.concatenate([seg.reshape(-1, x.shape[-1]), x[-1:]], axis=0)
+
+
+def _check_one_path(robot: Robot, arrays: SceneArrays, allow: AllowMask, x: jax.Array, num_substeps: int):
+    dense = interpolate_path(x, num_substeps)  # (M, nq)
+    d_all, d_scene = jax.vmap(lambda q: state_mins(robot, arrays, q, allow))(dense)  # (M,) each
+    coll = d_all < 0.0
+    wp = coll[::num_substeps]  # (T,)
+    n_seg = x.shape[0] - 1
+    seg_states = coll[:-1].reshape(n_seg, num_substeps)
+    seg = jnp.any(seg_states, axis=1) | coll[num_substeps::num_substeps]  # include the segment's end
+    lim = robot.q_limits
+    inside = jnp.all((x >= lim[:, 0] - 1e-6) & (x <= lim[:, 1] + 1e-6))
+    return wp, seg, inside, jnp.min(d_all), jnp.min(d_scene)
+
+
+def check_paths_arrays(robot: Robot, arrays: SceneArrays, allow: AllowMask, paths: jax.Array,
+                       num_substeps: int, batch_size: int = 8) -> CheckResult:
+    """Core of `check_paths` for (B, T, nq) paths and a static number of substeps per segment.
+
+    The obstacle ids of `arrays` are static pytree fields used only for reporting: they are dropped
+    before the jitted call, so that every scene of one capacity bucket shares one compilation instead
+    of one per id layout (with them, nearly every new scene recompiled).
+    """
+    return _check_paths_jit(robot, arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=()), allow, paths,
+                            num_substeps, batch_size)
+
+
+@functools.partial(jax.jit, static_argnames=("num_substeps", "batch_size"))
+def _check_paths_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, paths: jax.Array,
+                     num_substeps: int, batch_size: int) -> CheckResult:
+    wp, seg, inside, dmin, dscene = jax.lax.map(
+        lambda x: _check_one_path(robot, arrays, allow, x, num_substeps), paths, batch_size=batch_size)
+    valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(seg, axis=1)
+    return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=seg, within_limits=inside,
+                       min_distance=dmin, min_scene_distance=dscene, num_substeps=num_substeps)
+
+
+def check_states_arrays(robot: Robot, arrays: SceneArrays, allow: AllowMask, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`state_mins` of (K, nq) states: ((K,), (K,)) m, < 0 = collision. Like `check_paths_arrays`, drops
+    the static obstacle ids before the jitted call (one compilation per capacity bucket)."""
+    return _check_states_jit(robot, arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=()), allow, qs)
+
+
+@jax.jit
+def _check_states_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return jax.vmap(lambda q: state_mins(robot, arrays, q, allow))(qs)
+
+
+def substeps_for(paths, resolution: float = DEFAULT_RESOLUTION) -> int:
+    """Substeps per segment so that no joint moves more than `resolution` between checked states,
+    rounded up to a power of two so that similar batches share one compilation."""
+    p = np.asarray(paths)
+    step = float(np.max(np.abs(np.diff(p, axis=-2)))) if p.shape[-2] > 1 else 0.0
+    n = max(1, math.ceil(step / resolution - 1e-9))
+    return 1 << (n - 1).bit_length()
+
+
+def check_paths(robot: Robot, scene: Scene | SceneArrays, paths, *, resolution: float = DEFAULT_RESOLUTION,
+                allowed_contacts: tuple[tuple[str, str], ...] = (), batch_size: int = 8) -> CheckResult:
+    """Check (B, T, nq) paths at every waypoint and along every segment.
+
+    Segments are interpolated linearly in joint space so that no joint moves more than `resolution`
+    rad between checked states. Joint limits are part of validity (reported, not raised), so
+    sampled paths that leave the limits come back invalid rather than as an error.
+
+    Args:
+        robot: the arm.
+        scene: a `Scene` (needed for `allowed_contacts`) or pre-packed `SceneArrays`.
+        paths: (B, T, nq) or (T, nq) joint paths, rad; T >= 1.
+        resolution: max joint step between checked states, rad.
+        allowed_contacts: (robot body, obstacle name) pairs that may touch.
+
+    Returns:
+        `CheckResult` with numpy arrays.
+
+    Raises:
+        ConfigurationError: wrong shape or dof, or non-finite values.
+    """
+    arr = validate_configs(robot, paths, what="paths", check_limits=False)
+    single = arr.ndim == 2
+    if single:
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[1] < 1:
+        raise ConfigurationError(f"paths: expected shape (B, T, {robot.dof}) with T >= 1, got {arr.shape}")
+    if not (resolution > 0):
+        raise ConfigurationError(f"resolution must be > 0 rad, got {resolution}")
+    arrays, allow = scene_check_inputs(robot, scene, allowed_contacts)
+    if arr.shape[1] == 1:  # a single waypoint: duplicate it so the segment logic applies
+        arr = np.concatenate([arr, arr], axis=1)
+        n = 1
+    else:
+        n = substeps_for(arr, resolution)
+    res = check_paths_arrays(robot, arrays, allow, jnp.asarray(arr), n, batch_size=min(batch_size, arr.shape[0]))
+    res = jax.tree.map(np.asarray, res)
+    if paths is not None and np.asarray(paths).shape[-2] == 1:
+        res = res.replace(waypoint_collision=res.waypoint_collision[:, :1], segment_collision=res.segment_collision[:, :0])
+    if single:
+        res = jax.tree.map(lambda a: a[0], res)
+    return res

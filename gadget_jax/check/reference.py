@@ -1,0 +1,94 @@
+"""The independent references that the project's checkers are tested against: MJX's collision
+(`check_states_mjx`) and MuJoCo's C collision (`reference_check`) on the combined robot + scene model.
+
+Both use MuJoCo's collision rules, so spheres of world-welded bodies (the base) are not checked
+against obstacles; the scene generators keep obstacles clear of the base, so the verdicts agree with
+`gadget_jax.check.device.check_paths` on generated scenes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from gadget_jax.robot.arm import Robot, validate_configs
+from gadget_jax.scene.mjcf import scene_model
+from gadget_jax.scene.primitives import Scene
+
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
+
+
+# ---------------------------------------------------------------------------------------------
+# MJX cross-check
+
+
+def _mjx_contact_dist(d: mjx.Data) -> jax.Array:
+    """Contact distances of an MJX `Data` after `mjx.collision` (layout differs across releases)."""
+    contact = d._impl.contact if hasattr(d, "_impl") and hasattr(d._impl, "contact") else d.contact
+    return contact.dist
+
+
+@functools.partial(jax.jit, static_argnames=())
+def _mjx_min_dist(mx: mjx.Model, qs: jax.Array) -> jax.Array:
+    def one(q):
+        d = mjx.make_data(mx).replace(qpos=q)
+        d = mjx.kinematics(mx, d)
+        d = mjx.collision(mx, d)
+        dist = _mjx_contact_dist(d)
+        return jnp.min(dist) if dist.shape[0] else jnp.inf
+    return jax.vmap(one)(qs)
+
+
+def check_states_mjx(robot: Robot, scene: Scene, qs, allowed_contacts: tuple[tuple[str, str], ...] = ()) -> np.ndarray:
+    """MJX verdicts for (N, nq) states on the combined model: True = collision (some contact with
+    distance < 0). Uses MuJoCo's collision rules, so world-welded (base) spheres are not checked."""
+    arr = validate_configs(robot, qs, what="qs", check_limits=False).reshape(-1, robot.dof)
+    m = scene_model(robot, scene, allowed_contacts)
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT  # collision only
+    mx = mjx.put_model(m)
+    return np.asarray(_mjx_min_dist(mx, jnp.asarray(arr)) < 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# MuJoCo C reference
+
+
+def reference_check(robot: Robot, scene: Scene, qs, allowed_contacts: tuple[tuple[str, str], ...] = (),
+                    with_distances: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MuJoCo's C collision on the combined model for (N, nq) states.
+
+    Returns:
+        collision (N,) bool from `mj_collision` (a contact with dist < 0), min scene distance (N,)
+        and min self distance (N,) from `mj_geomDistance` over exactly the pairs `check_paths` checks
+        (NaN when `with_distances` is False).
+    """
+    arr = validate_configs(robot, qs, what="qs", check_limits=False).reshape(-1, robot.dof)
+    m = scene_model(robot, scene, allowed_contacts)
+    d = mujoco.MjData(m)
+    names = scene.obstacle_names()
+    obstacle_geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names]
+    allowed = {(robot.body_names.index(b), names.index(o)) for b, o in allowed_contacts}
+    pairs_scene = [(g, og) for s, g in enumerate(robot.sphere_geom_ids) for k, og in enumerate(obstacle_geoms)
+                   if (robot.sphere_body[s], k) not in allowed]
+    pairs_self = [(robot.sphere_geom_ids[i], robot.sphere_geom_ids[j]) for i, j in np.asarray(robot.self_pairs)]
+    coll = np.zeros(len(arr), bool)
+    dscene = np.full(len(arr), np.nan)
+    dself = np.full(len(arr), np.nan)
+    fromto = np.zeros(6)
+    for n, q in enumerate(arr):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        coll[n] = any(d.contact[c].dist < 0 for c in range(d.ncon))
+        if with_distances:
+            dscene[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_scene), default=np.inf)
+            dself[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_self), default=np.inf)
+    return coll, dscene, dself
+

@@ -1,0 +1,272 @@
+"""Robots: loading an arm's MJCF into a `Robot` pytree, and its forward kinematics in pure JAX.
+
+Two FK paths compute the same thing from the same `mjx.Model` arrays:
+
+* `fk_spheres_mjx` calls `mjx.kinematics`, the reference implementation;
+* `fk_spheres` is a serial-chain FK (one rotation per body, unrolled at trace time) that reads
+  `body_pos`, `body_quat`, `jnt_axis`, `jnt_pos` and `geom_pos` from the same `mjx.Model`. On CPU it
+  is about four orders of magnitude faster than `mjx.kinematics` under vmap (see `make bench`), so
+  it is the path every batched consumer (collision checking, CBF guidance) uses.
+
+Both are tested equal to `mujoco.mj_kinematics`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from gadget_jax.errors import ConfigurationError, RobotError
+
+# mujoco-mjx 3.17 prints "Failed to import warp" when the optional GPU backend is absent.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
+
+ROBOTS_DIR = pathlib.Path(os.environ.get("GADGET_ROBOTS_DIR", pathlib.Path(__file__).resolve().parents[2] / "robots"))
+ROBOT_NAMES = ("panda", "gen3_7dof", "gen3_6dof", "ur5")
+COLLISION_GROUP = 3  # MJCF geom group of the collision spheres (see robots/build_mjcf.py)
+
+
+@struct.dataclass
+class Robot:
+    """An arm: its MuJoCo/MJX models, joint limits and collision spheres.
+
+    Array fields are traced leaves; ids, names and the MuJoCo C model are static. Build with
+    `load_robot` (outside jit); share across vmap with `in_axes=None`.
+    """
+
+    mx: mjx.Model
+    q_limits: jax.Array  # (nq, 2) rad
+    q_home: jax.Array  # (nq,) rad
+    sphere_radius: jax.Array  # (S,) m
+    self_pairs: jax.Array  # (P, 2) int32: sphere index pairs checked for self-collision
+    name: str = struct.field(pytree_node=False)
+    xml_path: str = struct.field(pytree_node=False)
+    mj_model: mujoco.MjModel = struct.field(pytree_node=False)
+    joint_names: tuple[str, ...] = struct.field(pytree_node=False)
+    body_names: tuple[str, ...] = struct.field(pytree_node=False)
+    body_parent: tuple[int, ...] = struct.field(pytree_node=False)  # per body (world = 0)
+    body_joint: tuple[int, ...] = struct.field(pytree_node=False)  # hinge id per body, -1 if fixed
+    sphere_geom_ids: tuple[int, ...] = struct.field(pytree_node=False)  # (S,) MuJoCo geom ids
+    sphere_body: tuple[int, ...] = struct.field(pytree_node=False)  # (S,) body id of each sphere
+    tcp_site_id: int = struct.field(pytree_node=False)
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def num_spheres(self) -> int:
+        return len(self.sphere_geom_ids)
+
+
+def robot_path(name_or_path: str | os.PathLike) -> pathlib.Path:
+    """Resolve a robot name (one of `ROBOT_NAMES`) or an MJCF path to a file path."""
+    s = str(name_or_path)
+    if s in ROBOT_NAMES:
+        return ROBOTS_DIR / f"{s}.xml"
+    p = pathlib.Path(s)
+    if p.suffix.lower() == ".xml" and p.is_file():
+        return p
+    raise RobotError(f"unknown robot {s!r}: expected one of {ROBOT_NAMES} or a path to an MJCF .xml file")
+
+
+def load_robot(name_or_path: str | os.PathLike) -> Robot:
+    """Load an arm from a name in `ROBOT_NAMES` or an MJCF path.
+
+    The model must have only hinge joints (one per moving body, at most), a site named ``tcp``, and
+    collision spheres: sphere geoms in group 3 that take part in contacts.
+
+    Raises:
+        RobotError: unknown name, unreadable file, or a model that breaks the rules above.
+    """
+    path = robot_path(name_or_path)
+    try:
+        m = mujoco.MjModel.from_xml_path(str(path))
+    except Exception as e:  # mujoco raises ValueError with the parser message
+        raise RobotError(f"cannot load MJCF {path}: {e}") from e
+    name = path.stem
+    if m.nq != m.njnt or np.any(m.jnt_type != mujoco.mjtJoint.mjJNT_HINGE):
+        raise RobotError(f"{path}: only hinge joints are supported (got types {m.jnt_type.tolist()})")
+    body_joint = []
+    for b in range(m.nbody):
+        n = int(m.body_jntnum[b])
+        if n > 1:
+            raise RobotError(f"{path}: body {b} has {n} joints; at most one per body is supported")
+        body_joint.append(int(m.body_jntadr[b]) if n == 1 else -1)
+    sphere_ids = tuple(
+        g for g in range(m.ngeom)
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE and m.geom_group[g] == COLLISION_GROUP
+        and (m.geom_contype[g] or m.geom_conaffinity[g])
+    )
+    if not sphere_ids:
+        raise RobotError(f"{path}: no collision spheres (sphere geoms in group {COLLISION_GROUP} with contacts)")
+    tcp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+    if tcp < 0:
+        raise RobotError(f"{path}: no site named 'tcp'")
+    sphere_body = tuple(int(m.geom_bodyid[g]) for g in sphere_ids)
+    limits = np.asarray(m.jnt_range, dtype=np.float32)
+    unlimited = ~m.jnt_limited.astype(bool)
+    limits[unlimited] = (-np.pi, np.pi)
+    home = np.asarray(m.key_qpos[0] if m.nkey else np.clip(np.zeros(m.nq), limits[:, 0], limits[:, 1]), np.float32)
+    return Robot(
+        mx=mjx.put_model(m),
+        q_limits=jnp.asarray(limits),
+        q_home=jnp.asarray(home),
+        sphere_radius=jnp.asarray(m.geom_size[list(sphere_ids), 0], jnp.float32),
+        self_pairs=jnp.asarray(_self_pairs(m, sphere_body), jnp.int32).reshape(-1, 2),
+        name=name,
+        xml_path=str(path),
+        mj_model=m,
+        joint_names=tuple(m.joint(j).name for j in range(m.njnt)),
+        body_names=tuple(m.body(b).name for b in range(m.nbody)),
+        body_parent=tuple(int(p) for p in m.body_parentid),
+        body_joint=tuple(body_joint),
+        sphere_geom_ids=sphere_ids,
+        sphere_body=sphere_body,
+        tcp_site_id=int(tcp),
+    )
+
+
+def _self_pairs(m: mujoco.MjModel, sphere_body: tuple[int, ...]) -> np.ndarray:
+    """Sphere pairs that MuJoCo's collision pipeline would test: different bodies, not
+    parent-child (unless the parent is the world), not excluded by <contact><exclude>."""
+    excluded = {(int(a), int(b)) for a, b in zip(m.exclude_signature >> 16, m.exclude_signature & 0xFFFF)}
+    bodies = np.asarray(sphere_body)
+    i, j = np.triu_indices(len(bodies), k=1)
+    bi, bj = bodies[i], bodies[j]
+    keep = bi != bj
+    parent = m.body_parentid
+    # MuJoCo filters parent-child pairs unless the parent is the world body (mjDSBL_FILTERPARENT off)
+    keep &= ~(((parent[bi] == bj) & (bj != 0)) | ((parent[bj] == bi) & (bi != 0)))
+    lo, hi = np.minimum(bi, bj), np.maximum(bi, bj)
+    keep &= ~np.array([(int(a), int(b)) in excluded for a, b in zip(lo, hi)], dtype=bool)
+    return np.stack([i[keep], j[keep]], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Kinematics
+
+
+def _quat_to_mat(q: jax.Array) -> jax.Array:
+    """(..., 4) unit quaternion [w, x, y, z] -> (..., 3, 3) rotation matrix."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def _axis_angle_to_mat(axis: jax.Array, angle: jax.Array) -> jax.Array:
+    """Rodrigues' formula for a unit axis (3,) and a scalar angle."""
+    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """World pose of every body for one configuration (serial-chain FK, pure JAX).
+
+    Args:
+        robot: the arm.
+        q: (nq,) joint angles, rad.
+
+    Returns:
+        xpos (nbody, 3) in m and xmat (nbody, 3, 3), as `mujoco.MjData.xpos/xmat` after
+        `mj_kinematics` (body 0 is the world).
+    """
+    _check_q_shape(robot, q)
+    mx = robot.mx
+    local_rot = _quat_to_mat(mx.body_quat)  # (nb, 3, 3)
+    xpos = [jnp.zeros(3, q.dtype)]
+    xmat = [jnp.eye(3, dtype=q.dtype)]
+    for b in range(1, len(robot.body_parent)):
+        p = robot.body_parent[b]
+        pos = xpos[p] + xmat[p] @ mx.body_pos[b]
+        rot = xmat[p] @ local_rot[b]
+        j = robot.body_joint[b]
+        if j >= 0:
+            # hinge about jnt_axis (child frame) through the anchor jnt_pos (child frame)
+            anchor = pos + rot @ mx.jnt_pos[j]
+            rot = rot @ _axis_angle_to_mat(mx.jnt_axis[j], q[mx.jnt_qposadr[j]])
+            pos = anchor - rot @ mx.jnt_pos[j]
+        xpos.append(pos)
+        xmat.append(rot)
+    return jnp.stack(xpos), jnp.stack(xmat)
+
+
+def fk_spheres(robot: Robot, q: jax.Array) -> jax.Array:
+    """Collision-sphere centres (S, 3) in the base (world) frame, m, for q (nq,). Pure JAX."""
+    xpos, xmat = fk_bodies(robot, q)
+    ids = np.asarray(robot.sphere_body)
+    local = robot.mx.geom_pos[np.asarray(robot.sphere_geom_ids)]  # (S, 3)
+    return xpos[ids] + jnp.einsum("sij,sj->si", xmat[ids], local)
+
+
+def fk_tcp(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """TCP site position (3,) m and rotation matrix (3, 3) in the base frame for q (nq,)."""
+    xpos, xmat = fk_bodies(robot, q)
+    b = int(robot.mj_model.site_bodyid[robot.tcp_site_id])
+    local_pos = robot.mx.site_pos[robot.tcp_site_id]
+    local_rot = _quat_to_mat(robot.mx.site_quat[robot.tcp_site_id])
+    return xpos[b] + xmat[b] @ local_pos, xmat[b] @ local_rot
+
+
+def fk_spheres_mjx(robot: Robot, q: jax.Array) -> jax.Array:
+    """Reference path: collision-sphere centres (S, 3) from `mjx.kinematics`."""
+    _check_q_shape(robot, q)
+    d = mjx.make_data(robot.mx).replace(qpos=q)
+    d = mjx.kinematics(robot.mx, d)
+    return d.geom_xpos[np.asarray(robot.sphere_geom_ids)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Input validation (host side, concrete values)
+
+
+def _check_q_shape(robot: Robot, q) -> None:
+    if q.shape != (robot.dof,):
+        raise ConfigurationError(f"{robot.name}: q must have shape ({robot.dof},), got {tuple(q.shape)}")
+
+
+def validate_configs(robot: Robot, q, *, what: str = "q", check_limits: bool = True, tol: float = 1e-6) -> np.ndarray:
+    """Check concrete joint configurations of shape (..., dof) and return them as float32 numpy.
+
+    Raises:
+        ConfigurationError: wrong trailing dimension, non-finite values, or (with `check_limits`)
+            a joint outside `robot.q_limits` by more than `tol` rad; the message names the joint.
+    """
+    try:
+        arr = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ConfigurationError(f"{what}: not a numeric array ({e})") from e
+    if arr.ndim == 0 or arr.shape[-1] != robot.dof:
+        raise ConfigurationError(
+            f"{what}: expected shape (..., {robot.dof}) for {robot.name} ({robot.dof} dof), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ConfigurationError(f"{what}: non-finite value at index {tuple(int(i) for i in bad)}")
+    if check_limits:
+        lim = np.asarray(robot.q_limits, np.float64)
+        low, high = arr < lim[:, 0] - tol, arr > lim[:, 1] + tol
+        if np.any(low | high):
+            idx = tuple(int(i) for i in np.argwhere(low | high)[0])
+            j = idx[-1]
+            raise ConfigurationError(
+                f"{what}: joint {robot.joint_names[j]} = {arr[idx]:.4f} rad at index {idx} is outside its "
+                f"limits [{lim[j, 0]:.4f}, {lim[j, 1]:.4f}]")
+    return arr.astype(np.float32)
+
+
+def random_configs(robot: Robot, key: jax.Array, num: int) -> jax.Array:
+    """`num` configurations drawn uniformly within the joint limits, (num, nq)."""
+    u = jax.random.uniform(key, (num, robot.dof))
+    return robot.q_limits[:, 0] + u * (robot.q_limits[:, 1] - robot.q_limits[:, 0])
