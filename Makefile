@@ -38,11 +38,11 @@ bench: $(STAMP)
 
 # the full expert dataset (10,000 sphere scenes, resumable) and the held-out test sets
 data: $(STAMP)
-	$(PY) -m experiments.make_data --out $(DATA) --num-scenes 10000 --workers $(WORKERS)
-	$(PY) -m experiments.make_testsets --out data/testsets --workers $(WORKERS)
+	$(PY) -m experiments.data.make_data --out $(DATA) --num-scenes 10000 --workers $(WORKERS)
+	$(PY) -m experiments.data.make_testsets --out data/testsets --workers $(WORKERS)
 
 testsets: $(STAMP)
-	$(PY) -m experiments.make_testsets --out data/testsets --workers $(WORKERS)
+	$(PY) -m experiments.data.make_testsets --out data/testsets --workers $(WORKERS)
 
 # CPU training with the small preset (resumes when $(RUN) has a checkpoint); DATA=data/demo works too
 train: $(STAMP)
@@ -60,4 +60,4 @@ train-baselines: $(STAMP)
 # CPU, EGL on a GPU; matplotlib frames when neither starts): docs/figures/studies/video_demo.gif
 .PHONY: video
 video: $(STAMP)
-	MUJOCO_GL=$${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=$${PYOPENGL_PLATFORM:-$${MUJOCO_GL:-osmesa}} $(PY) -m experiments.video
+	MUJOCO_GL=$${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=$${PYOPENGL_PLATFORM:-$${MUJOCO_GL:-osmesa}} $(PY) -m experiments.studies.video

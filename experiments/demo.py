@@ -40,7 +40,7 @@ def demo_problem(args: argparse.Namespace, model: GadgetModel) -> tuple[Robot, P
     """(robot, problem, SamplerConfig, GuideParams) of the demo: the Panda, the shelf scene of ``--seed`` with a
     `sample_problem` goal in a compartment, and the sampler of the arguments; on a CPU without --num-steps,
     `CPU_STEPS` steps with CBF at the last `CPU_CBF_STEPS` (written into `args`). Shared with
-    `experiments.video`."""
+    `experiments.studies.video`."""
     import jax
 
     from gadget_jax.planning.problems import sample_problem

@@ -17,7 +17,7 @@ Methods (``--method``, comma-separated; default all but ``linear``):
   `gadget_jax.sampling.cbf`) at the last ``--cbf-last-steps`` reverse steps (``all`` = every step, as in
   the paper) with ``--cbf-iters`` gradient iterations each (defaults: `SamplerConfig.recommended`,
   chosen on the validation sets), ``--samples`` paths per query. ``--settings FILE`` takes all of
-  these from a sweep's ``best.json`` (`experiments.sweep_guidance`).
+  these from a sweep's ``best.json`` (`experiments.studies.sweep_guidance`).
 * ``gadget_recover``: `gadget_jax.planning.plan.plan` with recovery (not in the paper; `gadget_jax.planning.recovery`):
   the same samples as ``gadget``; when none is valid, the best samples' colliding stretches are replanned
   with RRTConnect, then RRTConnect from start to goal in the time left of ``--recover-budget`` s; every

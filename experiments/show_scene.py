@@ -5,7 +5,7 @@ goal regions or grasp targets.
     python -m experiments.show_scene --family cage --seed 3 --out cage.png       # a task family
     python -m experiments.show_scene --family bin --seed 0 --home --out bin.png  # the arm at home instead
 
-The problem is the one `experiments.make_testsets` would draw for scene seed ``--seed`` (problem seed
+The problem is the one `experiments.data.make_testsets` would draw for scene seed ``--seed`` (problem seed
 ``seed * 1000``, the family's start mode). Grasp targets are drawn as a point with an arrow along the
 approach; the grasped object of the problem is red.
 """

@@ -1,4 +1,4 @@
-"""experiments.bench_sampler: the result keeps every finished section when a run is cut short."""
+"""experiments.bench.sampler: the result keeps every finished section when a run is cut short."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from experiments import bench_sampler
+from experiments.bench import sampler as bench_sampler
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.scene.files import atomic_write_text
 

@@ -122,10 +122,11 @@ def test_success_paths_sidecar_resumes_with_the_records(arm2, tmp_path):
 
 
 def test_packed_records_are_read_resumed_and_never_lost(arm2, tmp_path):
-    """`experiments.pack_records`: a packed record set reads the same, --aggregate-only summarises it without
+    """`experiments.evaluation.pack_records`: a packed record set reads the same, --aggregate-only summarises it without
     touching it, a run unpacks it and appends (the earlier records kept byte for byte), and packing over a
     packed file that holds more problems is refused."""
-    from experiments import audit, pack_records
+    from experiments import audit
+    from experiments.evaluation import pack_records
 
     probs = _problems(arm2)
     ev.run_method("linear", arm2, probs, tmp_path, S, set_id="t", progress=False, stop_after=3)
@@ -380,7 +381,7 @@ def test_settings_file_overrides_and_rejects_unknown_fields(tmp_path):
 
 
 def test_sweep_pick_best_ranks_by_sr_then_ci_then_time():
-    from experiments.sweep_guidance import pick_best
+    from experiments.studies.sweep_guidance import pick_best
 
     def row(tag, method, env, sr, ci, t):
         return {"tag": tag, "method": method, "env": env, "sr": sr, "ci": ci, "time_mean": t, "n": 20,
@@ -398,7 +399,7 @@ def test_sweep_pick_best_ranks_by_sr_then_ci_then_time():
 
 
 def test_sweep_table_marks_the_best_and_averages_sr():
-    from experiments.sweep_guidance import sweep_table
+    from experiments.studies.sweep_guidance import sweep_table
 
     rows = [{"tag": t, "method": "gadget", "env": e, "sr": sr, "ci": 0.01, "time_mean": 0.2, "n": 20}
             for t, e, sr in (("a", "bin", 1.0), ("a", "shelf", 0.5), ("b", "bin", 0.5), ("b", "shelf", 0.5))]
@@ -449,7 +450,8 @@ def test_default_preset_still_resumes_the_committed_records(robots):
 
 
 def test_sweep_and_valsets_name_the_missing_or_unknown_robot_set(tmp_path):
-    from experiments import make_valsets, sweep_guidance
+    from experiments.data import make_valsets
+    from experiments.studies import sweep_guidance
 
     with pytest.raises(ConfigurationError, match="make_valsets --robots ur5"):
         sweep_guidance.main(["--robot", "ur5", "--valsets", str(tmp_path), "--envs", "spheres", "--out", str(tmp_path / "o")])
@@ -471,9 +473,9 @@ def test_every_preset_is_a_valid_settings_file(name):
 
 
 def test_ablate_cbf_cells_hold_their_own_eps_alpha_and_resume(arm2, tmp_path, tiny_checkpoints):
-    """experiments.ablate_cbf: every cell runs the same problems with its own (eps, alpha_cbf) in the records'
+    """experiments.studies.ablate_cbf: every cell runs the same problems with its own (eps, alpha_cbf) in the records'
     configuration, a rerun with other rounds resumes without new records, and a bad --query-batch exits 2."""
-    from experiments import ablate_cbf as ab
+    from experiments.studies import ablate_cbf as ab
 
     probs = _problems(arm2)[-2:]
     s = dataclasses.replace(S, samples=2, steps=2, checkpoint=tiny_checkpoints["gadget"])

@@ -105,7 +105,7 @@ def test_env_takes_families_by_name_or_group():
 
 
 def test_recovery_table_uses_the_common_problems_and_counts_the_stages(tmp_path):
-    from experiments import recovery_table as rt
+    from experiments.studies import recovery_table as rt
 
     folder = tmp_path / "panda_cage"
     folder.mkdir()

@@ -1,4 +1,4 @@
-"""Tests of experiments/make_data.py: shard contents, resume after a kill, determinism across
+"""Tests of experiments/data/make_data.py: shard contents, resume after a kill, determinism across
 runs, voxel strip/restore, the mixed-family shard plan and a mixed run with grasp contacts.
 
 Every shard is built in a fresh spawned process (OMPL's RNG is process-global), so each costs a
@@ -15,7 +15,15 @@ import shutil
 import numpy as np
 import pytest
 
-from experiments.make_data import DataConfig, parse_families, restore_voxels, run, shard_path, shard_plan, strip_voxels
+from experiments.data.make_data import (
+    DataConfig,
+    parse_families,
+    restore_voxels,
+    run,
+    shard_path,
+    shard_plan,
+    strip_voxels,
+)
 from gadget_jax.check.device import check_paths
 from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError

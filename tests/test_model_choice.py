@@ -1,4 +1,4 @@
-"""The model choice rule of experiments.model_choice on synthetic records (no model is run)."""
+"""The model choice rule of experiments.studies.model_choice on synthetic records (no model is run)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from experiments import model_choice as mc
+from experiments.studies import model_choice as mc
 from gadget_jax.errors import ConfigurationError
 
 FAMS = ["spheres", "bin", "shelf", "tabletop", "cage"]

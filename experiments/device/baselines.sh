@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# One device call for the learned baselines on the full training set (no such set travels: the tree limit is 64 MiB):
+#   1. the expert set, `make_data` with 10,000 sphere scenes (NUM_SCENES) on DW CPU workers, into DATA (/tmp/train;
+#      resumable shards, so a second call on the same warm machine continues it);
+#   2. each model of MODELS (default mpnet; dp3 also takes a name) trained on it with PRESET (full) for
+#      STEPS_<model> steps (default: the preset's), all at once on the one GPU, each capped at what is left of BUDGET and saving every SAVE_EVERY
+#      steps (LOG_EVERY must divide it), so a cut leaves its last checkpoint;
+#   3. $OUT/<model>.tgz: the run folder with the last checkpoint's EMA weights and configs only (no optimiser
+#      state: a full MPNet's Adam moments alone are ~30 MB), metrics.csv, config.json; $OUT/data_card.tgz: the
+#      dataset's card. Unpack <model>.tgz into checkpoints/<model>_panda_full/ and write its CARD.md.
+# Logs: LOGDIR_RUN (results/device/baselines_<date>), in $OUT/logs.tgz. DP3's full preset (the published widths,
+# 251M parameters, ~1 GB of EMA weights; 231k steps) fits neither a call's time nor a returned file (16 MiB): it
+# needs a smaller GPU preset first, or training and evaluation within one call on a longer-lived machine.
+#
+#   SITE_TAR=.carry/site312.tar.xz BUDGET=540 bash experiments/device/baselines.sh
+#   DW=1 NUM_SCENES=4 SHARD=2 PRESET=tiny STEPS_mpnet=4 STEPS_dp3=4 SAVE_EVERY=2 LOG_EVERY=1 OUT=/tmp/o \
+#       bash experiments/device/baselines.sh                          # a dry run on a CPU (~2 min)
+set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
+# shellcheck source=experiments/device/env.sh
+source "$(dirname "$0")/env.sh"
+L=${LOGDIR_RUN:-results/device/baselines_$(date +%F)}; DATA=${DATA:-/tmp/train}; RUNS=${RUNS:-/tmp/runs}
+mkdir -p "$L" "$OUT" "$RUNS"
+device_env || exit 3
+nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+pack() {
+    tar czf "$OUT/.l.tmp" "$L" 2>/dev/null && mv -f "$OUT/.l.tmp" "$OUT/logs.tgz"
+    [ -f "$DATA/dataset.json" ] && tar czf "$OUT/data_card.tgz" -C "$DATA" dataset.json
+    for m in ${MODELS:-mpnet}; do
+        local run=$RUNS/$m last
+        last=$(ls -1 "$run/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+        [ -n "$last" ] || continue
+        last=$run/checkpoints/$last
+        local keep=() item
+        for item in params_ema model_config train_config _CHECKPOINT_METADATA commit_success.txt; do
+            [ -e "$last/$item" ] && keep+=("${last#"$run"/}/$item")
+        done
+        for item in metrics.csv config.json training_curve.png; do [ -e "$run/$item" ] && keep+=("$item"); done
+        tar czf "$OUT/.$m.tmp" -C "$run" "${keep[@]}" && mv -f "$OUT/.$m.tmp" "$OUT/$m.tgz"
+    done
+}
+trap pack EXIT
+JAX_PLATFORMS=cpu timeout $((BUDGET - 60)) python3 -m experiments.data.make_data --out "$DATA" --num-scenes "${NUM_SCENES:-10000}" \
+    --shard-size "${SHARD:-100}" --workers "${DW:-13}" > "$L/make_data.log" 2>&1
+echo "make_data rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+pids=()
+for m in ${MODELS:-mpnet}; do
+    left=$((BUDGET - 30 - (SECONDS - T0))); [ $left -gt 20 ] || break
+    steps_var=STEPS_$m; steps=${!steps_var:-}
+    timeout $left python3 -m experiments.train --model "$m" --data "$DATA" --out "$RUNS/$m" --preset "${PRESET:-full}" \
+        ${steps:+--steps "$steps"} --save-every "${SAVE_EVERY:-2000}" --log-every "${LOG_EVERY:-100}" --no-progress > "$L/train_$m.log" 2>&1 &
+    pids+=("$m:$!")
+done
+for p in "${pids[@]}"; do
+    wait "${p#*:}"; echo "train ${p%%:*} rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+done
+trap - EXIT; pack
+ls -la "$OUT"

@@ -1,0 +1,58 @@
+# The Python environment of the device scripts (experiments/device/*.sh source this file).
+#
+# Default: the environment already installed on the machine. `python3` on PATH must import the package and its
+# dependencies, OMPL included: e.g. `pip install -e ".[cuda]"` (README, Install) in an activated environment.
+#
+# Option: WHEELS="<folder> [<folder> ...]" installs every *.whl of those folders offline (no index, no
+# dependencies) into SITE (default /tmp/site) first and puts SITE on PYTHONPATH, for a machine without network
+# access whose Python has JAX but lacks the rest (build the folders elsewhere with `pip download`), e.g.
+#
+#   WHEELS=".carry/whl .carry/whl2" bash experiments/device/eval.sh
+#
+# Option: SITE_TAR=<a .tar.xz of an unpacked site-packages folder> unpacks it into SITE instead (smaller than the
+# wheels: xz, and without what the runs never import, e.g. MuJoCo's docs and headers and MJX's test data), e.g.
+#
+#   SITE_TAR=.carry/site312.tar.xz bash experiments/device/eval.sh
+
+# install_wheels DEST FOLDER...: every *.whl of the folders into DEST (offline, no dependencies)
+install_wheels() {
+    local dest=$1 whls=() d
+    shift
+    for d in "$@"; do
+        compgen -G "$d/*.whl" > /dev/null || { echo "WHEELS: no *.whl in $d" >&2; return 1; }
+        whls+=("$d"/*.whl)
+    done
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$dest" "${whls[@]}"
+}
+
+# device_env: set up PYTHONPATH (and the wheels, if WHEELS is set) and fail fast (status 3) when the
+# package, MuJoCo or OMPL does not import
+device_env() {
+    if [ -n "${SITE_TAR:-}" ]; then
+        mkdir -p "${SITE:-/tmp/site}" && tar xJf "$SITE_TAR" -C "${SITE:-/tmp/site}" || return 1
+        export PYTHONPATH=${SITE:-/tmp/site}:$PWD
+    elif [ -n "${WHEELS:-}" ]; then
+        # shellcheck disable=SC2086  # WHEELS is a list of folders
+        install_wheels "${SITE:-/tmp/site}" $WHEELS || return 1
+        export PYTHONPATH=${SITE:-/tmp/site}:$PWD
+    else
+        export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+    fi
+    export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+    python3 -c "import gadget_jax.robot, gadget_jax.check.device, experiments.eval, ompl" || {
+        echo "import check failed (see above): install the package (pip install -e \".[cuda]\") or pass" \
+             "WHEELS=\"<folders of offline wheels>\" (experiments/device/env.sh)" >&2
+        return 3
+    }
+}
+
+# device_src: with SRC_TAR=<a .tar.gz of `git archive HEAD experiments gadget_jax robots pyproject.toml`>, unpack
+# it into W (default /tmp/w), link data, checkpoints, results and .carry from the checkout, and cd there, so that
+# uncommitted edits of the checkout do not travel into the run; without SRC_TAR, nothing (the checkout runs)
+device_src() {
+    [ -n "${SRC_TAR:-}" ] || return 0
+    local here=$PWD w=${W:-/tmp/w} d
+    mkdir -p "$w" && tar xzf "$SRC_TAR" -C "$w" || return 1
+    for d in checkpoints data results .carry; do ln -sfn "$here/$d" "$w/$d"; done
+    cd "$w" || return 1
+}

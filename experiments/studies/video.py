@@ -1,0 +1,180 @@
+"""`make video`: a GADGET trajectory planned on the demo problem and executed in MuJoCo physics, as a GIF.
+
+    MUJOCO_GL=osmesa python -m experiments.studies.video                # CPU machine with libosmesa6
+    MUJOCO_GL=egl python -m experiments.studies.video                   # GPU machine
+    python -m experiments.studies.video --renderer matplotlib           # the fallback that always works
+
+The demo problem (`experiments.demo`: shelf scene ``--seed``, `sample_problem` goal in a compartment) is
+planned with GADGET (on a CPU the demo's CPU sampler setting), the best path is time-parameterised within
+the arm's limits (`gadget_jax.sim.timing`) and executed with position actuators in physics on the scene
+(`gadget_jax.sim.execution`). Frames show the executed arm; the planned TCP path is drawn as a line of
+markers. Rendering: MuJoCo's offscreen renderer (`mujoco.Renderer`; the OpenGL back end is chosen by
+``MUJOCO_GL``: ``egl`` on a GPU, ``osmesa`` on a CPU), or, when it cannot start (or with
+``--renderer matplotlib``), matplotlib 3-D frames of the collision spheres. The output names the renderer
+that ran (``<out>.json`` beside the GIF). GIFs are written with Pillow (no ffmpeg needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from experiments.plan import add_sampler_args, load_model_or_exit
+
+OUT = pathlib.Path("docs/figures/studies/video_demo.gif")
+
+
+def frame_states(t: np.ndarray, q: np.ndarray, fps: float) -> np.ndarray:
+    """The executed states resampled at `fps` (K, dof)."""
+    times = np.arange(0.0, t[-1] + 1e-9, 1.0 / fps)
+    return np.stack([np.interp(times, t, q[:, j]) for j in range(q.shape[1])], axis=1)
+
+
+def render_mujoco(m, robot, states: np.ndarray, tcp_path: np.ndarray, width: int, height: int) -> list[np.ndarray]:
+    """RGB frames (H, W, 3) uint8 of the model at each state, the planned TCP path as small spheres."""
+    import mujoco
+
+    qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in robot.joint_names])
+    renderer = mujoco.Renderer(m, height, width)
+    try:
+        d = mujoco.MjData(m)
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        goal = tcp_path[-1]
+        # from behind and above the base, looking towards the goal (the shelf opens towards the robot)
+        cam.lookat[:] = [0.5 * goal[0], 0.5 * goal[1], max(0.3, 0.5 * goal[2] + 0.2)]
+        cam.distance, cam.elevation = 2.0, -30.0
+        cam.azimuth = float(np.degrees(np.arctan2(goal[1], goal[0]))) + 35.0
+        opt = mujoco.MjvOption()
+        opt.geomgroup[3] = 1  # the collision spheres (translucent) that the planner keeps clear
+        frames = []
+        for q in states:
+            d.qpos[qadr] = q
+            mujoco.mj_kinematics(m, d)
+            renderer.update_scene(d, camera=cam, scene_option=opt)
+            scn = renderer.scene
+            for p in tcp_path[:: max(1, len(tcp_path) // 60)]:
+                if scn.ngeom >= scn.maxgeom:
+                    break
+                mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.008, 0, 0]),
+                                    np.asarray(p, float), np.eye(3).reshape(-1), np.array([0.1, 0.8, 0.1, 1.0], np.float32))
+                scn.ngeom += 1
+            frames.append(renderer.render().copy())
+        return frames
+    finally:
+        renderer.close()
+
+
+def render_matplotlib(robot, scene, states: np.ndarray, tcp_path: np.ndarray, width: int, height: int) -> list[np.ndarray]:
+    """The fallback: matplotlib 3-D frames of the scene, the arm's collision spheres and the planned TCP path."""
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.plotting import draw_scene, draw_spheres, set_equal_aspect
+    from gadget_jax.robot.arm import fk_spheres
+
+    spheres = jax.jit(jax.vmap(lambda q: fk_spheres(robot, q)))(np.asarray(states, np.float32))
+    radii = np.asarray(robot.sphere_radius)
+    frames = []
+    for s in np.asarray(spheres):
+        fig = plt.figure(figsize=(width / 80, height / 80), dpi=80)
+        ax = fig.add_subplot(projection="3d")
+        draw_scene(ax, scene)
+        draw_spheres(ax, s, radii, alpha=0.6)
+        ax.plot(tcp_path[:, 0], tcp_path[:, 1], tcp_path[:, 2], color="tab:green", linewidth=1.5)
+        set_equal_aspect(ax, [-0.6, -0.8, -0.2], [1.0, 0.8, 1.2])
+        ax.view_init(elev=25, azim=210)
+        fig.tight_layout()
+        fig.canvas.draw()
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+        plt.close(fig)
+    return frames
+
+
+def write_gif(frames: list[np.ndarray], path: pathlib.Path, fps: float) -> None:
+    """An animated GIF (adaptive palette per frame), written via a temporary file and a rename."""
+    from PIL import Image
+
+    imgs = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=128) for f in frames]
+    tmp = path.with_name(f".{path.stem}.tmp.gif")
+    imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(round(1000 / fps)), loop=0, optimize=True)
+    tmp.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=pathlib.Path, default=OUT, help="GIF path")
+    ap.add_argument("--renderer", default="auto", choices=("auto", "mujoco", "matplotlib"),
+                    help="auto: MuJoCo's renderer, matplotlib if it cannot start")
+    ap.add_argument("--fps", type=float, default=12.0)
+    ap.add_argument("--width", type=int, default=400)
+    ap.add_argument("--height", type=int, default=300)
+    add_sampler_args(ap)
+    args = ap.parse_args(argv)
+    model = load_model_or_exit(args.checkpoint)
+    import os
+
+    import jax
+
+    from experiments.demo import demo_problem
+    from gadget_jax.planning.plan import plan
+    from gadget_jax.robot.arm import fk_tcp
+    from gadget_jax.sim.execution import execute, execution_model
+    from gadget_jax.sim.timing import joint_limits, time_parameterise
+
+    robot, pr, cfg, guide = demo_problem(args, model)
+    scene = pr.scene
+    res = plan(robot, scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide, key=jax.random.key(args.seed),
+               check=args.check)
+    if not res.success:
+        print(f"error: the demo problem was not solved ({res.status.value}: {res.message}); nothing to render",
+              file=sys.stderr)
+        return 1
+    traj = time_parameterise(res.path, *joint_limits(robot.name, robot.dof))
+    m = execution_model(robot, scene)
+    ex = execute(m, robot, traj)
+    states = frame_states(ex.t, ex.q, args.fps)
+    hold = int(args.fps * 0.75)  # rest at the start and the end for a moment
+    states = np.concatenate([states[:1].repeat(hold, 0), states, states[-1:].repeat(hold, 0)])
+    tcp_path = np.asarray(jax.jit(jax.vmap(lambda q: fk_tcp(robot, q)[0]))(np.asarray(traj.q, np.float32)))
+    used, why = args.renderer, ""
+    t0 = time.perf_counter()
+    frames = None
+    if args.renderer in ("auto", "mujoco"):
+        try:
+            frames = render_mujoco(m, robot, states, tcp_path, args.width, args.height)
+            used = f"mujoco ({os.environ.get('MUJOCO_GL', 'default GL')})"
+        except Exception as e:  # noqa: BLE001 - any GL start-up failure means: fall back
+            if args.renderer == "mujoco":
+                raise
+            why = f"{type(e).__name__}: {e}"
+    if frames is None:
+        frames = render_matplotlib(robot, scene, states, tcp_path, args.width, args.height)
+        used = "matplotlib"
+    render_s = time.perf_counter() - t0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_gif(frames, args.out, args.fps)
+    info = {"command": "python -m experiments.studies.video " + " ".join(sys.argv[1:] if argv is None else argv),
+            "date": time.strftime("%Y-%m-%d", time.gmtime()), "renderer": used, "fallback_reason": why or None,
+            "frames": len(frames), "fps": args.fps, "size": [args.width, args.height], "render_s": render_s,
+            "problem": f"demo shelf seed {args.seed}", "path_length_rad": res.path_length,
+            "duration_s": traj.duration, "contact": ex.contact, "tracking_error_max_rad": ex.tracking_error_max,
+            "tcp_error_max_m": ex.tcp_error_max, "bytes": args.out.stat().st_size,
+            "sampler": {"steps": cfg.steps, "cbf_last_steps": cfg.cbf_last_steps, "samples": cfg.num_samples}}
+    args.out.with_suffix(".json").write_text(json.dumps(info, indent=1))
+    print(f"{args.out}: {len(frames)} frames, renderer {used}{' (fallback: ' + why + ')' if why else ''}, "
+          f"{info['bytes'] / 1e6:.2f} MB; executed {'with' if ex.contact else 'without'} contact, tracking error "
+          f"max {ex.tracking_error_max:.4f} rad")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
