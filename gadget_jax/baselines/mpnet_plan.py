@@ -148,19 +148,7 @@ def plan_mpnet(params: Any, cfg: MPNetConfig, robot: Robot, scene: Scene, voxels
         PlanningError: the start or the goal is in collision.
     """
     t0 = time.perf_counter()
-    if robot.dof > cfg.dof:
-        raise ConfigurationError(f"{robot.name} has {robot.dof} joints but the MPNet model has {cfg.dof}")
-    validate_configs(robot, q_start, what="q_start")
-    validate_configs(robot, q_goal, what="q_goal")
-    qs, qg = np.asarray(q_start, np.float64), np.asarray(q_goal, np.float64)  # exact inputs (validate: float32)
-    if qs.shape != (robot.dof,) or qg.shape != (robot.dof,):
-        raise ConfigurationError(f"q_start and q_goal must have shape ({robot.dof},), got {qs.shape}, {qg.shape}")
-    if not resolution > 0:
-        raise ConfigurationError(f"resolution must be > 0 rad, got {resolution}")
-    n = cfg.encoder.num_points
-    if tuple(voxels.points.shape) != (n, 3) or tuple(voxels.mask.shape) != (n,):
-        raise SceneError(f"voxels: the MPNet model expects points ({n}, 3) and mask ({n},), got "
-                         f"{tuple(voxels.points.shape)} and {tuple(voxels.mask.shape)} (scene_voxels(scene, n_max={n}))")
+    qs, qg = _checked_inputs(cfg, robot, voxels, q_start, q_goal, resolution)
     chk = HostChecker(robot, scene, allowed_contacts, resolution) if checker is None else checker
     checks0 = chk.num_checks
     for what, q in (("q_start", qs), ("q_goal", qg)):
@@ -204,10 +192,39 @@ def plan_mpnet(params: Any, cfg: MPNetConfig, robot: Robot, scene: Scene, voxels
     path = grow(qs, qg, pcfg.max_steps)
     if path is None:
         return finish(None, False, "no_connection", 0)
-    path = lazy_contract(path, chk.motion_valid)
+    return finish(*_neural_replan(lazy_contract(path, chk.motion_valid), chk, grow, pcfg))
+
+
+def _checked_inputs(cfg: MPNetConfig, robot: Robot, voxels: VoxelSet, q_start, q_goal,
+                    resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """The exact (float64) start and goal of a query, after every check of `plan_mpnet`'s Raises."""
+    if robot.dof > cfg.dof:
+        raise ConfigurationError(f"{robot.name} has {robot.dof} joints but the MPNet model has {cfg.dof}")
+    validate_configs(robot, q_start, what="q_start")
+    validate_configs(robot, q_goal, what="q_goal")
+    qs, qg = np.asarray(q_start, np.float64), np.asarray(q_goal, np.float64)  # exact inputs (validate: float32)
+    if qs.shape != (robot.dof,) or qg.shape != (robot.dof,):
+        raise ConfigurationError(f"q_start and q_goal must have shape ({robot.dof},), got {qs.shape}, {qg.shape}")
+    if not resolution > 0:
+        raise ConfigurationError(f"resolution must be > 0 rad, got {resolution}")
+    n = cfg.encoder.num_points
+    if tuple(voxels.points.shape) != (n, 3) or tuple(voxels.mask.shape) != (n,):
+        raise SceneError(f"voxels: the MPNet model expects points ({n}, 3) and mask ({n},), got "
+                         f"{tuple(voxels.points.shape)} and {tuple(voxels.mask.shape)} (scene_voxels(scene, n_max={n}))")
+    return qs, qg
+
+
+def _neural_replan(path: list[np.ndarray], chk: HostChecker, grow, pcfg: MPNetPlannerConfig
+                   ) -> tuple[list[np.ndarray], bool, str, int]:
+    """Replanning: while the path collides, keep its free states and regrow each colliding segment between
+    them with the network (`grow`), up to `pcfg.max_replans` times.
+
+    Returns:
+        (path, success, status, replans) for `MPNetPlan`.
+    """
     for replans in range(pcfg.max_replans + 1):
         if chk.path_valid(path):
-            return finish(path, True, "success", replans)
+            return path, True, "success", replans
         if replans == pcfg.max_replans:
             break
         free = [path[0]] + [q for q in path[1:-1] if chk.is_valid(q)] + [path[-1]]
@@ -216,4 +233,4 @@ def plan_mpnet(params: Any, cfg: MPNetConfig, robot: Robot, scene: Scene, voxels
             seg = None if chk.motion_valid(a, b) else grow(a, b, pcfg.replan_steps)
             new += [b] if seg is None else seg[1:]
         path = lazy_contract(new, chk.motion_valid)
-    return finish(path, False, "infeasible", pcfg.max_replans)
+    return path, False, "infeasible", pcfg.max_replans

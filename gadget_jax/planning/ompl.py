@@ -94,12 +94,7 @@ def plan_ompl(robot: Robot, scene: Scene | None, q_start, q_goal, planner: str =
         raise ConfigurationError(f"unknown planner {planner!r}; allowed: {PLANNERS}")
     if not (time_limit > 0):
         raise ConfigurationError(f"time_limit must be > 0 s, got {time_limit}")
-    validate_configs(robot, q_start, what="q_start")
-    validate_configs(robot, q_goal, what="q_goal")
-    # the caller's values, not validate_configs' float32 copies: the path ends exactly at them
-    qs, qg = np.asarray(q_start, np.float64), np.asarray(q_goal, np.float64)
-    if qs.shape != (robot.dof,) or qg.shape != (robot.dof,):
-        raise ConfigurationError(f"q_start and q_goal must have shape ({robot.dof},), got {qs.shape}, {qg.shape}")
+    qs, qg = _validated_ends(robot, q_start, q_goal)
     if checker is None:
         if not isinstance(scene, Scene):
             raise ConfigurationError(f"plan_ompl: scene must be a Scene when no checker is given, got {type(scene).__name__}")
@@ -112,7 +107,31 @@ def plan_ompl(robot: Robot, scene: Scene | None, q_start, q_goal, planner: str =
         if seed is not None:
             ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
         _OMPL_RNG_DRAWN.append(True)
+    ss = _simple_setup(robot, checker, qs, qg, planner)
+    checks0 = checker.num_checks
+    t0 = time.perf_counter()
+    status = ss.solve(float(time_limit))
+    solve_time = time.perf_counter() - t0
+    exact = ss.haveExactSolutionPath()
+    path, simplify_s = _solution(ss, robot.dof, qs, qg, simplify, simplify_time) if exact else (None, 0.0)
+    return PlanResult(success=bool(exact), path=path, status=str(status), planner=planner, solve_time=solve_time,
+                      simplify_time=simplify_s, num_checks=checker.num_checks - checks0,
+                      path_length=path_length(path) if path is not None else float("nan"))
 
+
+def _validated_ends(robot: Robot, q_start, q_goal) -> tuple[np.ndarray, np.ndarray]:
+    """The caller's start and goal as float64 (dof,) arrays, validated (shape, finite, limits)."""
+    validate_configs(robot, q_start, what="q_start")
+    validate_configs(robot, q_goal, what="q_goal")
+    # the caller's values, not validate_configs' float32 copies: the path ends exactly at them
+    qs, qg = np.asarray(q_start, np.float64), np.asarray(q_goal, np.float64)
+    if qs.shape != (robot.dof,) or qg.shape != (robot.dof,):
+        raise ConfigurationError(f"q_start and q_goal must have shape ({robot.dof},), got {qs.shape}, {qg.shape}")
+    return qs, qg
+
+
+def _simple_setup(robot: Robot, checker: HostChecker, qs: np.ndarray, qg: np.ndarray, planner: str) -> og.SimpleSetup:
+    """OMPL's problem: the joint box, the checker as state and motion validator, the ends, the planner."""
     dof = robot.dof
     space = ob.RealVectorStateSpace(dof)
     bounds = ob.RealVectorBounds(dof)
@@ -135,26 +154,22 @@ def plan_ompl(robot: Robot, scene: Scene | None, q_start, q_goal, planner: str =
         goal[j] = float(qg_in[j])
     ss.setStartAndGoalStates(start, goal)
     ss.setPlanner(og.RRTConnect(si) if planner == "rrtconnect" else og.BITstar(si))
+    return ss
 
-    checks0 = checker.num_checks
-    t0 = time.perf_counter()
-    status = ss.solve(float(time_limit))
-    solve_time = time.perf_counter() - t0
-    exact = ss.haveExactSolutionPath()
+
+def _solution(ss: og.SimpleSetup, dof: int, qs: np.ndarray, qg: np.ndarray, simplify: bool,
+              simplify_time: float | None) -> tuple[np.ndarray, float]:
+    """The exact solution path (K, dof) with the exact ends, simplified if asked, and the simplifier's time, s."""
     simplify_s = 0.0
-    path = None
-    if exact:
-        if simplify:
-            t1 = time.perf_counter()
-            # OMPL: a duration of 0 means simplifyMax (no time limit)
-            ss.simplifySolution(0.0 if simplify_time is None else float(simplify_time))
-            simplify_s = time.perf_counter() - t1
-        p = ss.getSolutionPath()
-        path = np.array([[p.getState(k)[j] for j in range(dof)] for k in range(p.getStateCount())])
-        path[0], path[-1] = qs, qg  # exact ends (OMPL copies them; this guards rounding)
-    return PlanResult(success=bool(exact), path=path, status=str(status), planner=planner, solve_time=solve_time,
-                      simplify_time=simplify_s, num_checks=checker.num_checks - checks0,
-                      path_length=path_length(path) if path is not None else float("nan"))
+    if simplify:
+        t1 = time.perf_counter()
+        # OMPL: a duration of 0 means simplifyMax (no time limit)
+        ss.simplifySolution(0.0 if simplify_time is None else float(simplify_time))
+        simplify_s = time.perf_counter() - t1
+    p = ss.getSolutionPath()
+    path = np.array([[p.getState(k)[j] for j in range(dof)] for k in range(p.getStateCount())])
+    path[0], path[-1] = qs, qg  # exact ends (OMPL copies them; this guards rounding)
+    return path, simplify_s
 
 
 def resample_path(path: np.ndarray, num_waypoints: int) -> np.ndarray:

@@ -1,0 +1,204 @@
+"""The stages of `plan`, each a function of the validated `Query`:
+
+``ends`` (start and goal validity, IK for a goal pose) -> ``encoder_input`` (voxels) -> ``sample``
+(diffusion, with the device check of every sample) -> ``finish_diffusion`` (the valid samples, shortest
+first: shortcut and the host's strict check) -> ``recover`` (repair the best samples, then RRTConnect,
+within the time budget). Each stage adds its wall time to the query's ``timings``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from gadget_jax.check.host import HostChecker
+from gadget_jax.perception.voxels import VoxelSet, scene_voxels
+from gadget_jax.planning import recovery as recovery_stages
+from gadget_jax.planning.query import Query, solve_goal_pose
+from gadget_jax.planning.result import GadgetPlan, PlanStatus
+from gadget_jax.sampling.reverse import SampleResult, sample_paths
+
+Outcome = Callable[..., GadgetPlan]  # `result.outcome` with the query's clock, timings, checker and start bound
+
+
+def new_timings(recover: bool) -> dict[str, float]:
+    """The stage timings of a query, s, all 0 until the stage runs."""
+    timings = {"ends_s": 0.0, "ik_s": 0.0, "voxelize_s": 0.0, "sample_s": 0.0, "check_s": 0.0}
+    if recover:
+        timings |= {"repair_s": 0.0, "fallback_s": 0.0, "shortcut_s": 0.0}
+    return timings
+
+
+def rng_for(key: jax.Array) -> np.random.Generator:
+    """A numpy generator for the host-side stages, derived from the query's key."""
+    return np.random.default_rng(recovery_stages.seed_from(np.asarray(jax.random.key_data(key))))
+
+
+def ends(query: Query, is_valid, timings: dict[str, float], t_checker: float
+         ) -> tuple[jax.Array, np.ndarray | None, tuple[PlanStatus, str] | None]:
+    """Check the start and a joint goal, or solve a goal pose by IK (seeded by the start, q_home, then random).
+
+    Args:
+        t_checker: when the building of the ends' checker began (its time counts as ``ends_s``).
+
+    Returns:
+        (the key left for sampling, the joint goal or None, None or the failing status and its message).
+    """
+    qs, qg, key = query.q_start, query.q_goal, query.key
+    start_ok, goal_ok = is_valid(qs), qg is None or is_valid(qg)
+    timings["ends_s"] = time.perf_counter() - t_checker
+    if not start_ok:
+        return key, qg, (PlanStatus.START_IN_COLLISION, "the start configuration is in collision")
+    if query.pose is not None:
+        t = time.perf_counter()
+        key, ik_key = jax.random.split(key)
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(ik_key)).astype(np.uint32))
+        qg = solve_goal_pose(query.robot, query.pose[0], query.pose[1], is_valid, [qs, np.asarray(query.robot.q_home)],
+                             rng, query.ik_restarts)
+        timings["ik_s"] = time.perf_counter() - t
+        if qg is None:
+            return key, None, (PlanStatus.GOAL_UNREACHABLE, f"no collision-free IK solution for the goal pose in "
+                                                            f"{query.ik_restarts} attempts")
+    elif not goal_ok:
+        return key, qg, (PlanStatus.GOAL_IN_COLLISION, "the goal configuration is in collision")
+    return key, qg, None
+
+
+def encoder_input(query: Query, num_points: int, timings: dict[str, float]) -> VoxelSet:
+    """The voxels the encoder and the CBF see: the given `VoxelSet`, the given `voxels=`, or the scene's."""
+    t = time.perf_counter()
+    if not query.is_scene:
+        voxels = query.obstacles
+    elif query.voxels is None:
+        voxels = scene_voxels(query.obstacles, n_max=num_points)
+    else:
+        voxels = query.voxels
+    timings["voxelize_s"] = time.perf_counter() - t
+    return voxels
+
+
+def sample(query: Query, params, voxels: VoxelSet, q_goal: np.ndarray, key: jax.Array,
+           timings: dict[str, float]) -> SampleResult:
+    """The diffusion samples, each checked (`sample_paths`)."""
+    res = sample_paths(params, query.robot, voxels, query.q_start, q_goal, key, query.cfg, query.guide,
+                       scene=query.obstacles if query.is_scene else None, allowed_contacts=query.allowed_contacts,
+                       resolution=query.resolution, check=query.check)
+    timings["sample_s"], timings["check_s"] = res.timings.sample_s, res.timings.check_s
+    return res
+
+
+def valid_message(res: SampleResult) -> str:
+    msg = f"{int(res.valid.sum())} of {len(res.valid)} samples valid"
+    if res.unverified is not None and res.unverified.any():
+        msg = (f"{int(res.valid.sum())} of {len(res.valid)} samples verified valid "
+               f"({int(res.unverified.sum())} longer ones left unchecked)")
+    return msg
+
+
+def shortcut_checker(query: Query) -> HostChecker | None:
+    """The checker that judges shortcuts: the robot's spheres grown by `shortcut_margin`, and no allowed
+    contacts (a shortcut may not pass through the object a grasp goal touches; the path's own approach
+    to it is kept). None: the host checker itself."""
+    rc = query.recovery
+    if rc.shortcut_margin == 0.0 and not query.allowed_contacts:
+        return None
+    return recovery_stages.margin_checker(query.robot, query.obstacles, (), query.resolution, rc.shortcut_margin)
+
+
+def keep_checker(query: Query, hc: HostChecker, q_goal: np.ndarray) -> HostChecker:
+    """The checker of the repair and fallback stages: the robot's spheres grown by `recovery.KEEP_MARGIN`
+    (allowed contacts kept), where the start and goal are valid under it; else `hc`."""
+    keep = recovery_stages.margin_checker(query.robot, query.obstacles, query.allowed_contacts, query.resolution,
+                                          recovery_stages.KEEP_MARGIN)
+    return keep if keep.is_valid(query.q_start) and keep.is_valid(q_goal) else hc
+
+
+def plan_checker(query: Query) -> HostChecker | None:
+    """The checker RRTConnect plans with in the repair and fallback stages: spheres grown by `plan_margin`."""
+    if query.recovery.plan_margin == 0.0:
+        return None
+    return recovery_stages.margin_checker(query.robot, query.obstacles, query.allowed_contacts, query.resolution,
+                                          query.recovery.plan_margin)
+
+
+def finish_diffusion(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray, key: jax.Array,
+                     timings: dict[str, float]) -> tuple[np.ndarray, int] | None:
+    """The first valid sample, shortest first, whose shortcut path passes the host's strict check.
+
+    The host check has the last word: a sample the sampler's float32 check passed at a hair's breadth may
+    fail it, and then the next one is tried. A shortcut or re-laid path must clear the obstacles by
+    `recovery.KEEP_MARGIN` at the host's states and pass the strict check (`HostChecker.path_valid_strict`:
+    also `check_paths`' states; tabletop 84 of results/everyday/test_cpu failed a check of the returned path
+    by a hair before 672dcaf); else the sample goes out as sampled, if it passes the strict check itself.
+
+    Returns:
+        (the path, the index of its sample), or None when no valid sample passes.
+    """
+    t = time.perf_counter()
+    keep = keep_checker(query, hc, q_goal)
+    shortcut = shortcut_checker(query)
+    for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
+        path = recovery_stages.finish_path(keep, res.paths[i], res.paths.shape[1], rng_for(key), query.recovery,
+                                           shortcut)
+        if path is None and hc.path_valid_strict(res.paths[i]):
+            path = np.asarray(res.paths[i], np.float64)
+        if path is not None:
+            timings["shortcut_s"] = time.perf_counter() - t
+            return path, int(i)
+    timings["shortcut_s"] = time.perf_counter() - t
+    return None
+
+
+def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray, key: jax.Array,
+            timings: dict[str, float], done: Outcome, none_valid: str) -> GadgetPlan:
+    """The recovery stages after no sample was kept: repair, then the RRTConnect fallback (both judged by
+    `keep_checker`: `hc` with `recovery.KEEP_MARGIN`), then shortcut and the final check (`hc`)."""
+    rcfg, deadline = query.recovery, query.deadline
+    keep = keep_checker(query, hc, q_goal)
+    seed = recovery_stages.seed_from(np.asarray(jax.random.key_data(key)))
+    num_wp = res.paths.shape[1]
+    wide = plan_checker(query)
+    path, source, notes = None, None, []
+
+    def finish(path: np.ndarray) -> np.ndarray | None:
+        """The shortcut, laid-out path under `hc`'s strict check (`finish_path`), timed as the shortcut stage."""
+        t = time.perf_counter()
+        out = recovery_stages.finish_path(hc, path, num_wp, np.random.default_rng(seed), rcfg, shortcut_checker(query))
+        timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + time.perf_counter() - t
+        return out
+
+    t = time.perf_counter()
+    ranked = recovery_stages.rank_for_repair(keep, res.paths, res.collision_intensity, rcfg)
+    for n, (i, stretches) in enumerate(ranked):
+        if recovery_stages.remaining(deadline) <= 0:
+            break
+        path = recovery_stages.repair(keep, res.paths[i], stretches, deadline, rcfg, seed + 101 * n, wide)
+        if path is not None:
+            source = "repaired"
+            notes.append(f"sample {i} repaired ({len(stretches)} colliding stretch{'es' if len(stretches) > 1 else ''})")
+            break
+    timings["repair_s"] = time.perf_counter() - t
+    # repair and fallback keep KEEP_MARGIN at `keep`'s states; the final check adds `check_paths`' states, which
+    # such a path can fail only where `keep` fell back to `hc` (ends within the margin): then the next stage runs
+    finished = None if path is None else finish(path)
+    if path is not None and finished is None:
+        notes.append("the repaired path failed the final check at check_paths' states")
+    if finished is None:
+        if path is None:
+            notes.append(f"repair failed on {len(ranked)} sample(s)" if ranked else "no sample fit for repair")
+        t = time.perf_counter()
+        left = recovery_stages.remaining(deadline)
+        path = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide)
+        timings["fallback_s"] = time.perf_counter() - t
+        finished = None if path is None else finish(path)
+        if finished is None:
+            why = ("RRTConnect found no path" if path is None else
+                   "RRTConnect's path failed the final check at check_paths' states")
+            return done(PlanStatus.NO_VALID_SAMPLE, f"{none_valid}; {'; '.join(notes)}; {why} in the "
+                                                    f"{left:.2f} s left of the time budget", q_goal, res)
+        source = "fallback"
+        notes.append("RRTConnect fallback")
+    return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), q_goal, res, finished, source)
