@@ -51,7 +51,11 @@ train: $(STAMP)
 # the paper's learned baselines (MPNet, DP3; docs/baselines.md) on $(DATA), one after the other, each resuming from
 # runs/<model>_$(BASELINE_PRESET); BASELINE_PRESET=full is the GPU configuration
 BASELINE_PRESET ?= small
-.PHONY: train-baselines
+.PHONY: train-baselines baseline-checkpoints
+# the committed MPNet and DP3 weights are held by a commit, not the tree (docs/results.md); this restores them
+baseline-checkpoints:
+	git archive f881af6 checkpoints/mpnet_panda/checkpoints checkpoints/dp3_panda/checkpoints | tar x
+
 train-baselines: $(STAMP)
 	$(PY) -m experiments.train --model mpnet --data $(DATA) --out runs/mpnet_$(BASELINE_PRESET) --preset $(BASELINE_PRESET)
 	$(PY) -m experiments.train --model dp3 --data $(DATA) --out runs/dp3_$(BASELINE_PRESET) --preset $(BASELINE_PRESET)

@@ -7,7 +7,8 @@ pipeline.
 For every ``summary_<robot>.json`` under the folder (any depth; `experiments.eval` writes one per robot
 beside the ``<robot>_<env>/`` record folders) and every ``<method>.jsonl`` of its environments, each
 record with ``success`` true is audited on the path the method returned (the sidecar
-``<method>.paths.npz``, `experiments.evaluation.records`):
+``<method>.paths.npz``, `experiments.evaluation.records`, or its sealed copy at the commit
+results/SEALED.json names):
 
 * its first and last waypoints are the problem's start and goal (within `END_TOL` rad),
 * every waypoint lies within the joint limits (the sampler's 1e-6 rad tolerance),

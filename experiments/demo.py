@@ -13,7 +13,7 @@ Steps: on an accelerator the recommended sampler (`SamplerConfig.recommended`: K
 CBF at the last 10 with 3 iterations each, ~0.15 s a query on an H100); on a CPU, unless --num-steps
 is given, `CPU_STEPS` respaced steps with CBF at the last `CPU_CBF_STEPS` (3 iterations each): about
 1.8 s a query on this project's 2-core CPU (README, Demo), where the recommended one takes ~10-30 s
-(the T column of results/archive/sweep_cpu_val50/sweep.md).
+(the T column of results/archive/sweep_cpu_val50/sweep.md at commit f881af6).
 """
 
 from __future__ import annotations

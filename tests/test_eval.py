@@ -504,3 +504,47 @@ def test_baseline_records_name_the_weights_they_ran():
     assert params_digest(a) == params_digest(b)
     b["dense"]["kernel"][1, 2] += 1e-3
     assert params_digest(a) != params_digest(b)
+
+
+def test_a_sealed_sidecar_is_read_from_its_commit(tmp_path):
+    """A sidecar that left the tree is read from the commit results/SEALED.json names; a sidecar written
+    later (a resumed run) adds to it; a seal whose commit the clone lacks is a clear error."""
+    import subprocess
+
+    from experiments.evaluation.records import paths_file, read_paths, seal_sidecars, write_paths
+
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True, text=True).stdout.strip()
+
+    git("init", "-q")
+    git("config", "user.email", "test@example.com")
+    git("config", "user.name", "test")
+    rec = tmp_path / "results" / "x" / "m.jsonl"
+    rec.parent.mkdir(parents=True)
+    rec.write_text("")
+    side = paths_file(rec)
+    paths = {0: np.arange(6, dtype=np.float32).reshape(3, 2), 5: np.ones((2, 2), np.float32)}
+    write_paths(side, paths)
+    git("add", "-A")
+    git("commit", "-qm", "records")
+    seal_sidecars(tmp_path, git("rev-parse", "HEAD"), ["results/x/m.paths.npz"])
+    side.unlink()
+    got = read_paths(side)
+    assert sorted(got) == [0, 5]
+    np.testing.assert_array_equal(got[0], paths[0])
+    write_paths(side, {7: np.zeros((2, 2), np.float32)})
+    assert sorted(read_paths(side)) == [0, 5, 7]
+    seal_sidecars(tmp_path, "0" * 40, ["results/x/m.paths.npz"])
+    with pytest.raises(GadgetError, match="sealed at commit 0000"):
+        read_paths(side)
+
+
+def test_a_baseline_without_its_weights_names_the_restore_command(tmp_path, monkeypatch):
+    """The committed MPNet / DP3 weights are held by a commit: a run that needs them says how to restore them."""
+    from experiments.evaluation import baselines as bl
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "checkpoints" / "mpnet_panda").mkdir(parents=True)
+    (tmp_path / "checkpoints" / "mpnet_panda" / "CARD.md").write_text("card")
+    with pytest.raises(CheckpointError, match=f"make baseline-checkpoints.*{bl.SEALED_WEIGHTS_COMMIT}"):
+        bl._load("mpnet", "checkpoints/mpnet_panda")

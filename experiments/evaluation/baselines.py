@@ -48,6 +48,10 @@ from gadget_jax.scene.files import Problem
 BASELINE_METHODS = ("mpnet", "dp3")
 DEFAULT_MPNET_CHECKPOINT = pathlib.Path("checkpoints/mpnet_panda")
 DEFAULT_DP3_CHECKPOINT = pathlib.Path("checkpoints/dp3_panda")
+# the committed baselines' weights are held by this commit, not the tree (their cards and curves stay): Makefile
+# target baseline-checkpoints
+SEALED_WEIGHTS_COMMIT = "f881af6"
+SEALED_WEIGHTS = (DEFAULT_MPNET_CHECKPOINT, DEFAULT_DP3_CHECKPOINT)
 # SR [%] in the GADGET paper's Table 1 (Panda; spheres / bin / shelf)
 PAPER_BASELINES = {"mpnet": {"spheres": 53.8, "bin": 38.7, "shelf": 35.1},
                    "dp3": {"spheres": 79.4, "bin": 76.3, "shelf": 67.8}}
@@ -56,6 +60,10 @@ PAPER_BASELINES = {"mpnet": {"spheres": 53.8, "bin": 38.7, "shelf": 35.1},
 def _load(method: str, path: str) -> tuple[Any, Any, pathlib.Path, int]:
     from gadget_jax.model.checkpoint import resolve
 
+    if pathlib.Path(path) in SEALED_WEIGHTS and not (pathlib.Path(path) / "checkpoints").is_dir():
+        raise CheckpointError(f"--method {method}: the weights of {path} are not in the tree (the tree must fit a "
+                              f"device call; docs/results.md): `make baseline-checkpoints` restores them from commit "
+                              f"{SEALED_WEIGHTS_COMMIT}, or train them with `make train-baselines`.")
     if not pathlib.Path(path).is_dir():
         raise CheckpointError(f"--method {method} needs a checkpoint at {path}, which does not exist. Train it with "
                               f"`python -m experiments.train --model {method} --data data/train --out {path} "

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+import io
 import json
 import os
 import pathlib
+import subprocess
 from typing import Any
 
 import numpy as np
@@ -21,7 +23,7 @@ def read_records(path: pathlib.Path, repair: bool = False) -> list[dict[str, Any
 
     Args:
         path: the file (missing = no records); a name ending in ``.gz`` is a gzip-compressed archive of
-            one (records moved aside by ``--restart-stale``, ``results/archive``), read but never written.
+            one (records moved aside by ``--restart-stale``, packed record files), read but never written.
         repair: also fix the file for appending: cut a torn last line off, or end a complete last
             record that lacks its newline.
 
@@ -94,7 +96,7 @@ def legacy_config_id(config: dict[str, Any]) -> str:
 
 def record_file(out_dir: pathlib.Path, method: str) -> pathlib.Path:
     """A method's record file in a folder: ``<method>.jsonl``, or its packed form ``<method>.jsonl.gz``
-    where only that exists (`pack_records`; ``results/archive``)."""
+    where only that exists (`pack_records`)."""
     path = out_dir / f"{method}.jsonl"
     archived = out_dir / f"{method}.jsonl.gz"
     return archived if not path.exists() and archived.exists() else path
@@ -170,18 +172,64 @@ def paths_file(records_path: pathlib.Path) -> pathlib.Path:
 
 
 def read_paths(path: pathlib.Path) -> dict[int, np.ndarray]:
-    """The paths of a sidecar by problem index (a missing file: none).
+    """The paths of a sidecar by problem index: the sealed copy (`sealed_paths`) updated by the file in the
+    tree (a missing file and no seal: none).
 
     Raises:
-        GadgetError: a file that is not a readable npz of ``i<index>`` arrays.
+        GadgetError: a file that is not a readable npz of ``i<index>`` arrays, or a sealed sidecar whose
+            commit this clone cannot read.
     """
+    out = sealed_paths(path)
     if not path.exists():
-        return {}
+        return out
     try:
         with np.load(path) as z:
-            return {int(k[1:]): np.asarray(z[k]) for k in z.files}
+            return out | {int(k[1:]): np.asarray(z[k]) for k in z.files}
     except (OSError, ValueError, KeyError) as e:
         raise GadgetError(f"{path}: not a path sidecar (npz of i<index> arrays): {e}") from e
+
+
+# Sealed sidecars: the path sidecars of finished record sets leave the tree (they are audit evidence only, and
+# the tree must fit beside the wheels on a device machine); results/SEALED.json names the commit that holds
+# each, and `read_paths` reads them from there with `git show`.
+SEAL_MANIFEST = pathlib.Path("results") / "SEALED.json"
+
+
+def _repository_root(path: pathlib.Path) -> pathlib.Path | None:
+    for d in path.resolve().parents:
+        if (d / ".git").exists():
+            return d
+    return None
+
+
+def sealed_paths(path: pathlib.Path) -> dict[int, np.ndarray]:
+    """The paths of a sidecar sealed at a commit (results/SEALED.json of the repository the path lies in):
+    the latest seal that lists it; none when the path is outside a repository or not sealed."""
+    root = _repository_root(path)
+    if root is None or not (root / SEAL_MANIFEST).exists():
+        return {}
+    rel = path.resolve().relative_to(root).as_posix()
+    seals = json.loads((root / SEAL_MANIFEST).read_text())["seals"]
+    commit = next((s["commit"] for s in reversed(seals) if rel in s["files"]), None)
+    if commit is None:
+        return {}
+    try:
+        blob = subprocess.run(["git", "-C", str(root), "show", f"{commit}:{rel}"], capture_output=True,
+                              check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise GadgetError(f"{rel}: sealed at commit {commit} ({SEAL_MANIFEST}), which this clone cannot read "
+                          f"(a shallow clone? `git fetch --unshallow`): {e}") from e
+    with np.load(io.BytesIO(blob)) as z:
+        return {int(k[1:]): np.asarray(z[k]) for k in z.files}
+
+
+def seal_sidecars(root: pathlib.Path, commit: str, files: list[str]) -> None:
+    """Add a seal to results/SEALED.json: `files` (paths relative to `root`) are read from `commit` from now on."""
+    manifest = root / SEAL_MANIFEST
+    seals = json.loads(manifest.read_text())["seals"] if manifest.exists() else []
+    seals.append({"commit": commit, "files": sorted(files)})
+    manifest.write_text(json.dumps({"about": "path sidecars held by a commit, read by experiments.evaluation.records."
+                                              "read_paths (git show COMMIT:FILE)", "seals": seals}, indent=1) + "\n")
 
 
 def write_paths(path: pathlib.Path, paths: dict[int, np.ndarray]) -> None:
