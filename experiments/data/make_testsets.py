@@ -79,7 +79,7 @@ TEST_SETS: dict[str, TestSet] = {s.name: s for s in (
     TestSet("gen3_7dof", "spheres", 3_000_000),
     TestSet("gen3_6dof", "spheres", 4_000_000),
     TestSet("ur5", "spheres", 5_000_000),
-    # the task families (grasp goals, issue 19): 16,000,000-19,999,999 and 30,000,000+ (the validation
+    # the task families (grasp goals): 16,000,000-19,999,999 and 30,000,000+ (the validation
     # sets hold 20,000,000-29,999,999)
     TestSet("panda", "tabletop", 6_000_000),
     TestSet("panda", "tabletop_under", 7_000_000),

@@ -15,7 +15,7 @@ from gadget_jax.scene.files import Problem
 from gadget_jax.scene.generate import GraspTarget
 from gadget_jax.scene.primitives import Scene
 
-MIN_SEPARATION = 1.5  # rad, L2 distance between start and goal (issue: ">= 1.5 rad apart")
+MIN_SEPARATION = 1.5  # rad, L2 distance between start and goal (the benchmark's rule: start and goal >= 1.5 rad apart)
 START_KINDS = ("random", "ready", "mixed")
 READY_NOISE = 0.15  # rad, a ready-like start is q_home + uniform(-this, this) per joint (then verified valid)
 READY_TRIES = 200  # noise draws before a ready-like start gives up (and the problem draws a new goal)

@@ -66,7 +66,7 @@ from gadget_jax.scene.arrays import quat_to_mat_np
 from gadget_jax.scene.primitives import Box, Cylinder, Obstacle, Scene, Sphere
 
 FAMILIES = ("spheres", "bin", "shelf")  # the paper-style families (Table 1)
-TASK_FAMILIES = ("tabletop", "tabletop_under", "crate", "cage", "bookshelf")  # grasp goals (issue 19)
+TASK_FAMILIES = ("tabletop", "tabletop_under", "crate", "cage", "bookshelf")  # grasp goals (docs/families.md)
 ALL_FAMILIES = FAMILIES + TASK_FAMILIES
 # fixed forever: changing one changes every scene of that family
 _FAMILY_TAGS = {"spheres": 1, "bin": 2, "shelf": 3, "tabletop": 4, "tabletop_under": 5, "crate": 6, "cage": 7,
@@ -109,7 +109,7 @@ SHELF_BASE_Z = (-0.3, 0.3)  # m, height of the shelf's underside (floor-standing
 REGION_MARGIN = 0.02  # m, goal regions stay this far inside the free interior they describe
 _MAX_TRIES = 10_000
 
-# ---- task families (issue 19): grasp goals on everyday structures --------------------------------
+# ---- task families: grasp goals on everyday structures --------------------------------
 # shared by every task family
 FLOOR_Z = -0.30  # m, the floor that legs, posts and stands rest on (the voxel grid starts at -0.315)
 GRID_HALF = 1.0  # m, every obstacle corner stays within |x|, |y| <= this (the voxel grid spans 1.035)
