@@ -19,6 +19,7 @@ gets.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import pathlib
 from typing import TYPE_CHECKING
@@ -116,11 +117,33 @@ class VoxelSet:
     mask: jax.Array
     voxel_size: float = struct.field(pytree_node=False, default=0.03)
 
+    def __post_init__(self):
+        size = self.voxel_size
+        if not (isinstance(size, int | float | np.floating) and math.isfinite(size) and size > 0):
+            raise SceneError(f"VoxelSet: voxel_size must be a finite edge length > 0 m, got {size!r}")
+
     @staticmethod
     def empty(n_max: int = DEFAULT_N_MAX, voxel_size: float = 0.03) -> VoxelSet:
         """A set with no voxels (all mask False): a valid input meaning "nothing seen"."""
         return VoxelSet(points=jnp.zeros((n_max, 3), jnp.float32), mask=jnp.zeros((n_max,), bool),
                         voxel_size=float(voxel_size))
+
+
+def check_voxel_set(voxels: VoxelSet, what: str = "voxels") -> None:
+    """A `VoxelSet` that can be planned on: points (N, 3), mask (N,), every unmasked point finite.
+
+    Raises:
+        SceneError: what is wrong, and what is allowed.
+    """
+    points, mask = np.asarray(voxels.points), np.asarray(voxels.mask)
+    if points.ndim != 2 or points.shape[1] != 3 or mask.shape != (points.shape[0],):
+        raise SceneError(f"{what}: a VoxelSet needs points (N, 3) and mask (N,), got points {points.shape} and "
+                         f"mask {mask.shape}")
+    if mask.dtype != np.bool_:
+        raise SceneError(f"{what}: the VoxelSet mask must be bool (True = a real voxel), got {mask.dtype}")
+    bad = int(np.sum(~np.all(np.isfinite(points[mask]), axis=1)))
+    if bad:
+        raise SceneError(f"{what}: {bad} voxel point(s) are not finite (NaN or inf); drop them before packing")
 
 
 def _part1by2(x: np.ndarray) -> np.ndarray:
@@ -494,6 +517,9 @@ def voxels_from_mesh(path: str | os.PathLike | trimesh.Trimesh, grid: VoxelGrid 
 # Point clouds
 
 
+MAX_OUT_OF_BOUNDS = 0.5  # share of a cloud's finite points that may fall outside the grid (voxels_from_points)
+
+
 @dataclasses.dataclass(frozen=True)
 class PointStats:
     """What happened to the points of a cloud.
@@ -536,7 +562,8 @@ def point_counts(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID) -> tuple[np
 
 
 def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max: int = DEFAULT_N_MAX,
-                       transform: np.ndarray | None = None, min_points: int = 1) -> tuple[VoxelSet, PointStats]:
+                       transform: np.ndarray | None = None, min_points: int = 1,
+                       max_out_of_bounds: float = MAX_OUT_OF_BOUNDS) -> tuple[VoxelSet, PointStats]:
     """Occupied voxels of a point cloud (e.g. from a real RGB-D camera) as a `VoxelSet`.
 
     Points with a NaN or inf coordinate, and points outside the grid, are dropped and counted in
@@ -548,6 +575,11 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
         n_max: `VoxelSet` capacity.
         transform: (4, 4) base-from-cloud transform (e.g. the camera pose); identity if None.
         min_points: points a voxel needs to count as occupied (> 1 rejects isolated outliers).
+        max_out_of_bounds: the largest share of the finite points that may fall outside the grid (a cloud
+            mostly outside it is surely in the wrong units or frame, and would plan as an empty scene).
+
+    Raises:
+        SceneError: a malformed cloud or transform, or more than `max_out_of_bounds` of it outside the grid.
     """
     p = np.asarray(points, np.float64)
     if p.size == 0:
@@ -560,6 +592,15 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
             raise SceneError(f"voxels_from_points: transform must be a finite (4, 4) matrix, got shape {t.shape}")
         p = p @ t[:3, :3].T + t[:3, 3]
     counts, num_nan, num_out = point_counts(p, grid)
+    num_finite = len(p) - num_nan
+    if num_finite and num_out > max_out_of_bounds * num_finite:
+        finite = p[np.all(np.isfinite(p), axis=1)]
+        lo, hi = finite.min(axis=0), finite.max(axis=0)
+        hint = " (millimetres? divide by 1000)" if np.max(np.abs(finite)) > 20.0 else " (another frame? pass transform=)"
+        raise SceneError(f"voxels_from_points: {num_out} of {num_finite} finite points lie outside the grid "
+                         f"{list(grid.lo)}..{list(grid.hi)} m{hint}; the cloud spans "
+                         f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}. Raise max_out_of_bounds "
+                         f"(now {max_out_of_bounds}) to accept it.")
     occ = counts >= max(1, min_points)
     vs = occupancy_to_voxel_set(occ, grid, n_max)
     num_vox = int(occ.sum())

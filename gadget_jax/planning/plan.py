@@ -26,6 +26,7 @@ import time
 import jax
 
 from gadget_jax.check.device import DEFAULT_RESOLUTION
+from gadget_jax.errors import ConfigurationError
 from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
 from gadget_jax.perception.voxels import VoxelSet
@@ -109,6 +110,8 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
         ConfigurationError, SceneError: malformed input (module docstring).
     """
     t0 = time.perf_counter()
+    if not isinstance(model, GadgetModel):
+        raise ConfigurationError(f"plan: model must be a GadgetModel (gj.load_model(path)), got {type(model).__name__}")
     query = prepare_query(robot, scene_or_voxels, q_start, q_goal, goal_pose, model_cfg=model.cfg, cfg=cfg,
                           guide=guide, key=key, allowed_contacts=allowed_contacts, resolution=resolution,
                           ik_restarts=ik_restarts, voxels=voxels, check=check, recover=recover,

@@ -18,7 +18,7 @@ from gadget_jax.check.samples import CHECK_MODES
 from gadget_jax.check.voxels import check_paths_voxels
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.model.config import ModelConfig, diff_configs
-from gadget_jax.perception.voxels import VoxelSet
+from gadget_jax.perception.voxels import VoxelSet, check_voxel_set
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.robot.arm import Robot, validate_configs
 from gadget_jax.robot.ik import solve_ik
@@ -26,6 +26,9 @@ from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.reverse import SamplerConfig, resolve_guide
 from gadget_jax.scene.arrays import quat_to_mat_np
 from gadget_jax.scene.primitives import Scene
+
+MIN_RESOLUTION = 1e-3  # rad: the audit's step; finer checks cost 10x the states and had not returned after 30 s
+MAX_RESOLUTION = math.pi  # rad: no joint step between checked states is meaningful beyond half a turn
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +74,8 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     Raises:
         ConfigurationError: any malformed argument, before any work is done.
     """
+    if not isinstance(robot, Robot):
+        raise ConfigurationError(f"plan: robot must be a Robot (gj.load_robot('panda')), got {type(robot).__name__}")
     cfg = SamplerConfig.recommended(model_cfg) if cfg is None else cfg
     if cfg.model != model_cfg:
         raise ConfigurationError("plan: cfg.model differs from model.cfg: " + "; ".join(diff_configs(cfg.model, model_cfg)))
@@ -89,6 +94,16 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     if robot.dof > model_cfg.denoiser.dof:
         raise ConfigurationError(f"{robot.name} has {robot.dof} joints but the model ({model_cfg.robot}) has "
                                  f"{model_cfg.denoiser.dof}: robots with more joints than the model are not supported")
+    if not (isinstance(resolution, int | float) and math.isfinite(resolution)
+            and MIN_RESOLUTION <= resolution <= MAX_RESOLUTION):
+        raise ConfigurationError(f"plan: resolution must be a joint step in [{MIN_RESOLUTION}, {MAX_RESOLUTION}] rad, "
+                                 f"got {resolution!r}")
+    if isinstance(scene_or_voxels, VoxelSet):
+        check_voxel_set(scene_or_voxels, "scene_or_voxels")
+    if voxels is not None:
+        if not isinstance(voxels, VoxelSet):
+            raise ConfigurationError(f"plan: voxels must be a VoxelSet or None, got {type(voxels).__name__}")
+        check_voxel_set(voxels, "voxels")
     qs = _joint_vector(robot, q_start, "q_start")
     qg = None if q_goal is None else _joint_vector(robot, q_goal, "q_goal")
     pose = parse_goal_pose(goal_pose) if goal_pose is not None else None
@@ -97,10 +112,40 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
         raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
     if voxels is not None and not is_scene:
         raise ConfigurationError("plan: voxels= goes with a Scene; pass a VoxelSet as scene_or_voxels alone")
+    if is_scene:
+        _check_allowed_contacts(robot, scene_or_voxels, allowed_contacts)
     return Query(robot=robot, obstacles=scene_or_voxels, q_start=qs, q_goal=qg, pose=pose, voxels=voxels,
                  allowed_contacts=allowed_contacts, resolution=resolution, cfg=cfg, guide=guide,
-                 key=jax.random.key(0) if key is None else key, check=check, recover=recover, recovery=rcfg,
+                 key=_prng_key(key), check=check, recover=recover, recovery=rcfg,
                  ik_restarts=ik_restarts, deadline=t0 + time_budget)
+
+
+def _prng_key(key) -> jax.Array:
+    """A typed PRNG key: None -> `jax.random.key(0)`; a legacy uint32 (2,) key is wrapped, so both kinds share
+    one compilation (a legacy key would otherwise recompile the sampler)."""
+    if key is None:
+        return jax.random.key(0)
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ():
+        return key
+    if isinstance(key, jax.Array | np.ndarray) and key.dtype == np.uint32 and key.shape == (2,):
+        return jax.random.wrap_key_data(jnp.asarray(key))
+    raise ConfigurationError(f"plan: key must be a PRNG key (jax.random.key(seed)) or None, got "
+                             f"{type(key).__name__} {getattr(key, 'dtype', '')}{getattr(key, 'shape', '')}")
+
+
+def _check_allowed_contacts(robot: Robot, scene: Scene, allowed_contacts) -> None:
+    """Every allowed contact is a (robot body, obstacle name) pair of names that exist."""
+    obstacles = scene.obstacle_names()
+    for pair in allowed_contacts:
+        if not (isinstance(pair, tuple | list) and len(pair) == 2 and all(isinstance(n, str) for n in pair)):
+            raise ConfigurationError(f"plan: allowed_contacts must be (robot body, obstacle name) pairs, got {pair!r}")
+        body, obstacle = pair
+        if body not in robot.body_names:
+            raise ConfigurationError(f"plan: allowed_contacts names robot body {body!r}, which {robot.name} does not "
+                                     f"have; its bodies: {', '.join(robot.body_names[1:])}")
+        if obstacle not in obstacles:
+            raise ConfigurationError(f"plan: allowed_contacts names obstacle {obstacle!r}, which the scene does not "
+                                     f"have; its obstacles: {', '.join(obstacles) or 'none'}")
 
 
 def parse_goal_pose(goal_pose) -> tuple[np.ndarray, np.ndarray]:

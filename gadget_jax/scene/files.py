@@ -31,6 +31,9 @@ from gadget_jax.scene.primitives import MAX_OBSTACLES, OBSTACLE_TYPES, Box, Cyli
 
 QUAT_NORMALISE_TOL = 1e-3  # |1 - ||q||| up to this is normalised silently; more is an error
 _QUAT_UNIT_TOL = 1e-12  # |1 - ||q||| up to this is float rounding: kept as is, so parse(to_dict(s)) == s
+OBSTACLE_FIELDS = {"sphere": ("type", "name", "position", "radius"),
+                   "box": ("type", "name", "position", "quaternion", "half_extents"),
+                   "cylinder": ("type", "name", "position", "quaternion", "radius", "half_length")}
 _COORD_LIMIT = 100.0  # m: positions beyond this are surely a units mistake
 
 
@@ -83,6 +86,9 @@ def parse_obstacle(d: Any, i: int = 0) -> Obstacle:
     kind = d.get("type")
     if kind not in OBSTACLE_TYPES:
         raise SceneError(f"{where}: unknown type {kind!r}; allowed: {OBSTACLE_TYPES}")
+    unknown = sorted(set(d) - set(OBSTACLE_FIELDS[kind]))
+    if unknown:  # a misspelt field would otherwise be ignored, and its default used instead of the value meant
+        raise SceneError(f"{where}: unknown field(s) {unknown} for a {kind}; allowed: {list(OBSTACLE_FIELDS[kind])}")
     name = d.get("name")
     if name is not None and (not isinstance(name, str) or not name):
         raise SceneError(f"{where}: field 'name' must be a non-empty string, got {name!r}")
@@ -104,6 +110,9 @@ def parse_obstacle(d: Any, i: int = 0) -> Obstacle:
 def parse_scene(d: Any) -> Scene:
     if not isinstance(d, dict) or "obstacles" not in d:
         raise SceneError("a scene must be a JSON object with an 'obstacles' list")
+    if set(d) != {"obstacles"}:
+        raise SceneError(f"a scene has one field, 'obstacles' (positions in metres, robot base frame); unknown: "
+                         f"{sorted(set(d) - {'obstacles'})}")
     obs = d["obstacles"]
     if not isinstance(obs, list):
         raise SceneError(f"'obstacles' must be a list, got {type(obs).__name__}")

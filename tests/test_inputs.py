@@ -1,0 +1,109 @@
+"""Inputs that could make a verdict wrong are refused where they enter, with a typed error that says what
+was wrong and what is allowed: voxel sets, point clouds in the wrong units, scene fields, and `plan`'s
+arguments (every `plan` case here is refused before any sampling)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gadget_jax.errors import ConfigurationError, SceneError
+from gadget_jax.perception.voxels import VoxelSet, check_voxel_set, voxels_from_points
+from gadget_jax.planning.plan import plan
+from gadget_jax.planning.query import MIN_RESOLUTION, _prng_key
+from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene.files import parse_scene
+from gadget_jax.scene.primitives import Scene
+
+Q_START = np.array([0.3, -0.5], np.float32)
+Q_GOAL = np.array([-1.2, 1.0], np.float32)
+
+
+@pytest.fixture(scope="module")
+def cfg(tiny_model) -> SamplerConfig:
+    return SamplerConfig(model=tiny_model.cfg, num_samples=4)
+
+
+@pytest.mark.parametrize("size", [-0.03, 0.0, float("nan"), float("inf")])
+def test_a_voxel_set_needs_a_positive_finite_voxel_size(size):
+    with pytest.raises(SceneError, match="voxel_size must be a finite edge length > 0 m"):
+        VoxelSet(points=jnp.zeros((4, 3)), mask=jnp.ones((4,), bool), voxel_size=size)
+
+
+def test_a_voxel_set_with_non_finite_or_misshapen_points_is_refused():
+    pts = np.zeros((8, 3), np.float32)
+    pts[2] = np.nan
+    with pytest.raises(SceneError, match="1 voxel point"):
+        check_voxel_set(VoxelSet(points=jnp.asarray(pts), mask=jnp.ones((8,), bool)))
+    check_voxel_set(VoxelSet(points=jnp.asarray(pts), mask=jnp.asarray(np.arange(8) != 2)))  # masked: harmless
+    with pytest.raises(SceneError, match=r"points \(N, 3\) and mask \(N,\)"):
+        check_voxel_set(VoxelSet(points=jnp.zeros((8, 2)), mask=jnp.ones((8,), bool)))
+    with pytest.raises(SceneError, match=r"points \(N, 3\) and mask \(N,\)"):
+        check_voxel_set(VoxelSet(points=jnp.zeros((8, 3)), mask=jnp.ones((7,), bool)))
+    with pytest.raises(SceneError, match="mask must be bool"):
+        check_voxel_set(VoxelSet(points=jnp.zeros((8, 3)), mask=jnp.ones((8,), jnp.float32)))
+
+
+def test_a_point_cloud_in_millimetres_is_refused_with_the_likely_mistake():
+    rng = np.random.default_rng(0)
+    metres = rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.5], (500, 3))
+    vs, stats = voxels_from_points(metres, n_max=256)
+    assert stats.num_out_of_bounds == 0 and int(np.asarray(vs.mask).sum()) > 0
+    with pytest.raises(SceneError, match=r"500 of 500 finite points lie outside the grid.*millimetres"):
+        voxels_from_points(metres * 1000.0, n_max=256)
+    # the switch accepts a cloud that is meant to be mostly outside the grid
+    _, stats = voxels_from_points(metres * 1000.0, n_max=256, max_out_of_bounds=1.0)
+    assert stats.num_out_of_bounds == 500
+
+
+def test_unknown_scene_fields_are_refused_with_the_allowed_ones():
+    box = {"type": "box", "position": [0.5, 0.0, 0.2], "quaternion": [1, 0, 0, 0], "hlaf_extents": [0.1, 0.1, 0.1]}
+    with pytest.raises(SceneError, match=r"unknown field\(s\) \['hlaf_extents'\] for a box; allowed: .*half_extents"):
+        parse_scene({"obstacles": [box]})
+    with pytest.raises(SceneError, match=r"one field, 'obstacles'.*unknown: \['units'\]"):
+        parse_scene({"obstacles": [], "units": "mm"})
+
+
+@pytest.mark.parametrize("resolution", [MIN_RESOLUTION / 10, 0.0, -0.01, float("nan"), 4.0])
+def test_plan_refuses_a_resolution_out_of_bounds(arm2, tiny_model, cfg, resolution):
+    with pytest.raises(ConfigurationError, match=r"resolution must be a joint step in \[0.001, 3.14"):
+        plan(arm2, Scene(), Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=resolution)
+
+
+def test_plan_refuses_voxels_with_nan_points(arm2, tiny_model, cfg):
+    n = tiny_model.cfg.encoder.num_points
+    pts = np.full((n, 3), 0.4, np.float32)
+    pts[:5] = np.nan
+    vox = VoxelSet(points=jnp.asarray(pts), mask=jnp.ones((n,), bool))
+    with pytest.raises(SceneError, match="5 voxel point"):
+        plan(arm2, vox, Q_START, Q_GOAL, model=tiny_model, cfg=cfg)
+
+
+def test_plan_refuses_malformed_or_unknown_allowed_contacts(arm2, one_sphere, tiny_model, cfg):
+    with pytest.raises(ConfigurationError, match=r"\(robot body, obstacle name\) pairs, got \('hand',\)"):
+        plan(arm2, one_sphere, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, allowed_contacts=(("hand",),))
+    with pytest.raises(ConfigurationError, match="robot body 'hand', which .* does not have; its bodies: "):
+        plan(arm2, one_sphere, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, allowed_contacts=(("hand", "ball"),))
+    body = arm2.body_names[-1]
+    with pytest.raises(ConfigurationError, match="obstacle 'cup', which the scene does not have; its obstacles: ball"):
+        plan(arm2, one_sphere, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, allowed_contacts=((body, "cup"),))
+
+
+def test_plan_refuses_a_robot_name_a_missing_model_and_an_integer_key(arm2, tiny_model, cfg):
+    with pytest.raises(ConfigurationError, match=r"robot must be a Robot \(gj.load_robot\('panda'\)\), got str"):
+        plan("panda", Scene(), Q_START, Q_GOAL, model=tiny_model, cfg=cfg)
+    with pytest.raises(ConfigurationError, match=r"model must be a GadgetModel \(gj.load_model\(path\)\), got NoneType"):
+        plan(arm2, Scene(), Q_START, Q_GOAL, model=None, cfg=cfg)
+    with pytest.raises(ConfigurationError, match=r"key must be a PRNG key \(jax.random.key\(seed\)\) or None, got int"):
+        plan(arm2, Scene(), Q_START, Q_GOAL, model=tiny_model, cfg=cfg, key=0)
+
+
+def test_a_legacy_key_becomes_the_typed_key_with_the_same_bits():
+    legacy = jax.random.PRNGKey(3)
+    typed = _prng_key(legacy)
+    assert jnp.issubdtype(typed.dtype, jax.dtypes.prng_key)
+    np.testing.assert_array_equal(np.asarray(jax.random.key_data(typed)), np.asarray(legacy))
+    same = _prng_key(jax.random.key(3))
+    np.testing.assert_array_equal(np.asarray(jax.random.key_data(same)), np.asarray(legacy))
