@@ -107,3 +107,23 @@ def test_a_legacy_key_becomes_the_typed_key_with_the_same_bits():
     np.testing.assert_array_equal(np.asarray(jax.random.key_data(typed)), np.asarray(legacy))
     same = _prng_key(jax.random.key(3))
     np.testing.assert_array_equal(np.asarray(jax.random.key_data(same)), np.asarray(legacy))
+
+
+def test_the_readme_problem_example_loads_and_its_ends_are_free(tmp_path, panda):
+    """The problem format the README shows is the one `load_problems` reads (its scene nested), and its start
+    and goal are collision-free, so `experiments.plan --problem` can plan it."""
+    import pathlib
+    import re
+
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.scene.files import load_problems
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = re.search(r"\n    (\{\"robot\": .*?\]\}\})\n", readme, re.S)
+    assert block, "the README's problem example is missing"
+    text = "\n".join(line.strip() for line in block.group(1).splitlines())
+    (tmp_path / "problem.json").write_text(text)
+    (prob,) = load_problems(tmp_path / "problem.json")
+    assert prob.robot == "panda" and prob.scene.obstacle_names() == ("ball",)
+    hc = HostChecker(panda, prob.scene)
+    assert hc.is_valid(prob.q_start) and hc.is_valid(prob.q_goal)
