@@ -23,6 +23,7 @@ import sys
 import time
 from typing import TYPE_CHECKING
 
+from experiments.cli import enable_compile_cache
 from experiments.plan import add_sampler_args, draw_plan, load_model_or_exit, sampler_from_args, summary_line
 
 if TYPE_CHECKING:
@@ -57,6 +58,7 @@ def demo_problem(args: argparse.Namespace, model: GadgetModel) -> tuple[Robot, P
 
 
 def main(argv: list[str] | None = None) -> int:
+    enable_compile_cache()  # compile once per machine (GADGET_COMPILE_CACHE=off: never)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--png", default="demo.png")
     add_sampler_args(ap)

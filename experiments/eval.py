@@ -94,6 +94,7 @@ import pathlib
 import sys
 from typing import Any
 
+from experiments.cli import enable_compile_cache
 from experiments.evaluation.aggregate import TIMING_METHOD, summarize_method, update_summary
 from experiments.evaluation.methods import (
     diffusion_method,
@@ -182,6 +183,7 @@ def indices_arg(value: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    enable_compile_cache()  # compile once per machine (GADGET_COMPILE_CACHE=off: never)
     ap = argparse.ArgumentParser(description="GADGET Table 1 benchmark (resumable). See the module docstring.")
     ap.add_argument("--robot", default="panda", choices=ROBOT_NAMES)
     ap.add_argument("--env", default="all", type=env_arg,

@@ -21,6 +21,7 @@ import sys
 
 import numpy as np
 
+from experiments.cli import enable_compile_cache
 from gadget_jax.check.samples import CHECK_MODES
 from gadget_jax.errors import CheckpointError, GadgetError
 from gadget_jax.planning.plan import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
@@ -180,6 +181,7 @@ def pick_problem(path: str, index: int) -> Problem:
 
 
 def main(argv: list[str] | None = None) -> int:
+    enable_compile_cache()  # compile once per machine (GADGET_COMPILE_CACHE=off: never)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", default=None, help="robot name or MJCF (default: the problem's)")
     ap.add_argument("--problem", required=True, help="problem JSON (one, a list, or a folder)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")  # before jax is imported: tests are CPU-only
+os.environ.setdefault("GADGET_COMPILE_CACHE", "off")  # the suite neither writes to nor depends on a user cache
 
 import pytest  # noqa: E402
 

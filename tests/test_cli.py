@@ -1,0 +1,44 @@
+"""The command-line modules' shared parts: the persistent compilation cache's folder and switch."""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+from experiments import cli
+
+
+def test_the_compile_cache_folder_follows_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setenv(cli.CACHE_ENV, "")
+    assert cli.compile_cache_folder() == tmp_path / "xdg" / "gadget_jax" / "jax"
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jaxenv"))
+    assert cli.compile_cache_folder() == tmp_path / "jaxenv"
+    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path / "mine"))
+    assert cli.compile_cache_folder() == tmp_path / "mine"
+    monkeypatch.setenv(cli.CACHE_ENV, "OFF")
+    assert cli.compile_cache_folder() is None
+    assert cli.enable_compile_cache() is None
+
+
+def test_enable_compile_cache_sets_the_folder_for_this_process(tmp_path, monkeypatch):
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path / "cache"))
+    try:
+        assert cli.enable_compile_cache() == tmp_path / "cache"
+        assert (tmp_path / "cache").is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "cache")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_run_main_turns_a_gadget_error_into_exit_status_2(capsys):
+    from gadget_jax.errors import SceneError
+
+    def bad():
+        raise SceneError("the scene is wrong")
+
+    with pytest.raises(SystemExit, match="2"):
+        cli.run_main(bad)
+    assert "error: SceneError: the scene is wrong" in capsys.readouterr().err
