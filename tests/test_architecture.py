@@ -136,3 +136,8 @@ def test_the_tracked_tree_fits_a_device_call():
     files = [ROOT / f for f in out.decode().split("\0") if f]
     mib = sum(f.stat().st_size for f in files if f.is_file()) / 2**20
     assert mib < MAX_TREE_MIB, f"the tracked tree is {mib:.1f} MiB, over {MAX_TREE_MIB} MiB"
+
+
+def test_the_readme_is_a_short_manual():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 250, f"README.md has {len(lines)} lines; the provenance belongs in docs/results.md"
