@@ -4,6 +4,8 @@ arguments (every `plan` case here is refused before any sampling)."""
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -127,3 +129,21 @@ def test_the_readme_problem_example_loads_and_its_ends_are_free(tmp_path, panda)
     assert prob.robot == "panda" and prob.scene.obstacle_names() == ("ball",)
     hc = HostChecker(panda, prob.scene)
     assert hc.is_valid(prob.q_start) and hc.is_valid(prob.q_goal)
+
+
+def test_a_colliding_start_or_goal_names_the_bodies_that_touch(panda, tiny_model):
+    """START_ / GOAL_IN_COLLISION say which robot body touches which obstacle, and by how much."""
+    from gadget_jax.planning.result import PlanStatus
+    from gadget_jax.robot.arm import fk_tcp
+
+    home = np.asarray(panda.q_home, np.float32)
+    pos = np.asarray(fk_tcp(panda, jnp.asarray(home))[0], np.float64)
+    scene = parse_scene({"obstacles": [{"type": "sphere", "name": "apple", "position": pos.tolist(), "radius": 0.05}]})
+    free = home.copy()
+    free[0] += 1.5  # the arm turned away from the apple
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=4)
+    res = plan(panda, scene, home, free, model=tiny_model, cfg=cfg)
+    assert res.status is PlanStatus.START_IN_COLLISION
+    assert re.search(r"in collision: robot body '\w+' touches obstacle 'apple' \(penetration \d+\.\d mm\)", res.message), res.message
+    res = plan(panda, scene, free, home, model=tiny_model, cfg=cfg)
+    assert res.status is PlanStatus.GOAL_IN_COLLISION and "obstacle 'apple'" in res.message, res.message

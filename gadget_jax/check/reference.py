@@ -92,3 +92,31 @@ def reference_check(robot: Robot, scene: Scene, qs, allowed_contacts: tuple[tupl
             dself[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_self), default=np.inf)
     return coll, dscene, dself
 
+
+
+def explain_collision(robot: Robot, scene: Scene, q, allowed_contacts: tuple[tuple[str, str], ...] = ()) -> str:
+    """Which bodies touch at one configuration, in words: the deepest contact of MuJoCo's C collision on the
+    combined model (robot body and obstacle name, or two robot bodies, and the penetration in mm); "" when
+    MuJoCo reports none (e.g. a sphere of a world-welded base, which MuJoCo never collides).
+
+    Args:
+        q: (nq,) rad.
+    """
+    arr = validate_configs(robot, q, what="q", check_limits=False).reshape(-1, robot.dof)[0]
+    m = scene_model(robot, scene, allowed_contacts)
+    d = mujoco.MjData(m)
+    d.qpos[:] = arr
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_collision(m, d)
+    contacts = [d.contact[c] for c in range(d.ncon) if d.contact[c].dist < 0]
+    if not contacts:
+        return ""
+    deepest = min(contacts, key=lambda c: c.dist)
+    obstacles = set(scene.obstacle_names())
+
+    def who(geom: int) -> str:
+        name = m.geom(geom).name
+        return f"obstacle {name!r}" if name in obstacles else f"robot body {m.body(int(m.geom_bodyid[geom])).name!r}"
+
+    a, b = sorted((who(deepest.geom1), who(deepest.geom2)), key=lambda s: s.startswith("obstacle"))
+    return f"{a} touches {b} (penetration {-1e3 * deepest.dist:.1f} mm)"

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from gadget_jax.check.host import HostChecker
+from gadget_jax.check.reference import explain_collision
 from gadget_jax.perception.voxels import VoxelSet, scene_voxels
 from gadget_jax.planning import recovery as recovery_stages
 from gadget_jax.planning.query import Query, solve_goal_pose
@@ -51,7 +52,7 @@ def ends(query: Query, is_valid, timings: dict[str, float], t_checker: float
     start_ok, goal_ok = is_valid(qs), qg is None or is_valid(qg)
     timings["ends_s"] = time.perf_counter() - t_checker
     if not start_ok:
-        return key, qg, (PlanStatus.START_IN_COLLISION, "the start configuration is in collision")
+        return key, qg, (PlanStatus.START_IN_COLLISION, "the start configuration is in collision" + _where(query, qs))
     if query.pose is not None:
         t = time.perf_counter()
         key, ik_key = jax.random.split(key)
@@ -63,8 +64,19 @@ def ends(query: Query, is_valid, timings: dict[str, float], t_checker: float
             return key, None, (PlanStatus.GOAL_UNREACHABLE, f"no collision-free IK solution for the goal pose in "
                                                             f"{query.ik_restarts} attempts")
     elif not goal_ok:
-        return key, qg, (PlanStatus.GOAL_IN_COLLISION, "the goal configuration is in collision")
+        return key, qg, (PlanStatus.GOAL_IN_COLLISION, "the goal configuration is in collision" + _where(query, qg))
     return key, qg, None
+
+
+def _where(query: Query, q: np.ndarray) -> str:
+    """": <which bodies touch>" for a colliding end (MuJoCo's deepest contact), or what else makes it invalid."""
+    lim = np.asarray(query.robot.q_limits, np.float64)
+    if np.any(q < lim[:, 0] - 1e-6) or np.any(q > lim[:, 1] + 1e-6):
+        return ": outside the joint limits"
+    if not query.is_scene:
+        return " (with the voxels or itself)"
+    what = explain_collision(query.robot, query.obstacles, q, query.allowed_contacts)
+    return f": {what}" if what else " (a sphere of the base, which MuJoCo does not collide)"
 
 
 def encoder_input(query: Query, num_points: int, timings: dict[str, float]) -> VoxelSet:
