@@ -34,7 +34,7 @@ from gadget_jax.sampling.reverse import (
     RECOMMENDED_LAMBDA_CFG,
     SamplerConfig,
 )
-from gadget_jax.scene.files import Problem, load_problems
+from gadget_jax.scene.files import Problem, check_problem, load_problems
 from gadget_jax.scene.primitives import Scene
 
 
@@ -198,6 +198,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if robot.name != pr.robot:
         print(f"warning: the problem is for {pr.robot}, planning for {robot.name}", file=sys.stderr)
+    else:
+        try:
+            check_problem(robot, pr, args.problem)
+        except GadgetError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     model = load_model_or_exit(args.checkpoint)
     cfg, guide = sampler_from_args(args, model)
     import jax

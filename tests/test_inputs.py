@@ -147,3 +147,54 @@ def test_a_colliding_start_or_goal_names_the_bodies_that_touch(panda, tiny_model
     assert re.search(r"in collision: robot body '\w+' touches obstacle 'apple' \(penetration \d+\.\d mm\)", res.message), res.message
     res = plan(panda, scene, free, home, model=tiny_model, cfg=cfg)
     assert res.status is PlanStatus.GOAL_IN_COLLISION and "obstacle 'apple'" in res.message, res.message
+
+
+def test_scene_files_gzip_and_binary(tmp_path):
+    import gzip
+    import json
+
+    from gadget_jax.scene.files import load_scene
+
+    d = {"obstacles": [{"type": "sphere", "name": "ball", "position": [0.5, 0.0, 0.5], "radius": 0.1}]}
+    (tmp_path / "s.json.gz").write_bytes(gzip.compress(json.dumps(d).encode()))
+    assert load_scene(tmp_path / "s.json.gz").obstacle_names() == ("ball",)
+    (tmp_path / "s.json").write_bytes(bytes(range(256)))
+    with pytest.raises(SceneError, match=r"cannot read scene .*UTF-8 JSON, or gzip-compressed JSON named \*.gz"):
+        load_scene(tmp_path / "s.json")
+    (tmp_path / "t.json.gz").write_bytes(b"not gzip")
+    with pytest.raises(SceneError, match="cannot read scene .*BadGzipFile"):
+        load_scene(tmp_path / "t.json.gz")
+
+
+def test_a_missing_mjcf_file_is_named_as_missing(tmp_path):
+    from gadget_jax.errors import RobotError
+    from gadget_jax.robot.arm import load_robot
+
+    with pytest.raises(RobotError, match=r"no MJCF file at '.*missing.xml'; or give one of the robot names"):
+        load_robot(str(tmp_path / "missing.xml"))
+    with pytest.raises(RobotError, match="unknown robot 'pandas'"):
+        load_robot("pandas")
+
+
+def test_problems_are_checked_against_their_robot_when_loaded(tmp_path, panda):
+    import json
+
+    from gadget_jax.scene.files import load_problems
+
+    home = [float(x) for x in np.asarray(panda.q_home)]
+    scene = {"obstacles": [{"type": "sphere", "name": "ball", "position": [0.5, 0.0, 0.5], "radius": 0.1}]}
+
+    def load(**change):
+        prob = {"robot": "panda", "scene": scene, "q_start": home, "q_goal": home} | change
+        (tmp_path / "p.json").write_text(json.dumps(prob))
+        return load_problems(tmp_path / "p.json", panda)
+
+    assert len(load()) == 1
+    with pytest.raises(SceneError, match="q_start has 6 joint values; panda has 7"):
+        load(q_start=home[:6], q_goal=home[:6])
+    with pytest.raises(SceneError, match=r"q_goal joint 0 = 9.0000 rad is outside panda's limits"):
+        load(q_goal=[9.0] + home[1:])
+    with pytest.raises(SceneError, match="robot body 'gripper', which panda does not have; its bodies: "):
+        load(allowed_contacts=[["gripper", "ball"]])
+    with pytest.raises(SceneError, match="a problem for robot 'ur5', loaded for 'panda'"):
+        load(robot="ur5")

@@ -76,6 +76,9 @@ def robot_path(name_or_path: str | os.PathLike) -> pathlib.Path:
     p = pathlib.Path(s)
     if p.suffix.lower() == ".xml" and p.is_file():
         return p
+    if p.suffix.lower() == ".xml" or os.sep in s:
+        raise RobotError(f"no MJCF file at {s!r}" + ("" if p.suffix.lower() == ".xml" else " (an MJCF path ends in .xml)")
+                         + f"; or give one of the robot names {ROBOT_NAMES}")
     raise RobotError(f"unknown robot {s!r}: expected one of {ROBOT_NAMES} or a path to an MJCF .xml file")
 
 

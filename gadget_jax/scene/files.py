@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from gadget_jax.errors import SceneError
+from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.primitives import MAX_OBSTACLES, OBSTACLE_TYPES, Box, Cylinder, Obstacle, Scene, Sphere
 
 QUAT_NORMALISE_TOL = 1e-3  # |1 - ||q||| up to this is normalised silently; more is an error
@@ -121,12 +122,19 @@ def parse_scene(d: Any) -> Scene:
     return Scene(tuple(parse_obstacle(o, i) for i, o in enumerate(obs)))
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
+def _read_json(path: pathlib.Path, what: str) -> Any:
+    """A JSON file, gzip-compressed when its name ends in ``.gz``, or a `SceneError` saying why not."""
     try:
-        d = json.loads(pathlib.Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise SceneError(f"cannot read scene {path}: {e}") from e
-    return parse_scene(d)
+        raw = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
+        return json.loads(raw.decode("utf-8"))
+    except (OSError, EOFError, gzip.BadGzipFile, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SceneError(f"cannot read {what} {path} (UTF-8 JSON, or gzip-compressed JSON named *.gz): "
+                         f"{type(e).__name__}: {e}") from e
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Load a scene file (``.json``, or ``.json.gz``)."""
+    return parse_scene(_read_json(pathlib.Path(path), "scene"))
 
 
 def save_scene(scene: Scene, path: str | os.PathLike) -> None:
@@ -211,8 +219,9 @@ def parse_problem(d: Any, where: str = "problem") -> Problem:
                    allowed_contacts=tuple(allowed), name=d.get("name"), meta=tuple(sorted(meta.items())))
 
 
-def load_problems(path: str | os.PathLike) -> list[Problem]:
-    """Load a problem file, a JSON list of problems, or a folder of problem files (sorted by name).
+def load_problems(path: str | os.PathLike, robot: Robot | None = None) -> list[Problem]:
+    """Load a problem file, a JSON list of problems, or a folder of problem files (sorted by name); with
+    `robot`, every problem is checked against it (`check_problem`) as it loads.
 
     A file may be gzip-compressed (``*.json.gz``); a ``x.json`` that does not exist is read from ``x.json.gz``
     when that exists (the large committed test sets are stored compressed)."""
@@ -223,18 +232,40 @@ def load_problems(path: str | os.PathLike) -> list[Problem]:
             raise SceneError(f"{p}: folder holds no .json or .json.gz problem files")
         out = []
         for f in files:
-            out += load_problems(f)
+            out += load_problems(f, robot)
         return out
     if not p.exists() and p.suffix == ".json" and p.with_name(p.name + ".gz").exists():
         p = p.with_name(p.name + ".gz")
-    try:
-        raw = gzip.decompress(p.read_bytes()) if p.suffix == ".gz" else p.read_bytes()
-        d = json.loads(raw.decode("utf-8"))
-    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SceneError(f"cannot read problems {p}: {e}") from e
-    if isinstance(d, list):
-        return [parse_problem(x, f"{p}[{i}]") for i, x in enumerate(d)]
-    return [parse_problem(d, str(p))]
+    d = _read_json(p, "problems")
+    problems = [parse_problem(x, f"{p}[{i}]") for i, x in enumerate(d)] if isinstance(d, list) else [parse_problem(d, str(p))]
+    if robot is not None:
+        for i, prob in enumerate(problems):
+            check_problem(robot, prob, f"{p}[{i}]" if isinstance(d, list) else str(p))
+    return problems
+
+
+def check_problem(robot: Robot, prob: Problem, where: str = "problem") -> None:
+    """A problem fits `robot`: its robot name, its joint vectors (length and limits) and its contact bodies.
+
+    Raises:
+        SceneError: what does not fit, and what is allowed.
+    """
+    if prob.robot != robot.name:
+        raise SceneError(f"{where}: a problem for robot {prob.robot!r}, loaded for {robot.name!r}")
+    lim = np.asarray(robot.q_limits, np.float64)
+    for key in ("q_start", "q_goal"):
+        q = np.asarray(getattr(prob, key), np.float64)
+        if q.shape != (robot.dof,):
+            raise SceneError(f"{where}: {key} has {q.size} joint values; {robot.name} has {robot.dof}")
+        out = np.flatnonzero((q < lim[:, 0] - 1e-6) | (q > lim[:, 1] + 1e-6))
+        if out.size:
+            j = int(out[0])
+            raise SceneError(f"{where}: {key} joint {j} = {q[j]:.4f} rad is outside {robot.name}'s limits "
+                             f"[{lim[j, 0]:.4f}, {lim[j, 1]:.4f}]" + (f" (and {out.size - 1} more)" if out.size > 1 else ""))
+    for body, _ in prob.allowed_contacts:
+        if body not in robot.body_names:
+            raise SceneError(f"{where}: allowed_contacts names robot body {body!r}, which {robot.name} does not have; "
+                             f"its bodies: {', '.join(robot.body_names[1:])}")
 
 
 def save_problems(problems: list[Problem], path: str | os.PathLike) -> None:
