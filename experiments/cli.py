@@ -52,3 +52,4 @@ def enable_compile_cache() -> pathlib.Path | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # the checker's small programs too
     return folder
+

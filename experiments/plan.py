@@ -21,7 +21,7 @@ import sys
 
 import numpy as np
 
-from experiments.cli import enable_compile_cache
+from experiments.cli import compile_cache_folder, enable_compile_cache
 from gadget_jax.check.samples import CHECK_MODES
 from gadget_jax.errors import CheckpointError, GadgetError
 from gadget_jax.planning.plan import DEFAULT_CHECKPOINT, GadgetModel, GadgetPlan, load_model, plan
@@ -208,19 +208,30 @@ def main(argv: list[str] | None = None) -> int:
     cfg, guide = sampler_from_args(args, model)
     import jax
 
+    cache = compile_cache_folder()
+    print(f"planning {pr.name or args.problem} with {robot.name}: the first call compiles the sampler and the checker "
+          f"({'cached in ' + str(cache) if cache else 'compile cache off'}) ...", file=sys.stderr, flush=True)
+    def once() -> GadgetPlan:
+        return plan(robot, pr.scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide,
+                    key=jax.random.key(args.seed), allowed_contacts=pr.allowed_contacts, check=args.check)
+
     try:
-        res = plan(robot, pr.scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide,
-                   key=jax.random.key(args.seed), allowed_contacts=pr.allowed_contacts, check=args.check)
+        res = once()
+        # the same query again, compiled: its time is the plan's, the difference is what compiling cost
+        warm_s = once().timings["total_s"]
     except GadgetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = {"robot": robot.name, "problem": pr.name or args.problem, "checkpoint": args.checkpoint,
            "devices": [str(d) for d in jax.devices()], **plan_to_dict(res), **settings_dict(cfg, guide),
-           "note": "timings include compilation (one call per process)"}
+           "warm_total_s": warm_s, "note": "timings: the first call (compilation included); warm_total_s: the same query "
+                                              "again, compiled"}
     pathlib.Path(args.out).write_text(json.dumps(out, indent=1))
     if args.png:
         draw_plan(args.png, robot, pr.scene, res, summary_line(pr.name or "problem", res, res.timings["total_s"]))
-    print(summary_line(pr.name or args.problem, res, res.timings["total_s"]) + f" (incl. compilation) -> {args.out}"
+    total = res.timings["total_s"]
+    print(summary_line(pr.name or args.problem, res, warm_s) + f" (compiled; the first call took {total:.1f} s: "
+          f"compiling {max(total - warm_s, 0.0):.1f} s) -> {args.out}"
           + (f", {args.png}" if args.png else ""))
     return 0 if res.success else 1
 

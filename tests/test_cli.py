@@ -42,3 +42,12 @@ def test_run_main_turns_a_gadget_error_into_exit_status_2(capsys):
     with pytest.raises(SystemExit, match="2"):
         cli.run_main(bad)
     assert "error: SceneError: the scene is wrong" in capsys.readouterr().err
+
+
+def test_eval_progress_gives_an_eta_at_the_mean_rate():
+    from experiments.evaluation.run import progress_note
+
+    assert progress_note(30.0, 10, 40) == "30 s, ETA 90 s"
+    assert progress_note(60.0, 10, 40) == "60 s, ETA 3 min"
+    assert progress_note(12.0, 40, 40) == "12 s"
+

@@ -193,7 +193,8 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         if k == len(todo) or time.perf_counter() - flushed >= PATH_FLUSH_S:
             flush()
         if progress and (k % 10 == 0 or k == len(todo)):
-            print(f"[eval] {out_dir.name}/{method}: {k}/{len(todo)} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(f"[eval] {out_dir.name}/{method}: {k}/{len(todo)} ({progress_note(time.perf_counter() - t0, k, len(todo))})",
+                  flush=True)
 
     try:
         if runner is not None:
@@ -309,3 +310,12 @@ def evaluate(robot_name: str, sets: list[tuple[str, pathlib.Path]], methods: lis
         print(render_tables(summary), flush=True)
     return summary
 
+
+def progress_note(elapsed: float, done: int, total: int) -> str:
+    """"<elapsed> s, ETA <time left>" at the mean rate so far (the first queries include compilation, so the
+    estimate starts high and falls)."""
+    if done <= 0 or done >= total:
+        return f"{elapsed:.0f} s"
+    left = elapsed / done * (total - done)
+    eta = f"{left / 60:.0f} min" if left >= 120 else f"{left:.0f} s"
+    return f"{elapsed:.0f} s, ETA {eta}"
