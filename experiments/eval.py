@@ -94,7 +94,7 @@ import pathlib
 import sys
 from typing import Any
 
-from experiments.cli import enable_compile_cache
+from experiments.cli import enable_compile_cache, run_main
 from experiments.evaluation.aggregate import TIMING_METHOD, summarize_method, update_summary
 from experiments.evaluation.methods import (
     diffusion_method,
@@ -146,7 +146,6 @@ from experiments.evaluation.settings import (
 )
 from experiments.evaluation.tables import plot_bars, render_robot_table, render_tables
 from experiments.plan import last_steps_arg
-from gadget_jax.errors import GadgetError
 from gadget_jax.robot.arm import ROBOT_NAMES
 from gadget_jax.sampling.reverse import RECOMMENDED_CBF_SUBSTEPS
 
@@ -281,10 +280,5 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     command="python -m experiments.eval " + " ".join(sys.argv[1:] if argv is None else argv))
 
 
-
 if __name__ == "__main__":
-    try:
-        main()
-    except GadgetError as e:
-        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
-        sys.exit(2)
+    run_main(main)

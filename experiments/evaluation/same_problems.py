@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 from typing import Any
 
+from experiments.cli import run_main
 from experiments.eval import ENVS, METHODS, load_method_records, read_records, render_tables, summarize_method
 from gadget_jax.check import metrics
 from gadget_jax.errors import GadgetError
@@ -74,8 +74,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except GadgetError as e:
-        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
-        sys.exit(2)
+    run_main(main)
