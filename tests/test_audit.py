@@ -93,8 +93,9 @@ def test_cli_exit_status_and_bad_folder(arm2, run_dir, tmp_path, monkeypatch, ca
         audit.main([str(tmp_path / "out" / f"{arm2.name}_ball"), "--quiet"])
     with pytest.raises(ConfigurationError, match="not a folder"):
         audit.audit_folder(tmp_path / "missing")
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="^2$"):
         audit.main([str(run_dir), "--resolution", "0"])
+    assert "--resolution must be > 0" in capsys.readouterr().err
     real = audit.audit_folder
     monkeypatch.setattr(audit, "audit_folder", lambda f, r, progress: real(f, r, progress, robots={arm2.name: arm2}))
     assert audit.main([str(run_dir), "--quiet", "--json", str(tmp_path / "a.json")]) == 0
@@ -102,3 +103,60 @@ def test_cli_exit_status_and_bad_folder(arm2, run_dir, tmp_path, monkeypatch, ca
     write_paths(paths_file(run_dir / f"{arm2.name}_ball" / "linear.jsonl"), {0: np.zeros((4, 2)), 2: np.zeros((4, 2))})
     assert audit.main([str(run_dir), "--quiet"]) == 1
     assert "False claims: 2." in capsys.readouterr().out
+
+
+def _mark_success(rec_file, index: int) -> None:
+    """Rewrite record `index` of a method's .jsonl as a claimed success."""
+    text = rec_file.read_text().splitlines()
+    text[index] = json.dumps({**json.loads(text[index]), "success": True})
+    rec_file.write_text("\n".join(text) + "\n")
+
+
+def test_planted_false_claims_each_caught_by_its_own_rule(arm2, run_dir):
+    """Three planted successes, each wrong in one way only: free waypoints joined by a segment through the ball
+    (only the densified states between them collide), a detour outside the joint limits (free, ends right), and
+    a free straight line from beside the start."""
+    from gadget_jax.check.reference import reference_check
+
+    def free(prob, path):  # the polyline at <= 0.002 rad steps (not audit.densify: it is under test)
+        fine = np.concatenate([np.linspace(a, b, 2 + int(np.abs(b - a).max() / 0.002)) for a, b in zip(path[:-1], path[1:])])
+        return not reference_check(arm2, prob.scene, fine, with_distances=False)[0].any()
+
+    env_dir = run_dir / f"{arm2.name}_ball"
+    probs = _problems(arm2)
+    paths = read_paths(paths_file(env_dir / "linear.jsonl"))
+    # (a) problem 1 as two waypoints, start and goal: both free, the segment between them is not
+    seg = np.stack([probs[1].q_start, probs[1].q_goal])
+    assert not reference_check(arm2, probs[1].scene, seg, with_distances=False)[0].any() and not free(probs[1], seg)
+    # (b) problem 0 by way of j2 = -2.85 rad (the limit is -2.8): collision-free, exact ends
+    lim = np.asarray(arm2.q_limits)
+    out = np.stack([probs[0].q_start, (-0.6, lim[1, 0] - 0.05), probs[0].q_goal])
+    assert free(probs[0], out)
+    # (c) problem 2's straight line from 0.05 rad beside its start (END_TOL is 1e-4): free, ends at the goal
+    w = np.linspace(0.0, 1.0, 64)[:, None]
+    off = (1 - w) * (np.asarray(probs[2].q_start) + [0.05, 0.0]) + w * np.asarray(probs[2].q_goal)
+    assert free(probs[2], off)
+    write_paths(paths_file(env_dir / "linear.jsonl"), {**paths, 0: out, 1: seg, 2: off})
+    _mark_success(env_dir / "linear.jsonl", 1)
+    rows = audit.audit_folder(run_dir, progress=False, robots={arm2.name: arm2})
+    assert (rows[0]["claimed"], rows[0]["audited"], rows[0]["false"]) == (3, 3, 3)
+    why = {c["index"]: c["why"] for c in rows[0]["claims"]}
+    assert "waypoint 1 outside the joint limits" in why[0]
+    assert "states in collision" in why[1]
+    assert "does not end at the start" in why[2]
+    assert "False claims: 3." in audit.render(rows)
+
+
+def test_an_allowed_contact_passes_and_the_same_path_without_it_is_a_false_claim(arm2):
+    """Problem 1's two-waypoint path touches the ball with link2 between its waypoints: a valid solution when the
+    problem allows (link2, ball), a false claim when it does not."""
+    import dataclasses
+
+    blocked = _problems(arm2)[1]
+    seg = np.stack([blocked.q_start, blocked.q_goal])
+    allowed = dataclasses.replace(blocked, allowed_contacts=(("link2", "ball"),))
+    assert audit.audit_path(arm2, allowed, seg) is None
+    assert "states in collision" in audit.audit_path(arm2, blocked, seg)
+    # another body's contact stays forbidden
+    other = dataclasses.replace(blocked, allowed_contacts=(("link1", "ball"),))
+    assert "states in collision" in audit.audit_path(arm2, other, seg)

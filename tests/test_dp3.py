@@ -106,15 +106,15 @@ def test_encoder_ignores_padding():
 def test_bad_queries_raise_typed_errors(arm2, panda, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     key = jax.random.key(0)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="q_start: expected shape"):
         sample_dp3(params, cfg, arm2, vox, np.zeros(3), GOAL, key, 2)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="q_goal: joint .* outside its limits"):
         sample_dp3(params, cfg, arm2, vox, START, np.array([0.0, 9.0]), key, 2)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="q_start: non-finite"):
         sample_dp3(params, cfg, arm2, vox, np.array([np.inf, 0.0]), GOAL, key, 2)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="num_samples must be >= 1"):
         sample_dp3(params, cfg, arm2, vox, START, GOAL, key, 0)
     with pytest.raises(ConfigurationError, match="joints"):
         sample_dp3(params, cfg, panda, vox, np.zeros(7), np.zeros(7), key, 2)
-    with pytest.raises(SceneError):
+    with pytest.raises(SceneError, match="the DP3 model expects points"):
         sample_dp3(params, cfg, arm2, scene_voxels(scene, n_max=32), START, GOAL, key, 2)

@@ -71,7 +71,7 @@ def test_stop_and_resume_equals_uninterrupted(arm2, tmp_path):
     assert _agg(tmp_path / "b", "linear", len(probs)) == _agg(tmp_path / "a", "linear", len(probs))
 
 
-def test_only_runs_the_named_problems_with_their_own_records(arm2, tmp_path):
+def test_only_runs_the_named_problems_with_their_own_records(arm2, tmp_path, capsys):
     """`only` (--only) runs just those indices, and each record equals the full run's record of that index;
     an index outside the set is a ConfigurationError that names the allowed range."""
     probs = _problems(arm2)
@@ -85,8 +85,9 @@ def test_only_runs_the_named_problems_with_their_own_records(arm2, tmp_path):
                                                                    if k not in TIMING}
     with pytest.raises(ConfigurationError, match=r"0\.\.5"):
         ev.run_method("linear", arm2, probs, tmp_path / "c", S, set_id="t", progress=False, only=[6])
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="^2$"):  # argparse's usage error
         ev.main(["--only", "3,x", "--method", "linear"])
+    assert "expected comma-separated problem indices" in capsys.readouterr().err
 
 
 def test_success_paths_sidecar_resumes_with_the_records(arm2, tmp_path):
@@ -281,17 +282,18 @@ def test_scene_free_model_ignores_the_scene():
     np.testing.assert_array_equal(apply(pts, mask), apply(other, jnp.zeros_like(mask)))
 
 
-def test_problem_sets_and_cli_errors(tmp_path):
+def test_problem_sets_and_cli_errors(tmp_path, capsys):
     assert ev.problem_sets("panda", "all", None, None) == [(e, ev.testset_file("panda", e)) for e in ev.ENVS]
     assert ev.problem_sets("ur5", "all", None, None) == [("spheres", ev.testset_file("ur5", "spheres"))]
     assert ev.testset_file("ur5", "spheres").name in ("ur5_spheres.json", "ur5_spheres.json.gz")
-    with pytest.raises(GadgetError):
+    with pytest.raises(GadgetError, match="only the spheres test set exists"):
         ev.problem_sets("ur5", "shelf", None, None)
     f = tmp_path / "mine.json"
     f.write_text("[]")
     assert ev.problem_sets("panda", "all", f, None) == [("mine", f)]
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="^2$"):
         ev.main(["--method", "nope"])
+    assert "unknown method(s) ['nope']" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -449,16 +451,18 @@ def test_default_preset_still_resumes_the_committed_records(robots):
     assert ev.config_id({"method": "gadget", "robot": "panda", "problem_set": set_id, **config}) == rec["config_id"]
 
 
-def test_sweep_and_valsets_name_the_missing_or_unknown_robot_set(tmp_path):
+def test_sweep_and_valsets_name_the_missing_or_unknown_robot_set(tmp_path, capsys):
     from experiments.data import make_valsets
     from experiments.studies import sweep_guidance
 
     with pytest.raises(ConfigurationError, match="make_valsets --robots ur5"):
         sweep_guidance.main(["--robot", "ur5", "--valsets", str(tmp_path), "--envs", "spheres", "--out", str(tmp_path / "o")])
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="^2$"):
         make_valsets.main(["--robots", "kuka", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit):
+    assert "unknown robot kuka" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="^2$"):
         make_valsets.main(["--families", "attic", "--out", str(tmp_path)])
+    assert "unknown family attic" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (pathlib.Path(__file__).resolve().parents[1]
@@ -489,9 +493,8 @@ def test_ablate_cbf_cells_hold_their_own_eps_alpha_and_resume(arm2, tmp_path, ti
     assert [(c / "gadget.jsonl").read_bytes() for c in cells] == before
     rows = ab.collect(tmp_path, (0.01, 0.02), (0.5,), 2)
     assert [(r["eps"], r["n"]) for r in rows] == [(0.01, 2), (0.02, 2)]
-    with pytest.raises(SystemExit) as e:
+    with pytest.raises(SystemExit, match="^2$"):
         ab.main(["--query-batch", "0", "--out", str(tmp_path / "x")])
-    assert e.value.code == 2
 
 
 def test_baseline_records_name_the_weights_they_ran():

@@ -24,6 +24,10 @@ from gadget_jax.scene.files import parse_scene
 
 Q_START = np.array([0.3, -0.5], np.float32)
 Q_GOAL = np.array([-1.2, 1.0], np.float32)
+# The random network's paths are 40-65 rad long (L-infinity): at the benchmark's 0.01 rad every one is over the
+# dense pass's budget ((T - 1) x MAX_SUBSTEPS x resolution = 9.6 rad) and invalid, so the verdicts would only
+# ever compare all-invalid with all-invalid. At 0.2 rad they fit, and the scenes below give a mix of verdicts.
+RES = 0.2
 
 
 def ball_scene(x: float, y: float, r: float = 0.08, extra_box: bool = False):
@@ -40,42 +44,51 @@ def cfg(tiny_model) -> SamplerConfig:
 
 
 def test_fused_call_equals_the_host_check(arm2, tiny_model, cfg):
-    scene = ball_scene(0.35, 0.25)
+    scene = ball_scene(0.0, 0.55, 0.06)  # seed 0: 2 of 6 samples valid (the shortest is not), seed 3: 3 of 6
     vox = scene_voxels(scene, n_max=tiny_model.cfg.encoder.num_points)
     guide = GuideParams.create()
+    arrays, allow = fused_inputs(arm2, scene)
     for seed in (0, 3):
         key = jax.random.key(seed)
-        host = sample_paths(tiny_model.params, arm2, vox, Q_START, Q_GOAL, key, cfg, guide, scene=scene, check="all")
-        arrays, allow = fused_inputs(arm2, scene)
+        host = sample_paths(tiny_model.params, arm2, vox, Q_START, Q_GOAL, key, cfg, guide, scene=scene, check="all",
+                            resolution=RES)
+        # a mix, or the comparisons below prove little: some valid, some invalid with free waypoints (the dense
+        # pass decides those), and the best path is a valid one
+        assert 0 < host.valid.sum() < cfg.num_samples and host.best >= 0
+        assert np.any(~host.valid & (host.collision_intensity == 0))
         out = jax.tree.map(np.asarray, fused_plan(tiny_model.params, arm2, vox, arrays, allow, jnp.asarray(Q_START),
-                                                  jnp.asarray(Q_GOAL), key, guide, cfg, jnp.float32(0.01)))
+                                                  jnp.asarray(Q_GOAL), key, guide, cfg, jnp.float32(RES)))
         np.testing.assert_allclose(out.paths, host.paths, atol=1e-6)
         np.testing.assert_array_equal(out.paths[:, 0], np.broadcast_to(Q_START, out.paths[:, 0].shape))
         np.testing.assert_array_equal(out.valid, host.valid)
         np.testing.assert_allclose(out.clearance, host.min_clearance, atol=1e-5)
         np.testing.assert_allclose(out.collision_intensity, host.collision_intensity, atol=1e-6)
+        np.testing.assert_allclose(out.path_length, host.path_length, rtol=1e-5)
         assert int(out.best) == host.best
-        if host.best >= 0:
-            np.testing.assert_allclose(out.path, host.paths[host.best], atol=1e-6)
+        np.testing.assert_allclose(out.path, host.paths[host.best], atol=1e-6)
 
 
 def test_a_batch_equals_its_queries_alone(arm2, tiny_model, cfg):
-    scenes = [ball_scene(0.35, 0.25), ball_scene(-0.2, 0.4, 0.06, extra_box=True), ball_scene(0.1, -0.45)]
+    # valid samples per query (of 6): 2, 3 and 2 (RES, above)
+    scenes = [ball_scene(0.35, 0.25), ball_scene(-0.2, 0.4, 0.06, extra_box=True), ball_scene(0.0, 0.55, 0.06)]
     n = tiny_model.cfg.encoder.num_points
     voxels = [scene_voxels(s, n_max=n) for s in scenes]
     starts, goals = [Q_START, Q_GOAL, Q_START], [Q_GOAL, Q_START, -Q_GOAL]
     keys = [jax.random.key(i) for i in range(3)]
-    many = plan_many(tiny_model.params, arm2, scenes, voxels, starts, goals, keys, cfg)
+    many = plan_many(tiny_model.params, arm2, scenes, voxels, starts, goals, keys, cfg, resolution=RES)
     guide = GuideParams.create()
+    for i in range(len(scenes)):  # a mix of verdicts in every query, so the comparisons below can fail
+        assert 0 < many.valid[i].sum() < cfg.num_samples and many.best[i] >= 0 and many.valid[i, many.best[i]]
     for i, s in enumerate(scenes):
         arrays, allow = fused_inputs(arm2, s)
         one = fused_plan(tiny_model.params, arm2, voxels[i], arrays, allow, jnp.asarray(starts[i]),
-                         jnp.asarray(goals[i]), keys[i], guide, cfg, jnp.float32(0.01))
+                         jnp.asarray(goals[i]), keys[i], guide, cfg, jnp.float32(RES))
         np.testing.assert_array_equal(many.valid[i], np.asarray(one.valid))
         # up to float rounding: the batched network sums in another order, and 20 reverse steps amplify it
         np.testing.assert_allclose(many.clearance[i], np.asarray(one.clearance), atol=2e-3)
         np.testing.assert_allclose(many.paths[i], np.asarray(one.paths), atol=2e-3)
         assert int(many.best[i]) == int(one.best)
+        np.testing.assert_allclose(many.path[i], np.asarray(one.path), atol=2e-3)
     with pytest.raises(ConfigurationError, match="one entry per query"):
         plan_many(tiny_model.params, arm2, scenes, voxels[:2], starts, goals, keys, cfg)
     with pytest.raises(ConfigurationError, match="divides over"):

@@ -129,13 +129,13 @@ def test_lazy_contract_keeps_the_ends_and_skips_only_free_spans():
 def test_bad_queries_raise_typed_errors(arm2, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     key = jax.random.key(0)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="q_start: expected shape"):
         plan_mpnet(params, cfg, arm2, scene, vox, np.zeros(3), GOAL, key)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="q_start: joint .* outside its limits"):
         plan_mpnet(params, cfg, arm2, scene, vox, np.array([9.0, 0.0]), GOAL, key)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="q_start: non-finite"):
         plan_mpnet(params, cfg, arm2, scene, vox, np.array([np.nan, 0.0]), GOAL, key)
-    with pytest.raises(SceneError):
+    with pytest.raises(SceneError, match="the MPNet model expects points"):
         plan_mpnet(params, cfg, arm2, scene, scene_voxels(scene, n_max=32), START, GOAL, key)
     hc = HostChecker(arm2, scene)
     grid = np.stack(np.meshgrid(np.linspace(-2, 2, 41), np.linspace(-2, 2, 41)), -1).reshape(-1, 2)
@@ -144,7 +144,7 @@ def test_bad_queries_raise_typed_errors(arm2, setup):
         plan_mpnet(params, cfg, arm2, scene, vox, START, inside, key)
     with pytest.raises(PlanningError, match="q_start"):
         plan_mpnet(params, cfg, arm2, scene, vox, inside, GOAL, key)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="need max_steps"):
         MPNetPlannerConfig(max_steps=0)
 
 

@@ -246,7 +246,7 @@ def test_open_mesh_gives_its_surface_only():
 def test_unreadable_mesh_raises(tmp_path):
     bad = tmp_path / "x.stl"
     bad.write_text("not a mesh")
-    with pytest.raises(SceneError):
+    with pytest.raises(SceneError, match="cannot read mesh|no triangles in the file"):  # which one: trimesh's version
         voxels_from_mesh(bad)
 
 
@@ -416,7 +416,7 @@ def test_carving_recovery_over_many_scenes(panda, capsys):
 
 def test_carve_checks_inputs():
     cam = CameraConfig(position=(2.0, 0.0, 1.0), width=8, height=6)
-    with pytest.raises(GadgetError):
+    with pytest.raises(GadgetError, match="one depth image per camera"):
         carve([np.zeros((6, 8))], [cam, cam])
     with pytest.raises(GadgetError, match="depth image"):
         carve([np.zeros((5, 8))], [cam])

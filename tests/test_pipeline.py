@@ -110,9 +110,9 @@ def test_time_parameterisation_respects_limits_and_rests_at_the_ends(panda):
     assert max_deviation(path, tr) < 0.02
     both = concatenate([tr, time_parameterise(path[::-1], v, a, dt=0.002)])
     assert both.duration == pytest.approx(2 * tr.duration) and np.all(np.diff(both.t) > 0)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match="limits must be"):
         time_parameterise(path, -v, a)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match=r"T >= 2"):
         time_parameterise(path[:1], v, a)
 
 

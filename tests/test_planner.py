@@ -154,6 +154,5 @@ def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2):
     missing = str(tmp_path / "no_checkpoint")
     for main in (lambda: demo.main(["--checkpoint", missing]),
                  lambda: plan_cli.main(["--problem", problem, "--checkpoint", missing])):
-        with pytest.raises(SystemExit) as e:
+        with pytest.raises(SystemExit, match="make train"):
             main()
-        assert "make train" in str(e.value.code)

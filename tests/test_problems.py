@@ -109,10 +109,10 @@ def test_planning_error_when_impossible(panda):
     with pytest.raises(PlanningError, match="no valid start/goal"):
         sample_problem(panda, filled, 0, max_tries=2)
     free = generate_scene("spheres", 0)
-    with pytest.raises(PlanningError):
+    with pytest.raises(PlanningError, match="no valid start/goal pair found in 5 tries"):
         sample_problem(panda, free, 0, max_tries=5, min_separation=100.0)  # beyond the joint-space diameter
     far = (GoalRegion(name="far", center=(3.0, 0.0, 0.5), half_extents=(0.05, 0.05, 0.05)),)
-    with pytest.raises(PlanningError):
+    with pytest.raises(PlanningError, match="no valid start/goal pair found in 2 tries"):
         sample_problem(panda, free, 0, far, max_tries=2)
 
 

@@ -48,6 +48,18 @@ def voxels() -> VoxelSet:
     return VoxelSet(points=jnp.asarray(p), mask=jnp.arange(64) < len(pts), voxel_size=0.03)
 
 
+@pytest.fixture(scope="module")
+def ball_voxels() -> VoxelSet:
+    """A ball (r = 6 cm) beside the arm2 workspace, as the tiny encoder's 64 voxels: the random network's samples
+    of the queries below (checked at 0.5 rad) then pass and fail in a mix. The wall above blocks the start
+    itself (link1's outer sphere), so every sample collides there."""
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.scene.files import parse_scene
+
+    ball = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.0, 0.55, 0.1], "radius": 0.06}]})
+    return scene_voxels(ball, n_max=64)
+
+
 def run(tiny_model, arm2, voxels, cfg, key, guide):
     return np.asarray(denoise(tiny_model.params, arm2, voxels, jnp.asarray(Q_START), jnp.asarray(Q_GOAL), key, guide,
                               cfg))
@@ -144,10 +156,13 @@ def test_cbf_shaping_reduces_barrier_violation(tiny_model, arm2, voxels, cfg):
     assert violation(shaped) < 0.5 * violation(plain)
 
 
-def test_sample_paths_ends_exact_limits_and_result(tiny_model, arm2, voxels, cfg):
-    res = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, jax.random.key(0), cfg, resolution=0.5)
+def test_sample_paths_ends_exact_limits_and_result(tiny_model, arm2, ball_voxels, cfg):
+    res = sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, jax.random.key(0), cfg, resolution=0.5)
     B, T = cfg.num_samples, cfg.model.denoiser.horizon
     assert res.paths.shape == (B, T, 2)
+    # 2 of 4 valid, and the shortest sample is not one of them: the choice below must skip it
+    assert 0 < res.valid.sum() < B and res.best >= 0
+    assert not res.valid[np.argmin(res.path_length)]
     np.testing.assert_array_equal(res.paths[:, 0], np.broadcast_to(Q_START, (B, 2)))
     np.testing.assert_array_equal(res.paths[:, -1], np.broadcast_to(Q_GOAL, (B, 2)))
     lim = np.asarray(arm2.q_limits)
@@ -157,10 +172,9 @@ def test_sample_paths_ends_exact_limits_and_result(tiny_model, arm2, voxels, cfg
     assert np.all((res.collision_intensity >= 0) & (res.collision_intensity <= 1))
     np.testing.assert_allclose(res.path_length, np.linalg.norm(np.diff(res.paths, axis=1), axis=-1).sum(1), rtol=1e-5)
     assert not np.any(res.valid & (res.collision_intensity > 0))
-    if res.valid.any():
-        assert res.valid[res.best] and res.path_length[res.best] == res.path_length[res.valid].min()
-    else:
-        assert res.best == -1 and res.best_path is None
+    assert np.all(res.min_clearance[res.valid] >= 0) and np.all(res.min_clearance[~res.valid] < 0)
+    assert res.valid[res.best] and res.path_length[res.best] == res.path_length[res.valid].min()
+    np.testing.assert_array_equal(res.best_path, res.paths[res.best])
     assert res.timings.total_s >= res.timings.sample_s > 0
 
 
@@ -177,7 +191,7 @@ def test_bad_queries_raise_typed_errors(tiny_model, arm2, panda, voxels, cfg):
     two_dof = SamplerConfig(model=tiny_model.cfg.with_robot("arm2", np.asarray(arm2.q_limits)))
     with pytest.raises(ConfigurationError, match="more joints than the model"):
         sample_paths(params, panda, voxels, np.asarray(panda.q_home), np.asarray(panda.q_home), key, two_dof)
-    with pytest.raises(ConfigurationError):
+    with pytest.raises(ConfigurationError, match=r"num_steps must be in \[1, K = 20\]"):
         SamplerConfig(model=tiny_model.cfg, num_steps=21)
 
 
@@ -275,16 +289,33 @@ def test_sample_paths_batch_rejects_bad_input(tiny_model, arm2, voxels, cfg):
         sample_paths_batch(tiny_model.params, arm2, [voxels], [Q_START], [Q_GOAL], [key], cfg, batch_size=0)
 
 
-def test_sample_paths_check_modes(tiny_model, arm2, voxels, cfg):
-    key, g = jax.random.key(2), GuideParams.create(lambda_cfg=1.0, eps=0.05)
-    full = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5)
-    short = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5,
+def test_sample_paths_check_modes(tiny_model, arm2, ball_voxels, cfg, monkeypatch):
+    """check="shortest" gives check="all"'s best; with one path per dense group it stops at the first free one and
+    leaves the longer waypoint-free samples unverified (key 3: the two shortest collide inside a segment)."""
+    from gadget_jax.check import samples
+
+    key, g = jax.random.key(3), GuideParams.create(lambda_cfg=1.0, eps=0.05)
+    full = sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5)
+    assert 0 < full.valid.sum() < cfg.num_samples and full.best >= 0
+    survivors = full.collision_intensity == 0  # free waypoints: the dense pass decides
+    shorter = full.path_length < full.path_length[full.best]
+    assert np.any(survivors & shorter & ~full.valid)  # the shortest-first pass must get past a colliding path
+    short = sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5,
                          check="shortest")
     assert full.unverified is None and short.unverified is not None
     assert short.best == full.best
-    assert np.all(short.valid <= full.valid)
+    np.testing.assert_array_equal(short.valid, full.valid)  # B = 4 = DENSE_CHUNK: one group, every survivor checked
+    assert not short.unverified.any()
+    monkeypatch.setattr(samples, "DENSE_CHUNK", 1)
+    one = sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, key, cfg, g, resolution=0.5,
+                       check="shortest")
+    assert one.best == full.best
+    np.testing.assert_array_equal(one.unverified, survivors & (full.path_length > full.path_length[full.best]))
+    assert one.unverified.any()
+    np.testing.assert_array_equal(one.valid, full.valid & ~one.unverified)
+    np.testing.assert_array_equal(one.paths, full.paths)
     with pytest.raises(ConfigurationError, match="check must be one of"):
-        sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, g, check="some")
+        sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, key, cfg, g, check="some")
 
 
 def test_smoothed_and_end_relaxed_cbf_keep_the_ends_and_shape_the_paths(tiny_model, arm2, voxels, cfg):
@@ -308,10 +339,16 @@ def test_smoothed_and_end_relaxed_cbf_keep_the_ends_and_shape_the_paths(tiny_mod
     assert violation(shaped) < 0.75 * violation(plain)  # less than the CBF alone (< 0.5, above): spread, clipped steps
 
 
-def test_sample_paths_device_check_mode(tiny_model, arm2, voxels, cfg):
-    key = jax.random.key(2)
-    a = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, check="all")
-    b = sample_paths(tiny_model.params, arm2, voxels, Q_START, Q_GOAL, key, cfg, check="device")
+def test_sample_paths_device_check_mode(tiny_model, arm2, ball_voxels, cfg):
+    key = jax.random.key(0)
+    a = sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, key, cfg, check="all", resolution=0.5)
+    b = sample_paths(tiny_model.params, arm2, ball_voxels, Q_START, Q_GOAL, key, cfg, check="device", resolution=0.5)
+    # 2 of 4 valid; the invalid ones have free waypoints, so only the dense (segment) states tell them apart
+    assert 0 < a.valid.sum() < cfg.num_samples and a.best >= 0
+    assert np.all(a.collision_intensity[~a.valid] == 0)
     np.testing.assert_array_equal(a.paths, b.paths)
     np.testing.assert_array_equal(a.valid, b.valid)
+    np.testing.assert_allclose(b.min_clearance, a.min_clearance, atol=1e-5)
+    np.testing.assert_array_equal(b.collision_intensity, a.collision_intensity)
     assert a.best == b.best and b.unverified is None  # every sample verified, as with "all"
+    np.testing.assert_array_equal(b.best_path, a.best_path)
