@@ -158,3 +158,30 @@ def test_n_max_widens_the_encoder_and_cbf_without_new_parameters(arm2, tmp_path,
     with pytest.raises(ConfigurationError, match="n_max"):
         ev.run_method("gadget", arm2, [prob], tmp_path / "c", dataclasses.replace(s, n_max=0), set_id="t",
                       progress=False)
+
+
+@pytest.mark.parametrize("method", ["gadget", "gadget_recover", "birrt"])
+def test_a_stopped_run_resumes_to_the_uninterrupted_records(arm2, tmp_path, tiny_gadget, method):
+    """Stopped after one problem and run again, each method ends with one record per problem, a path for each
+    success, and (for the deterministic fields of pure GADGET: same key, same samples) the uninterrupted run's."""
+    from experiments.evaluation.records import paths_file, read_paths
+
+    ball = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.35, 0.25, 0.1], "radius": 0.08}]})
+    probs = [Problem(robot=arm2.name, scene=ball, q_start=(-1.0, 0.0), q_goal=(-0.2, -1.0), name="a"),
+             Problem(robot=arm2.name, scene=ball, q_start=(-1.5, -1.0), q_goal=(-0.5, 1.0), name="b"),
+             Problem(robot=arm2.name, scene=parse_scene({"obstacles": []}), q_start=(-1.0, 0.3), q_goal=(1.5, -0.7))]
+    s = dataclasses.replace(ev.EvalSettings(), samples=4, steps=4, checkpoint=tiny_gadget, recover_budget=30.0,
+                            birrt_time=2.0)
+    ev.run_method(method, arm2, probs, tmp_path / "cut", s, set_id="t", progress=False, stop_after=1)
+    assert [r["index"] for r in ev.read_records(tmp_path / "cut" / f"{method}.jsonl")] == [0]
+    ev.run_method(method, arm2, probs, tmp_path / "cut", s, set_id="t", progress=False)
+    ev.run_method(method, arm2, probs, tmp_path / "full", s, set_id="t", progress=False)
+    cut, full = (ev.read_records(tmp_path / d / f"{method}.jsonl") for d in ("cut", "full"))
+    assert [r["index"] for r in cut] == [0, 1, 2]
+    side = read_paths(paths_file(tmp_path / "cut" / f"{method}.jsonl"))
+    assert sorted(side) == [r["index"] for r in cut if r["success"]]
+    if method == "gadget":
+        keys = ("success", "collision_intensity", "free_share", "path_length", "d_min")
+        assert [[r[k] for k in keys] for r in cut] == [[r[k] for k in keys] for r in full]
+    else:
+        assert all(r["success"] for r in cut) and all(r["success"] for r in full)
