@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from gadget_jax.check.device import check_paths
 from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError, PlanningError
 from gadget_jax.perception.voxels import scene_voxels
@@ -19,6 +20,7 @@ from gadget_jax.planning.plan import GadgetPlan, PlanStatus, path_clearance, pla
 from gadget_jax.robot.arm import fk_tcp
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene.files import parse_scene
 from gadget_jax.scene.primitives import Scene
 
 Q_START = np.array([0.3, -0.5], np.float32)
@@ -113,11 +115,21 @@ def test_goal_pose_by_ik(arm2, tiny_model, cfg):
     assert res.status is PlanStatus.GOAL_UNREACHABLE and res.q_goal is None
 
 
-def test_voxel_input_checks_against_voxels(arm2, one_sphere, tiny_model, cfg):
-    vox = scene_voxels(one_sphere, n_max=64)
-    res = plan(arm2, vox, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=0.5)
-    assert res.status in (PlanStatus.SUCCESS, PlanStatus.NO_VALID_SAMPLE)
-    assert res.success == bool(res.samples.valid.any())
+def test_voxel_input_checks_against_voxels(arm2, tiny_model, cfg):
+    """With a VoxelSet, every sample's verdict is its verdict against the voxel cubes: the same cubes given as a
+    Scene of boxes to the primitives checker (`check_paths`, an independent code path) agree sample by sample,
+    on a mix of valid and colliding samples; the plan succeeds exactly when one is valid."""
+    ball = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.0, 0.55, 0.1], "radius": 0.06}]})
+    vox = scene_voxels(ball, n_max=64)
+    res = plan(arm2, vox, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=0.5, recover=False)
+    valid = np.asarray(res.samples.valid)
+    assert 0 < valid.sum() < len(valid), valid
+    assert res.success and res.source == "diffusion"
+    pts, mask, h = np.asarray(vox.points), np.asarray(vox.mask), 0.5 * vox.voxel_size
+    cubes = parse_scene({"obstacles": [{"type": "box", "position": [float(v) for v in c], "quaternion": [1, 0, 0, 0],
+                                        "half_extents": [h, h, h]} for c in pts[mask]]})
+    exact = check_paths(arm2, cubes, res.samples.paths, resolution=0.5)
+    np.testing.assert_array_equal(np.asarray(exact.valid), valid)
     assert np.all(res.samples.min_clearance < 1.0)  # distances to the ball's voxels, not +inf
 
 
