@@ -24,7 +24,14 @@ import time
 from typing import TYPE_CHECKING
 
 from experiments.cli import enable_compile_cache
-from experiments.plan import add_sampler_args, draw_plan, load_model_or_exit, sampler_from_args, summary_line
+from experiments.plan import (
+    add_sampler_args,
+    draw_plan,
+    load_model_or_exit,
+    parse_sampler_args,
+    sampler_from_args,
+    summary_line,
+)
 
 if TYPE_CHECKING:
     from gadget_jax.planning.plan import GadgetModel
@@ -62,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--png", default="demo.png")
     add_sampler_args(ap)
-    args = ap.parse_args(argv)
+    args = parse_sampler_args(ap, argv)
     model = load_model_or_exit(args.checkpoint)
 
     import jax

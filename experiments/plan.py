@@ -78,9 +78,34 @@ def add_sampler_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--smooth-width", type=float, default=float(g.smooth_width),
                     help="spread each waypoint's CBF step over neighbours, decay length in waypoints (default 0 = off)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--settings", default=None,
+                    help="a preset JSON (experiments/presets/*.json, the eval settings): its sampler and guidance fields "
+                         "replace these defaults; flags given as well win")
     ap.add_argument("--check", default="all", choices=CHECK_MODES,
                     help="verify every sample (all), stop once the shortest free one is known (shortest: faster on "
                          "a CPU), or verify every sample in one jitted call (device: for GPUs)")
+
+
+# eval settings field -> the sampler flag's destination (the other fields are the benchmark's, not plan's)
+SETTINGS_FLAGS = {"samples": "num_samples", "steps": "num_steps", "seed": "seed", "lambda_cfg": "lambda_cfg",
+                  "lambda_cbf": "lambda_cbf", "eps": "eps", "alpha_cbf": "alpha_cbf", "max_step": "max_step",
+                  "lambda_self": "lambda_self", "eps_self": "eps_self", "end_taper": "end_taper",
+                  "smooth_width": "smooth_width", "cbf_iters": "cbf_iters", "cbf_substeps": "cbf_substeps",
+                  "cbf_last_steps": "cbf_last_steps"}
+
+
+def parse_sampler_args(ap: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """`ap.parse_args(argv)` where a ``--settings`` preset first replaces the sampler flags' defaults (validated
+    as eval settings: an unknown field is a `ConfigurationError`); a value of null keeps the flag's default."""
+    from experiments.evaluation.settings import EvalSettings, apply_settings_file
+
+    pre, _ = ap.parse_known_args(argv)
+    if pre.settings:
+        given = apply_settings_file(EvalSettings(), pathlib.Path(pre.settings))
+        defaults = {dest: getattr(given, name) for name, dest in SETTINGS_FLAGS.items()
+                    if getattr(given, name) is not None or name in ("steps", "cbf_last_steps")}
+        ap.set_defaults(**defaults)
+    return ap.parse_args(argv)
 
 
 def last_steps_arg(text: str) -> int | None:
@@ -188,8 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--index", type=int, default=0, help="which problem of a list")
     ap.add_argument("--out", default="plan.json")
     ap.add_argument("--png", default="plan.png", help="picture ('' for none)")
+    ap.add_argument("--goal-pose", type=float, nargs=7, default=None, metavar=("X", "Y", "Z", "QW", "QX", "QY", "QZ"),
+                    help="plan to this TCP pose (base frame, m; unit quaternion) instead of the problem's q_goal")
     add_sampler_args(ap)
-    args = ap.parse_args(argv)
+    args = parse_sampler_args(ap, argv)
     try:
         pr = pick_problem(args.problem, args.index)
         robot = load_robot(args.robot or pr.robot)
@@ -212,8 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"planning {pr.name or args.problem} with {robot.name}: the first call compiles the sampler and the checker "
           f"({'cached in ' + str(cache) if cache else 'compile cache off'}) ...", file=sys.stderr, flush=True)
     def once() -> GadgetPlan:
-        return plan(robot, pr.scene, pr.q_start, pr.q_goal, model=model, cfg=cfg, guide=guide,
-                    key=jax.random.key(args.seed), allowed_contacts=pr.allowed_contacts, check=args.check)
+        goal = {"goal_pose": args.goal_pose} if args.goal_pose is not None else {"q_goal": pr.q_goal}
+        return plan(robot, pr.scene, pr.q_start, model=model, cfg=cfg, guide=guide, key=jax.random.key(args.seed),
+                    allowed_contacts=pr.allowed_contacts, check=args.check, **goal)
 
     try:
         res = once()

@@ -51,3 +51,30 @@ def test_eval_progress_gives_an_eta_at_the_mean_rate():
     assert progress_note(60.0, 10, 40) == "60 s, ETA 3 min"
     assert progress_note(12.0, 40, 40) == "12 s"
 
+
+
+def test_a_settings_preset_sets_the_sampler_flags_and_flags_win(tmp_path):
+    import argparse
+    import json
+
+    from experiments.plan import add_sampler_args, parse_sampler_args
+    from gadget_jax.errors import ConfigurationError
+
+    preset = tmp_path / "p.json"
+    preset.write_text(json.dumps({"settings": {"steps": 10, "cbf_last_steps": 5, "cbf_substeps": 2, "samples": 12,
+                                               "birrt_time": 3.0, "eps": None}}))
+
+    def parse(*argv):
+        ap = argparse.ArgumentParser()
+        add_sampler_args(ap)
+        return parse_sampler_args(ap, list(argv))
+
+    plain = parse()
+    a = parse("--settings", str(preset))
+    assert (a.num_steps, a.cbf_last_steps, a.cbf_substeps, a.num_samples) == (10, 5, 2, 12)
+    assert a.eps == plain.eps  # null keeps the flag's default
+    b = parse("--settings", str(preset), "--num-steps", "20")
+    assert b.num_steps == 20 and b.cbf_last_steps == 5
+    preset.write_text(json.dumps({"settings": {"stpes": 10}}))
+    with pytest.raises(ConfigurationError, match=r"unknown field\(s\) \['stpes'\]"):
+        parse("--settings", str(preset))
