@@ -43,9 +43,10 @@ def load_model_or_exit(path: str | pathlib.Path) -> GadgetModel:
     try:
         return load_model(path)
     except CheckpointError as e:
-        sys.exit(f"error: cannot load the GADGET checkpoint at {path}: {e}\n"
-                 "The shipped ones are checkpoints/gadget_panda and checkpoints/gadget_mixed; `make train` writes "
-                 "runs/train_small (pass it with --checkpoint).")
+        print(f"error: cannot load the GADGET checkpoint at {path}: {e}\n"
+              "The shipped ones are checkpoints/gadget_panda and checkpoints/gadget_mixed; `make train` writes "
+              "runs/train_small (pass it with --checkpoint).", file=sys.stderr)
+        sys.exit(2)
 
 
 def add_sampler_args(ap: argparse.ArgumentParser) -> None:

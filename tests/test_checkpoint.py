@@ -101,8 +101,9 @@ def test_corrupt_checkpoint_raises(saved, tmp_path):
     for f in (step / "params_ema").rglob("*"):
         if f.is_file() and f.name != "commit_success.txt":
             f.write_bytes(b"\0garbage")
-    with pytest.raises(CheckpointError, match="cannot restore params_ema"):
+    with pytest.raises(CheckpointError, match="cannot restore params_ema, the files are damaged") as err:
         ckpt.load(run)
+    assert len(str(err.value)) < 600, len(str(err.value))  # the head of orbax's message, not its dump
     (step / "model_config" / "metadata").write_text("{not json")
     with pytest.raises(CheckpointError, match="cannot read model_config"):
         ckpt.load(run)

@@ -156,7 +156,7 @@ def test_malformed_input_raises(arm2, tiny_model, cfg):
              guide=GuideParams.create(lambda_cfg=1.0))
 
 
-def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2):
+def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2, capsys):
     from experiments import demo
     from experiments import plan as plan_cli
     from gadget_jax.scene.files import Problem, save_problems
@@ -166,5 +166,6 @@ def test_demo_and_cli_refuse_to_run_without_a_checkpoint(tmp_path, arm2):
     missing = str(tmp_path / "no_checkpoint")
     for main in (lambda: demo.main(["--checkpoint", missing]),
                  lambda: plan_cli.main(["--problem", problem, "--checkpoint", missing])):
-        with pytest.raises(SystemExit, match="make train"):
+        with pytest.raises(SystemExit, match="^2$"):  # the CLIs' status for bad input
             main()
+        assert "make train" in capsys.readouterr().err

@@ -145,7 +145,14 @@ def restore_item(step_dir: pathlib.Path, name: str, abstract: Any,
         with ocp.StandardCheckpointer() as ckptr:
             return ckptr.restore(path, abstract)
     except Exception as e:  # orbax/tensorstore raise many types for missing or damaged files
-        raise CheckpointError(f"{step_dir}: cannot restore {name} ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"{step_dir}: cannot restore {name}, the files are damaged or incomplete "
+                              f"({type(e).__name__}: {_first_line(e)}); copy the checkpoint again or retrain") from None
+
+
+def _first_line(e: Exception, limit: int = 200) -> str:
+    """The head of an exception's message (TensorStore's run to thousands of characters of internals)."""
+    text = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return text if len(text) <= limit else text[:limit] + " ..."
 
 
 def load(path: str | os.PathLike, expected_cfg: ModelConfig | None = None) -> tuple[Any, ModelConfig]:
