@@ -198,3 +198,24 @@ def test_problems_are_checked_against_their_robot_when_loaded(tmp_path, panda):
         load(allowed_contacts=[["gripper", "ball"]])
     with pytest.raises(SceneError, match="a problem for robot 'ur5', loaded for 'panda'"):
         load(robot="ur5")
+
+
+def test_solve_ik_takes_a_quaternion_and_refuses_other_shapes(panda):
+    from gadget_jax.errors import ConfigurationError as CE
+    from gadget_jax.robot.arm import fk_tcp
+    from gadget_jax.robot.ik import solve_ik
+
+    home = np.asarray(panda.q_home, np.float64)
+    import mink
+
+    pos, rot = (np.asarray(v, np.float64) for v in fk_tcp(panda, jnp.asarray(home, jnp.float32)))
+    quat = np.asarray(mink.SO3.from_matrix(rot).wxyz)
+    q = solve_ik(panda, pos, quat, home + 0.05)
+    assert q is not None
+    np.testing.assert_allclose(np.asarray(fk_tcp(panda, jnp.asarray(q, jnp.float32))[0]), pos, atol=3e-3)
+    with pytest.raises(CE, match=r"a \(3, 3\) matrix or a quaternion \[w, x, y, z\] \(4,\), got shape \(3,\)"):
+        solve_ik(panda, pos, quat[:3], home)
+    with pytest.raises(CE, match="unit norm"):
+        solve_ik(panda, pos, 2 * quat, home)
+    with pytest.raises(CE, match="position must be a finite"):
+        solve_ik(panda, pos[:2], quat, home)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot.arm import Robot
 
 
@@ -42,7 +43,7 @@ def solve_ik(robot: Robot, position, rotation, q_init, *, max_iters: int = 150, 
     Args:
         robot: the arm.
         position: (3,) target TCP position in the base frame, m.
-        rotation: (3, 3) target world-from-TCP rotation.
+        rotation: (3, 3) target world-from-TCP rotation, or a unit quaternion [w, x, y, z] (4,).
         q_init: (dof,) initial configuration, rad.
         max_iters, pos_tol (m), rot_tol (rad), dt: solver settings.
 
@@ -54,8 +55,7 @@ def solve_ik(robot: Robot, position, rotation, q_init, *, max_iters: int = 150, 
     model = robot.mj_model
     config = mink.Configuration(model, np.asarray(q_init, np.float64))
     task = mink.FrameTask("tcp", "site", position_cost=1.0, orientation_cost=0.5, lm_damping=1e-3)
-    target = mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(np.asarray(rotation, np.float64)),
-                                                    np.asarray(position, np.float64))
+    target = mink.SE3.from_rotation_and_translation(_rotation(rotation, mink), _position(position))
     task.set_target(target)
     posture = mink.PostureTask(model, cost=1e-3)
     posture.set_target(np.asarray(q_init, np.float64))
@@ -70,3 +70,27 @@ def solve_ik(robot: Robot, position, rotation, q_init, *, max_iters: int = 150, 
             return q if np.all((q >= lim[:, 0]) & (q <= lim[:, 1])) else None
     return None
 
+
+def _position(position) -> np.ndarray:
+    p = np.asarray(position, np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ConfigurationError(f"solve_ik: position must be a finite (3,) vector, m, got shape {p.shape}")
+    return p
+
+
+def _rotation(rotation, mink):
+    """mink's SO3 of a (3, 3) rotation matrix or a unit quaternion [w, x, y, z]."""
+    r = np.asarray(rotation, np.float64)
+    if not np.all(np.isfinite(r)):
+        raise ConfigurationError("solve_ik: rotation has a non-finite value")
+    if r.shape == (4,):
+        norm = float(np.linalg.norm(r))
+        if abs(norm - 1.0) > 1e-3:
+            raise ConfigurationError(f"solve_ik: a quaternion rotation must have unit norm, got {norm:.6f}")
+        return mink.SO3(wxyz=r / norm)
+    if r.shape == (3, 3):
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0:
+            raise ConfigurationError("solve_ik: a (3, 3) rotation must be orthonormal with determinant +1")
+        return mink.SO3.from_matrix(r)
+    raise ConfigurationError(f"solve_ik: rotation must be a (3, 3) matrix or a quaternion [w, x, y, z] (4,), "
+                             f"got shape {r.shape}")
