@@ -43,17 +43,18 @@ class AllowMask:
 
 def allow_mask(robot: Robot, scene: Scene, arrays: SceneArrays,
                allowed_contacts: tuple[tuple[str, str], ...] = (), *, host: bool = False) -> AllowMask:
-    """Build the `AllowMask` for (robot body name, obstacle name) pairs (numpy arrays with `host`)."""
+    """Build the `AllowMask` for (robot body name, obstacle name) pairs (numpy arrays with `host`).
+
+    Raises:
+        ConfigurationError: a pair that is not two names, or a name the robot or the scene does not have.
+    """
     names = scene.obstacle_names()
+    check_allowed_contacts(robot, names, allowed_contacts)
     body_of = np.asarray(robot.sphere_body)
     out = []
     for ids in (arrays.sphere_ids, arrays.box_ids, arrays.cyl_ids):
         m = np.zeros((robot.num_spheres, len(ids)), bool)
         for body_name, obstacle in allowed_contacts:
-            if body_name not in robot.body_names:
-                raise ConfigurationError(f"allowed contact names robot body {body_name!r}; bodies: {robot.body_names[1:]}")
-            if obstacle not in names:
-                raise ConfigurationError(f"allowed contact names obstacle {obstacle!r}, not in the scene {names}")
             b = robot.body_names.index(body_name)
             o = names.index(obstacle)
             for slot, idx in enumerate(ids):
@@ -61,6 +62,20 @@ def allow_mask(robot: Robot, scene: Scene, arrays: SceneArrays,
                     m[body_of == b, slot] = True
         out.append(m if host else jnp.asarray(m))
     return AllowMask(*out)
+
+
+def check_allowed_contacts(robot: Robot, obstacles: tuple[str, ...], allowed_contacts) -> None:
+    """Every allowed contact is a (robot body, obstacle name) pair of names that exist (`obstacles`: the scene's)."""
+    for pair in allowed_contacts:
+        if not (isinstance(pair, tuple | list) and len(pair) == 2 and all(isinstance(n, str) for n in pair)):
+            raise ConfigurationError(f"allowed_contacts must be (robot body, obstacle name) pairs, got {pair!r}")
+        body, obstacle = pair
+        if body not in robot.body_names:
+            raise ConfigurationError(f"allowed_contacts names robot body {body!r}, which {robot.name} does not have; "
+                                     f"its bodies: {', '.join(robot.body_names[1:])}")
+        if obstacle not in obstacles:
+            raise ConfigurationError(f"allowed_contacts names obstacle {obstacle!r}, which the scene does not have; "
+                                     f"its obstacles: {', '.join(obstacles) or 'none'}")
 
 
 def scene_check_inputs(robot: Robot, scene: Scene | SceneArrays,

@@ -83,15 +83,19 @@ def reference_check(robot: Robot, scene: Scene, qs, allowed_contacts: tuple[tupl
     dself = np.full(len(arr), np.nan)
     fromto = np.zeros(6)
     for n, q in enumerate(arr):
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_collision(m, d)
-        coll[n] = any(d.contact[c].dist < 0 for c in range(d.ncon))
+        coll[n] = bool(_penetrating_contacts(m, d, q))
         if with_distances:
             dscene[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_scene), default=np.inf)
             dself[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_self), default=np.inf)
     return coll, dscene, dself
 
+
+def _penetrating_contacts(m: mujoco.MjModel, d: mujoco.MjData, q: np.ndarray) -> list:
+    """The contacts with distance < 0 of `mj_collision` at configuration q (MuJoCo's collision verdict)."""
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_collision(m, d)
+    return [d.contact[c] for c in range(d.ncon) if d.contact[c].dist < 0]
 
 
 def explain_collision(robot: Robot, scene: Scene, q, allowed_contacts: tuple[tuple[str, str], ...] = ()) -> str:
@@ -104,11 +108,7 @@ def explain_collision(robot: Robot, scene: Scene, q, allowed_contacts: tuple[tup
     """
     arr = validate_configs(robot, q, what="q", check_limits=False).reshape(-1, robot.dof)[0]
     m = scene_model(robot, scene, allowed_contacts)
-    d = mujoco.MjData(m)
-    d.qpos[:] = arr
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_collision(m, d)
-    contacts = [d.contact[c] for c in range(d.ncon) if d.contact[c].dist < 0]
+    contacts = _penetrating_contacts(m, mujoco.MjData(m), arr)
     if not contacts:
         return ""
     deepest = min(contacts, key=lambda c: c.dist)

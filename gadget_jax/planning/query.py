@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gadget_jax.check.device import check_allowed_contacts
 from gadget_jax.check.host import HostChecker
 from gadget_jax.check.samples import CHECK_MODES
 from gadget_jax.check.voxels import check_paths_voxels
@@ -112,8 +113,8 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
         raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
     if voxels is not None and not is_scene:
         raise ConfigurationError("plan: voxels= goes with a Scene; pass a VoxelSet as scene_or_voxels alone")
-    if is_scene:
-        _check_allowed_contacts(robot, scene_or_voxels, allowed_contacts)
+    if is_scene:  # before any work; the checkers' `allow_mask` would refuse them too, later
+        check_allowed_contacts(robot, scene_or_voxels.obstacle_names(), allowed_contacts)
     return Query(robot=robot, obstacles=scene_or_voxels, q_start=qs, q_goal=qg, pose=pose, voxels=voxels,
                  allowed_contacts=allowed_contacts, resolution=resolution, cfg=cfg, guide=guide,
                  key=_prng_key(key), check=check, recover=recover, recovery=rcfg,
@@ -131,21 +132,6 @@ def _prng_key(key) -> jax.Array:
         return jax.random.wrap_key_data(jnp.asarray(key))
     raise ConfigurationError(f"plan: key must be a PRNG key (jax.random.key(seed)) or None, got "
                              f"{type(key).__name__} {getattr(key, 'dtype', '')}{getattr(key, 'shape', '')}")
-
-
-def _check_allowed_contacts(robot: Robot, scene: Scene, allowed_contacts) -> None:
-    """Every allowed contact is a (robot body, obstacle name) pair of names that exist."""
-    obstacles = scene.obstacle_names()
-    for pair in allowed_contacts:
-        if not (isinstance(pair, tuple | list) and len(pair) == 2 and all(isinstance(n, str) for n in pair)):
-            raise ConfigurationError(f"plan: allowed_contacts must be (robot body, obstacle name) pairs, got {pair!r}")
-        body, obstacle = pair
-        if body not in robot.body_names:
-            raise ConfigurationError(f"plan: allowed_contacts names robot body {body!r}, which {robot.name} does not "
-                                     f"have; its bodies: {', '.join(robot.body_names[1:])}")
-        if obstacle not in obstacles:
-            raise ConfigurationError(f"plan: allowed_contacts names obstacle {obstacle!r}, which the scene does not "
-                                     f"have; its obstacles: {', '.join(obstacles) or 'none'}")
 
 
 def parse_goal_pose(goal_pose) -> tuple[np.ndarray, np.ndarray]:

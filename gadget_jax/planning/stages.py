@@ -69,10 +69,8 @@ def ends(query: Query, is_valid, timings: dict[str, float], t_checker: float
 
 
 def _where(query: Query, q: np.ndarray) -> str:
-    """": <which bodies touch>" for a colliding end (MuJoCo's deepest contact), or what else makes it invalid."""
-    lim = np.asarray(query.robot.q_limits, np.float64)
-    if np.any(q < lim[:, 0] - 1e-6) or np.any(q > lim[:, 1] + 1e-6):
-        return ": outside the joint limits"
+    """": <which bodies touch>" for a colliding end (MuJoCo's deepest contact); the ends are within the joint
+    limits (`prepare_query`, `solve_ik`), so a collision is what makes one invalid."""
     if not query.is_scene:
         return " (with the voxels or itself)"
     what = explain_collision(query.robot, query.obstacles, q, query.allowed_contacts)
