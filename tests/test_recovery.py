@@ -147,15 +147,12 @@ def test_shortcuts_never_cut_through_an_allowed_contact(arm2):
     assert strict.path_valid(kept) and allowed.path_valid(kept)
 
 
-def test_a_returned_path_passes_check_paths_of_it_alone(arm2):
-    """HostChecker steps a segment in ceil(step / resolution) parts, `check_paths` in a power of two for the
-    whole path: a 1 mm ball at q1 = -0.25 lies between the host's states of a 1.5 rad sweep checked at 0.5 rad
-    (-1, -0.5, 0, 0.5) and on one of check_paths' (-1, -0.625, -0.25, 0.125, 0.5). `path_valid_strict` checks
-    both sets (the float32 verdict of tabletop 84 of results/everyday/test_cpu), and finish_path returns only
-    such paths."""
-    import jax.numpy as jnp
-
-    from gadget_jax.check.device import interpolate_path
+def test_one_discretisation_and_the_certificate_catches_what_the_states_miss(arm2):
+    """HostChecker, check_paths and certify visit the same states (a 1.5 rad sweep at 0.5 rad: -1, -0.5, 0, 0.5);
+    a 1 mm ball at q1 = -0.25 lies between them, so both discrete checks pass the sweep, but the continuous-time
+    certificate does not, and finish_path returns no path that is not certified (before this commit a second
+    check at check_paths' power-of-two states was the guard; tabletop 84 of results/everyday/test_cpu)."""
+    from gadget_jax.check.certify import path_states
 
     probe = HostChecker(arm2, parse_scene({"obstacles": []}))
     tip = probe.sphere_centres(np.array([-0.25, 0.0]))[3]
@@ -164,30 +161,31 @@ def test_a_returned_path_passes_check_paths_of_it_alone(arm2):
     scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": ball.tolist(), "radius": 0.002}]})
     hc = HostChecker(arm2, scene, resolution=0.5)
     sweep = np.array([[-1.0, 0.0], [0.5, 0.0]])
-    np.testing.assert_allclose(hc.batch_states(sweep), np.asarray(interpolate_path(jnp.asarray(sweep), 4)), atol=1e-7)
-    assert hc.path_valid(sweep)  # the host's own states miss the ball
-    assert not check_paths(arm2, scene, sweep, resolution=0.5).valid
-    assert not hc.path_valid_strict(sweep)
+    np.testing.assert_allclose(hc.path_states(sweep), path_states(sweep, 0.5), atol=1e-7)
+    np.testing.assert_allclose(path_states(sweep, 0.5)[:, 0], [-1.0, -0.5, 0.0, 0.5], atol=1e-7)
+    assert hc.path_valid(sweep)  # the states miss the ball
+    assert check_paths(arm2, scene, sweep, resolution=0.5).valid  # the same states
+    assert not hc.path_certified(sweep)
     assert finish_path(hc, sweep, 2, np.random.default_rng(0), RecoveryConfig(shortcut=False)) is None
-    out = finish_path(hc, sweep, 4, np.random.default_rng(0), RecoveryConfig(shortcut=False))
-    assert out is not None and hc.path_valid_strict(out)  # laid out on 4 points: both sets step 0.5 rad
-    assert check_paths(arm2, scene, out, resolution=0.5).valid
+    assert finish_path(hc, sweep, 4, np.random.default_rng(0), RecoveryConfig(shortcut=False)) is None
 
 
 def test_finish_path_never_returns_a_path_that_fails_its_check(arm2):
     """A check at a fixed resolution is discrete: a segment valid at its own states can fail once laid out on
     more points (a 5 mm ball between the states of a 2 rad sweep checked at 0.5 rad, met by the states of
-    the 4-point layout). finish_path then returns the path as it was checked (before 4c34e3b it raised
-    PlanningError, as on an H100 crate query on 2026-12-22), and None for a path that fails the check itself."""
+    the 4-point layout). The continuous sweep hits the ball, so finish_path returns no path (before this commit
+    it returned the sweep as it was checked), while a sweep away from the ball comes back certified."""
     scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.0955, -0.02955, 0.1],
                                         "radius": 0.005}]})
     hc = HostChecker(arm2, scene, resolution=0.5)
     sweep = np.array([[-1.0, 0.0], [1.0, 0.0]])
     assert hc.path_valid(sweep) and not hc.path_valid(resample_path(sweep, 4))
     for cfg in (RecoveryConfig(), RecoveryConfig(shortcut=False)):
-        out = finish_path(hc, sweep, 4, np.random.default_rng(0), cfg)
-        assert out is not None and hc.path_valid(out)
-        np.testing.assert_array_equal(out, sweep)
+        assert finish_path(hc, sweep, 4, np.random.default_rng(0), cfg) is None
+    away = np.array([[0.5, 0.0], [1.5, 0.0]])
+    assert hc.path_certified(away)
+    out = finish_path(hc, away, 4, np.random.default_rng(0), RecoveryConfig(shortcut=False))
+    assert out is not None and hc.path_certified(out)
     fine = HostChecker(arm2, scene, resolution=0.01)
     assert not fine.path_valid(sweep)
     assert finish_path(fine, sweep, 4, np.random.default_rng(0), RecoveryConfig()) is None

@@ -238,7 +238,7 @@ def _check_one(robot: Robot, prob: Problem, path: np.ndarray, resolution: float)
 
     dense = resample_path(path, k)  # K <= k: every vertex kept, the polyline is unchanged
     res = check_paths(robot, prob.scene, dense[None].astype(np.float32), resolution=resolution,
-                      allowed_contacts=prob.allowed_contacts, batch_size=1)
+                      allowed_contacts=prob.allowed_contacts)
     return dense, res
 
 

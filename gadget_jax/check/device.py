@@ -30,6 +30,12 @@ from gadget_jax.scene.arrays import SceneArrays, scene_arrays
 from gadget_jax.scene.primitives import Scene
 
 DEFAULT_RESOLUTION = 0.01  # rad: no joint moves more than this between two checked states
+# Budget of the dense pass: a path gets at most (T - 1) x MAX_SUBSTEPS checked states (an L-infinity length of
+# (T - 1) x 64 x resolution: 40 rad at T = 64 and 0.01 rad); a longer path is not verified (invalid). A per-path
+# budget, not a per-segment cap: zero-shot arms with wide joint ranges (UR5, +-2 pi) get sampled paths with single
+# segments over 1 rad that are fine to verify (f0bcf46: every UR5 sample had one, so a 64-substep cap per segment
+# rejected all of them), while garbage (a random model's paths) still costs a bounded number of states.
+MAX_SUBSTEPS = 64
 
 
 @struct.dataclass
@@ -234,6 +240,36 @@ def _check_states_jit(robot: Robot, arrays: SceneArrays, allow: AllowMask, qs: j
     return jax.vmap(lambda q: state_mins(robot, arrays, q, allow))(qs)
 
 
+def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION, max_substeps: int | None = MAX_SUBSTEPS
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The interior states that verify (B, T, dof) paths at `resolution`, segment by segment.
+
+    Segment k of a path gets n_k = ceil(max_j |x_{k+1,j} - x_{k,j}| / resolution) substeps, i.e. its
+    states x_k + (i / n_k)(x_{k+1} - x_k), i = 1 .. n_k - 1: with the waypoints, no joint moves more
+    than `resolution` between consecutive checked states. Each segment gets its own count, so a path
+    costs about its L-infinity length / resolution states instead of (T - 1) times its longest
+    segment's count. A path whose counts sum to more than (T - 1) x `max_substeps` is over budget: it
+    gets no interior states (its n are 1) and ``over`` marks it (`check_samples` rejects it); None: no budget.
+
+    Returns:
+        states (K, dof) float32, seg (K,) int64 segment index b * (T - 1) + k of each state,
+        n (B, T - 1) substeps per segment, and over (B,) bool.
+    """
+    p = np.asarray(paths, np.float32)
+    B, T, dof = p.shape
+    d = np.diff(p, axis=1)  # (B, T-1, dof)
+    n = np.maximum(1, np.ceil(np.max(np.abs(d), axis=-1) / resolution - 1e-9)).astype(np.int64)
+    over = n.sum(axis=1) > (T - 1) * max_substeps if max_substeps is not None else np.zeros(B, bool)
+    n[over] = 1
+    counts = (n - 1).ravel()
+    seg = np.repeat(np.arange(B * (T - 1)), counts)
+    first = np.cumsum(counts) - counts  # index of each segment's first interior state
+    i = np.arange(len(seg)) - np.repeat(first, counts) + 1
+    u = (i / np.repeat(n.ravel(), counts)).astype(np.float32)[:, None]
+    states = p[:, :-1].reshape(-1, dof)[seg] + u * d.reshape(-1, dof)[seg]
+    return states.astype(np.float32), seg, n, over
+
+
 def substeps_for(paths, resolution: float = DEFAULT_RESOLUTION) -> int:
     """Substeps per segment so that no joint moves more than `resolution` between checked states,
     rounded up to a power of two so that similar batches share one compilation."""
@@ -243,13 +279,33 @@ def substeps_for(paths, resolution: float = DEFAULT_RESOLUTION) -> int:
     return 1 << (n - 1).bit_length()
 
 
+STATE_CALLS = (4096, 512)  # states per call of a state pass: one compilation each, padding < 512
+
+
+def eval_states(fn, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """fn (K, dof) -> ((K,), (K,)) over any number of states, in calls of the `STATE_CALLS` sizes (numpy)."""
+    outs, k = [], 0
+    while k < len(states):
+        size = STATE_CALLS[0] if len(states) - k > STATE_CALLS[0] - STATE_CALLS[1] else STATE_CALLS[1]
+        part = states[k:k + size]
+        pad = np.concatenate([part, np.repeat(part[:1], size - len(part), axis=0)])
+        a, b = fn(jnp.asarray(pad))
+        outs.append((np.asarray(a)[: len(part)], np.asarray(b)[: len(part)]))
+        k += size
+    if not outs:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    return np.concatenate([o[0] for o in outs]), np.concatenate([o[1] for o in outs])
+
+
 def check_paths(robot: Robot, scene: Scene | SceneArrays, paths, *, resolution: float = DEFAULT_RESOLUTION,
-                allowed_contacts: tuple[tuple[str, str], ...] = (), batch_size: int = 8) -> CheckResult:
+                allowed_contacts: tuple[tuple[str, str], ...] = ()) -> CheckResult:
     """Check (B, T, nq) paths at every waypoint and along every segment.
 
-    Segments are interpolated linearly in joint space so that no joint moves more than `resolution`
-    rad between checked states. Joint limits are part of validity (reported, not raised), so
-    sampled paths that leave the limits come back invalid rather than as an error.
+    Segments are interpolated linearly in joint space, each at its own substep count so that no joint
+    moves more than `resolution` rad between checked states: the states of `segment_states` (no budget),
+    the same states `HostChecker` and the samplers' checks visit. Joint limits are part of validity
+    (reported, not raised), so sampled paths that leave the limits come back invalid rather than as an
+    error. A check at states is discrete: `gadget_jax.check.certify` says whether the continuous path is free.
 
     Args:
         robot: the arm.
@@ -259,10 +315,10 @@ def check_paths(robot: Robot, scene: Scene | SceneArrays, paths, *, resolution: 
         allowed_contacts: (robot body, obstacle name) pairs that may touch.
 
     Returns:
-        `CheckResult` with numpy arrays.
+        `CheckResult` with numpy arrays; `num_substeps` is the largest per-segment count.
 
     Raises:
-        ConfigurationError: wrong shape or dof, or non-finite values.
+        ConfigurationError: wrong shape or dof, non-finite values, or a resolution that is not a positive number.
     """
     arr = validate_configs(robot, paths, what="paths", check_limits=False)
     single = arr.ndim == 2
@@ -270,18 +326,31 @@ def check_paths(robot: Robot, scene: Scene | SceneArrays, paths, *, resolution: 
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1] < 1:
         raise ConfigurationError(f"paths: expected shape (B, T, {robot.dof}) with T >= 1, got {arr.shape}")
-    if not (resolution > 0):
-        raise ConfigurationError(f"resolution must be > 0 rad, got {resolution}")
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise ConfigurationError(f"resolution must be a positive number of rad, got {resolution}")
     arrays, allow = scene_check_inputs(robot, scene, allowed_contacts)
-    if arr.shape[1] == 1:  # a single waypoint: duplicate it so the segment logic applies
-        arr = np.concatenate([arr, arr], axis=1)
-        n = 1
+    fn = lambda qs: check_states_arrays(robot, arrays, allow, qs)  # noqa: E731
+    B, T, dof = arr.shape
+    w_all, w_scene = eval_states(fn, arr.reshape(-1, dof))
+    w_all, w_scene = w_all.reshape(B, T), w_scene.reshape(B, T)
+    wp = w_all < 0.0
+    if T > 1:
+        states, seg, n, _ = segment_states(arr, resolution, max_substeps=None)
     else:
-        n = substeps_for(arr, resolution)
-    res = check_paths_arrays(robot, arrays, allow, jnp.asarray(arr), n, batch_size=min(batch_size, arr.shape[0]))
-    res = jax.tree.map(np.asarray, res)
-    if paths is not None and np.asarray(paths).shape[-2] == 1:
-        res = res.replace(waypoint_collision=res.waypoint_collision[:, :1], segment_collision=res.segment_collision[:, :0])
+        states, seg, n = np.zeros((0, dof), np.float32), np.zeros(0, np.int64), np.ones((B, 0), np.int64)
+    s_all, s_scene = eval_states(fn, states)
+    segc = np.zeros(B * max(T - 1, 0), bool)
+    np.logical_or.at(segc, seg, s_all < 0.0)
+    segc = segc.reshape(B, max(T - 1, 0)) | wp[:, :-1] | wp[:, 1:]
+    dmin, dsc = w_all.min(axis=1), w_scene.min(axis=1)
+    if len(seg):
+        np.minimum.at(dmin, seg // (T - 1), s_all)
+        np.minimum.at(dsc, seg // (T - 1), s_scene)
+    lim = np.asarray(robot.q_limits)
+    inside = np.all((arr >= lim[:, 0] - 1e-6) & (arr <= lim[:, 1] + 1e-6), axis=(1, 2))
+    res = CheckResult(valid=inside & ~wp.any(axis=1) & ~segc.any(axis=1), waypoint_collision=wp,
+                      segment_collision=segc, within_limits=inside, min_distance=dmin, min_scene_distance=dsc,
+                      num_substeps=int(n.max(initial=1)))
     if single:
         res = jax.tree.map(lambda a: a[0], res)
     return res

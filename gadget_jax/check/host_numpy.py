@@ -11,7 +11,8 @@ import math
 import mujoco
 import numpy as np
 
-from gadget_jax.check.device import DEFAULT_RESOLUTION, allow_mask, substeps_for
+from gadget_jax.check.certify import certify_path
+from gadget_jax.check.device import DEFAULT_RESOLUTION, allow_mask
 from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.arrays import scene_arrays
 from gadget_jax.scene.primitives import Scene
@@ -34,6 +35,9 @@ class NumpyHostChecker:
     def __init__(self, robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str, str], ...] = (),
                  resolution: float = DEFAULT_RESOLUTION):
         self.robot = robot
+        self.scene = scene
+        self.allowed_contacts = tuple(allowed_contacts)
+        self._certificates: dict[bytes, object] = {}
         self.model = robot.mj_model
         self.data = mujoco.MjData(self.model)
         self.resolution = resolution
@@ -190,23 +194,21 @@ class NumpyHostChecker:
         i = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
         return np.concatenate([p[seg] + d[seg] * (i / n[seg])[:, None], p[-1:]])
 
-    def batch_states(self, path) -> np.ndarray:
-        """The states `check_paths` checks on this (T, nq) path alone: every segment cut into the same
-        power-of-two number of sub-segments (`substeps_for`), waypoints included (float64). A coarser power
-        of two gives a subset of them, so a batch that holds this path checks these states too."""
-        p = np.asarray(path, np.float64)
-        if len(p) == 1:
-            return p
-        n = substeps_for(p, self.resolution)
-        seg = p[:-1, None, :] + (np.arange(n) / n)[None, :, None] * np.diff(p, axis=0)[:, None, :]
-        return np.concatenate([seg.reshape(-1, p.shape[1]), p[-1:]])
+    def certify(self, path):
+        """The continuous-time `Certificate` of a (T, dof) path under this checker's robot, scene, allowed
+        contacts and resolution (`gadget_jax.check.certify.certify_path`; the last few are cached)."""
+        p = np.ascontiguousarray(path, np.float32)
+        k = p.tobytes() + str(p.shape).encode()
+        if k not in self._certificates:
+            if len(self._certificates) >= 8:
+                self._certificates.pop(next(iter(self._certificates)))
+            self._certificates[k] = certify_path(self.robot, self.scene, p, allowed_contacts=self.allowed_contacts,
+                                                 resolution=self.resolution)
+        return self._certificates[k]
 
-    def path_valid_strict(self, path) -> bool:
-        """`path_valid`, and every state of `batch_states` valid too: the path passes this checker's motion
-        check and (up to float32 rounding) a `check_paths` of it alone. The two discretise a segment
-        differently, and a state of one between two of the other can touch an obstacle that both of the
-        other's miss (by well under a millimetre): a path handed to a user must pass both."""
-        return self.path_valid(path) and self._all_valid(self.batch_states(path))
+    def path_certified(self, path) -> bool:
+        """True if the continuous path is certified free (`certify`): the final verdict of a returned path."""
+        return bool(self.certify(path).certified)
 
     def _all_valid(self, states: np.ndarray) -> bool:
         """True if every state is valid: `states_valid` in chunks of `MOTION_CHUNK`, in order, stopping at the

@@ -23,10 +23,13 @@ import numpy as np
 
 from gadget_jax.check.device import (
     DEFAULT_RESOLUTION,
+    MAX_SUBSTEPS,
     CheckResult,
     check_paths_arrays,
     check_states_arrays,
+    eval_states,
     scene_check_inputs,
+    segment_states,
     state_mins,
 )
 from gadget_jax.check.voxels import _voxel_state, _voxel_states, check_paths_voxels
@@ -44,44 +47,7 @@ def path_lengths(paths: np.ndarray) -> np.ndarray:
 
 
 CHECK_MODES = ("all", "shortest", "device")
-# Budget of the dense pass: a path gets at most (T - 1) x MAX_SUBSTEPS checked states (an L-infinity length of
-# (T - 1) x 64 x resolution: 40 rad at T = 64 and 0.01 rad); a longer path is not verified (invalid). A per-path
-# budget, not a per-segment cap: zero-shot arms with wide joint ranges (UR5, +-2 pi) get sampled paths with single
-# segments over 1 rad that are fine to verify (f0bcf46: every UR5 sample had one, so a 64-substep cap per segment
-# rejected all of them), while garbage (a random model's paths) still costs a bounded number of states.
-MAX_SUBSTEPS = 64
 DENSE_CHUNK = 4  # paths per group of the dense pass with check="shortest"
-STATE_CALLS = (4096, 512)  # states per call of the dense pass: one compilation each, padding < 512
-
-
-def segment_states(paths: np.ndarray, resolution: float = DEFAULT_RESOLUTION
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The interior states that verify (B, T, dof) paths at `resolution`, segment by segment.
-
-    Segment k of a path gets n_k = ceil(max_j |x_{k+1,j} - x_{k,j}| / resolution) substeps, i.e. its
-    states x_k + (i / n_k)(x_{k+1} - x_k), i = 1 .. n_k - 1: with the waypoints, no joint moves more
-    than `resolution` between consecutive checked states. Each segment gets its own count, so a path
-    costs about its L-infinity length / resolution states instead of (T - 1) times its longest
-    segment's count. A path whose counts sum to more than (T - 1) x `MAX_SUBSTEPS` is over budget: it
-    gets no interior states (its n are 1) and ``over`` marks it (`check_samples` rejects it).
-
-    Returns:
-        states (K, dof) float32, seg (K,) int64 segment index b * (T - 1) + k of each state,
-        n (B, T - 1) substeps per segment, and over (B,) bool.
-    """
-    p = np.asarray(paths, np.float32)
-    B, T, dof = p.shape
-    d = np.diff(p, axis=1)  # (B, T-1, dof)
-    n = np.maximum(1, np.ceil(np.max(np.abs(d), axis=-1) / resolution - 1e-9)).astype(np.int64)
-    over = n.sum(axis=1) > (T - 1) * MAX_SUBSTEPS
-    n[over] = 1
-    counts = (n - 1).ravel()
-    seg = np.repeat(np.arange(B * (T - 1)), counts)
-    first = np.cumsum(counts) - counts  # index of each segment's first interior state
-    i = np.arange(len(seg)) - np.repeat(first, counts) + 1
-    u = (i / np.repeat(n.ravel(), counts)).astype(np.float32)[:, None]
-    states = p[:, :-1].reshape(-1, dof)[seg] + u * d.reshape(-1, dof)[seg]
-    return states.astype(np.float32), seg, n, over
 
 
 DEVICE_CHECK_CHUNK = 4096  # states per lax.map slice of `check_samples_device` (bounds the pair memory)
@@ -132,6 +98,52 @@ def _check_samples_device(robot: Robot, arrays: SceneArrays | VoxelSet, allow, p
                        min_distance=dmin, min_scene_distance=dsc, num_substeps=1)
 
 
+PACKED_STATES_PER_PATH = 1024  # interior states per sample in the packed device check (B x this in all)
+
+
+@functools.partial(jax.jit, static_argnames=("voxel_check", "per_path"))
+def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, paths: jax.Array, resolution: jax.Array,
+                         voxel_check: bool, per_path: int = PACKED_STATES_PER_PATH) -> CheckResult:
+    """`_check_samples_device` with every sample's interior states packed into one buffer of B x `per_path`
+    slots (instead of (T - 1)(MAX_SUBSTEPS - 1) slots a path, mostly padding): the same states and verdicts
+    while they fit; a sample whose states fall past the buffer's end (the samples together need more than
+    B x `per_path` states) is not verified (invalid), as is one over the per-path budget of `segment_states`."""
+    B, T, dof = paths.shape
+    if voxel_check:
+        state_fn = lambda q: _voxel_state(robot, arrays, q)  # noqa: E731
+    else:
+        state_fn = lambda q: state_mins(robot, arrays, q, allow)  # noqa: E731
+    d = paths[:, 1:] - paths[:, :-1]
+    n = jnp.maximum(1, jnp.ceil(jnp.max(jnp.abs(d), axis=-1) / resolution - 1e-9)).astype(jnp.int32)
+    over = jnp.sum(n, axis=1) > (T - 1) * MAX_SUBSTEPS
+    n = jnp.where(over[:, None], 1, n).reshape(-1)  # (B (T - 1),)
+    counts = n - 1
+    ends = jnp.cumsum(counts)  # one past each segment's last interior slot
+    K = B * per_path
+    j = jnp.arange(K)
+    seg = jnp.minimum(jnp.searchsorted(ends, j, side="right"), B * (T - 1) - 1)
+    used = j < ends[-1]
+    u = ((j - (ends[seg] - counts[seg]) + 1) / n[seg]).astype(paths.dtype)
+    states = paths[:, :-1].reshape(-1, dof)[seg] + u[:, None] * d.reshape(-1, dof)[seg]
+    qs = jnp.concatenate([paths.reshape(B * T, dof), states])
+    d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
+    w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
+    s_all = jnp.where(used, d_all[B * T:], jnp.inf)
+    s_scene = jnp.where(used, d_scene[B * T:], jnp.inf)
+    wp = w_all < 0.0
+    hit = jnp.zeros(B * (T - 1), jnp.int32).at[seg].max((s_all < 0.0).astype(jnp.int32)).reshape(B, T - 1) > 0
+    segc = hit | wp[:, :-1] | wp[:, 1:]
+    path_of = seg // (T - 1)
+    dmin = jnp.minimum(jnp.min(w_all, axis=1), jnp.full(B, jnp.inf).at[path_of].min(s_all))
+    dsc = jnp.minimum(jnp.min(w_scene, axis=1), jnp.full(B, jnp.inf).at[path_of].min(s_scene))
+    fits = ends.reshape(B, T - 1)[:, -1] <= K  # every interior state of the path has a slot
+    lim = robot.q_limits
+    inside = jnp.all((paths >= lim[:, 0] - 1e-6) & (paths <= lim[:, 1] + 1e-6), axis=(1, 2))
+    valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(segc, axis=1) & ~over & fits
+    return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=segc, within_limits=inside,
+                       min_distance=dmin, min_scene_distance=dsc, num_substeps=1)
+
+
 def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
                          allowed_contacts: tuple[tuple[str, str], ...] = (),
                          resolution: float = DEFAULT_RESOLUTION) -> CheckResult:
@@ -155,21 +167,6 @@ def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | S
     if allowed_contacts:
         raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
     return _check_samples_device(robot, voxels, None, p, jnp.float32(resolution), voxel_check=True)
-
-
-def _eval_states(fn, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """fn (K, dof) -> ((K,), (K,)) over any number of states, in calls of the `STATE_CALLS` sizes."""
-    outs, k = [], 0
-    while k < len(states):
-        size = STATE_CALLS[0] if len(states) - k > STATE_CALLS[0] - STATE_CALLS[1] else STATE_CALLS[1]
-        part = states[k:k + size]
-        pad = np.concatenate([part, np.repeat(part[:1], size - len(part), axis=0)])
-        a, b = fn(jnp.asarray(pad))
-        outs.append((np.asarray(a)[: len(part)], np.asarray(b)[: len(part)]))
-        k += size
-    if not outs:
-        return np.zeros(0, np.float32), np.zeros(0, np.float32)
-    return np.concatenate([o[0] for o in outs]), np.concatenate([o[1] for o in outs])
 
 
 def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
@@ -231,7 +228,7 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
             continue
         states, seg, n, over = segment_states(p[group], resolution)
         n_max = max(n_max, int(n.max()))
-        d_all, d_scene = _eval_states(states_fn, states)
+        d_all, d_scene = eval_states(states_fn, states)
         segc = np.zeros(len(group) * (T - 1), bool)
         np.logical_or.at(segc, seg, d_all < 0.0)
         segc = segc.reshape(len(group), T - 1)

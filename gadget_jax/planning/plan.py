@@ -24,23 +24,25 @@ import pathlib
 import time
 
 import jax
+import numpy as np
 
-from gadget_jax.check.device import DEFAULT_RESOLUTION
+from gadget_jax.check.device import DEFAULT_RESOLUTION, check_allowed_contacts
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
-from gadget_jax.perception.voxels import VoxelSet
+from gadget_jax.perception.voxels import VoxelSet, check_voxel_set, scene_voxels
 from gadget_jax.planning import stages
 from gadget_jax.planning.query import prepare_query, state_checker
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome, path_clearance, path_length
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.device_plan import DeviceScene, device_scene
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene.primitives import Scene
 
 __all__ = ["DEFAULT_CHECKPOINT", "GadgetModel", "GadgetPlan", "PlanStatus", "load_model", "path_clearance",
-           "path_length", "plan"]
+           "path_length", "plan", "prepare_scene", "warmup"]
 
 # relative to the repository root; the generalist, chosen on the validation sets by experiments/model_choice.py
 # (results/model_choice/table.md, README "Which model plan loads"); checkpoints/gadget_panda is the paper-faithful one
@@ -70,7 +72,8 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
          key: jax.Array | None = None, allowed_contacts: tuple[tuple[str, str], ...] = (),
          resolution: float = DEFAULT_RESOLUTION, ik_restarts: int = 8, voxels: VoxelSet | None = None,
          check: str = "all", recover: bool = True, time_budget: float = 20.0,
-         recovery: RecoveryConfig | None = None) -> GadgetPlan:
+         recovery: RecoveryConfig | None = None, device: bool | None = None,
+         prepared: DeviceScene | None = None) -> GadgetPlan:
     """Plan a collision-free joint path with GADGET.
 
     Args:
@@ -102,6 +105,12 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
             RRTConnect fallback gets the time left of it. Diffusion itself is not cut short: on a CPU it
             takes ~5 s of the default 20 s, on a GPU ~0.1-0.2 s.
         recovery: the recovery knobs; None = `RecoveryConfig()`.
+        device: the diffusion stage as one device call (`sampling.device_plan.device_plan`: sampling, the check,
+            an inpainting repair when no sample is valid, the shortcut and the continuous-time certificate), one
+            transfer back; the host stages run only without a certified path. None = on an accelerator (on a
+            CPU the dense device check costs more than the host's two-pass check).
+        prepared: this scene prepared once for repeated device queries (`gj.prepare_scene`, with these
+            allowed contacts): its voxels are the encoder input, its arrays go to the device as they are.
 
     Returns:
         `GadgetPlan` (see the module docstring for statuses and errors).
@@ -112,6 +121,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
     t0 = time.perf_counter()
     if not isinstance(model, GadgetModel):
         raise ConfigurationError(f"plan: model must be a GadgetModel (gj.load_model(path)), got {type(model).__name__}")
+    use_device = _device_choice(device, prepared)
     query = prepare_query(robot, scene_or_voxels, q_start, q_goal, goal_pose, model_cfg=model.cfg, cfg=cfg,
                           guide=guide, key=key, allowed_contacts=allowed_contacts, resolution=resolution,
                           ik_restarts=ik_restarts, voxels=voxels, check=check, recover=recover,
@@ -119,27 +129,74 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
     timings = stages.new_timings(recover)
     t = time.perf_counter()
     is_valid, hc = state_checker(robot, query.obstacles, allowed_contacts, resolution)
-    done = functools.partial(outcome, t0, timings, hc, query.q_start)
+    certify = stages.certifier(query, hc)
+    done = functools.partial(outcome, t0, timings, hc, query.q_start, certify)
     key, qg, failure = stages.ends(query, is_valid, timings, t)
     if failure is not None:
         return done(*failure, qg)
-    voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
-    res = stages.sample(query, model.params, voxels, qg, key, timings)
-    if res.best >= 0:
-        msg = stages.valid_message(res)
-        if not (recover and hc is not None):
-            return done(PlanStatus.SUCCESS, msg, qg, res)
-        kept = stages.finish_diffusion(query, hc, res, qg, key, timings)
-        if kept is not None:
-            path, i = kept
-            note = "" if i == res.best else f"; sample {i}: the shorter valid ones failed the host check"
-            shortcut = "; shortcut" if query.recovery.shortcut else ""
-            return done(PlanStatus.SUCCESS, msg + note + shortcut, qg, res, path, "diffusion")
-        return stages.recover(query, hc, res, qg, key, timings, done, f"{msg}, but none passed the host check")
-    none_valid = f"none of the {len(res.valid)} samples is collision-free"
-    if not recover:
-        return done(PlanStatus.NO_VALID_SAMPLE, none_valid, qg, res)
-    if hc is None:
-        return done(PlanStatus.NO_VALID_SAMPLE, none_valid + " (recovery needs a Scene: voxel input has no exact "
-                                                             "scene to plan in)", qg, res)
-    return stages.recover(query, hc, res, qg, key, timings, done, none_valid)
+    voxels = prepared.voxels if prepared is not None else stages.encoder_input(query, model.cfg.encoder.num_points,
+                                                                                timings)
+    if not use_device:
+        res = stages.sample(query, model.params, voxels, qg, key, timings)
+        return stages.conclude(query, hc, res, qg, key, timings, done, certify)
+    on_host = recover and hc is not None  # the stages after sampling run on the host only with a Scene
+    scene = stages.prepare_device_scene(query, voxels, prepared)
+    res, dp = stages.sample_on_device(query, model.params, scene, qg, key, timings, repair=on_host, shortcut=on_host)
+    if bool(dp.certified):
+        return done(PlanStatus.SUCCESS, stages.device_message(res, dp), qg, res, np.asarray(dp.path, np.float64),
+                    "inpainted" if bool(dp.repaired) else "diffusion", index=int(dp.sample),
+                    certificate=float(dp.clearance))
+    return stages.conclude(query, hc, res, qg, key, timings, done, certify)
+
+
+def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet, *, model: GadgetModel,
+                  allowed_contacts: tuple[tuple[str, str], ...] = (), voxels: VoxelSet | None = None) -> DeviceScene:
+    """A scene prepared once for repeated device queries (`plan(..., prepared=)`): the encoder's voxels
+    (`voxels`, else `scene_voxels` of the scene at the model's point count, as `plan` builds them), the padded
+    arrays with their allow mask (or the voxel cubes) and the robot's rate bounds, as device arrays.
+
+    Raises:
+        ConfigurationError, SceneError: a bad scene, voxel set or allowed contact (as `plan`).
+    """
+    if not isinstance(model, GadgetModel):
+        raise ConfigurationError(f"prepare_scene: model must be a GadgetModel, got {type(model).__name__}")
+    if isinstance(scene_or_voxels, VoxelSet):
+        check_voxel_set(scene_or_voxels, "scene_or_voxels")
+        if allowed_contacts or voxels is not None:
+            raise ConfigurationError("prepare_scene: allowed_contacts and voxels= go with a Scene, not a VoxelSet")
+        return device_scene(robot, scene_or_voxels, scene_or_voxels)
+    if not isinstance(scene_or_voxels, Scene):
+        raise ConfigurationError(f"prepare_scene: expected a Scene or a VoxelSet, got {type(scene_or_voxels).__name__}")
+    check_allowed_contacts(robot, scene_or_voxels.obstacle_names(), allowed_contacts)
+    if voxels is not None:
+        check_voxel_set(voxels, "voxels")
+    enc = scene_voxels(scene_or_voxels, n_max=model.cfg.encoder.num_points) if voxels is None else voxels
+    return device_scene(robot, scene_or_voxels, enc, allowed_contacts)
+
+
+def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, recover: bool = True,
+           resolution: float = DEFAULT_RESOLUTION, voxel_input: bool = False) -> float:
+    """Compile `plan`'s device call for this robot, model, setting and input kind (a `Scene` of up to
+    `PLAN_CAPACITY` obstacles of each type, or a `VoxelSet` with `voxel_input`) by planning once in an
+    empty scene, so that the first real query costs only the call. Returns the seconds it took.
+    With the persistent compilation cache on (the CLIs' default) a later process reads the compiled program."""
+    t = time.perf_counter()
+    empty = Scene(())
+    q0 = np.asarray(robot.q_home, np.float64)
+    lim = np.asarray(robot.q_limits, np.float64)
+    q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
+    target = VoxelSet(points=np.zeros((model.cfg.encoder.num_points, 3), np.float32),
+                      mask=np.zeros(model.cfg.encoder.num_points, bool), voxel_size=0.03) if voxel_input else empty
+    plan(robot, target, q0, q1, model=model, cfg=cfg, recover=recover, resolution=resolution, device=True)
+    return time.perf_counter() - t
+
+
+def _device_choice(device: bool | None, prepared) -> bool:
+    """Whether the diffusion stage runs as one device call (None: on an accelerator); checks the arguments."""
+    if device is not None and not isinstance(device, bool):
+        raise ConfigurationError(f"plan: device must be True, False or None (auto), got {device!r}")
+    if prepared is not None and not isinstance(prepared, DeviceScene):
+        raise ConfigurationError(f"plan: prepared must be a DeviceScene (gj.prepare_scene), got {type(prepared).__name__}")
+    if device is False and prepared is not None:
+        raise ConfigurationError("plan: prepared= is the device call's scene; it needs device=True or None")
+    return jax.default_backend() != "cpu" if device is None else device

@@ -29,7 +29,7 @@ from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.primitives import Scene
 
-SOURCES = ("diffusion", "repaired", "fallback")
+SOURCES = ("diffusion", "inpainted", "repaired", "fallback")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,23 +245,31 @@ def rank_for_repair(checker: HostChecker, paths: np.ndarray, intensity: np.ndarr
 
 
 def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time_left: float,
-             seed: int, wide: HostChecker | None = None) -> np.ndarray | None:
+             seed: int, wide: HostChecker | None = None, accept=None) -> np.ndarray | None:
     """RRTConnect from start to goal within `time_left` s (OMPL's simplifier within a tenth of each try): with
-    `wide` (see `repair`) for half the time where the ends allow, then with `checker` for the rest."""
+    `wide` (see `repair`) for half the time where the ends allow, then with `checker` for the rest. `accept`
+    (path -> the finished path or None, e.g. shortcut and certified) judges each path found; a rejected one
+    starts another try with the next seed while time is left. Returns the accepted path or None."""
     from gadget_jax.planning.ompl import plan_ompl
 
     t_end = time.perf_counter() + time_left
     planners = [checker] if _planner_for(checker, wide, q_start, q_goal) is checker else [wide, checker]
-    for k, planner in enumerate(planners):
+    k = 0
+    while True:
         left = t_end - time.perf_counter()
-        budget = left / 2 if k + 1 < len(planners) else left
-        if budget <= 1e-3:
+        if left <= 1e-3:
             return None
+        planner = planners[min(k, len(planners) - 1)]
+        budget = left / 2 if k + 1 < len(planners) else left
         res = plan_ompl(checker.robot, None, q_start, q_goal, "rrtconnect", time_limit=0.9 * budget, simplify=True,
                         simplify_time=max(0.1 * budget, 1e-3), seed=seed + k, checker=planner)
+        k += 1
         if res.success and checker.path_valid(res.path):
-            return res.path
-    return None
+            out = res.path if accept is None else accept(res.path)
+            if out is not None:
+                return out
+        elif k >= len(planners):  # the last planner had all the time left and found nothing
+            return None
 
 
 def margin_checker(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str, str], ...], resolution: float,
@@ -274,20 +282,18 @@ def margin_checker(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str
 def finish_path(checker: HostChecker, path: np.ndarray, num_waypoints: int, rng: np.random.Generator,
                 cfg: RecoveryConfig, shortcut_checker: HostChecker | None = None) -> np.ndarray | None:
     """Shortcut a path (when `cfg.shortcut`, with shortcuts held to `cfg.shortcut_margin`) and lay it out on at
-    least `num_waypoints` points of the same polyline (`resample_path` keeps every vertex), checked whole once
-    more with `checker.path_valid_strict`. `shortcut_checker` (e.g. `margin_checker`) judges the shortcuts;
+    least `num_waypoints` points of the same polyline (`resample_path` keeps every vertex), certified free in
+    continuous time under `checker` (`checker.path_certified`, `gadget_jax.check.certify`). `shortcut_checker` (e.g. `margin_checker`) judges the shortcuts;
     None = `checker`.
 
     A check at a fixed resolution is discrete: laying a segment out on other points moves the states it checks,
     and a state between the old ones can touch an obstacle that the old ones missed (by well under a
-    millimetre). So the candidates are tried in order, and the first that passes the strict check (this
-    checker's states and those of `check_paths` of the path alone) is returned: the shortcut path laid out,
-    the shortcut path as it is, the input laid out, the input as it is.
+    millimetre). So the candidates are tried in order, and the first whose continuous path is certified is
+    returned: the shortcut path laid out, the shortcut path as it is, the input laid out, the input as it is.
 
     Returns:
-        The finished (K, dof) path, valid under the strict check; None when no candidate passes, which happens
-        only when the input itself fails it (e.g. a sample that another check, at another precision or on
-        other states, accepted at a hair's breadth).
+        The finished (K, dof) path, certified; None when no candidate is, which happens only when the input
+        itself is not (e.g. a sample that a check at its states accepted at a hair's breadth).
     """
     from gadget_jax.planning.ompl import resample_path
 
@@ -297,7 +303,7 @@ def finish_path(checker: HostChecker, path: np.ndarray, num_waypoints: int, rng:
     for c in candidates:
         laid = resample_path(c, num_waypoints) if len(c) <= num_waypoints else c
         for q in (laid, c) if laid is not c else (c,):
-            if checker.path_valid_strict(q):
+            if checker.path_certified(q):
                 return q
     return None
 

@@ -37,11 +37,15 @@ class GadgetPlan:
             ``recover=False``; with recovery on, the path from `source`, shortcut, on K >= T points.
         source: where the path came from (None unless success): ``"diffusion"`` (a valid sample),
             ``"repaired"`` (a sample whose colliding stretches were replanned), ``"fallback"``
-            (RRTConnect from start to goal).
+            (RRTConnect from start to goal), ``"inpainted"`` (a sample whose colliding stretches the device
+            call re-denoised with the rest held).
         q_start, q_goal: (dof,) rad (q_goal from IK for a goal pose; None if unreachable).
         path_length: rad, joint-space length of `path` (nan unless success).
         clearance: m, smallest distance of `path` to the obstacles over all checked states (nan unless
             success; with recovery, over the returned path's waypoints and checked segment states).
+        certified_clearance: m, a lower bound of the distance of every point of the continuous path to the
+            obstacles and between the self pairs (`gadget_jax.check.certify`; > `CERT_EPS` for every
+            returned path; nan unless success).
         samples: the full `SampleResult` (all paths, validity, intensities, lengths, clearances).
         timings: wall times, s: ``ends_s`` (the start and joint-goal validity checks, with building
             their checker), ``ik_s``, ``voxelize_s``, ``sample_s``, ``check_s``, ``total_s``; with recovery
@@ -58,6 +62,7 @@ class GadgetPlan:
     samples: SampleResult | None
     timings: dict[str, float]
     source: str | None = None
+    certified_clearance: float = float("nan")
 
     @property
     def success(self) -> bool:
@@ -80,22 +85,36 @@ def path_clearance(checker: HostChecker, path: np.ndarray) -> float:
     return float(checker.scene_distances(checker.path_states(path)).min())
 
 
-def outcome(t0: float, timings: dict[str, float], hc: HostChecker | None, q_start: np.ndarray, status: PlanStatus,
-            message: str, goal: np.ndarray | None = None, samples: SampleResult | None = None,
-            path: np.ndarray | None = None, source: str | None = None) -> GadgetPlan:
+def outcome(t0: float, timings: dict[str, float], hc: HostChecker | None, q_start: np.ndarray, certify,
+            status: PlanStatus, message: str, goal: np.ndarray | None = None, samples: SampleResult | None = None,
+            path: np.ndarray | None = None, source: str | None = None, index: int | None = None,
+            certificate: float | None = None) -> GadgetPlan:
     """The `GadgetPlan` of a query that ends here; `t0` is the call's start (`time.perf_counter()`).
 
     A success without `path` is the pure planner's answer: the shortest valid sample as sampled, with the
-    sampler's length and clearance; a success with `path` gets its length and its clearance under `hc`.
+    sampler's length and clearance; a success with `path` gets its length and its clearance under `hc` (without
+    `hc`, voxel input, the sampler's clearance of sample `index`). `certificate` is the certified clearance
+    of a path the device certified; else `certify` (path -> `Certificate`) computes it: a success whose path
+    it does not certify is a bug upstream, and raises.
     """
     ok = status is PlanStatus.SUCCESS
+    cert = float("nan")
     if ok and path is None:
         path, source = samples.best_path, "diffusion"
         length, clear = float(samples.path_length[samples.best]), float(samples.min_clearance[samples.best])
     elif ok:
-        length, clear = path_length(path), path_clearance(hc, path)
+        length = path_length(path)
+        clear = path_clearance(hc, path) if hc is not None else float(samples.min_clearance[index])
     else:
         length = clear = float("nan")
+    if ok and certificate is not None:
+        cert = certificate
+    elif ok:
+        c = certify(path)
+        if not c.certified:
+            raise PlanningError(f"internal: a returned path is not certified free (clearance {c.clearance:.2e} m)")
+        cert = float(c.clearance)
     timings["total_s"] = time.perf_counter() - t0
     return GadgetPlan(status=status, message=message, q_start=q_start, q_goal=goal, samples=samples, path=path,
-                      path_length=length, clearance=clear, timings=dict(timings), source=source if ok else None)
+                      path_length=length, clearance=clear, timings=dict(timings), source=source if ok else None,
+                      certified_clearance=cert)

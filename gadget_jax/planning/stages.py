@@ -12,15 +12,18 @@ import time
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from gadget_jax.check.certify import certify_path
 from gadget_jax.check.host import HostChecker
 from gadget_jax.check.reference import explain_collision
 from gadget_jax.perception.voxels import VoxelSet, scene_voxels
 from gadget_jax.planning import recovery as recovery_stages
 from gadget_jax.planning.query import Query, solve_goal_pose
 from gadget_jax.planning.result import GadgetPlan, PlanStatus
-from gadget_jax.sampling.reverse import SampleResult, sample_paths
+from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, device_plan, device_scene
+from gadget_jax.sampling.reverse import SampleResult, Timings, sample_paths
 
 Outcome = Callable[..., GadgetPlan]  # `result.outcome` with the query's clock, timings, checker and start bound
 
@@ -100,12 +103,63 @@ def sample(query: Query, params, voxels: VoxelSet, q_goal: np.ndarray, key: jax.
     return res
 
 
+def prepare_device_scene(query: Query, voxels: VoxelSet, prepared: DeviceScene | None) -> DeviceScene:
+    """The query's `DeviceScene`: the one given (`gj.prepare_scene`), else built from the query."""
+    if prepared is not None:
+        return prepared
+    return device_scene(query.robot, query.obstacles, voxels, query.allowed_contacts)
+
+
+def sample_on_device(query: Query, params, scene: DeviceScene, q_goal: np.ndarray, key: jax.Array,
+                     timings: dict[str, float], repair: bool, shortcut: bool) -> tuple[SampleResult, DevicePlan]:
+    """The diffusion stage in one device call (`sampling.device_plan.device_plan`: sample, check, inpainting
+    repair, shortcut, certificate) and one transfer back; `sample_s` is the call's wall time."""
+    t = time.perf_counter()
+    out = device_plan(params, query.robot, scene, jnp.asarray(query.q_start, jnp.float32),
+                      jnp.asarray(q_goal, jnp.float32), key, query.guide, query.cfg, jnp.float32(query.resolution),
+                      repair=repair, shortcut=shortcut)
+    out = jax.device_get(out)
+    timings["sample_s"] = time.perf_counter() - t
+    return device_samples(out, timings["sample_s"]), out
+
+
+def device_samples(out: DevicePlan, wall: float) -> SampleResult:
+    """The `SampleResult` of a device call's samples (host arrays of one query); `wall`: the call's time, s."""
+    f = out.samples
+    return SampleResult(paths=np.asarray(f.paths), valid=np.asarray(f.valid), collision_intensity=np.asarray(
+        f.collision_intensity), path_length=np.asarray(f.path_length, np.float64), min_clearance=np.asarray(
+        f.clearance), min_distance=np.asarray(f.min_distance), within_limits=np.asarray(f.within_limits),
+        best=int(f.best), timings=Timings(sample_s=wall, check_s=0.0, total_s=wall))
+
+
+def device_message(res: SampleResult, dp: DevicePlan) -> str:
+    """What the device call did, for a certified path."""
+    msg = valid_message(res) + (" after inpainting the colliding stretches (none valid at first)" if dp.repaired else "")
+    return msg + ("; shortcut" if dp.shortcut else "") + "; one device call"
+
+
 def valid_message(res: SampleResult) -> str:
     msg = f"{int(res.valid.sum())} of {len(res.valid)} samples valid"
     if res.unverified is not None and res.unverified.any():
         msg = (f"{int(res.valid.sum())} of {len(res.valid)} samples verified valid "
                f"({int(res.unverified.sum())} longer ones left unchecked)")
     return msg
+
+
+def certifier(query: Query, hc: HostChecker | None):
+    """path -> its continuous-time `Certificate` (`gadget_jax.check.certify`): under `hc` (cached there) for a
+    Scene, against the voxel cubes for a VoxelSet."""
+    if hc is not None:
+        return hc.certify
+    return lambda path: certify_path(query.robot, query.obstacles, path, resolution=query.resolution)
+
+
+def certified_sample(res: SampleResult, certify) -> int | None:
+    """The shortest valid sample whose continuous path is certified (the pure planner's answer), or None."""
+    for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
+        if certify(res.paths[i]).certified:
+            return int(i)
+    return None
 
 
 def shortcut_checker(query: Query) -> HostChecker | None:
@@ -140,9 +194,9 @@ def finish_diffusion(query: Query, hc: HostChecker, res: SampleResult, q_goal: n
 
     The host check has the last word: a sample the sampler's float32 check passed at a hair's breadth may
     fail it, and then the next one is tried. A shortcut or re-laid path must clear the obstacles by
-    `recovery.KEEP_MARGIN` at the host's states and pass the strict check (`HostChecker.path_valid_strict`:
-    also `check_paths`' states; tabletop 84 of results/everyday/test_cpu failed a check of the returned path
-    by a hair before 672dcaf); else the sample goes out as sampled, if it passes the strict check itself.
+    `recovery.KEEP_MARGIN` at the host's states and be certified free in continuous time
+    (`HostChecker.path_certified`; tabletop 84 of results/everyday/test_cpu failed a check of the returned path
+    by a hair before 672dcaf); else the sample goes out as sampled, if it is certified itself.
 
     Returns:
         (the path, the index of its sample), or None when no valid sample passes.
@@ -153,7 +207,7 @@ def finish_diffusion(query: Query, hc: HostChecker, res: SampleResult, q_goal: n
     for i in sorted(np.flatnonzero(res.valid), key=lambda i: (i != res.best, float(res.path_length[i]))):
         path = recovery_stages.finish_path(keep, res.paths[i], res.paths.shape[1], rng_for(key), query.recovery,
                                            shortcut)
-        if path is None and hc.path_valid_strict(res.paths[i]):
+        if path is None and hc.path_certified(res.paths[i]):
             path = np.asarray(res.paths[i], np.float64)
         if path is not None:
             timings["shortcut_s"] = time.perf_counter() - t
@@ -191,24 +245,62 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
             notes.append(f"sample {i} repaired ({len(stretches)} colliding stretch{'es' if len(stretches) > 1 else ''})")
             break
     timings["repair_s"] = time.perf_counter() - t
-    # repair and fallback keep KEEP_MARGIN at `keep`'s states; the final check adds `check_paths`' states, which
-    # such a path can fail only where `keep` fell back to `hc` (ends within the margin): then the next stage runs
+    # repair and fallback keep KEEP_MARGIN at `keep`'s states; the final verdict is the certificate under `hc`,
+    # which such a path can fail where it grazes between its states (ends within the margin): then the next stage runs
     finished = None if path is None else finish(path)
     if path is not None and finished is None:
-        notes.append("the repaired path failed the final check at check_paths' states")
+        notes.append("the repaired path was not certified free between its checked states")
+    t_short = timings.get("shortcut_s", 0.0)
     if finished is None:
         if path is None:
             notes.append(f"repair failed on {len(ranked)} sample(s)" if ranked else "no sample fit for repair")
         t = time.perf_counter()
         left = recovery_stages.remaining(deadline)
-        path = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide)
-        timings["fallback_s"] = time.perf_counter() - t
-        finished = None if path is None else finish(path)
+        tries = []
+
+        def accept(p: np.ndarray) -> np.ndarray | None:
+            tries.append(p)
+            return finish(p)
+
+        finished = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide, accept=accept)
+        timings["fallback_s"] = time.perf_counter() - t - timings.get("shortcut_s", 0.0) + t_short
         if finished is None:
-            why = ("RRTConnect found no path" if path is None else
-                   "RRTConnect's path failed the final check at check_paths' states")
+            why = ("RRTConnect found no path" if not tries else
+                   f"RRTConnect's {len(tries)} path(s) were not certified free between their checked states")
             return done(PlanStatus.NO_VALID_SAMPLE, f"{none_valid}; {'; '.join(notes)}; {why} in the "
                                                     f"{left:.2f} s left of the time budget", q_goal, res)
         source = "fallback"
         notes.append("RRTConnect fallback")
     return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), q_goal, res, finished, source)
+
+
+def conclude(query: Query, hc: HostChecker | None, res: SampleResult, qg: np.ndarray, key: jax.Array,
+             timings: dict[str, float], done: Outcome, certify) -> GadgetPlan:
+    """After sampling on the host, or a device call that returned no certified path: the pure planner's
+    choice (`recover=False` or voxel input), else the host's shortcut of the valid samples, then recovery."""
+    recovering = query.recover
+    if res.best >= 0:
+        msg = valid_message(res)
+        if not (recovering and hc is not None):
+            i = certified_sample(res, certify)
+            if i is None:
+                return done(PlanStatus.NO_VALID_SAMPLE, f"{msg}, but none is certified free between its checked "
+                                                        f"states (gadget_jax.check.certify)", qg, res)
+            note = "" if i == res.best else f"; sample {i}: the shorter valid ones are not certified between their states"
+            if i == res.best:
+                return done(PlanStatus.SUCCESS, msg, qg, res)
+            return done(PlanStatus.SUCCESS, msg + note, qg, res, res.paths[i], "diffusion", index=i)
+        kept = finish_diffusion(query, hc, res, qg, key, timings)
+        if kept is not None:
+            path, i = kept
+            note = "" if i == res.best else f"; sample {i}: the shorter valid ones failed the host check"
+            shortcut = "; shortcut" if query.recovery.shortcut else ""
+            return done(PlanStatus.SUCCESS, msg + note + shortcut, qg, res, path, "diffusion")
+        return recover(query, hc, res, qg, key, timings, done, f"{msg}, but none passed the host check")
+    none_valid = f"none of the {len(res.valid)} samples is collision-free"
+    if not recovering:
+        return done(PlanStatus.NO_VALID_SAMPLE, none_valid, qg, res)
+    if hc is None:
+        return done(PlanStatus.NO_VALID_SAMPLE, none_valid + " (recovery needs a Scene: voxel input has no exact "
+                                                             "scene to plan in)", qg, res)
+    return recover(query, hc, res, qg, key, timings, done, none_valid)

@@ -24,13 +24,15 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from gadget_jax.check.certify import DeviceCertificate, Levers, certify_device, robot_levers
 from gadget_jax.check.device import DEFAULT_RESOLUTION, AllowMask, allow_mask
-from gadget_jax.check.samples import _check_samples_device
+from gadget_jax.check.samples import _check_samples_device, check_samples_packed
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, denoise, resolve_guide, validate_query
+from gadget_jax.sampling.smooth import no_contacts, shortcut_device
 from gadget_jax.scene.arrays import SceneArrays, default_capacity, scene_arrays
 from gadget_jax.scene.primitives import Scene
 
@@ -56,6 +58,9 @@ class FusedResult:
     clearance: jax.Array
     path_length: jax.Array
     collision_intensity: jax.Array
+    segment_collision: jax.Array | None = None  # (B, T - 1) bool (the device plan's repair reads it)
+    min_distance: jax.Array | None = None  # (B,) m, over the obstacles and the self pairs (the device plan's)
+    within_limits: jax.Array | None = None  # (B,) bool (the device plan's)
 
 
 def fused_inputs(robot: Robot, scene: Scene, allowed_contacts: tuple[tuple[str, str], ...] = (),
@@ -163,3 +168,192 @@ def plan_many(params, robot: Robot, scenes: Sequence[Scene], voxels: Sequence[Vo
     batch, (params, robot, guide, res) = shard_queries(batch, devices, (params, robot, guide, jnp.float32(resolution)))
     out = fused_plan_batch(params, robot, *batch, guide, cfg, res)
     return jax.tree.map(lambda x: np.asarray(x)[:n], out)
+
+
+# ---------------------------------------------------------------------------------------------
+# plan's diffusion stage in one call: sample, check, choose, repair, shortcut, certify
+
+PLAN_CAPACITY = (16, 32, 64)  # (spheres, boxes, cylinders) slots of a `DeviceScene`: every scene up to these shares
+# one compilation (every first 100 test scenes of the eight families fit; a larger count takes its power-of-two
+# bucket)
+REPAIR_SAMPLES = 8  # colliding samples re-denoised around their colliding stretches when no sample is valid
+REPAIR_DILATE = 3  # waypoints freed on each side of a colliding segment
+
+
+@struct.dataclass
+class DeviceScene:
+    """A scene prepared once for device queries: what the encoder and the CBF see (`voxels`), what the
+    checks and the certificate see (`obstacles`: `SceneArrays` without their static ids, or the voxel
+    cubes), the allow mask (None for voxels) and the robot's rate bounds (`Levers`)."""
+
+    voxels: VoxelSet
+    obstacles: SceneArrays | VoxelSet
+    allow: AllowMask | None
+    levers: Levers
+
+
+def device_scene(robot: Robot, obstacles: Scene | VoxelSet, voxels: VoxelSet,
+                 allowed_contacts: tuple[tuple[str, str], ...] = ()) -> DeviceScene:
+    """A `DeviceScene` of a `Scene` (exact primitives, `PLAN_CAPACITY` slots) or of a `VoxelSet` (its cubes),
+    built on the host and moved to the device in one transfer."""
+    if isinstance(obstacles, VoxelSet):
+        if allowed_contacts:
+            raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
+        return DeviceScene(voxels=voxels, obstacles=obstacles, allow=None, levers=_levers(robot))
+    cap = tuple(max(a, b) for a, b in zip(default_capacity(obstacles), PLAN_CAPACITY))
+    arrays = scene_arrays(obstacles, cap, host=True)
+    allow = allow_mask(robot, obstacles, arrays, allowed_contacts, host=True)
+    arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
+    voxels, arrays, allow = jax.device_put((voxels, arrays, allow))
+    return DeviceScene(voxels=voxels, obstacles=arrays, allow=allow, levers=_levers(robot))
+
+
+_LEVERS: dict[tuple, Levers] = {}
+
+
+def _levers(robot: Robot) -> Levers:
+    """`robot_levers`, computed once per arm (its MJCF and sphere radii)."""
+    k = (robot.xml_path, np.asarray(robot.sphere_radius).tobytes())
+    if k not in _LEVERS:
+        _LEVERS[k] = robot_levers(robot)
+    return _LEVERS[k]
+
+
+@struct.dataclass
+class DevicePlan:
+    """What `device_plan` returns for one query.
+
+    Attributes:
+        path: (T, dof) rad, the chosen path (shortcut where that stayed certified); meaningful when `sample` >= 0.
+        sample: () int32, the sample it came from (-1: no sample valid, also after the repair).
+        repaired: () bool, the samples are the repair's (every first sample collided).
+        certified: () bool, `path` is certified free in continuous time (`check.certify.certify_device`).
+        clearance, scene_clearance: () m, its certified clearance (all pairs, obstacles only).
+        shortcut: () bool, `path` is the shortcut one.
+        samples: the `FusedResult` of the samples the choice was made from.
+    """
+
+    path: jax.Array
+    sample: jax.Array
+    repaired: jax.Array
+    certified: jax.Array
+    clearance: jax.Array
+    scene_clearance: jax.Array
+    shortcut: jax.Array
+    samples: FusedResult
+
+
+def _check_and_choose(robot: Robot, scene: DeviceScene, paths: jax.Array, resolution: jax.Array) -> FusedResult:
+    chk = check_samples_packed(robot, scene.obstacles, scene.allow, paths, resolution,
+                               voxel_check=isinstance(scene.obstacles, VoxelSet))
+    length = jnp.sum(jnp.linalg.norm(jnp.diff(paths, axis=1), axis=-1), axis=1)
+    k = jnp.argmin(jnp.where(chk.valid, length, jnp.inf)).astype(jnp.int32)
+    best = jnp.where(jnp.any(chk.valid), k, -1)
+    return FusedResult(path=paths[jnp.maximum(best, 0)], best=best, paths=paths, valid=chk.valid,
+                       clearance=chk.min_scene_distance, path_length=length,
+                       collision_intensity=jnp.mean(chk.waypoint_collision.astype(jnp.float32), axis=1),
+                       segment_collision=chk.segment_collision, min_distance=chk.min_distance,
+                       within_limits=chk.within_limits)
+
+
+def repair_mask(segment_collision: jax.Array, dilate: int = REPAIR_DILATE) -> jax.Array:
+    """(B, T - 1) colliding segments -> (B, T) waypoints to hold: those farther than `dilate` waypoints from
+    every colliding segment, and always the two ends."""
+    B, S = segment_collision.shape
+    T = S + 1
+    hit = jnp.zeros((B, T), bool).at[:, :-1].set(segment_collision) | jnp.zeros((B, T), bool).at[:, 1:].set(
+        segment_collision)
+    free = hit
+    for s in range(1, dilate + 1):
+        free = free | jnp.roll(hit, s, axis=1).at[:, :s].set(False) | jnp.roll(hit, -s, axis=1).at[:, T - s:].set(False)
+    return (~free).at[:, 0].set(True).at[:, -1].set(True)
+
+
+def _repair(params, robot: Robot, scene: DeviceScene, first: FusedResult, q_start, q_goal, key, guide, cfg,
+            resolution) -> FusedResult:
+    """Re-denoise the colliding stretches of the `REPAIR_SAMPLES` least colliding samples, their other
+    waypoints held (`denoise(..., held=, hold=)`), as many copies as the sampler has samples."""
+    order = jnp.argsort(first.collision_intensity + 1e3 * ~jnp.isfinite(first.clearance))
+    B = cfg.num_samples
+    pick = order[jnp.arange(B) % min(REPAIR_SAMPLES, B)]
+    held = first.paths[pick]
+    hold = repair_mask(first.segment_collision[pick])
+    paths = denoise(params, robot, scene.voxels, q_start, q_goal, key, guide, cfg, held=held, hold=hold)
+    return _check_and_choose(robot, scene, paths, resolution)
+
+
+def _finish(robot: Robot, scene: DeviceScene, res: FusedResult, key, resolution):
+    """Shortcut the chosen sample and certify it; the sample as it is when the shortcut one is not certified."""
+    x = res.path
+    xs = shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution)
+    cs = certify_device(robot, scene.obstacles, scene.allow, scene.levers, xs, resolution)
+    c0 = jax.lax.cond(cs.certified, lambda: cs,
+                      lambda: certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution))
+    return jnp.where(cs.certified, xs, x), cs.certified, c0
+
+
+def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.Array, q_goal: jax.Array,
+                         key: jax.Array, guide: GuideParams, cfg: SamplerConfig, resolution: jax.Array,
+                         repair: bool = True, shortcut: bool = True) -> DevicePlan:
+    """The diffusion stage of `plan` for one query, traced (`device_plan` is its jitted form): sample; check
+    every sample at `resolution`; when none is valid (and `repair`), re-denoise the colliding stretches of
+    the least colliding ones with their free waypoints held, and check those; shortcut (`shortcut`) the
+    shortest valid sample and certify it (the sample as it is where the shortcut path is not certified)."""
+    k_s, k_r, k_c = jax.random.split(key, 3)
+    first = _check_and_choose(robot, scene, _exact_ends(denoise(params, robot, scene.voxels, q_start, q_goal, k_s,
+                                                                 guide, cfg), q_start, q_goal), resolution)
+    if repair:
+        res = jax.lax.cond(first.best >= 0, lambda: first,
+                           lambda: _repair(params, robot, scene, first, q_start, q_goal, k_r, guide, cfg, resolution))
+    else:
+        res = first
+    none = DeviceCertificate(certified=jnp.bool_(False), clearance=jnp.float32(-jnp.inf),
+                             scene_clearance=jnp.float32(-jnp.inf), num_failing=jnp.int32(0))
+    if shortcut:
+        chosen = lambda: _finish(robot, scene, res, k_c, resolution)  # noqa: E731
+    else:
+        chosen = lambda: (res.path, jnp.bool_(False),  # noqa: E731
+                          certify_device(robot, scene.obstacles, scene.allow, scene.levers, res.path, resolution))
+    path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
+    return DevicePlan(path=path, sample=res.best, repaired=first.best < 0, certified=cert.certified,
+                      clearance=cert.clearance, scene_clearance=cert.scene_clearance, shortcut=short, samples=res)
+
+
+def _exact_ends(paths: jax.Array, q_start: jax.Array, q_goal: jax.Array) -> jax.Array:
+    return paths.at[:, 0].set(q_start).at[:, -1].set(q_goal)
+
+
+device_plan = jax.jit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))
+
+
+DEVICE_BATCH_CHUNK = 16  # queries vmapped together in `device_plan_batch` (lax.map over chunks bounds the memory)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "repair", "shortcut", "chunk"))
+def device_plan_batch(params, robot: Robot, scenes: DeviceScene, q_start: jax.Array, q_goal: jax.Array, keys: jax.Array,
+                      guide: GuideParams, cfg: SamplerConfig, resolution: jax.Array, repair: bool = True,
+                      shortcut: bool = True, chunk: int = DEVICE_BATCH_CHUNK) -> DevicePlan:
+    """`plan_scene_on_device` for Q queries (every argument but params, robot, guide, cfg, resolution with a
+    leading query axis; one `PLAN_CAPACITY` layout), `chunk` queries vmapped at a time. Under vmap both
+    branches of the repair's and the choice's conditionals run (select), so a batch costs about a repair per
+    query. Inputs placed with `shard_queries` keep their sharding (the queries spread over the devices)."""
+    cfg = batch_cbf_config(cfg, chunk)
+    one = lambda a: plan_scene_on_device(params, robot, a[0], a[1], a[2], a[3], guide, cfg, resolution,  # noqa: E731
+                                         repair=repair, shortcut=shortcut)
+    return jax.lax.map(one, (scenes, q_start, q_goal, keys), batch_size=min(chunk, q_start.shape[0]))
+
+
+def stack_scenes(scenes: Sequence[DeviceScene]) -> DeviceScene:
+    """One `DeviceScene` with a leading query axis from Q of one layout (`device_scene` of Scenes within
+    `PLAN_CAPACITY`, or voxel sets of one size).
+
+    Raises:
+        ConfigurationError: the scenes' layouts differ (a scene over `PLAN_CAPACITY`, or Scenes mixed with voxels).
+    """
+    shapes = {tuple((type(x).__name__, getattr(x, "shape", None)) for x in jax.tree.leaves(s)) for s in scenes}
+    kinds = {type(s.obstacles).__name__ for s in scenes}
+    if len(shapes) != 1 or len(kinds) != 1:
+        raise ConfigurationError(f"stack_scenes: the {len(scenes)} scenes have {len(shapes)} array layouts and "
+                                 f"{len(kinds)} obstacle kinds; a batch needs one (Scenes within PLAN_CAPACITY = "
+                                 f"{PLAN_CAPACITY} slots, or voxel sets of one size)")
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *scenes)

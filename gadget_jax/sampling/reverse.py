@@ -64,13 +64,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gadget_jax.check.device import DEFAULT_RESOLUTION
+from gadget_jax.check.device import DEFAULT_RESOLUTION, STATE_CALLS
 from gadget_jax.check.samples import (
     CHECK_MODES,
     DENSE_CHUNK,
     DEVICE_CHECK_CHUNK,
     MAX_SUBSTEPS,
-    STATE_CALLS,
     _check_samples,
     check_samples,
     check_samples_device,
@@ -143,8 +142,9 @@ class SamplerConfig:
             (plain vmap) on accelerators.
         cbf_prune: pair only the sphere centres near some voxel with the voxels in the CBF pass
             (`guidance.reach_grid`, built once per query; alpha_cbf = 1 only, the full pass otherwise):
-            the same update up to float rounding. None = on for CPUs, where it makes a CBF gradient
-            ~5x cheaper (most of the arm is far from the obstacles); off on accelerators (dense pass).
+            the same update up to float rounding. None = on: a CBF gradient ~5x cheaper on a CPU (most of the
+            arm is far from the obstacles), and the fast10_sub2 reverse process 19 ms against 33 ms dense on an
+            H100 (2026-12-23, results/bench/device_stages_*.json; validation verdicts there too).
         cond_only: run the conditional prediction alone (a (B, T, D) network pass instead of (2B, T, D)),
             i.e. CFG weight 0: `GuideParams.lambda_cfg` must then be 0 (`sample_paths` raises otherwise;
             `denoise` ignores it). The same samples as lambda_cfg = 0 without it, up to float rounding of
@@ -254,7 +254,8 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: jax.Array, key: jax.Array,
-            guide: GuideParams, cfg: SamplerConfig, cbf_voxels: VoxelSet | None = None) -> jax.Array:
+            guide: GuideParams, cfg: SamplerConfig, cbf_voxels: VoxelSet | None = None, held: jax.Array | None = None,
+            hold: jax.Array | None = None) -> jax.Array:
     """Run the guided reverse process (module docstring) for one query. Jitted; `cfg` is static.
 
     No input validation beyond shapes (traced values): use `sample_paths` for checked input.
@@ -270,6 +271,10 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
         cbf_voxels: the obstacles of the CBF term, any size; None = `voxels`. The encoder's set is
             subsampled to N points when a scene has more surface voxels (shelves: ~5000 for N = 1024),
             so a denser set here closes the gaps between barrier balls, at proportional cost.
+        held, hold: inpainting (both or neither): (B, T, dof) rad paths and a (B, T) bool mask of the
+            waypoints to keep. At every reverse step the held waypoints are replaced by their forward-noised
+            values at the step's noise level (RePaint, Lugmayr et al. 2022), so the network fills in the
+            others consistently with them; the output holds them bit for bit.
 
     Returns:
         (B, T, dof) joint paths, rad, within the joint limits, ends pinned to q_start and q_goal.
@@ -291,10 +296,14 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
         ctx2 = jnp.concatenate([ctx_b, jnp.broadcast_to(null, (B,) + null.shape)])
 
     k_init, k_noise = jax.random.split(key)
-    x_T = pin_ends(jax.random.normal(k_init, (B, T, D)), qs_n, qg_n)
+    if hold is not None:
+        k_noise, k_hold = jax.random.split(k_noise)
+    known = _known_region(robot, held, hold, D)
+    x_T = pin_ends(known(jax.random.normal(k_init, (B, T, D)), sched.alphas_cumprod[n - 1],
+                         jax.random.fold_in(k_init, 1)), qs_n, qg_n)
     n_cbf = n if cfg.cbf_last_steps is None else min(cfg.cbf_last_steps, n)
     obstacles = voxels if cbf_voxels is None else cbf_voxels
-    prune = jax.default_backend() == "cpu" if cfg.cbf_prune is None else cfg.cbf_prune
+    prune = True if cfg.cbf_prune is None else cfg.cbf_prune
     grid = reach_grid(obstacles, max_reach(robot, obstacles, guide)) if prune and n_cbf > 0 else None
 
     def step(x: jax.Array, i: jax.Array) -> tuple[jax.Array, None]:
@@ -313,10 +322,27 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
                               lambda m: m, mu)
         z = jax.random.normal(jax.random.fold_in(k_noise, i), (B, T, D))
         x_prev = mu + jnp.sqrt(sched.posterior_variance[i]) * z
+        if hold is not None:
+            x_prev = known(x_prev, sched.alphas_cumprod_prev[i], jax.random.fold_in(k_hold, i))
         return pin_ends(x_prev, qs_n, qg_n), None
 
     x0, _ = jax.lax.scan(step, x_T, jnp.arange(n - 1, -1, -1))
-    return unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
+    out = unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
+    return out if hold is None else jnp.where(hold[..., None], held, out)
+
+
+def _known_region(robot: Robot, held: jax.Array | None, hold: jax.Array | None, D: int):
+    """(x, abar, key) -> x with the held waypoints replaced by their values forward-noised to abar (`denoise`'s
+    inpainting); the identity without `hold`."""
+    if hold is None:
+        return lambda x, abar, k: x
+    held_n = jnp.pad(normalize(held, robot.q_limits), ((0, 0), (0, 0), (0, D - robot.dof)))
+
+    def known(x: jax.Array, abar: jax.Array, k: jax.Array) -> jax.Array:
+        noisy = jnp.sqrt(abar) * held_n + jnp.sqrt(1.0 - abar) * jax.random.normal(k, x.shape)
+        return jnp.where(hold[..., None], noisy, x)
+
+    return known
 
 
 def batch_cbf_config(cfg: SamplerConfig, num_queries: int) -> SamplerConfig:

@@ -1,0 +1,252 @@
+"""`plan` end to end (recovery on) on the eight families' test sets, beside RRTConnect in the same run.
+
+    python -m experiments.bench.plan                                   # 100 problems a family, fast10 preset
+    python -m experiments.bench.plan --num-problems 20 --batch-sizes 1 16 --out /tmp/bench_plan.json
+
+For each of the first `--num-problems` problems of every family's test set (`data/testsets/panda_<family>.json.gz`)
+one `plan` call (`--device` auto: one device call on an accelerator, the host stages on a CPU), after
+`gj.warmup`. Per query: the status, the stage that served it (``source``), the wall time, the stage timings,
+the certified clearance and a re-check of the returned path at `AUDIT_RESOLUTION` (10x the planning
+resolution) by the compiled host checker (float64 MuJoCo kinematics; `experiments.audit` re-checks with MuJoCo C). Then RRTConnect (`plan_ompl` with the compiled checker, path
+simplification, `--rrt-time` s, one core per problem, the problems spread over the cores), and the batched
+device call (`device_plan_batch`, no host stages) at each of `--batch-sizes`: verified plans a second, i.e.
+certified paths over the call's wall time.
+
+Records go to ``<out>.jsonl`` as they are made (a killed run resumes where it stopped); the summary JSON to
+``--out`` (default ``results/bench/plan_<device>.json``): p50 / p95 / p99, SR, the share each stage served,
+per-stage medians, RRTConnect's p50 / p95 and the ratio of the medians, the machine and the device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import pathlib
+import time
+
+import numpy as np
+
+from experiments.cli import enable_compile_cache, run_main
+from experiments.machine import cpu_model
+from gadget_jax.scene.files import atomic_write_text
+
+FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
+AUDIT_RESOLUTION = 0.001  # rad: the re-check of every returned path, 10x the planning resolution
+PRESET = "experiments/presets/fast10_sub2.json"
+
+
+def _pct(xs, q):
+    return float(np.percentile(np.asarray(xs, float), q)) if len(xs) else float("nan")
+
+
+def _problems(families, n):
+    import gadget_jax as gj
+
+    out = []
+    for fam in families:
+        probs = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[:n]
+        out += [(fam, i, p) for i, p in enumerate(probs)]
+    return out
+
+
+def _settings(model, preset: str):
+    from experiments.evaluation.methods import gadget_guide, gadget_sampler
+    from experiments.evaluation.settings import EvalSettings, apply_settings_file
+
+    s = apply_settings_file(EvalSettings(), pathlib.Path(preset)) if preset else EvalSettings()
+    return gadget_sampler(model.cfg, s), gadget_guide(s), s
+
+
+def _read_records(path: pathlib.Path) -> dict[str, dict]:
+    if not path.exists():
+        return {}
+    recs = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            recs[f"{r['family']}:{r['index']}"] = r
+    return recs
+
+
+def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, device) -> list[dict]:
+    """One `plan` per problem (resumable: problems already in `records_path` are skipped)."""
+    import jax
+
+    import gadget_jax as gj
+    from gadget_jax.check.host import HostChecker
+
+    done = _read_records(records_path)
+    with records_path.open("a") as f:
+        for k, (fam, i, p) in enumerate(problems):
+            if f"{fam}:{i}" in done:
+                continue
+            t = time.perf_counter()
+            res = gj.plan(robot, p.scene, p.q_start, p.q_goal, model=model, cfg=cfg, guide=guide,
+                          key=jax.random.key(i), allowed_contacts=p.allowed_contacts, device=device)
+            wall = time.perf_counter() - t
+            rec = {"family": fam, "index": i, "status": res.status.value, "success": res.success,
+                   "source": res.source, "wall_s": wall, "timings": res.timings,
+                   "certified_clearance": res.certified_clearance, "path_length": res.path_length}
+            if res.success:  # the compiled host checker (float64 MuJoCo kinematics), not the JAX path that planned
+                audit = HostChecker(robot, p.scene, p.allowed_contacts, resolution=AUDIT_RESOLUTION)
+                rec["audit_valid"] = bool(audit.path_valid(res.path))
+                rec["audit_clearance"] = float(audit.scene_distances(audit.path_states(res.path)).min())
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            done[f"{fam}:{i}"] = rec
+            if (k + 1) % 20 == 0:
+                print(f"plan {k + 1}/{len(problems)}: {fam} {i} {res.status.value} {wall * 1000:.0f} ms", flush=True)
+    return [done[f"{fam}:{i}"] for fam, i, _ in problems]
+
+
+def _rrt_one(args):
+    fam, i, p, time_limit = args
+    import gadget_jax as gj
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.planning.ompl import plan_ompl
+
+    robot = gj.load_robot("panda")
+    hc = HostChecker(robot, p.scene, p.allowed_contacts)
+    t = time.perf_counter()
+    r = plan_ompl(robot, p.scene, p.q_start, p.q_goal, "rrtconnect", time_limit=time_limit, simplify=True, seed=i,
+                  checker=hc)
+    return {"family": fam, "index": i, "success": bool(r.success), "wall_s": time.perf_counter() - t,
+            "solve_s": float(r.solve_time)}
+
+
+def run_rrt(problems, time_limit: float, workers: int) -> list[dict]:
+    """RRTConnect on every problem, one core each, `workers` at a time."""
+    jobs = [(fam, i, p, time_limit) for fam, i, p in problems]
+    import multiprocessing
+
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+        return list(ex.map(_rrt_one, jobs, chunksize=4))
+
+
+def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
+    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one)."""
+    import jax
+    import jax.numpy as jnp
+
+    import gadget_jax as gj
+    from gadget_jax.sampling.device_plan import PLAN_CAPACITY, device_plan_batch, shard_queries, stack_scenes
+    from gadget_jax.scene.arrays import default_capacity
+
+    fit = [(f, i, p) for f, i, p in problems
+           if all(a <= b for a, b in zip(default_capacity(p.scene), PLAN_CAPACITY))]
+    out = {}
+    for q in sizes:
+        pick = [fit[k % len(fit)] for k in range(q)]
+        scenes = [gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+                  for _, _, p in pick]
+        n_dev = len(jax.devices())
+        pad = (-q) % n_dev
+        scenes += scenes[-1:] * pad
+        batch = (stack_scenes(scenes), jnp.asarray(np.stack([p.q_start for *_, p in pick] + [pick[-1][2].q_start] * pad),
+                                                   jnp.float32),
+                 jnp.asarray(np.stack([p.q_goal for *_, p in pick] + [pick[-1][2].q_goal] * pad), jnp.float32),
+                 jax.random.split(jax.random.key(q), q + pad))
+        batch, (params, rob, g, res) = shard_queries(batch, None, (model.params, robot, guide, jnp.float32(0.01)))
+        try:
+            t = time.perf_counter()
+            jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res))
+            compile_s = time.perf_counter() - t
+            t = time.perf_counter()
+            dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res))
+            wall = time.perf_counter() - t
+        except jax.errors.JaxRuntimeError as e:  # e.g. out of device memory: recorded, the other sizes still run
+            out[str(q)] = {"queries": q, "error": str(e).splitlines()[0][:300]}
+            print(f"batch Q={q}: {out[str(q)]['error']}", flush=True)
+            continue
+        cert = int(np.asarray(dp.certified)[:q].sum())
+        out[str(q)] = {"queries": q, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
+                       "verified_plans_per_s": cert / wall, "queries_per_s": q / wall}
+        print(f"batch Q={q}: {cert}/{q} certified in {wall:.3f} s: {cert / wall:.1f} verified plans/s", flush=True)
+    return out
+
+
+def summarise(records: list[dict], rrt: list[dict] | None) -> dict:
+    ok = [r for r in records if r["success"]]
+    walls = [r["wall_s"] for r in records]
+    sources = {}
+    for r in records:
+        k = r["source"] or "none"
+        sources[k] = sources.get(k, 0) + 1
+    stages = sorted({k for r in records for k in r["timings"]})
+    per_family = {}
+    for fam in sorted({r["family"] for r in records}):
+        rs = [r for r in records if r["family"] == fam]
+        per_family[fam] = {"n": len(rs), "sr": sum(r["success"] for r in rs) / len(rs),
+                           "p50_s": _pct([r["wall_s"] for r in rs], 50), "p95_s": _pct([r["wall_s"] for r in rs], 95),
+                           "diffusion_share": sum(r["source"] in ("diffusion", "inpainted") for r in rs) / len(rs)}
+    out = {"n": len(records), "sr": len(ok) / max(len(records), 1),
+           "p50_s": _pct(walls, 50), "p95_s": _pct(walls, 95), "p99_s": _pct(walls, 99),
+           "served_by": {k: v / len(records) for k, v in sorted(sources.items())},
+           "stage_median_s": {k: _pct([r["timings"][k] for r in records if r["timings"].get(k, 0) > 0], 50)
+                              for k in stages},
+           "audit": {"checked": len(ok), "failed": sum(not r.get("audit_valid", True) for r in ok),
+                     "resolution": AUDIT_RESOLUTION},
+           "min_certified_clearance_m": min((r["certified_clearance"] for r in ok), default=float("nan")),
+           "per_family": per_family}
+    if rrt:
+        rw = [r["wall_s"] for r in rrt]
+        out["rrtconnect"] = {"n": len(rrt), "sr": sum(r["success"] for r in rrt) / len(rrt),
+                             "p50_wall_s": _pct(rw, 50), "p95_wall_s": _pct(rw, 95),
+                             "p50_solve_s": _pct([r["solve_s"] for r in rrt if r["success"]], 50),
+                             "median_ratio_rrt_over_plan": _pct(rw, 50) / out["p50_s"]}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--num-problems", type=int, default=100, help="per family (the first of its test set)")
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
+    ap.add_argument("--settings", default=PRESET, help="eval preset of the sampler (default: %(default)s)")
+    ap.add_argument("--checkpoint", default=None, help="default: gj.DEFAULT_CHECKPOINT")
+    ap.add_argument("--device", choices=("auto", "on", "off"), default="auto",
+                    help="plan's device call: auto = on an accelerator")
+    ap.add_argument("--rrt-time", type=float, default=10.0)
+    ap.add_argument("--rrt-workers", type=int, default=max(1, (os.cpu_count() or 2) - 2))
+    ap.add_argument("--no-rrt", action="store_true")
+    ap.add_argument("--batch-sizes", type=int, nargs="*", default=None,
+                    help="device_plan_batch sizes (default: 1 16 64 256 1024 on an accelerator, none on a CPU)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    enable_compile_cache()
+    import jax
+
+    import gadget_jax as gj
+
+    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    out = pathlib.Path(args.out or f"results/bench/plan_{dev.replace(' ', '_').lower()}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    robot = gj.load_robot("panda")
+    model = gj.load_model(args.checkpoint or gj.DEFAULT_CHECKPOINT)
+    cfg, guide, s = _settings(model, args.settings)
+    device = {"auto": None, "on": True, "off": False}[args.device]
+    use_device = jax.default_backend() != "cpu" if device is None else device
+    warm = gj.warmup(robot, model, cfg=cfg) if use_device else float("nan")
+    problems = _problems(args.families, args.num_problems)
+    records = run_plans(robot, model, cfg, guide, problems, out.with_suffix(".jsonl"), device)
+    rrt = None if args.no_rrt else run_rrt(problems, args.rrt_time, args.rrt_workers)
+    sizes = args.batch_sizes if args.batch_sizes is not None else ([1, 16, 64, 256, 1024] if dev != "cpu" else [])
+    summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
+               "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "device_call": use_device,
+               "warmup_s": warm, "plan": summarise(records, rrt), "batched": {}}
+    atomic_write_text(out, json.dumps(summary, indent=1))  # before the batches, which may run out of time
+    if sizes:
+        summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes)
+        atomic_write_text(out, json.dumps(summary, indent=1))
+    p = summary["plan"]
+    print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "
+          f"served {p['served_by']}, audit failures {p['audit']['failed']}/{p['audit']['checked']}"
+          + (f"; RRTConnect p50 {p['rrtconnect']['p50_wall_s'] * 1000:.0f} ms, SR {p['rrtconnect']['sr'] * 100:.1f} %"
+             if rrt else "") + f" -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

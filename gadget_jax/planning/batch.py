@@ -1,0 +1,104 @@
+"""`plan_batch`: Q queries of different scenes with `plan`'s stages, the diffusion stage of all of them in one
+device call (`sampling.device_plan.device_plan_batch`, the queries sharded over the devices present), then the
+host stages for the queries that call left without a certified path.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gadget_jax.check.device import DEFAULT_RESOLUTION
+from gadget_jax.errors import ConfigurationError
+from gadget_jax.perception.voxels import VoxelSet
+from gadget_jax.planning import stages
+from gadget_jax.planning.plan import GadgetModel
+from gadget_jax.planning.query import prepare_query, state_checker
+from gadget_jax.planning.recovery import RecoveryConfig
+from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
+from gadget_jax.robot.arm import Robot
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.device_plan import device_plan_batch, device_scene, shard_queries, stack_scenes
+from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene.primitives import Scene
+
+__all__ = ["plan_batch"]
+
+
+def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequence, q_goal: Sequence, *,
+               model: GadgetModel, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
+               keys: Sequence[jax.Array] | None = None,
+               allowed_contacts: Sequence[tuple[tuple[str, str], ...]] | None = None,
+               resolution: float = DEFAULT_RESOLUTION, recover: bool = True, time_budget: float = 20.0,
+               recovery: RecoveryConfig | None = None, devices: Sequence[jax.Device] | None = None) -> list[GadgetPlan]:
+    """Plan Q queries: what `plan` returns for each, with its diffusion stage batched (module docstring).
+
+    Every query's start and goal are checked on the host first (a failing one gets its status and takes no
+    part in the device call); joint goals only (no goal poses). The scenes must share one layout: Scenes
+    within `PLAN_CAPACITY`, or voxel sets of one size. Each query's ``sample_s`` is the batch call's wall time.
+    The device call runs the repair under vmap (both branches of its conditional: about twice a query's cost).
+
+    Raises:
+        ConfigurationError, SceneError: ragged or malformed input (as `plan`).
+    """
+    t0 = time.perf_counter()
+    n = len(scenes)
+    keys = [jax.random.key(i) for i in range(n)] if keys is None else list(keys)
+    contacts = [()] * n if allowed_contacts is None else list(allowed_contacts)
+    if not (n and len(q_start) == n and len(q_goal) == n and len(keys) == n and len(contacts) == n):
+        raise ConfigurationError(f"plan_batch: scenes, q_start, q_goal, keys and allowed_contacts need one entry per "
+                                 f"query (>= 1), got {n}, {len(q_start)}, {len(q_goal)}, {len(keys)}, {len(contacts)}")
+    if not isinstance(model, GadgetModel):
+        raise ConfigurationError(f"plan_batch: model must be a GadgetModel, got {type(model).__name__}")
+    out: list[GadgetPlan | None] = [None] * n
+    live = []
+    for i in range(n):
+        query = prepare_query(robot, scenes[i], q_start[i], q_goal[i], None, model_cfg=model.cfg, cfg=cfg, guide=guide,
+                              key=keys[i], allowed_contacts=contacts[i], resolution=resolution, ik_restarts=8,
+                              voxels=None, check="all", recover=recover, time_budget=time_budget, recovery=recovery,
+                              t0=t0)
+        timings = stages.new_timings(recover)
+        t = time.perf_counter()
+        is_valid, hc = state_checker(robot, query.obstacles, contacts[i], resolution)
+        certify = stages.certifier(query, hc)
+        done = functools.partial(outcome, t0, timings, hc, query.q_start, certify)
+        key, qg, failure = stages.ends(query, is_valid, timings, t)
+        if failure is not None:
+            out[i] = done(*failure, qg)
+            continue
+        voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
+        live.append((i, query, hc, certify, done, key, qg, timings, device_scene(robot, query.obstacles, voxels,
+                                                                                 query.allowed_contacts)))
+    if live:
+        _device_stage(robot, model, live, out, devices)
+    return out
+
+
+def _device_stage(robot, model, live, out, devices) -> None:
+    """One batched device call for the live queries, then each one's certified path or its host stages."""
+    q0 = live[0][1]
+    n_dev = len(jax.devices() if devices is None else devices)
+    rows = live + [live[-1]] * ((-len(live)) % n_dev)
+    batch = (stack_scenes([r[8] for r in rows]), jnp.asarray(np.stack([r[1].q_start for r in rows]), jnp.float32),
+             jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), jnp.stack([r[5] for r in rows]))
+    batch, (params, rob, guide, res) = shard_queries(batch, devices, (model.params, robot, q0.guide,
+                                                                      jnp.float32(q0.resolution)))
+    on_host = q0.recover and q0.is_scene
+    t = time.perf_counter()
+    dp = jax.device_get(device_plan_batch(params, rob, *batch, guide, q0.cfg, res, repair=on_host, shortcut=on_host))
+    wall = time.perf_counter() - t
+    for k, (i, query, hc, certify, done, key, qg, timings, _) in enumerate(live):
+        one = jax.tree.map(lambda a, k=k: a[k], dp)
+        timings["sample_s"] = wall
+        samples = stages.device_samples(one, wall)
+        if bool(one.certified):
+            out[i] = done(PlanStatus.SUCCESS, stages.device_message(samples, one), qg, samples,
+                          np.asarray(one.path, np.float64), "inpainted" if bool(one.repaired) else "diffusion",
+                          index=int(one.sample), certificate=float(one.clearance))
+        else:
+            out[i] = stages.conclude(query, hc, samples, qg, key, timings, done, certify)

@@ -1,0 +1,179 @@
+"""`plan`'s diffusion stage in one device call (gadget_jax.sampling.device_plan.device_plan): its first-stage samples
+and verdicts equal sample_paths' for the same key; the inpainting repair holds its waypoints bit for bit; a returned
+path is certified and free at 20x finer states; the shortcut keeps the ends and never lengthens; a batch equals its
+queries alone; and `plan(device=True)` on a CPU returns only certified paths."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gadget_jax.check.certify import CERT_EPS, certify_path
+from gadget_jax.check.device import check_paths
+from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.device_plan import (
+    device_plan,
+    device_plan_batch,
+    device_scene,
+    repair_mask,
+    stack_scenes,
+)
+from gadget_jax.sampling.reverse import SamplerConfig, denoise, sample_paths
+from gadget_jax.sampling.smooth import no_contacts, shortcut_device
+from gadget_jax.scene.files import parse_scene
+
+Q_START = np.array([0.3, -0.5], np.float32)
+Q_GOAL = np.array([-1.2, 1.0], np.float32)
+RES = 0.2  # as tests/test_fused.py: the random network's paths fit the check's budget, with mixed verdicts
+
+
+def ball_scene(x: float, y: float, r: float = 0.08):
+    return parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [x, y, 0.1], "radius": r}]})
+
+
+@pytest.fixture(scope="module")
+def cfg(tiny_model) -> SamplerConfig:
+    return SamplerConfig(model=tiny_model.cfg, num_samples=6)
+
+
+def _call(tiny_model, arm2, scene, cfg, key, **kw):
+    vox = scene_voxels(scene, n_max=tiny_model.cfg.encoder.num_points)
+    ds = device_scene(arm2, scene, vox)
+    out = device_plan(tiny_model.params, arm2, ds, jnp.asarray(Q_START), jnp.asarray(Q_GOAL), key, GuideParams.create(),
+                      cfg, jnp.float32(RES), **kw)
+    return jax.tree.map(np.asarray, out), vox
+
+
+def test_first_stage_equals_sample_paths_for_the_same_key(arm2, tiny_model, cfg):
+    scene = ball_scene(0.0, 0.55, 0.06)
+    seen_mix = False
+    for seed in (0, 3):
+        key = jax.random.key(seed)
+        out, vox = _call(tiny_model, arm2, scene, cfg, key, repair=False, shortcut=False)
+        k_sample = jax.random.split(key, 3)[0]  # the device call's sampling key
+        host = sample_paths(tiny_model.params, arm2, vox, Q_START, Q_GOAL, k_sample, cfg, GuideParams.create(),
+                            scene=scene, check="all", resolution=RES)
+        seen_mix |= 0 < host.valid.sum() < cfg.num_samples
+        np.testing.assert_allclose(out.samples.paths, host.paths, atol=1e-6)
+        np.testing.assert_array_equal(out.samples.valid, host.valid)
+        np.testing.assert_allclose(out.samples.clearance, host.min_clearance, atol=1e-5)
+        assert int(out.sample) == host.best
+        if host.best >= 0:
+            np.testing.assert_allclose(out.path, host.paths[host.best], atol=1e-6)
+            cert = certify_path(arm2, scene, host.paths[host.best], resolution=RES)
+            assert bool(out.certified) <= cert.certified  # the device's fixed refinement never certifies more
+    assert seen_mix  # a mix of verdicts, or the equalities above prove little
+
+
+def test_a_certified_device_path_is_free_at_twenty_times_finer_states(arm2, tiny_model, cfg):
+    certified = 0
+    for seed, scene in enumerate([ball_scene(0.0, 0.55, 0.06), ball_scene(0.35, 0.25), ball_scene(-0.2, 0.4, 0.06)]):
+        out, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(seed))
+        if not out.certified:
+            continue
+        certified += 1
+        np.testing.assert_array_equal(out.path[0], Q_START)
+        np.testing.assert_array_equal(out.path[-1], Q_GOAL)
+        fine = check_paths(arm2, scene, out.path, resolution=RES / 20)
+        assert fine.valid and fine.min_distance >= float(out.clearance) - 1e-6
+        host = certify_path(arm2, scene, out.path, resolution=RES)
+        assert host.certified and float(out.clearance) > CERT_EPS
+    assert certified >= 2
+
+
+def test_inpainting_holds_its_waypoints_bit_for_bit(arm2, tiny_model, cfg):
+    vox = scene_voxels(ball_scene(0.0, 0.55, 0.06), n_max=tiny_model.cfg.encoder.num_points)
+    g = GuideParams.create()
+    first = np.asarray(denoise(tiny_model.params, arm2, vox, jnp.asarray(Q_START), jnp.asarray(Q_GOAL),
+                               jax.random.key(0), g, cfg))
+    T = first.shape[1]
+    hold = np.ones((cfg.num_samples, T), bool)
+    hold[:, 5:10] = False
+    out = np.asarray(denoise(tiny_model.params, arm2, vox, jnp.asarray(Q_START), jnp.asarray(Q_GOAL),
+                             jax.random.key(1), g, cfg, held=jnp.asarray(first), hold=jnp.asarray(hold)))
+    np.testing.assert_array_equal(out[hold], first[hold])
+    assert np.abs(out[~hold] - first[~hold]).max() > 1e-3  # the freed stretch is sampled anew
+
+
+def test_repair_mask_frees_the_colliding_stretch_and_its_neighbours():
+    seg = np.zeros((2, 9), bool)
+    seg[0, 4] = True  # segment 4 joins waypoints 4 and 5
+    hold = np.asarray(repair_mask(jnp.asarray(seg), dilate=2))
+    np.testing.assert_array_equal(hold[0], [1, 1, 0, 0, 0, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(hold[1], np.ones(10, bool))
+
+
+def test_shortcut_keeps_the_ends_and_never_lengthens(arm2, tiny_model, cfg):
+    scene = ball_scene(0.0, 0.55, 0.06)
+    out, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0), repair=False, shortcut=False)
+    ds = device_scene(arm2, scene, scene_voxels(scene, n_max=tiny_model.cfg.encoder.num_points))
+    x = jnp.asarray(out.samples.paths[int(np.argmin(out.samples.path_length))])
+    short = np.asarray(jax.jit(shortcut_device)(arm2, ds.obstacles, no_contacts(ds.allow), x, jax.random.key(2),
+                                                jnp.float32(RES)))
+    length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())  # noqa: E731
+    np.testing.assert_array_equal(short[[0, -1]], np.asarray(x)[[0, -1]])
+    assert length(short) <= length(np.asarray(x)) + 1e-5
+    assert length(short) < length(np.asarray(x)) - 1e-3  # the random network's detours leave room to shorten
+
+
+@pytest.mark.slow  # slow: compiles the batched call (~40 s on the 2-core CPU)
+def test_a_batch_equals_its_queries_alone(arm2, tiny_model, cfg):
+    scenes = [ball_scene(0.35, 0.25), ball_scene(0.0, 0.55, 0.06)]
+    n = tiny_model.cfg.encoder.num_points
+    ds = [device_scene(arm2, s, scene_voxels(s, n_max=n)) for s in scenes]
+    keys = jax.random.split(jax.random.key(5), 2)
+    g = GuideParams.create()
+    batch = jax.tree.map(np.asarray, device_plan_batch(
+        tiny_model.params, arm2, stack_scenes(ds), jnp.stack([Q_START] * 2), jnp.stack([Q_GOAL] * 2), keys, g, cfg,
+        jnp.float32(RES), repair=False))
+    for i in range(2):
+        one = jax.tree.map(np.asarray, device_plan(tiny_model.params, arm2, ds[i], jnp.asarray(Q_START),
+                                                   jnp.asarray(Q_GOAL), keys[i], g, cfg, jnp.float32(RES), repair=False))
+        np.testing.assert_array_equal(batch.samples.valid[i], one.samples.valid)
+        assert int(batch.sample[i]) == int(one.sample) and bool(batch.certified[i]) == bool(one.certified)
+        np.testing.assert_allclose(batch.samples.paths[i], one.samples.paths, atol=2e-3)
+
+
+def test_plan_on_the_device_returns_only_certified_paths(arm2, tiny_model):
+    import gadget_jax as gj
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
+    scene = ball_scene(0.0, 0.55, 0.06)
+    prepared = gj.prepare_scene(arm2, scene, model=tiny_model)
+    for seed in range(3):
+        res = gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, key=jax.random.key(seed),
+                      resolution=RES, device=True, prepared=prepared, time_budget=5.0)
+        if res.success:
+            assert res.certified_clearance > CERT_EPS
+            assert check_paths(arm2, scene, res.path, resolution=RES / 20).valid
+            assert certify_path(arm2, scene, res.path, resolution=RES).certified
+    with pytest.raises(gj.ConfigurationError, match="prepared must be a DeviceScene"):
+        gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, device=True, prepared=scene)
+    with pytest.raises(gj.ConfigurationError, match="device must be"):
+        gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, device="yes")
+
+
+@pytest.mark.slow  # slow: compiles the batched call with the repair (~40 s on the 2-core CPU)
+def test_plan_batch_equals_plan_per_query(arm2, tiny_model):
+    """plan_batch gives each query plan's status on the same samples; a query whose start collides gets its
+    status from the host and takes no part in the device call; every success is certified."""
+    import gadget_jax as gj
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
+    scenes = [ball_scene(0.35, 0.25), ball_scene(0.0, 0.55, 0.06), ball_scene(0.0, 0.0, 0.2)]
+    keys = [jax.random.key(i) for i in range(3)]
+    out = gj.plan_batch(arm2, scenes, [Q_START] * 3, [Q_GOAL] * 3, model=tiny_model, cfg=cfg, keys=keys,
+                        resolution=RES, time_budget=5.0)
+    assert out[2].status is gj.PlanStatus.START_IN_COLLISION  # the 0.2 m ball holds the base
+    for i in range(2):
+        one = gj.plan(arm2, scenes[i], Q_START, Q_GOAL, model=tiny_model, cfg=cfg, key=keys[i], resolution=RES,
+                      device=True, time_budget=5.0)
+        np.testing.assert_array_equal(out[i].samples.valid, one.samples.valid)
+        if out[i].source in ("diffusion", "inpainted"):
+            assert one.source == out[i].source
+        if out[i].success:
+            assert out[i].certified_clearance > CERT_EPS
+            assert certify_path(arm2, scenes[i], out[i].path, resolution=RES).certified
