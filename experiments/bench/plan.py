@@ -6,9 +6,10 @@
 For each of the first `--num-problems` problems of every family's test set (`data/testsets/panda_<family>.json.gz`)
 one `plan` call (`--device` auto: one device call on an accelerator, the host stages on a CPU), after
 `gj.warmup`. Per query: the status, the stage that served it (``source``), the wall time, the stage timings,
-the certified clearance and a re-check of the returned path at `AUDIT_RESOLUTION` (10x the planning
-resolution) by the compiled host checker (float64 MuJoCo kinematics; `experiments.audit` re-checks with MuJoCo C). Then RRTConnect (`plan_ompl` with the compiled checker, path
-simplification, `--rrt-time` s, one core per problem, the problems spread over the cores), and the batched
+the certified clearance; the returned paths go to ``<out>.paths.jsonl``. Then RRTConnect (`plan_ompl` with the compiled checker, path
+simplification, `--rrt-time` s, one core per problem, the problems spread over the cores) with, beside it,
+`experiments.audit`'s re-check of every returned path at `AUDIT_RESOLUTION` (MuJoCo C, 10x the planning
+resolution), and the batched
 device call (`device_plan_batch`, no host stages) at each of `--batch-sizes`: verified plans a second, i.e.
 certified paths over the call's wall time.
 
@@ -75,7 +76,6 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
     import jax
 
     import gadget_jax as gj
-    from gadget_jax.check.host import HostChecker
 
     done = _read_records(records_path)
     with records_path.open("a") as f:
@@ -89,10 +89,9 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
             rec = {"family": fam, "index": i, "status": res.status.value, "success": res.success,
                    "source": res.source, "wall_s": wall, "timings": res.timings,
                    "certified_clearance": res.certified_clearance, "path_length": res.path_length}
-            if res.success:  # the compiled host checker (float64 MuJoCo kinematics), not the JAX path that planned
-                audit = HostChecker(robot, p.scene, p.allowed_contacts, resolution=AUDIT_RESOLUTION)
-                rec["audit_valid"] = bool(audit.path_valid(res.path))
-                rec["audit_clearance"] = float(audit.scene_distances(audit.path_states(res.path)).min())
+            if res.success:
+                with paths_path(records_path).open("a") as fp:
+                    fp.write(json.dumps({"family": fam, "index": i, "path": np.round(res.path, 7).tolist()}) + "\n")
             f.write(json.dumps(rec) + "\n")
             f.flush()
             done[f"{fam}:{i}"] = rec
@@ -101,28 +100,52 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
     return [done[f"{fam}:{i}"] for fam, i, _ in problems]
 
 
-def _rrt_one(args):
-    fam, i, p, time_limit = args
+def paths_path(records_path: pathlib.Path) -> pathlib.Path:
+    return records_path.with_name(records_path.stem + ".paths.jsonl")
+
+
+def read_paths(records_path: pathlib.Path) -> dict[str, np.ndarray]:
+    """The returned paths of the records ("family:index" -> (K, dof) rad)."""
+    p = paths_path(records_path)
+    if not p.exists():
+        return {}
+    out = {}
+    for line in p.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            out[f"{r['family']}:{r['index']}"] = np.asarray(r["path"], np.float64)
+    return out
+
+
+def _host_job(args):
+    """RRTConnect on one problem (one core; None when `time_limit` is None) and `experiments.audit`'s MuJoCo C
+    re-check of the path plan returned for it (None when it returned none) at `AUDIT_RESOLUTION`."""
+    fam, i, p, time_limit, path = args
     import gadget_jax as gj
+    from experiments.audit import audit_path
     from gadget_jax.check.host import HostChecker
     from gadget_jax.planning.ompl import plan_ompl
 
     robot = gj.load_robot("panda")
-    hc = HostChecker(robot, p.scene, p.allowed_contacts)
-    t = time.perf_counter()
-    r = plan_ompl(robot, p.scene, p.q_start, p.q_goal, "rrtconnect", time_limit=time_limit, simplify=True, seed=i,
-                  checker=hc)
-    return {"family": fam, "index": i, "success": bool(r.success), "wall_s": time.perf_counter() - t,
-            "solve_s": float(r.solve_time)}
+    out = {"family": fam, "index": i}
+    if path is not None:
+        out["audit"] = audit_path(robot, p, path, resolution=AUDIT_RESOLUTION) or "ok"
+    if time_limit is not None:
+        hc = HostChecker(robot, p.scene, p.allowed_contacts)
+        t = time.perf_counter()
+        r = plan_ompl(robot, p.scene, p.q_start, p.q_goal, "rrtconnect", time_limit=time_limit, simplify=True,
+                      seed=i, checker=hc)
+        out |= {"success": bool(r.success), "wall_s": time.perf_counter() - t, "solve_s": float(r.solve_time)}
+    return out
 
 
-def run_rrt(problems, time_limit: float, workers: int) -> list[dict]:
-    """RRTConnect on every problem, one core each, `workers` at a time."""
-    jobs = [(fam, i, p, time_limit) for fam, i, p in problems]
+def run_host_jobs(problems, paths: dict[str, np.ndarray], time_limit: float | None, workers: int) -> list[dict]:
+    """RRTConnect and the audit of every problem, one core each, `workers` at a time."""
+    jobs = [(fam, i, p, time_limit, paths.get(f"{fam}:{i}")) for fam, i, p in problems]
     import multiprocessing
 
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-        return list(ex.map(_rrt_one, jobs, chunksize=4))
+        return list(ex.map(_host_job, jobs, chunksize=4))
 
 
 def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
@@ -167,7 +190,7 @@ def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
     return out
 
 
-def summarise(records: list[dict], rrt: list[dict] | None) -> dict:
+def summarise(records: list[dict], rrt: list[dict] | None, audits: list[dict] | None = None) -> dict:
     ok = [r for r in records if r["success"]]
     walls = [r["wall_s"] for r in records]
     sources = {}
@@ -186,8 +209,10 @@ def summarise(records: list[dict], rrt: list[dict] | None) -> dict:
            "served_by": {k: v / len(records) for k, v in sorted(sources.items())},
            "stage_median_s": {k: _pct([r["timings"][k] for r in records if r["timings"].get(k, 0) > 0], 50)
                               for k in stages},
-           "audit": {"checked": len(ok), "failed": sum(not r.get("audit_valid", True) for r in ok),
-                     "resolution": AUDIT_RESOLUTION},
+           "audit": None if audits is None else {
+               "by": "experiments.audit.audit_path (MuJoCo C mj_collision, ends and limits)",
+               "resolution": AUDIT_RESOLUTION, "checked": sum("audit" in a for a in audits),
+               "false_claims": [f"{a['family']}:{a['index']}: {a['audit']}" for a in audits if a.get("audit", "ok") != "ok"]},
            "min_certified_clearance_m": min((r["certified_clearance"] for r in ok), default=float("nan")),
            "per_family": per_family}
     if rrt:
@@ -230,19 +255,21 @@ def main(argv=None) -> int:
     warm = gj.warmup(robot, model, cfg=cfg) if use_device else float("nan")
     problems = _problems(args.families, args.num_problems)
     records = run_plans(robot, model, cfg, guide, problems, out.with_suffix(".jsonl"), device)
-    rrt = None if args.no_rrt else run_rrt(problems, args.rrt_time, args.rrt_workers)
+    host = run_host_jobs(problems, read_paths(out.with_suffix(".jsonl")), None if args.no_rrt else args.rrt_time,
+                         args.rrt_workers)
+    rrt = None if args.no_rrt else host
     sizes = args.batch_sizes if args.batch_sizes is not None else ([1, 16, 64, 256, 1024] if dev != "cpu" else [])
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
                "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "device_call": use_device,
-               "warmup_s": warm, "plan": summarise(records, rrt), "batched": {}}
+               "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {}}
     atomic_write_text(out, json.dumps(summary, indent=1))  # before the batches, which may run out of time
     if sizes:
         summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes)
         atomic_write_text(out, json.dumps(summary, indent=1))
     p = summary["plan"]
     print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "
-          f"served {p['served_by']}, audit failures {p['audit']['failed']}/{p['audit']['checked']}"
+          f"served {p['served_by']}, audit: {len(p['audit']['false_claims'])} false of {p['audit']['checked']}"
           + (f"; RRTConnect p50 {p['rrtconnect']['p50_wall_s'] * 1000:.0f} ms, SR {p['rrtconnect']['sr'] * 100:.1f} %"
              if rrt else "") + f" -> {out}")
     return 0
