@@ -33,8 +33,12 @@ check: lint test
 demo: $(STAMP)
 	$(PY) -m experiments.demo
 
+# the building blocks, then plan end to end on BENCH_N test problems of each family beside RRTConnect
+# (results/bench/plan_<device>.json; resumes)
+BENCH_N ?= 100
 bench: $(STAMP)
 	$(PY) -m experiments.bench
+	$(PY) -m experiments.bench.plan --num-problems $(BENCH_N)
 
 # the full expert dataset (10,000 sphere scenes, resumable) and the held-out test sets
 data: $(STAMP)

@@ -177,3 +177,50 @@ def test_plan_batch_equals_plan_per_query(arm2, tiny_model):
         if out[i].success:
             assert out[i].certified_clearance > CERT_EPS
             assert certify_path(arm2, scenes[i], out[i].path, resolution=RES).certified
+
+
+SHARD_SCRIPT = """
+import os, numpy as np, jax, jax.numpy as jnp
+from gadget_jax.model.config import ModelConfig
+from gadget_jax.model.network import init_params
+from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.robot.arm import load_robot
+from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.device_plan import device_plan_batch, device_scene, shard_queries, stack_scenes
+from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene.files import parse_scene
+assert len(jax.devices()) == 2, jax.devices()
+robot = load_robot(os.path.join("tests", "assets", "arm2.xml"))
+mcfg = ModelConfig.tiny()
+params = init_params(mcfg, jax.random.key(0))
+cfg = SamplerConfig(model=mcfg, num_samples=4)
+scenes = [parse_scene({"obstacles": [{"type": "sphere", "name": "b", "position": [0.3 * np.cos(a), 0.3 * np.sin(a), 0.1],
+                                      "radius": 0.06}]}) for a in np.linspace(0.3, 2.5, 4)]
+ds = stack_scenes([device_scene(robot, s, scene_voxels(s, n_max=mcfg.encoder.num_points)) for s in scenes])
+qs, qg = jnp.tile(jnp.array([0.3, -0.5]), (4, 1)), jnp.tile(jnp.array([-1.2, 1.0]), (4, 1))
+keys = jax.random.split(jax.random.key(1), 4)
+def run(devs):
+    batch, (p, r) = shard_queries((ds, qs, qg, keys), devs, (params, robot))
+    return jax.tree.map(np.asarray, device_plan_batch(p, r, *batch, GuideParams.create(), cfg, jnp.float32(0.2),
+                                                      repair=False, chunk=2))
+a, b = run(jax.devices()), run(jax.devices()[:1])
+np.testing.assert_array_equal(a.samples.valid, b.samples.valid)
+np.testing.assert_array_equal(a.sample, b.sample)
+np.testing.assert_array_equal(a.certified, b.certified)
+np.testing.assert_allclose(a.samples.paths, b.samples.paths, atol=2e-3)
+print("sharded == unsharded", a.samples.valid.sum(), "valid of", a.samples.valid.size)
+"""
+
+
+@pytest.mark.slow  # slow: a fresh JAX process with 2 virtual devices compiles the batched call twice
+def test_the_batched_call_sharded_over_two_virtual_devices_equals_one_device():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], cwd=root, env=env, capture_output=True, text=True,
+                         timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "sharded == unsharded" in out.stdout

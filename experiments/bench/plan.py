@@ -10,8 +10,8 @@ the certified clearance; the returned paths go to ``<out>.paths.jsonl``. Then RR
 simplification, `--rrt-time` s, one core per problem, the problems spread over the cores) with, beside it,
 `experiments.audit`'s re-check of every returned path at `AUDIT_RESOLUTION` (MuJoCo C, 10x the planning
 resolution), and the batched
-device call (`device_plan_batch`, no host stages) at each of `--batch-sizes`: verified plans a second, i.e.
-certified paths over the call's wall time.
+device call (`device_plan_batch` without the repair, which under vmap would run in every query; no host stages)
+at each of `--batch-sizes`: verified plans a second, i.e. certified paths over the call's wall time.
 
 Records go to ``<out>.jsonl`` as they are made (a killed run resumes where it stopped); the summary JSON to
 ``--out`` (default ``results/bench/plan_<device>.json``): p50 / p95 / p99, SR, the share each stage served,
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import gzip
 import json
 import os
 import pathlib
@@ -71,13 +72,26 @@ def _read_records(path: pathlib.Path) -> dict[str, dict]:
     return recs
 
 
-def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, device) -> list[dict]:
-    """One `plan` per problem (resumable: problems already in `records_path` are skipped)."""
+def compile_counts() -> dict[str, int]:
+    """Programs compiled so far by the jitted functions a query runs (their cache sizes)."""
+    from gadget_jax.check import certify, device, samples
+    from gadget_jax.sampling import device_plan, reverse
+
+    fns = {"device_plan": device_plan.device_plan, "denoise": reverse.denoise,
+           "check_states": device._check_states_jit, "check_paths": device._check_paths_jit,
+           "certify_vectors": certify._vectors_jit, "check_samples_device": samples._check_samples_device}
+    return {k: int(f._cache_size()) for k, f in fns.items()}
+
+
+def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, device) -> tuple[list[dict], int]:
+    """One `plan` per problem (resumable: problems already in `records_path` are skipped). Returns the records
+    of every problem and how many this call planned."""
     import jax
 
     import gadget_jax as gj
 
     done = _read_records(records_path)
+    planned = 0
     with records_path.open("a") as f:
         for k, (fam, i, p) in enumerate(problems):
             if f"{fam}:{i}" in done:
@@ -95,9 +109,10 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
             f.write(json.dumps(rec) + "\n")
             f.flush()
             done[f"{fam}:{i}"] = rec
+            planned += 1
             if (k + 1) % 20 == 0:
                 print(f"plan {k + 1}/{len(problems)}: {fam} {i} {res.status.value} {wall * 1000:.0f} ms", flush=True)
-    return [done[f"{fam}:{i}"] for fam, i, _ in problems]
+    return [done[f"{fam}:{i}"] for fam, i, _ in problems], planned
 
 
 def paths_path(records_path: pathlib.Path) -> pathlib.Path:
@@ -107,10 +122,12 @@ def paths_path(records_path: pathlib.Path) -> pathlib.Path:
 def read_paths(records_path: pathlib.Path) -> dict[str, np.ndarray]:
     """The returned paths of the records ("family:index" -> (K, dof) rad)."""
     p = paths_path(records_path)
-    if not p.exists():
+    gz = p.with_name(p.name + ".gz")  # as committed
+    if not p.exists() and not gz.exists():
         return {}
+    text = p.read_text() if p.exists() else gzip.decompress(gz.read_bytes()).decode()
     out = {}
-    for line in p.read_text().splitlines():
+    for line in text.splitlines():
         if line.strip():
             r = json.loads(line)
             out[f"{r['family']}:{r['index']}"] = np.asarray(r["path"], np.float64)
@@ -174,17 +191,17 @@ def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
         batch, (params, rob, g, res) = shard_queries(batch, None, (model.params, robot, guide, jnp.float32(0.01)))
         try:
             t = time.perf_counter()
-            jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res))
+            jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res, repair=False))
             compile_s = time.perf_counter() - t
             t = time.perf_counter()
-            dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res))
+            dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res, repair=False))
             wall = time.perf_counter() - t
         except jax.errors.JaxRuntimeError as e:  # e.g. out of device memory: recorded, the other sizes still run
             out[str(q)] = {"queries": q, "error": str(e).splitlines()[0][:300]}
             print(f"batch Q={q}: {out[str(q)]['error']}", flush=True)
             continue
         cert = int(np.asarray(dp.certified)[:q].sum())
-        out[str(q)] = {"queries": q, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
+        out[str(q)] = {"queries": q, "repair": False, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
                        "verified_plans_per_s": cert / wall, "queries_per_s": q / wall}
         print(f"batch Q={q}: {cert}/{q} certified in {wall:.3f} s: {cert / wall:.1f} verified plans/s", flush=True)
     return out
@@ -254,7 +271,8 @@ def main(argv=None) -> int:
     use_device = jax.default_backend() != "cpu" if device is None else device
     warm = gj.warmup(robot, model, cfg=cfg) if use_device else float("nan")
     problems = _problems(args.families, args.num_problems)
-    records = run_plans(robot, model, cfg, guide, problems, out.with_suffix(".jsonl"), device)
+    compiled_before = compile_counts()
+    records, planned = run_plans(robot, model, cfg, guide, problems, out.with_suffix(".jsonl"), device)
     host = run_host_jobs(problems, read_paths(out.with_suffix(".jsonl")), None if args.no_rrt else args.rrt_time,
                          args.rrt_workers)
     rrt = None if args.no_rrt else host
@@ -262,7 +280,9 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
                "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "device_call": use_device,
-               "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {}}
+               "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
+               "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
+               "queries_planned_by_this_process": planned}
     atomic_write_text(out, json.dumps(summary, indent=1))  # before the batches, which may run out of time
     if sizes:
         summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes)
