@@ -58,3 +58,21 @@ def tiny_model():
 
     cfg = ModelConfig.tiny()
     return GadgetModel(params=init_params(cfg, jax.random.key(0)), cfg=cfg)
+
+
+@pytest.fixture(scope="session")
+def run_on_virtual_devices():
+    """(script, n) -> the stdout of `python -c script` in a fresh JAX process with n virtual CPU devices, run from
+    the repository root; fails the test with the script's stderr when it exits non-zero."""
+    import subprocess
+    import sys
+
+    def run(script: str, n: int, timeout: int = 900) -> str:
+        env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        out = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True,
+                             timeout=timeout)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return out.stdout
+
+    return run

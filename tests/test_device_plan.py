@@ -213,14 +213,5 @@ print("sharded == unsharded", a.samples.valid.sum(), "valid of", a.samples.valid
 
 
 @pytest.mark.slow  # slow: a fresh JAX process with 2 virtual devices compiles the batched call twice
-def test_the_batched_call_sharded_over_two_virtual_devices_equals_one_device():
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], cwd=root, env=env, capture_output=True, text=True,
-                         timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert "sharded == unsharded" in out.stdout
+def test_the_batched_call_sharded_over_two_virtual_devices_equals_one_device(run_on_virtual_devices):
+    assert "sharded == unsharded" in run_on_virtual_devices(SHARD_SCRIPT, 2)

@@ -5,9 +5,6 @@ clearances and choice equal sample_paths' host check for the same key; a batch e
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import textwrap
 
 import jax
@@ -126,10 +123,5 @@ SHARD_SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.slow  # slow: a fresh JAX process with 4 virtual devices compiles the fused batch twice (~40-100 s)
-def test_sharded_over_four_virtual_devices_equals_one_device():
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], cwd=root, env=env, capture_output=True, text=True,
-                         timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert "sharded == unsharded" in out.stdout
+def test_sharded_over_four_virtual_devices_equals_one_device(run_on_virtual_devices):
+    assert "sharded == unsharded" in run_on_virtual_devices(SHARD_SCRIPT, 4, timeout=600)
