@@ -145,7 +145,9 @@ def plan_to_dict(res: GadgetPlan) -> dict:
     out = {"status": res.status.value, "success": res.success, "message": res.message, "path": lst(res.path),
            "q_start": lst(res.q_start), "q_goal": lst(res.q_goal),
            "path_length": None if np.isnan(res.path_length) else res.path_length,
-           "clearance": None if not np.isfinite(res.clearance) else res.clearance, "timings": res.timings}
+           "clearance": None if not np.isfinite(res.clearance) else res.clearance, "source": res.source,
+           "certified_clearance": None if not np.isfinite(res.certified_clearance) else res.certified_clearance,
+           "timings": res.timings}
     if s is not None:
         out["samples"] = {"num": int(len(s.valid)), "num_valid": int(s.valid.sum()), "best": s.best,
                           "valid": s.valid.tolist(), "path_length": s.path_length.tolist(),
@@ -196,7 +198,8 @@ def draw_plan(path_png: str | pathlib.Path, robot: Robot, scene: Scene, res: Gad
 def summary_line(name: str, res: GadgetPlan, time_s: float) -> str:
     n = "-" if res.samples is None else f"{int(res.samples.valid.sum())}/{len(res.samples.valid)} valid"
     return (f"{name}: {res.status.value} ({n}), time {time_s * 1e3:.0f} ms, path length "
-            f"{res.path_length:.3f} rad, clearance {res.clearance * 100:.1f} cm")
+            f"{res.path_length:.3f} rad, clearance {res.clearance * 100:.1f} cm (certified "
+            f"{res.certified_clearance * 1000:.2f} mm between the checked states)")
 
 
 def pick_problem(path: str, index: int) -> Problem:

@@ -78,3 +78,26 @@ def test_a_settings_preset_sets_the_sampler_flags_and_flags_win(tmp_path):
     preset.write_text(json.dumps({"settings": {"stpes": 10}}))
     with pytest.raises(ConfigurationError, match=r"unknown field\(s\) \['stpes'\]"):
         parse("--settings", str(preset))
+
+
+def test_show_scene_draws_a_given_problem_and_path(tmp_path):
+    """`experiments.show_scene --scene FILE --path FILE` draws any problem file's scene with poses along a path, and
+    refuses a path of the wrong width."""
+    import json
+
+    import numpy as np
+    import pytest
+
+    from experiments.show_scene import main
+
+    q0, q1 = [0.9, 0.3, 0.0, -1.8, 0.0, 2.1, 0.8], [-0.9, 0.3, 0.0, -1.8, 0.0, 2.1, 0.8]
+    prob = tmp_path / "problem.json"
+    prob.write_text(json.dumps({"robot": "panda", "q_start": q0, "q_goal": q1, "scene": {"obstacles": [
+        {"type": "sphere", "name": "ball", "position": [0.45, 0.0, 0.75], "radius": 0.08}]}}))
+    np.save(tmp_path / "path.npy", np.linspace(q0, q1, 12))
+    main(["--scene", str(prob), "--path", str(tmp_path / "path.npy"), "--out", str(tmp_path / "a.png")])
+    main(["--scene", str(prob), "--out", str(tmp_path / "b.png")])
+    assert (tmp_path / "a.png").stat().st_size > 10_000 and (tmp_path / "b.png").stat().st_size > 10_000
+    np.save(tmp_path / "bad.npy", np.zeros((5, 6)))
+    with pytest.raises(SystemExit, match="expected a"):
+        main(["--scene", str(prob), "--path", str(tmp_path / "bad.npy"), "--out", str(tmp_path / "c.png")])
