@@ -215,3 +215,26 @@ print("sharded == unsharded", a.samples.valid.sum(), "valid of", a.samples.valid
 @pytest.mark.slow  # slow: a fresh JAX process with 2 virtual devices compiles the batched call twice
 def test_the_batched_call_sharded_over_two_virtual_devices_equals_one_device(run_on_virtual_devices):
     assert "sharded == unsharded" in run_on_virtual_devices(SHARD_SCRIPT, 2)
+
+
+def test_scenes_of_any_count_within_the_plan_capacity_share_one_compilation(arm2, tiny_model, cfg):
+    """Every scene up to PLAN_CAPACITY obstacles of each type pads to one layout: five scenes with 1-40 obstacles of
+    mixed types compile the device call once (the host path buckets each count by powers of two instead)."""
+    def scene(ns: int, nb: int, nc: int):
+        obs = [{"type": "sphere", "position": [0.5 + 0.01 * k, 0.5, 0.3], "radius": 0.02} for k in range(ns)]
+        obs += [{"type": "box", "position": [-0.5, 0.5 + 0.01 * k, 0.3], "quaternion": [1, 0, 0, 0],
+                 "half_extents": [0.02, 0.02, 0.02]} for k in range(nb)]
+        obs += [{"type": "cylinder", "position": [-0.5, -0.5, 0.3 + 0.01 * k], "quaternion": [1, 0, 0, 0],
+                 "radius": 0.02, "half_length": 0.02} for k in range(nc)]
+        return parse_scene({"obstacles": obs})
+
+    n = tiny_model.cfg.encoder.num_points
+    g = GuideParams.create()
+    before = None
+    for counts in [(1, 0, 0), (0, 3, 0), (0, 0, 5), (2, 17, 9), (16, 32, 40)]:
+        s = scene(*counts)
+        ds = device_scene(arm2, s, scene_voxels(s, n_max=n))
+        jax.block_until_ready(device_plan(tiny_model.params, arm2, ds, jnp.asarray(Q_START), jnp.asarray(Q_GOAL),
+                                          jax.random.key(0), g, cfg, jnp.float32(RES), repair=False, shortcut=False))
+        before = device_plan._cache_size() if before is None else before
+    assert device_plan._cache_size() == before
