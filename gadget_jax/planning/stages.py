@@ -1,9 +1,10 @@
 """The stages of `plan`, each a function of the validated `Query`:
 
-``ends`` (start and goal validity, IK for a goal pose) -> ``encoder_input`` (voxels) -> ``sample``
-(diffusion, with the device check of every sample) -> ``finish_diffusion`` (the valid samples, shortest
-first: shortcut and the host's strict check) -> ``recover`` (repair the best samples, then RRTConnect,
-within the time budget). Each stage adds its wall time to the query's ``timings``.
+``ends`` (start and goal validity, IK for a goal pose) -> ``encoder_input`` (voxels) -> ``sample`` (diffusion,
+with the check of every sample) or ``sample_on_device`` (the whole diffusion stage in one device call) ->
+``conclude``: ``finish_diffusion`` (the valid samples, shortest first: shortcut and the continuous-time
+certificate) -> ``recover`` (repair the best samples, then RRTConnect, within the time budget). Each stage adds
+its wall time to the query's ``timings``.
 """
 
 from __future__ import annotations
@@ -190,7 +191,7 @@ def plan_checker(query: Query) -> HostChecker | None:
 
 def finish_diffusion(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray, key: jax.Array,
                      timings: dict[str, float]) -> tuple[np.ndarray, int] | None:
-    """The first valid sample, shortest first, whose shortcut path passes the host's strict check.
+    """The first valid sample, shortest first, whose shortcut path is certified free (`HostChecker.path_certified`).
 
     The host check has the last word: a sample the sampler's float32 check passed at a hair's breadth may
     fail it, and then the next one is tried. A shortcut or re-laid path must clear the obstacles by
@@ -228,7 +229,7 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
     path, source, notes = None, None, []
 
     def finish(path: np.ndarray) -> np.ndarray | None:
-        """The shortcut, laid-out path under `hc`'s strict check (`finish_path`), timed as the shortcut stage."""
+        """The shortcut, laid-out path certified under `hc` (`finish_path`), timed as the shortcut stage."""
         t = time.perf_counter()
         out = recovery_stages.finish_path(hc, path, num_wp, np.random.default_rng(seed), rcfg, shortcut_checker(query))
         timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + time.perf_counter() - t
