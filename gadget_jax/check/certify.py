@@ -36,6 +36,7 @@ from gadget_jax.check.device import (
     DEFAULT_RESOLUTION,
     MAX_SUBSTEPS,
     AllowMask,
+    eval_states,
     scene_check_inputs,
     segment_states,
     self_distances,
@@ -93,8 +94,7 @@ def pair_lever_arms(robot: Robot, R: np.ndarray | None = None) -> np.ndarray:
     (or neither) leaves their distance unchanged, one that moves one of them changes it by at most its R."""
     R = lever_arms(robot) if R is None else R
     pairs = np.asarray(robot.self_pairs).reshape(-1, 2)
-    moved = R > 0.0
-    moved |= _moves(robot)
+    moved = _moves(robot)  # R > 0 only where a joint moves the sphere; a sphere on an axis moves with R = 0
     i, j = pairs[:, 0], pairs[:, 1]
     only_i, only_j = moved[i] & ~moved[j], moved[j] & ~moved[i]
     return np.where(only_i, R[i], 0.0) + np.where(only_j, R[j], 0.0)
@@ -161,17 +161,8 @@ def _vectors_jit(robot: Robot, obstacles, allow, qs: jax.Array):
 
 
 def _vectors(robot: Robot, obstacles, allow, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`state_vectors` of (K, dof) states in calls of the `CERT_CALLS` sizes (numpy)."""
-    outs_o, outs_p, k = [], [], 0
-    while k < len(states):
-        size = CERT_CALLS[0] if len(states) - k > CERT_CALLS[0] - CERT_CALLS[1] else CERT_CALLS[1]
-        part = states[k:k + size]
-        pad = np.concatenate([part, np.repeat(part[:1], size - len(part), axis=0)]).astype(np.float32)
-        o, p = _vectors_jit(robot, obstacles, allow, jnp.asarray(pad))
-        outs_o.append(np.asarray(o)[: len(part)])
-        outs_p.append(np.asarray(p)[: len(part)])
-        k += size
-    return np.concatenate(outs_o), np.concatenate(outs_p)
+    """`state_vectors` of (K, dof) states, in calls of the `CERT_CALLS` sizes (numpy)."""
+    return eval_states(lambda qs: _vectors_jit(robot, obstacles, allow, qs), np.asarray(states, np.float32), CERT_CALLS)
 
 
 @struct.dataclass

@@ -282,18 +282,20 @@ def substeps_for(paths, resolution: float = DEFAULT_RESOLUTION) -> int:
 STATE_CALLS = (4096, 512)  # states per call of a state pass: one compilation each, padding < 512
 
 
-def eval_states(fn, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """fn (K, dof) -> ((K,), (K,)) over any number of states, in calls of the `STATE_CALLS` sizes (numpy)."""
+def eval_states(fn, states: np.ndarray, sizes: tuple[int, int] = STATE_CALLS) -> tuple[np.ndarray, np.ndarray]:
+    """fn (K, dof) -> two arrays with a leading axis K, over any number of states, in calls of the two `sizes`
+    (the large one while more than its padding is left, then the small one: one compilation each), as numpy."""
     outs, k = [], 0
     while k < len(states):
-        size = STATE_CALLS[0] if len(states) - k > STATE_CALLS[0] - STATE_CALLS[1] else STATE_CALLS[1]
+        size = sizes[0] if len(states) - k > sizes[0] - sizes[1] else sizes[1]
         part = states[k:k + size]
         pad = np.concatenate([part, np.repeat(part[:1], size - len(part), axis=0)])
         a, b = fn(jnp.asarray(pad))
         outs.append((np.asarray(a)[: len(part)], np.asarray(b)[: len(part)]))
         k += size
-    if not outs:
-        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    if not outs:  # no states: empty arrays of the outputs' trailing shapes
+        shapes = jax.eval_shape(fn, jax.ShapeDtypeStruct((1,) + states.shape[1:], states.dtype))
+        return tuple(np.zeros((0,) + x.shape[1:], x.dtype) for x in shapes)
     return np.concatenate([o[0] for o in outs]), np.concatenate([o[1] for o in outs])
 
 

@@ -57,45 +57,11 @@ DEVICE_CHECK_CHUNK = 4096  # states per lax.map slice of `check_samples_device` 
 def _check_samples_device(robot: Robot, arrays: SceneArrays | VoxelSet, allow, paths: jax.Array,
                           resolution: jax.Array, voxel_check: bool) -> CheckResult:
     """Jitted core of `check_samples_device`: the waypoints and every `segment_states` state of all B
-    paths in one call, each path's states in a fixed budget of (T - 1) (MAX_SUBSTEPS - 1) slots."""
-    B, T, dof = paths.shape
-    if voxel_check:
-        state_fn = lambda q: _voxel_state(robot, arrays, q)  # noqa: E731
-    else:
-        state_fn = lambda q: state_mins(robot, arrays, q, allow)  # noqa: E731
-    d = paths[:, 1:] - paths[:, :-1]  # (B, T-1, dof)
-    n = jnp.maximum(1, jnp.ceil(jnp.max(jnp.abs(d), axis=-1) / resolution - 1e-9)).astype(jnp.int32)
-    over = jnp.sum(n, axis=1) > (T - 1) * MAX_SUBSTEPS
-    n = jnp.where(over[:, None], 1, n)
-    ends = jnp.cumsum(n - 1, axis=1)  # (B, T-1): one past each segment's last interior slot
-    K = (T - 1) * (MAX_SUBSTEPS - 1)
-    j = jnp.arange(K)
-    k = jax.vmap(lambda e: jnp.searchsorted(e, j, side="right"))(ends)  # (B, K) segment of each slot
-    used = j[None, :] < ends[:, -1:]
-    k = jnp.minimum(k, T - 2)
-    first = jnp.take_along_axis(ends - (n - 1), k, axis=1)
-    nk = jnp.take_along_axis(n, k, axis=1)
-    u = ((j[None, :] - first + 1) / nk).astype(paths.dtype)  # i / n_k, i = 1 .. n_k - 1
-    p0 = jnp.take_along_axis(paths[:, :-1], k[..., None], axis=1)
-    dk = jnp.take_along_axis(d, k[..., None], axis=1)
-    states = (p0 + u[..., None] * dk).reshape(B * K, dof)
-    qs = jnp.concatenate([paths.reshape(B * T, dof), states])
-    d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
-    w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
-    inf = jnp.inf
-    s_all = jnp.where(used, d_all[B * T:].reshape(B, K), inf)
-    s_scene = jnp.where(used, d_scene[B * T:].reshape(B, K), inf)
-    wp = w_all < 0.0
-    # a segment collides if an interior state of it does (a scatter-max over each path's slots) or an end does
-    hit = jax.vmap(lambda kk, c: jnp.zeros(T - 1, jnp.int32).at[kk].max(c))(k, (s_all < 0.0).astype(jnp.int32)) > 0
-    seg = hit | wp[:, :-1] | wp[:, 1:]
-    lim = robot.q_limits
-    inside = jnp.all((paths >= lim[:, 0] - 1e-6) & (paths <= lim[:, 1] + 1e-6), axis=(1, 2))
-    valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(seg, axis=1) & ~over
-    dmin = jnp.minimum(jnp.min(w_all, axis=1), jnp.min(s_all, axis=1))
-    dsc = jnp.minimum(jnp.min(w_scene, axis=1), jnp.min(s_scene, axis=1))
-    return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=seg, within_limits=inside,
-                       min_distance=dmin, min_scene_distance=dsc, num_substeps=1)
+    paths in one call, each path with the whole budget of (T - 1) (MAX_SUBSTEPS - 1) slots, i.e.
+    `check_samples_packed` with a buffer no path within the budget can overflow."""
+    T = paths.shape[1]
+    return check_samples_packed(robot, arrays, allow, paths, resolution, voxel_check=voxel_check,
+                                per_path=(T - 1) * (MAX_SUBSTEPS - 1))
 
 
 PACKED_STATES_PER_PATH = 1024  # interior states per sample in the packed device check (B x this in all)
