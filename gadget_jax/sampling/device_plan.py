@@ -25,7 +25,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gadget_jax.check.certify import DeviceCertificate, Levers, certify_device, robot_levers
-from gadget_jax.check.device import DEFAULT_RESOLUTION, AllowMask, allow_mask
+from gadget_jax.check.device import DEFAULT_RESOLUTION, AllowMask, CheckResult, allow_mask
 from gadget_jax.check.samples import _check_samples_device, check_samples_packed
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
@@ -87,16 +87,25 @@ def plan_on_device(params, robot: Robot, voxels: VoxelSet, arrays: SceneArrays, 
         arrays, allow: the scene (`fused_inputs`).
         resolution: () rad, max joint step between checked states.
     """
-    paths = denoise(params, robot, voxels, q_start, q_goal, key, guide, cfg)
-    paths = paths.at[:, 0].set(q_start).at[:, -1].set(q_goal)  # exact ends, as sample_paths writes them
-    chk = _check_samples_device(robot, arrays, allow, paths, resolution, voxel_check=False)
+    paths = _exact_ends(denoise(params, robot, voxels, q_start, q_goal, key, guide, cfg), q_start, q_goal)
+    return _choose(paths, _check_samples_device(robot, arrays, allow, paths, resolution, voxel_check=False))
+
+
+def _exact_ends(paths: jax.Array, q_start: jax.Array, q_goal: jax.Array) -> jax.Array:
+    """The samples with their ends the exact inputs, as `sample_paths` writes them."""
+    return paths.at[:, 0].set(q_start).at[:, -1].set(q_goal)
+
+
+def _choose(paths: jax.Array, chk: CheckResult) -> FusedResult:
+    """The samples, their verdicts and the shortest valid one (sample 0 and best = -1 when none is valid)."""
     length = jnp.sum(jnp.linalg.norm(jnp.diff(paths, axis=1), axis=-1), axis=1)
-    score = jnp.where(chk.valid, length, jnp.inf)
-    k = jnp.argmin(score).astype(jnp.int32)
+    k = jnp.argmin(jnp.where(chk.valid, length, jnp.inf)).astype(jnp.int32)
     best = jnp.where(jnp.any(chk.valid), k, -1)
     return FusedResult(path=paths[jnp.maximum(best, 0)], best=best, paths=paths, valid=chk.valid,
                        clearance=chk.min_scene_distance, path_length=length,
-                       collision_intensity=jnp.mean(chk.waypoint_collision.astype(jnp.float32), axis=1))
+                       collision_intensity=jnp.mean(chk.waypoint_collision.astype(jnp.float32), axis=1),
+                       segment_collision=chk.segment_collision, min_distance=chk.min_distance,
+                       within_limits=chk.within_limits)
 
 
 fused_plan = jax.jit(plan_on_device, static_argnames=("cfg",))
@@ -246,14 +255,7 @@ class DevicePlan:
 def _check_and_choose(robot: Robot, scene: DeviceScene, paths: jax.Array, resolution: jax.Array) -> FusedResult:
     chk = check_samples_packed(robot, scene.obstacles, scene.allow, paths, resolution,
                                voxel_check=isinstance(scene.obstacles, VoxelSet))
-    length = jnp.sum(jnp.linalg.norm(jnp.diff(paths, axis=1), axis=-1), axis=1)
-    k = jnp.argmin(jnp.where(chk.valid, length, jnp.inf)).astype(jnp.int32)
-    best = jnp.where(jnp.any(chk.valid), k, -1)
-    return FusedResult(path=paths[jnp.maximum(best, 0)], best=best, paths=paths, valid=chk.valid,
-                       clearance=chk.min_scene_distance, path_length=length,
-                       collision_intensity=jnp.mean(chk.waypoint_collision.astype(jnp.float32), axis=1),
-                       segment_collision=chk.segment_collision, min_distance=chk.min_distance,
-                       within_limits=chk.within_limits)
+    return _choose(paths, chk)
 
 
 def repair_mask(segment_collision: jax.Array, dilate: int = REPAIR_DILATE) -> jax.Array:
@@ -317,10 +319,6 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
     path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
     return DevicePlan(path=path, sample=res.best, repaired=first.best < 0, certified=cert.certified,
                       clearance=cert.clearance, scene_clearance=cert.scene_clearance, shortcut=short, samples=res)
-
-
-def _exact_ends(paths: jax.Array, q_start: jax.Array, q_goal: jax.Array) -> jax.Array:
-    return paths.at[:, 0].set(q_start).at[:, -1].set(q_goal)
 
 
 device_plan = jax.jit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))
