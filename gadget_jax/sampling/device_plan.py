@@ -235,7 +235,7 @@ class DevicePlan:
     Attributes:
         path: (T, dof) rad, the chosen path (shortcut where that stayed certified); meaningful when `sample` >= 0.
         sample: () int32, the sample it came from (-1: no sample valid, also after the repair).
-        repaired: () bool, the samples are the repair's (every first sample collided).
+        repaired: () bool, the samples are the repair's (`repair` on, and every first sample collided).
         certified: () bool, `path` is certified free in continuous time (`check.certify.certify_device`).
         clearance, scene_clearance: () m, its certified clearance (all pairs, obstacles only).
         shortcut: () bool, `path` is the shortcut one.
@@ -317,7 +317,8 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
         chosen = lambda: (res.path, jnp.bool_(False),  # noqa: E731
                           certify_device(robot, scene.obstacles, scene.allow, scene.levers, res.path, resolution))
     path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
-    return DevicePlan(path=path, sample=res.best, repaired=first.best < 0, certified=cert.certified,
+    repaired = (first.best < 0) if repair else jnp.bool_(False)
+    return DevicePlan(path=path, sample=res.best, repaired=repaired, certified=cert.certified,
                       clearance=cert.clearance, scene_clearance=cert.scene_clearance, shortcut=short, samples=res)
 
 
