@@ -5,7 +5,6 @@ host stages for the queries that call left without a certified path.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Sequence
 
@@ -18,9 +17,9 @@ from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.planning import stages
 from gadget_jax.planning.plan import GadgetModel
-from gadget_jax.planning.query import prepare_query, state_checker
+from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
-from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
+from gadget_jax.planning.result import GadgetPlan
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import device_plan_batch, device_scene, shard_queries, stack_scenes
@@ -62,12 +61,7 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
                               key=keys[i], allowed_contacts=contacts[i], resolution=resolution, ik_restarts=8,
                               voxels=None, check="all", recover=recover, time_budget=time_budget, recovery=recovery,
                               t0=t0)
-        timings = stages.new_timings(recover)
-        t = time.perf_counter()
-        is_valid, hc = state_checker(robot, query.obstacles, contacts[i], resolution)
-        certify = stages.certifier(query, hc)
-        done = functools.partial(outcome, t0, timings, hc, query.q_start, certify)
-        key, qg, failure = stages.ends(query, is_valid, timings, t)
+        timings, hc, certify, done, key, qg, failure = stages.begin(query, t0)
         if failure is not None:
             out[i] = done(*failure, qg)
             continue
@@ -97,8 +91,6 @@ def _device_stage(robot, model, live, out, devices) -> None:
         timings["sample_s"] = wall
         samples = stages.device_samples(one, wall)
         if bool(one.certified):
-            out[i] = done(PlanStatus.SUCCESS, stages.device_message(samples, one), qg, samples,
-                          np.asarray(one.path, np.float64), "inpainted" if bool(one.repaired) else "diffusion",
-                          index=int(one.sample), certificate=float(one.clearance))
+            out[i] = stages.device_success(samples, one, qg, done)
         else:
             out[i] = stages.conclude(query, hc, samples, qg, key, timings, done, certify)

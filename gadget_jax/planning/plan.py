@@ -18,7 +18,6 @@ and every check (start, goal, IK solutions, samples) uses the exact primitives (
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import pathlib
 import time
@@ -32,9 +31,9 @@ from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
 from gadget_jax.perception.voxels import VoxelSet, check_voxel_set, scene_voxels
 from gadget_jax.planning import stages
-from gadget_jax.planning.query import prepare_query, state_checker
+from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
-from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome, path_clearance, path_length
+from gadget_jax.planning.result import GadgetPlan, PlanStatus, path_clearance, path_length
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import DeviceScene, device_scene
@@ -126,12 +125,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
                           guide=guide, key=key, allowed_contacts=allowed_contacts, resolution=resolution,
                           ik_restarts=ik_restarts, voxels=voxels, check=check, recover=recover,
                           time_budget=time_budget, recovery=recovery, t0=t0)
-    timings = stages.new_timings(recover)
-    t = time.perf_counter()
-    is_valid, hc = state_checker(robot, query.obstacles, allowed_contacts, resolution)
-    certify = stages.certifier(query, hc)
-    done = functools.partial(outcome, t0, timings, hc, query.q_start, certify)
-    key, qg, failure = stages.ends(query, is_valid, timings, t)
+    timings, hc, certify, done, key, qg, failure = stages.begin(query, t0)
     if failure is not None:
         return done(*failure, qg)
     voxels = prepared.voxels if prepared is not None else stages.encoder_input(query, model.cfg.encoder.num_points,
@@ -143,9 +137,7 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet, q_start, q_goal=None, 
     scene = stages.prepare_device_scene(query, voxels, prepared)
     res, dp = stages.sample_on_device(query, model.params, scene, qg, key, timings, repair=on_host, shortcut=on_host)
     if bool(dp.certified):
-        return done(PlanStatus.SUCCESS, stages.device_message(res, dp), qg, res, np.asarray(dp.path, np.float64),
-                    "inpainted" if bool(dp.repaired) else "diffusion", index=int(dp.sample),
-                    certificate=float(dp.clearance))
+        return stages.device_success(res, dp, qg, done)
     return stages.conclude(query, hc, res, qg, key, timings, done, certify)
 
 

@@ -9,6 +9,7 @@ its wall time to the query's ``timings``.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 
@@ -21,8 +22,8 @@ from gadget_jax.check.host import HostChecker
 from gadget_jax.check.reference import explain_collision
 from gadget_jax.perception.voxels import VoxelSet, scene_voxels
 from gadget_jax.planning import recovery as recovery_stages
-from gadget_jax.planning.query import Query, solve_goal_pose
-from gadget_jax.planning.result import GadgetPlan, PlanStatus
+from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
+from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
 from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, device_plan, device_scene
 from gadget_jax.sampling.reverse import SampleResult, Timings, sample_paths
 
@@ -35,6 +36,23 @@ def new_timings(recover: bool) -> dict[str, float]:
     if recover:
         timings |= {"repair_s": 0.0, "fallback_s": 0.0, "shortcut_s": 0.0}
     return timings
+
+
+def begin(query: Query, t0: float) -> tuple[dict[str, float], HostChecker | None, Callable, Outcome, jax.Array,
+                                             np.ndarray | None, tuple[PlanStatus, str] | None]:
+    """The start every query shares: its timings, the ends' checker (`state_checker`: a `HostChecker` for a
+    Scene), the certifier, `done` (`result.outcome` bound to the query; `t0` is the call's start) and `ends`.
+
+    Returns:
+        (timings, hc, certify, done, the key left for sampling, the joint goal or None, None or the failure).
+    """
+    timings = new_timings(query.recover)
+    t = time.perf_counter()
+    is_valid, hc = state_checker(query.robot, query.obstacles, query.allowed_contacts, query.resolution)
+    certify = certifier(query, hc)
+    done = functools.partial(outcome, t0, timings, hc, query.q_start, certify)
+    key, qg, failure = ends(query, is_valid, timings, t)
+    return timings, hc, certify, done, key, qg, failure
 
 
 def rng_for(key: jax.Array) -> np.random.Generator:
@@ -133,10 +151,12 @@ def device_samples(out: DevicePlan, wall: float) -> SampleResult:
         best=int(f.best), timings=Timings(sample_s=wall, check_s=0.0, total_s=wall))
 
 
-def device_message(res: SampleResult, dp: DevicePlan) -> str:
-    """What the device call did, for a certified path."""
+def device_success(res: SampleResult, dp: DevicePlan, q_goal: np.ndarray, done: Outcome) -> GadgetPlan:
+    """The `GadgetPlan` of a device call that returned a certified path (its certificate kept, not recomputed)."""
     msg = valid_message(res) + (" after inpainting the colliding stretches (none valid at first)" if dp.repaired else "")
-    return msg + ("; shortcut" if dp.shortcut else "") + "; one device call"
+    msg += ("; shortcut" if dp.shortcut else "") + "; one device call"
+    return done(PlanStatus.SUCCESS, msg, q_goal, res, np.asarray(dp.path, np.float64),
+                "inpainted" if bool(dp.repaired) else "diffusion", index=int(dp.sample), certificate=float(dp.clearance))
 
 
 def valid_message(res: SampleResult) -> str:
