@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import functools
 import gzip
 import json
 import os
@@ -134,16 +135,23 @@ def read_paths(records_path: pathlib.Path) -> dict[str, np.ndarray]:
     return out
 
 
+@functools.cache
+def _panda():
+    """The Panda, loaded once per worker process (not once per job)."""
+    import gadget_jax as gj
+
+    return gj.load_robot("panda")
+
+
 def _host_job(args):
     """RRTConnect on one problem (one core; None when `time_limit` is None) and `experiments.audit`'s MuJoCo C
     re-check of the path plan returned for it (None when it returned none) at `AUDIT_RESOLUTION`."""
     fam, i, p, time_limit, path = args
-    import gadget_jax as gj
     from experiments.audit import audit_path
     from gadget_jax.check.host import HostChecker
     from gadget_jax.planning.ompl import plan_ompl
 
-    robot = gj.load_robot("panda")
+    robot = _panda()
     out = {"family": fam, "index": i}
     if path is not None:
         out["audit"] = audit_path(robot, p, path, resolution=AUDIT_RESOLUTION) or "ok"
