@@ -143,13 +143,16 @@ def test_plan_on_the_device_returns_only_certified_paths(arm2, tiny_model):
     cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
     scene = ball_scene(0.0, 0.55, 0.06)
     prepared = gj.prepare_scene(arm2, scene, model=tiny_model)
+    successes = 0
     for seed in range(3):
         res = gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, key=jax.random.key(seed),
                       resolution=RES, device=True, prepared=prepared, time_budget=5.0)
         if res.success:
+            successes += 1
             assert res.certified_clearance > CERT_EPS
             assert check_paths(arm2, scene, res.path, resolution=RES / 20).valid
             assert certify_path(arm2, scene, res.path, resolution=RES).certified
+    assert successes >= 1  # else the assertions above checked nothing
     with pytest.raises(gj.ConfigurationError, match="prepared must be a DeviceScene"):
         gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, device=True, prepared=scene)
     with pytest.raises(gj.ConfigurationError, match="device must be"):
@@ -177,6 +180,7 @@ def test_plan_batch_equals_plan_per_query(arm2, tiny_model):
         if out[i].success:
             assert out[i].certified_clearance > CERT_EPS
             assert certify_path(arm2, scenes[i], out[i].path, resolution=RES).certified
+    assert out[0].success or out[1].success  # else the certificate assertions checked nothing
 
 
 SHARD_SCRIPT = """
