@@ -20,6 +20,8 @@ from gadget_jax.errors import ConfigurationError, GadgetError
 from gadget_jax.model.train import Batch
 
 REQUIRED_KEYS = ("paths", "q_start", "q_goal", "scene_index", "voxels", "voxel_mask")
+# the family of a shard without a ``family`` array (single-family sets made before mixed sets, e.g. data/demo)
+DEFAULT_SHARD_FAMILY = "spheres"
 
 
 class DatasetError(GadgetError):
@@ -66,21 +68,14 @@ class Dataset:
 
 def load_shards(folder: str | os.PathLike | Sequence[str | os.PathLike]) -> Dataset:
     """Load and stack every `shard_*.npz` of `folder` (sorted by name), or of several folders in the order
-    given (e.g. a dataset and a top-up generated with another `--seed-base`).
+    given (e.g. a dataset and a top-up generated with another `--seed-base`). An entry that is a file is
+    taken as one shard (e.g. the training shards of a `leave_out` split).
 
     Raises:
         DatasetError: a folder without shards, an unreadable shard, a missing array, or inconsistent
             shapes (the message names the shard and the array).
     """
-    folders = [folder] if isinstance(folder, str | os.PathLike) else list(folder)
-    if not folders:
-        raise DatasetError("no dataset folder given")
-    files = []
-    for d in map(pathlib.Path, folders):
-        found = sorted(d.glob("shard_*.npz"))
-        if not found:
-            raise DatasetError(f"no shard_*.npz files in {d} (generate a dataset first, e.g. `make data`)")
-        files += found
+    files = shard_files(folder)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in REQUIRED_KEYS}
     num_scenes = 0
     ref = None
@@ -151,6 +146,95 @@ def check_dataset(ds: Dataset, horizon: int, dof: int, num_points: int, q_limits
         raise ConfigurationError(
             f"dataset joint {j} spans [{ds.paths[..., j].min():.4f}, {ds.paths[..., j].max():.4f}] rad, outside the "
             f"model's limits [{lim[j, 0]:.4f}, {lim[j, 1]:.4f}] (wrong robot?)")
+
+
+def shard_files(folders: str | os.PathLike | Sequence[str | os.PathLike]) -> list[pathlib.Path]:
+    """The shards `load_shards` would read, in its order (a folder's `shard_*.npz` sorted by name, a file as itself).
+
+    Raises:
+        DatasetError: no folder given, or one without shards.
+    """
+    entries = [folders] if isinstance(folders, str | os.PathLike) else list(folders)
+    if not entries:
+        raise DatasetError("no dataset folder given")
+    out = []
+    for d in map(pathlib.Path, entries):
+        found = [d] if d.is_file() else sorted(d.glob("shard_*.npz"))
+        if not found:
+            raise DatasetError(f"no shard_*.npz files in {d} (generate a dataset first, e.g. `make data`)")
+        out += found
+    return out
+
+
+def shard_family(path: str | os.PathLike) -> str:
+    """The scene family of a shard: its ``family`` array (every shard of a mixed set holds one family,
+    `experiments.data.make_data`), else `DEFAULT_SHARD_FAMILY` (single-family sets made before mixed sets).
+
+    Raises:
+        DatasetError: an unreadable shard, or a ``family`` that is not one name.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "family" not in z.files:
+                return DEFAULT_SHARD_FAMILY
+            fam = z["family"]
+    except Exception as e:  # zipfile / OSError / ValueError from a truncated or foreign file
+        raise DatasetError(f"{path}: cannot read shard ({e})") from e
+    if fam.shape != () or fam.dtype.kind != "U" or not str(fam):
+        raise DatasetError(f"{path}: family must be one non-empty name, got {fam!r}")
+    return str(fam)
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilySplit:
+    """A leave-family-out split of a set of shards (`leave_out`).
+
+    Attributes:
+        held_out: the families left out (empty: every family trains).
+        train: the shards of every other family, in `load_shards` order.
+        excluded: the shards of the held-out families.
+        families: (family, number of training shards) per training family, in order of first appearance.
+    """
+
+    held_out: tuple[str, ...]
+    train: tuple[pathlib.Path, ...]
+    excluded: tuple[pathlib.Path, ...]
+    families: tuple[tuple[str, int], ...]
+
+
+def leave_out(folders: str | os.PathLike | Sequence[str | os.PathLike], held_out: Sequence[str],
+              shards_per_family: int | None = None) -> FamilySplit:
+    """Split shards by scene family: the training shards hold no scene of a held-out family.
+
+    A shard holds the scenes of one family (its ``family`` array, `shard_family`), so leaving out whole
+    shards leaves out every scene of the family. With `shards_per_family`, every family first keeps only
+    its first that many shards (in `load_shards` order), so that the splits of one set of folders train
+    on the same shards of every family they share, and the all-families split (``held_out=()``) on all of
+    them.
+
+    Raises:
+        DatasetError: no shards; a held-out family with no shard in the data (nothing would be held out:
+            the message lists the families present); no training shard left; `shards_per_family` < 1.
+    """
+    if shards_per_family is not None and shards_per_family < 1:
+        raise DatasetError(f"shards_per_family must be >= 1 or None, got {shards_per_family}")
+    held = tuple(dict.fromkeys(held_out))
+    kept: list[tuple[pathlib.Path, str]] = []
+    count: dict[str, int] = {}
+    for f in shard_files(folders):
+        fam = shard_family(f)
+        if shards_per_family is None or count.get(fam, 0) < shards_per_family:
+            kept.append((f, fam))
+            count[fam] = count.get(fam, 0) + 1
+    absent = [h for h in held if h not in count]
+    if absent:
+        raise DatasetError(f"held-out families {absent} have no shard in the data, so nothing would be held out "
+                           f"(families present: {', '.join(count)})")
+    train = tuple(f for f, fam in kept if fam not in held)
+    if not train:
+        raise DatasetError(f"leaving out {list(held)} leaves no training shard (families present: {', '.join(count)})")
+    return FamilySplit(held_out=held, train=train, excluded=tuple(f for f, fam in kept if fam in held),
+                       families=tuple((fam, n) for fam, n in count.items() if fam not in held))
 
 
 def epoch_permutation(num_examples: int, seed: int, epoch: int) -> np.ndarray:

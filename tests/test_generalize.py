@@ -1,0 +1,115 @@
+"""The leave-one-family-out split (`gadget_jax.model.data.leave_out`) and the study's model folders
+(`experiments.generalize`): a held-out family has no scene in the training shards."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from experiments import generalize
+from gadget_jax.errors import ConfigurationError
+from gadget_jax.model.data import DatasetError, leave_out, load_shards, shard_family
+from gadget_jax.scene.generate import generate_scene
+from tests.synthetic import synthetic_arrays
+
+FAMILIES = ("bin", "cage", "tabletop")
+SCENES = 3  # per shard
+
+
+def _scene_json(family: str, seed: int) -> str:
+    return json.dumps(generate_scene(family, seed).to_dict(), separators=(",", ":"))
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory) -> pathlib.Path:
+    """Six shards of three families (two each, interleaved as make_data does), each holding real scenes
+    of its family (scene_json of the generator, family-local seeds from 0) and synthetic paths; every
+    scene's voxels are filled with (family index, shard index, scene index) so that a voxel row names its scene."""
+    folder = tmp_path_factory.mktemp("mixed")
+    rng = np.random.default_rng(0)
+    for k in range(6):
+        fi, j = k % 3, k // 3
+        fam = FAMILIES[fi]
+        a = synthetic_arrays(rng, SCENES, 2, 16, 32, np.asarray([(-1.0, 1.0)] * 7))
+        seeds = np.arange(j * SCENES, (j + 1) * SCENES, dtype=np.int64)
+        a["voxels"] = np.broadcast_to(np.asarray([[fi, k, i] for i in range(SCENES)], np.float32)[:, None],
+                                      a["voxels"].shape).copy()
+        a.update(family=np.asarray(fam), scene_seed=seeds,
+                 scene_json=np.char.encode(np.asarray([_scene_json(fam, int(s)) for s in seeds]), "utf-8"))
+        np.savez(folder / f"shard_{k:05d}.npz", **a)
+    return folder
+
+
+@pytest.mark.parametrize("held", [("cage",), ("bin", "tabletop")])
+def test_leave_out_holds_out_every_scene_of_the_family(mixed, held):
+    split = leave_out(mixed, held)
+    held_scenes = {_scene_json(f, s) for f in held for s in range(2 * SCENES)}
+    train_scenes = set()
+    for f in split.train:
+        with np.load(f) as z:
+            train_scenes |= {bytes(b).decode() for b in z["scene_json"]}
+    assert not train_scenes & held_scenes  # no scene of a held-out family trains
+    others = {_scene_json(f, s) for f in FAMILIES if f not in held for s in range(2 * SCENES)}
+    assert train_scenes == others  # and every scene of the other families does
+    assert {shard_family(f) for f in split.excluded} == set(held) and len(split.excluded) == 2 * len(held)
+    ds = load_shards(list(split.train))  # what training sees: no voxel row of a held-out family's scene
+    fam_of_scene = ds.voxels[:, 0, 0].astype(int)
+    assert not set(fam_of_scene) & {FAMILIES.index(f) for f in held}
+    assert ds.num_examples == 2 * SCENES * 2 * (3 - len(held))
+    assert dict(split.families) == {f: 2 for f in FAMILIES if f not in held}
+
+
+def test_leave_out_all_families_and_cap(mixed):
+    full = leave_out(mixed, ())
+    assert len(full.train) == 6 and not full.excluded
+    capped = leave_out(mixed, (), shards_per_family=1)
+    assert [shard_family(f) for f in capped.train] == list(FAMILIES)  # the first shard of each family
+    assert [f.name for f in capped.train] == ["shard_00000.npz", "shard_00001.npz", "shard_00002.npz"]
+
+
+def test_leave_out_refuses_what_measures_nothing(mixed, tmp_path):
+    with pytest.raises(DatasetError, match="no shard in the data"):
+        leave_out(mixed, ("shelf",))  # not in the data: nothing would be held out
+    with pytest.raises(DatasetError, match="no training shard"):
+        leave_out(mixed, FAMILIES)
+    with pytest.raises(DatasetError, match="no shard_"):
+        leave_out(tmp_path, ("cage",))
+    with pytest.raises(DatasetError, match="shards_per_family"):
+        leave_out(mixed, (), shards_per_family=0)
+
+
+def test_shard_without_family_is_spheres(tmp_path):
+    a = synthetic_arrays(np.random.default_rng(1), 2, 1, 8, 8, np.asarray([(-1.0, 1.0)] * 7))
+    np.savez(tmp_path / "shard_00000.npz", **a)
+    assert shard_family(tmp_path / "shard_00000.npz") == "spheres"
+    np.savez(tmp_path / "shard_00001.npz", **a, family=np.asarray(["a", "b"]))
+    with pytest.raises(DatasetError, match="one non-empty name"):
+        shard_family(tmp_path / "shard_00001.npz")
+
+
+def test_model_folders_split_from_the_all_pool_and_refuse_another_definition(mixed, tmp_path):
+    study = generalize.Study(data=(str(mixed),), robot="panda", preset="tiny", mode="scratch", init_from=None,
+                             shards_per_family=None, train_overrides=(("num_steps", 4),))
+    _, all_split = generalize.prepare_model(tmp_path, study, ())
+    mdir, split = generalize.prepare_model(tmp_path, study, ("cage",), pool=all_split.train)
+    rec = json.loads((mdir / "split.json").read_text())
+    assert mdir.name == "without_cage" and rec["held_out"] == ["cage"]
+    assert set(rec["families"]) == {"bin", "tabletop"} and rec["trajectories"] == 2 * 2 * SCENES * 2
+    assert all(shard_family(f) != "cage" for f in map(pathlib.Path, rec["train"]))
+    again = generalize.prepare_model(tmp_path, study, ("cage",), pool=all_split.train)[1]  # resumed: the same split
+    assert again.train == split.train
+    other = generalize.Study(**{**study.__dict__, "train_overrides": (("num_steps", 8),)})
+    with pytest.raises(ConfigurationError, match="defined otherwise"):
+        generalize.prepare_model(tmp_path, other, ("cage",), pool=all_split.train)
+
+
+def test_parse_holdouts():
+    present = ("spheres", "bin", "shelf", "bookshelf")
+    assert generalize.parse_holdouts(None, present) == (("spheres",), ("bin",), ("shelf",), ("bookshelf",))
+    assert generalize.parse_holdouts("bin,shelf+bookshelf", present) == (("bin",), ("shelf", "bookshelf"))
+    for bad in ("cage", "bin,bin", "bin,", "shelf+"):
+        with pytest.raises(ConfigurationError):
+            generalize.parse_holdouts(bad, present)
