@@ -1,0 +1,185 @@
+"""Which twin resolution and occupancy rule for the scan -> twin -> plan pipeline, measured on the VALIDATION sets.
+
+    python -m experiments.studies.pipeline_resolution                         # 20 val problems a family, D435 noise
+    python -m experiments.studies.pipeline_resolution --n 5 --out /tmp/res    # smoke
+
+For every validation problem (`data/valsets/panda_<family>.json`, the first ``--n``) the fixed camera rig
+(`perception.cameras.DEFAULT_RIG`, 8 ring cameras + 1 overhead, 320 x 240) images the scene with the D435 depth
+noise (`perception.noise.D435`, key `fold_in(key(--seed), problem index)`; ``--no-noise``: clean), and each
+candidate twin is built from the same images: the carve on `twin_grid(voxel_size)` and the occupancy rule with its
+``min_hits`` (`perception.occupancy.TwinConfig`, unseen space free; the carve's time counts in the first candidate
+of its voxel size only), less the grasp target's voxels where the problem allows
+the hand to touch it (the target's analytic voxels grown by ``TARGET_MARGIN``: the mask of item 1 of #31). Per
+candidate it records: whether the start and the goal are valid on the twin (the voxel cubes, `HostChecker`);
+over `NUM_RANDOM` random configurations (uniform in the joint limits, one seed per problem) the share the twin
+calls free that collide with the true scene (false free) and the share collision-free on the true scene the
+twin calls blocked (false blocked); the obstacle voxels; and on shelves, per compartment, whether its interior
+less `PROBE_CLEARANCE` from every true wall (sampled every 5 mm) is free in the twin.
+
+Records: ``--out``/records.jsonl (one per problem, appended: a rerun resumes), summary table ``table.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from gadget_jax.scene.files import atomic_write_text
+
+OUT = pathlib.Path("results/studies/pipeline_resolution")
+FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
+CANDIDATES = [(vs, rule, min_hits) for min_hits in (1, 2) for vs in (0.03, 0.02, 0.015) for rule in ("hits", "log_odds")]
+NUM_RANDOM = 300
+TARGET_MARGIN = 0.02  # m: the grasp target's analytic voxels grown by this (rounded up to whole voxels)
+PROBE_CLEARANCES = (0.02, 0.03)  # m: a compartment is kept if its interior this far from the true walls is free
+
+
+def compartment_probe(region, clearance: float, spacing: float = 0.005) -> np.ndarray:
+    """(K, 3) points of a shelf compartment's interior at least `clearance` from its true walls (the region box
+    grown back by the generator's `REGION_MARGIN`, less `clearance`; the open front is shrunk too)."""
+    from gadget_jax.scene.arrays import quat_to_mat_np
+    from gadget_jax.scene.generate import REGION_MARGIN
+
+    half = np.asarray(region.half_extents) + REGION_MARGIN - clearance
+    axes = [np.arange(-h, h + 1e-9, spacing) if h > 0 else np.zeros(1) for h in half]
+    local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return np.asarray(region.center) + local @ quat_to_mat_np(region.quaternion).T
+
+
+def points_in(occ: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
+    idx, inside = grid.index(points)
+    out = np.zeros(len(points), bool)
+    out[inside] = occ[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
+    return out
+
+
+def target_mask(scene, allowed, grid) -> np.ndarray | None:
+    """The voxels of the obstacles the problem lets the hand touch, grown by `TARGET_MARGIN` (None: none)."""
+    from gadget_jax.perception.occupancy import dilate
+    from gadget_jax.perception.voxels import analytic_occupancy
+    from gadget_jax.scene.primitives import Scene
+
+    names = {o for _, o in allowed}
+    if not names:
+        return None
+    target = Scene(tuple(o for o, n in zip(scene.obstacles, scene.obstacle_names(), strict=True) if n in names))
+    return dilate(analytic_occupancy(target, grid), int(np.ceil(TARGET_MARGIN / grid.voxel_size - 1e-9)))
+
+
+def measure(robot, fam: str, i: int, prob, args) -> dict:
+    import jax
+
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
+    from gadget_jax.perception.carving import carve
+    from gadget_jax.perception.noise import D435
+    from gadget_jax.perception.occupancy import TwinConfig, twin_grid, twin_occupancy, twin_voxel_sets
+    from gadget_jax.scene.generate import generate_scene_with_regions
+
+    scene = prob.scene
+    t = time.perf_counter()
+    m, d = ray_model(robot, scene)
+    key = jax.random.fold_in(jax.random.key(args.seed), i)
+    noise = None if args.no_noise else D435
+    depths = render_rig(m, d, DEFAULT_RIG, key, noise)
+    render_s = time.perf_counter() - t
+    true_hc = HostChecker(robot, scene, prob.allowed_contacts)
+    lim = np.asarray(robot.q_limits, np.float64)
+    rng = np.random.default_rng(1000 + i)
+    qs = rng.uniform(lim[:, 0], lim[:, 1], (NUM_RANDOM, robot.dof))
+    true_free = np.asarray(true_hc.states_valid(qs), bool)
+    regions = ()
+    if fam == "shelf":
+        _, regions = generate_scene_with_regions("shelf", int(dict(prob.meta)["scene_seed"]))
+    rec = {"family": fam, "index": i, "name": prob.name, "render_s": render_s, "true_free": int(true_free.sum()),
+           "candidates": []}
+    carves = {}
+    for vs, rule, min_hits in CANDIDATES:
+        grid = twin_grid(vs)
+        t = time.perf_counter()
+        if vs not in carves:
+            carves[vs] = carve(depths, DEFAULT_RIG.cameras, grid)
+        c = carves[vs]
+        occ = twin_occupancy(c, TwinConfig(voxel_size=vs, rule=rule, min_hits=min_hits))
+        full, _ = twin_voxel_sets(occ, grid, 1024, target_mask(scene, prob.allowed_contacts, grid))
+        twin_s = time.perf_counter() - t
+        hc = HostChecker(robot, full)
+        twin_free = np.asarray(hc.states_valid(qs), bool)
+        cand = {"voxel_size": vs, "rule": rule, "min_hits": min_hits, "voxels": int(np.asarray(full.mask).sum()), "twin_s": twin_s,
+                "start_valid": bool(hc.is_valid(np.asarray(prob.q_start, np.float64))),
+                "goal_valid": bool(hc.is_valid(np.asarray(prob.q_goal, np.float64))),
+                "false_free": int((twin_free & ~true_free).sum()), "false_blocked": int((~twin_free & true_free).sum())}
+        if regions:
+            cand["compartments_kept"] = {f"{cl:.3f}": sum(not points_in(occ, grid, compartment_probe(r, cl)).any()
+                                                          for r in regions) for cl in PROBE_CLEARANCES}
+            cand["compartments"] = len(regions)
+        rec["candidates"].append(cand)
+    return rec
+
+
+def table(records: list[dict], noise: bool) -> str:
+    rows = ["| family | n | voxel | rule | min hits | start and goal valid on the twin | false free (twin free, true collides) | "
+            "false blocked (true free, twin blocks) | obstacle voxels p50 | shelf compartments kept at 2 / 3 cm "
+            "clearance | twin build s p50 |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    fams = [f for f in FAMILIES if any(r["family"] == f for r in records)]
+    for vs, rule, min_hits in CANDIDATES:
+        for fam in fams:
+            rs = [r for r in records if r["family"] == fam]
+            cs = [next(c for c in r["candidates"] if (c["voxel_size"], c["rule"], c["min_hits"]) == (vs, rule, min_hits))
+                  for r in rs]
+            ends = sum(c["start_valid"] and c["goal_valid"] for c in cs)
+            ff = sum(c["false_free"] for c in cs) / (NUM_RANDOM * len(cs))
+            fb = sum(c["false_blocked"] for c in cs) / max(1, sum(r["true_free"] for r in rs))
+            comp = "-"
+            if fam == "shelf":
+                tot = sum(c["compartments"] for c in cs)
+                comp = " / ".join(f"{sum(c['compartments_kept'][f'{cl:.3f}'] for c in cs)} of {tot}"
+                                  for cl in PROBE_CLEARANCES)
+            rows.append(f"| {fam} | {len(cs)} | {vs * 100:g} cm | {rule} | {min_hits} | {ends} of {len(cs)} | {100 * ff:.2f} % | "
+                        f"{100 * fb:.1f} % | {int(np.median([c['voxels'] for c in cs]))} | {comp} | "
+                        f"{np.median([c['twin_s'] for c in cs]):.2f} |")
+    return "\n".join([f"Depth noise: {'D435' if noise else 'off'}; NUM_RANDOM = {NUM_RANDOM} random configurations a "
+                      f"problem.", "", *rows, ""])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-noise", action="store_true")
+    ap.add_argument("--out", type=pathlib.Path, default=OUT)
+    args = ap.parse_args(argv)
+    import gadget_jax as gj
+    from experiments.eval import append_record, read_records
+
+    robot = gj.load_robot("panda")
+    args.out.mkdir(parents=True, exist_ok=True)
+    rec_file = args.out / ("records_clean.jsonl" if args.no_noise else "records.jsonl")
+    done = {(r["family"], r["index"]) for r in read_records(rec_file, repair=True)}
+    fams = args.families.split(",")
+    total = len(fams) * args.n
+    k = 0
+    t0 = time.perf_counter()
+    for fam in fams:
+        probs = gj.load_problems(f"data/valsets/panda_{fam}.json")[: args.n]
+        for i, prob in enumerate(probs):
+            k += 1
+            if (fam, i) in done:
+                continue
+            append_record(rec_file, measure(robot, fam, i, prob, args))
+            print(f"[resolution] {k}/{total} {fam} {i} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    records = read_records(rec_file)
+    text = table(records, not args.no_noise)
+    atomic_write_text(args.out / ("table_clean.md" if args.no_noise else "table.md"), text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""What the digital twin treats as an obstacle: its resolution, its occupancy rule and its unseen space.
+
+A carve (`gadget_jax.perception.carving.carve`) leaves every voxel of the grid in one of three states: OCCUPIED
+(a return fell in it), FREE (a ray crossed it completely before its return) or UNKNOWN (no ray crossed it:
+inside an obstacle, in a shadow, out of every camera's view, or where the rays returned nothing). The twin is
+the set of obstacle voxels `twin_occupancy` picks from it, by `TwinConfig`:
+
+* ``voxel_size``: the twin's grid (`twin_grid`: the bounds of `DEFAULT_GRID`, rounded out to a whole number of
+  voxels). Default `TWIN_VOXEL_SIZE` = 1.5 cm, chosen on the validation sets by the rule in docs/studies.md
+  ("A twin fine enough for shelves"); the 3 cm grid the encoder was trained on inflates every obstacle by up to a
+  voxel per face, which closes shelf compartments.
+* ``rule``: which carved voxels are obstacles.
+  ``"hits"``: every voxel holding >= ``min_hits`` returns (occupied wins over free: a hit lies on a surface).
+  ``"log_odds"``: OctoMap's sensor model (Hornung et al. 2013, "OctoMap: an efficient probabilistic 3D
+  mapping framework based on octrees", Autonomous Robots 34; the library's defaults p_hit = 0.7,
+  p_miss = 0.4), integrated over the whole scan at once: a voxel with h returns that f rays crossed is an
+  obstacle iff h >= ``min_hits`` and h logit(0.7) + f logit(0.4) > 0, i.e. h > 0.478 f. Noisy returns that
+  land in front of a surface sit in voxels the other rays cross, and drop out; thin walls seen at grazing
+  incidence can too.
+* ``unknown``: what unseen space is. ``"free"`` (default, as MoveIt's occupancy maps treat it): only
+  voxels with returns are obstacles; space no camera saw is free to plan through, so an obstacle no camera
+  saw is not in the twin. ``"occupied"``: every UNKNOWN voxel inside the region of interest (``roi``; default
+  the bounding box of the obstacle voxels) is an obstacle too: obstacle interiors, shadows and unseen
+  pockets are closed, which is safe but can leave no free space around a goal the cameras only half see.
+
+`twin_voxel_sets` packs an occupancy as `plan` input: every obstacle voxel as the checked `VoxelSet` (the
+checks, recovery and the certificate use all of them) and the encoder's `num_points` of them (the Morton
+subsample, `occupancy_to_voxel_set`); voxels marked `exclude` (e.g. a grasp target's, which may touch the
+hand) are left out of both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gadget_jax.errors import ConfigurationError
+from gadget_jax.perception.carving import FREE, OCCUPIED, UNKNOWN, CarveResult
+from gadget_jax.perception.sensed import capacity
+from gadget_jax.perception.voxels import DEFAULT_GRID, VoxelGrid, VoxelSet, occupancy_to_voxel_set, true_indices
+
+TWIN_VOXEL_SIZE = 0.015  # m: the twin's default resolution (module docstring)
+RULES = ("hits", "log_odds")
+UNKNOWN_POLICIES = ("free", "occupied")
+P_HIT, P_MISS = 0.7, 0.4  # OctoMap's default sensor model (module docstring)
+
+
+@dataclasses.dataclass(frozen=True)
+class TwinConfig:
+    """How a carve becomes the twin's obstacle voxels (module docstring).
+
+    Attributes:
+        voxel_size: the twin grid's edge, m (`twin_grid`).
+        rule: "hits" or "log_odds".
+        unknown: "free" or "occupied": what space no ray crossed is.
+        min_hits: returns a voxel needs to be an obstacle (>= 1).
+
+    Raises:
+        ConfigurationError: an unknown rule or policy, a voxel size outside 5 mm - 10 cm, min_hits < 1.
+    """
+
+    voxel_size: float = TWIN_VOXEL_SIZE
+    rule: str = "hits"
+    unknown: str = "free"
+    min_hits: int = 1
+
+    def __post_init__(self):
+        if not (isinstance(self.voxel_size, int | float) and math.isfinite(self.voxel_size)
+                and 0.005 <= self.voxel_size <= 0.1):
+            raise ConfigurationError(f"TwinConfig: voxel_size must be 0.005-0.1 m, got {self.voxel_size!r}")
+        if self.rule not in RULES:
+            raise ConfigurationError(f"TwinConfig: rule must be one of {RULES}, got {self.rule!r}")
+        if self.unknown not in UNKNOWN_POLICIES:
+            raise ConfigurationError(f"TwinConfig: unknown must be one of {UNKNOWN_POLICIES}, got {self.unknown!r}")
+        if not (isinstance(self.min_hits, int) and not isinstance(self.min_hits, bool) and self.min_hits >= 1):
+            raise ConfigurationError(f"TwinConfig: min_hits must be an int >= 1, got {self.min_hits!r}")
+
+
+def twin_grid(voxel_size: float = TWIN_VOXEL_SIZE, base: VoxelGrid = DEFAULT_GRID) -> VoxelGrid:
+    """The grid of `base`'s bounds at `voxel_size`: each bound rounded outwards to a whole number of voxels
+    counted from the base's lower corner (so 1.5 cm shares the 3 cm grid's corner and every 3 cm voxel is 8 of
+    its voxels)."""
+    lo = np.asarray(base.lo, float)
+    n = np.ceil((np.asarray(base.hi, float) - lo) / voxel_size - 1e-9)
+    hi = lo + n * voxel_size
+    return VoxelGrid(lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi), voxel_size=float(voxel_size))
+
+
+def twin_occupancy(carve: CarveResult, cfg: TwinConfig = TwinConfig(),
+                   roi: tuple[np.ndarray, np.ndarray] | None = None, grid: VoxelGrid | None = None) -> np.ndarray:
+    """The twin's obstacle voxels of a carve (module docstring).
+
+    Args:
+        carve: a carve on the twin's grid.
+        cfg: the rule and the unseen-space policy.
+        roi: (lo (3,), hi (3,)) m, the region where ``unknown="occupied"`` closes unseen voxels; None: the
+            bounding box of the obstacle voxels. Needs `grid`.
+        grid: the carve's grid (for `roi` and ``unknown="occupied"``).
+
+    Returns:
+        (nx, ny, nz) bool.
+    """
+    hits, free = carve.hit_count, carve.free_count
+    obstacle = hits >= cfg.min_hits
+    if cfg.rule == "log_odds":
+        l_hit, l_miss = math.log(P_HIT / (1 - P_HIT)), math.log(P_MISS / (1 - P_MISS))
+        obstacle &= hits * l_hit + free * l_miss > 0
+    if cfg.unknown == "occupied":
+        if grid is None:
+            raise ConfigurationError("twin_occupancy: unknown='occupied' needs the carve's grid")
+        unknown = carve.state == UNKNOWN
+        if roi is None:
+            idx = true_indices(obstacle)
+            if len(idx) == 0:
+                return obstacle
+            lo_i, hi_i = idx.min(0), idx.max(0) + 1
+        else:
+            lo_i = np.clip(np.floor((np.asarray(roi[0]) - grid.origin) / grid.voxel_size), 0, grid.shape).astype(int)
+            hi_i = np.clip(np.ceil((np.asarray(roi[1]) - grid.origin) / grid.voxel_size), 0, grid.shape).astype(int)
+        inside = np.zeros_like(obstacle)
+        inside[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1], lo_i[2]:hi_i[2]] = True
+        obstacle = obstacle | (unknown & inside)
+    return obstacle
+
+
+def state_counts(carve: CarveResult) -> dict[str, int]:
+    """Voxels of a carve per state (UNKNOWN, FREE, OCCUPIED), for the record."""
+    return {"unknown": int(np.sum(carve.state == UNKNOWN)), "free": int(np.sum(carve.state == FREE)),
+            "occupied": int(np.sum(carve.state == OCCUPIED))}
+
+
+def twin_voxel_sets(occupied: np.ndarray, grid: VoxelGrid, num_encoder: int,
+                    exclude: np.ndarray | None = None) -> tuple[VoxelSet, VoxelSet]:
+    """(every obstacle voxel, padded to `sensed.capacity`; the encoder's `num_encoder` of them) (module docstring).
+
+    Args:
+        occupied: (nx, ny, nz) bool obstacle voxels of `grid`.
+        grid: the twin's grid.
+        num_encoder: the encoder's point count.
+        exclude: (nx, ny, nz) bool voxels left out of both (None: none).
+    """
+    occ = occupied if exclude is None else occupied & ~exclude
+    k = int(occ.sum())
+    return occupancy_to_voxel_set(occ, grid, capacity(k)), occupancy_to_voxel_set(occ, grid, num_encoder)
+
+
+def dilate(occ: np.ndarray, steps: int = 1) -> np.ndarray:
+    """`occ` grown by `steps` voxels (26-neighbourhood each step)."""
+    out = np.asarray(occ, bool)
+    for _ in range(steps):
+        p = np.pad(out, 1)
+        grown = np.zeros_like(out)
+        for dx in range(3):
+            for dy in range(3):
+                for dz in range(3):
+                    grown |= p[dx: dx + out.shape[0], dy: dy + out.shape[1], dz: dz + out.shape[2]]
+        out = grown
+    return out
+
+
+__all__ = ["P_HIT", "P_MISS", "RULES", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig", "dilate", "state_counts",
+           "twin_grid", "twin_occupancy", "twin_voxel_sets"]
