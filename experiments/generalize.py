@@ -59,6 +59,7 @@ from experiments.cli import enable_compile_cache, run_main
 from experiments.evaluation.records import load_method_records
 from experiments.evaluation.run import file_id, run_method, testset_file
 from experiments.evaluation.settings import EvalSettings, apply_settings_file
+from experiments.machine import cpu_description
 from experiments.train import PRESETS, configs_for
 from experiments.train import run as train_run
 from gadget_jax.check import metrics
@@ -211,7 +212,7 @@ class Clock:
 
 def num_steps_of(study: Study) -> int:
     """The training steps of the study's models (the preset's unless --steps is given)."""
-    return configs_for(study.preset, study.robot, 2, 1, **dict(study.train_overrides))[1].num_steps
+    return configs_for(study.preset, study.robot, 64, 1, **dict(study.train_overrides))[1].num_steps  # T, N: any valid
 
 
 def train_model(mdir: pathlib.Path, split: FamilySplit, study: Study, clock: Clock) -> bool:
@@ -379,7 +380,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from gadget_jax.robot.arm import load_robot
 
     robot = load_robot(a.robot)
-    device = f"{jax.devices()[0].device_kind} ({jax.default_backend()})"
+    device = f"{jax.devices()[0].device_kind} ({jax.default_backend()}), host {cpu_description()}"
     all_dir, all_split = prepare_model(a.out, study, ())
     sets: dict[str, tuple[list, str]] = {}
 

@@ -113,3 +113,33 @@ def test_parse_holdouts():
     for bad in ("cage", "bin,bin", "bin,", "shelf+"):
         with pytest.raises(ConfigurationError):
             generalize.parse_holdouts(bad, present)
+
+
+def test_pack_unpack_gives_the_training_arrays_back_bit_for_bit(mixed, tmp_path):
+    from experiments import generalize_data
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.scene.files import parse_scene
+
+    generalize_data.pack([str(mixed)], tmp_path / "pack", shards_per_family=1, command="test")
+    assert generalize_data.unpack(tmp_path / "pack", tmp_path / "out", workers=1) == 3
+    for k, src in enumerate(leave_out(mixed, (), shards_per_family=1).train):
+        with np.load(src) as a, np.load(tmp_path / "out" / f"shard_{k:05d}.npz") as b:
+            for key in ("paths", "q_start", "q_goal", "scene_index", "family", "scene_seed", "scene_json"):
+                assert np.array_equal(a[key], b[key]) and a[key].dtype == b[key].dtype, key
+            assert b["voxels"].shape == a["voxels"].shape  # recomputed from the regenerated scene
+            vs = scene_voxels(parse_scene(json.loads(bytes(b["scene_json"][1]))), n_max=a["voxels"].shape[1])
+            assert np.array_equal(b["voxels"][1], np.asarray(vs.points)) and np.array_equal(b["voxel_mask"][1], vs.mask)
+    assert generalize_data.unpack(tmp_path / "pack", tmp_path / "out", workers=1) == 0  # resumes: nothing left
+
+
+def test_unpack_refuses_a_scene_that_regenerates_differently(mixed, tmp_path):
+    from experiments import generalize_data
+
+    generalize_data.pack([str(mixed)], tmp_path / "pack", shards_per_family=1, command="test")
+    f = tmp_path / "pack" / "shard_00000.npz"
+    with np.load(f) as z:
+        a = {k: z[k] for k in z.files}
+    a["scene_seed"] = a["scene_seed"] + 1  # another scene than the one the paths were planned in
+    np.savez(f, **a)
+    with pytest.raises(DatasetError, match="regenerates differently"):
+        generalize_data.unpack_arrays(f)
