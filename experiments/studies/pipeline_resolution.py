@@ -9,7 +9,7 @@ noise (`perception.noise.D435`, key `fold_in(key(--seed), problem index)`; ``--n
 candidate twin is built from the same images: the carve on `twin_grid(voxel_size)` and the occupancy rule with its
 ``min_hits`` (`perception.occupancy.TwinConfig`, unseen space free; the carve's time counts in the first candidate
 of its voxel size only), less the grasp target's voxels where the problem allows
-the hand to touch it (the target's analytic voxels grown by ``TARGET_MARGIN``: the mask of item 1 of #31). Per
+the hand to touch it (the target's analytic voxels grown by `occupancy.TARGET_MARGIN`, `occupancy.target_voxels`). Per
 candidate it records: whether the start and the goal are valid on the twin (the voxel cubes, `HostChecker`);
 over `NUM_RANDOM` random configurations (uniform in the joint limits, one seed per problem) the share the twin
 calls free that collide with the true scene (false free) and the share collision-free on the true scene the
@@ -22,7 +22,6 @@ Records: ``--out``/records.jsonl (one per problem, appended: a rerun resumes), s
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 import time
@@ -35,7 +34,6 @@ OUT = pathlib.Path("results/studies/pipeline_resolution")
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
 CANDIDATES = [(vs, rule, min_hits) for min_hits in (1, 2) for vs in (0.03, 0.02, 0.015) for rule in ("hits", "log_odds")]
 NUM_RANDOM = 300
-TARGET_MARGIN = 0.02  # m: the grasp target's analytic voxels grown by this (rounded up to whole voxels)
 PROBE_CLEARANCES = (0.02, 0.03)  # m: a compartment is kept if its interior this far from the true walls is free
 
 
@@ -58,19 +56,6 @@ def points_in(occ: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
     return out
 
 
-def target_mask(scene, allowed, grid) -> np.ndarray | None:
-    """The voxels of the obstacles the problem lets the hand touch, grown by `TARGET_MARGIN` (None: none)."""
-    from gadget_jax.perception.occupancy import dilate
-    from gadget_jax.perception.voxels import analytic_occupancy
-    from gadget_jax.scene.primitives import Scene
-
-    names = {o for _, o in allowed}
-    if not names:
-        return None
-    target = Scene(tuple(o for o, n in zip(scene.obstacles, scene.obstacle_names(), strict=True) if n in names))
-    return dilate(analytic_occupancy(target, grid), int(np.ceil(TARGET_MARGIN / grid.voxel_size - 1e-9)))
-
-
 def measure(robot, fam: str, i: int, prob, args) -> dict:
     import jax
 
@@ -78,7 +63,7 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
     from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
     from gadget_jax.perception.carving import carve
     from gadget_jax.perception.noise import D435
-    from gadget_jax.perception.occupancy import TwinConfig, twin_grid, twin_occupancy, twin_voxel_sets
+    from gadget_jax.perception.occupancy import TwinConfig, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
     from gadget_jax.scene.generate import generate_scene_with_regions
 
     scene = prob.scene
@@ -106,7 +91,7 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
             carves[vs] = carve(depths, DEFAULT_RIG.cameras, grid)
         c = carves[vs]
         occ = twin_occupancy(c, TwinConfig(voxel_size=vs, rule=rule, min_hits=min_hits))
-        full, _ = twin_voxel_sets(occ, grid, 1024, target_mask(scene, prob.allowed_contacts, grid))
+        full, _ = twin_voxel_sets(occ, grid, 1024, target_voxels(scene, [o for _, o in prob.allowed_contacts], grid))
         twin_s = time.perf_counter() - t
         hc = HostChecker(robot, full)
         twin_free = np.asarray(hc.states_valid(qs), bool)

@@ -36,15 +36,24 @@ import math
 
 import numpy as np
 
-from gadget_jax.errors import ConfigurationError
+from gadget_jax.errors import ConfigurationError, SceneError
 from gadget_jax.perception.carving import FREE, OCCUPIED, UNKNOWN, CarveResult
 from gadget_jax.perception.sensed import capacity
-from gadget_jax.perception.voxels import DEFAULT_GRID, VoxelGrid, VoxelSet, occupancy_to_voxel_set, true_indices
+from gadget_jax.perception.voxels import (
+    DEFAULT_GRID,
+    VoxelGrid,
+    VoxelSet,
+    analytic_occupancy,
+    occupancy_to_voxel_set,
+    true_indices,
+)
+from gadget_jax.scene.primitives import Scene
 
 TWIN_VOXEL_SIZE = 0.015  # m: the twin's default resolution (module docstring)
 RULES = ("hits", "log_odds")
 UNKNOWN_POLICIES = ("free", "occupied")
 P_HIT, P_MISS = 0.7, 0.4  # OctoMap's default sensor model (module docstring)
+TARGET_MARGIN = 0.02  # m: a grasp target's voxels grown by this before they leave the twin (`target_voxels`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +155,25 @@ def twin_voxel_sets(occupied: np.ndarray, grid: VoxelGrid, num_encoder: int,
     return occupancy_to_voxel_set(occ, grid, capacity(k)), occupancy_to_voxel_set(occ, grid, num_encoder)
 
 
+def target_voxels(scene: Scene, names, grid: VoxelGrid, margin: float = TARGET_MARGIN) -> np.ndarray | None:
+    """The voxels of the named obstacles (a grasp target the hand may touch), grown by `margin` (rounded up to
+    whole voxels): the mask `twin_voxel_sets` leaves out. The obstacles' geometry stands for what a grasp pipeline
+    knows of its target (its model and pose, or an instance mask of its points); growing it by ~the depth noise
+    keeps the target's noisy returns out too. None: no names.
+
+    Raises:
+        SceneError: a name the scene does not have.
+    """
+    names = set(names)
+    if not names:
+        return None
+    missing = names - set(scene.obstacle_names())
+    if missing:
+        raise SceneError(f"target_voxels: the scene has no obstacle {sorted(missing)}")
+    target = Scene(tuple(o for o, n in zip(scene.obstacles, scene.obstacle_names(), strict=True) if n in names))
+    return dilate(analytic_occupancy(target, grid), int(math.ceil(margin / grid.voxel_size - 1e-9)))
+
+
 def dilate(occ: np.ndarray, steps: int = 1) -> np.ndarray:
     """`occ` grown by `steps` voxels (26-neighbourhood each step)."""
     out = np.asarray(occ, bool)
@@ -160,5 +188,5 @@ def dilate(occ: np.ndarray, steps: int = 1) -> np.ndarray:
     return out
 
 
-__all__ = ["P_HIT", "P_MISS", "RULES", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig", "dilate", "state_counts",
-           "twin_grid", "twin_occupancy", "twin_voxel_sets"]
+__all__ = ["P_HIT", "P_MISS", "RULES", "TARGET_MARGIN", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig", "dilate",
+           "state_counts", "target_voxels", "twin_grid", "twin_occupancy", "twin_voxel_sets"]

@@ -115,8 +115,9 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     is_scene = isinstance(scene_or_voxels, Scene)
     if allowed_contacts and not is_scene:
         raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-    if voxels is not None and not is_scene:
-        raise ConfigurationError("plan: voxels= goes with a Scene; pass a VoxelSet as scene_or_voxels alone")
+    if voxels is not None and not is_scene and not isinstance(scene_or_voxels, VoxelSet):
+        raise ConfigurationError("plan: voxels= goes with a Scene or a VoxelSet, not with sensed input (which "
+                                 "builds its own)")
     if is_scene:  # before any work; the checkers' `allow_mask` would refuse them too, later
         check_allowed_contacts(robot, scene_or_voxels.obstacle_names(), allowed_contacts)
     if isinstance(scene_or_voxels, PointCloud | DepthImages):  # checks on every occupied voxel, the encoder on N

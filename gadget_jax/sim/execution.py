@@ -44,7 +44,7 @@ class ExecutionResult:
     """Outcome of one physics execution.
 
     Attributes:
-        contact: True if any robot geom touched any obstacle geom at any step.
+        contact: True if any robot geom touched any obstacle geom at any step (allowed contacts not counted).
         num_contact_steps: physics steps with at least one robot-obstacle contact.
         first_contact_s: simulated time of the first contact, s (nan if none).
         contact_obstacles: obstacle geom names touched (sorted).
@@ -107,20 +107,40 @@ def joint_qpos_addresses(m: mujoco.MjModel, robot: Robot) -> np.ndarray:
 
 
 def robot_obstacle_contacts(m: mujoco.MjModel, d: mujoco.MjData, obstacle_geoms: np.ndarray,
-                            robot_geoms: np.ndarray) -> list[tuple[int, float]]:
-    """(obstacle geom id, penetration depth m) of every active robot-obstacle contact in `d`."""
+                            robot_geoms: np.ndarray, allowed: frozenset[tuple[int, int]] = frozenset(),
+                            ) -> list[tuple[int, float]]:
+    """(obstacle geom id, penetration depth m) of every active robot-obstacle contact in `d`, less the
+    (obstacle geom, robot geom) pairs in `allowed` (`allowed_geom_pairs`)."""
     out = []
     for c in d.contact[: d.ncon]:
         g1, g2 = int(c.geom1), int(c.geom2)
-        if obstacle_geoms[g1] and robot_geoms[g2]:
+        if obstacle_geoms[g1] and robot_geoms[g2] and (g1, g2) not in allowed:
             out.append((g1, max(0.0, -float(c.dist))))
-        elif obstacle_geoms[g2] and robot_geoms[g1]:
+        elif obstacle_geoms[g2] and robot_geoms[g1] and (g2, g1) not in allowed:
             out.append((g2, max(0.0, -float(c.dist))))
     return out
 
 
+def allowed_geom_pairs(m: mujoco.MjModel, allowed_contacts: tuple[tuple[str, str], ...]) -> frozenset[tuple[int, int]]:
+    """The (obstacle geom, robot geom) id pairs of (robot body, obstacle name) allowed contacts: every geom of
+    the body against the obstacle's geom (named after it, `scene.mjcf.add_obstacle_bodies`).
+
+    Raises:
+        ConfigurationError: a body or obstacle the model does not have.
+    """
+    out = set()
+    for body, obstacle in allowed_contacts:
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, obstacle)
+        if b < 0 or g < 0:
+            raise ConfigurationError(f"allowed contact ({body!r}, {obstacle!r}): the execution model has no "
+                                     f"{'body' if b < 0 else 'obstacle geom'} of that name")
+        out |= {(g, r) for r in np.flatnonzero(m.geom_bodyid == b)}
+    return frozenset((int(a), int(r)) for a, r in out)
+
+
 def execute(m: mujoco.MjModel, robot: Robot, traj: Trajectory, settle_s: float = 0.3,
-            record_every: int = 1) -> ExecutionResult:
+            record_every: int = 1, allowed_contacts: tuple[tuple[str, str], ...] = ()) -> ExecutionResult:
     """Run the trajectory on an `execution_model` in physics (module docstring).
 
     Args:
@@ -129,6 +149,8 @@ def execute(m: mujoco.MjModel, robot: Robot, traj: Trajectory, settle_s: float =
         traj: the reference; q_ref between samples is linearly interpolated.
         settle_s: extra simulated time holding the last state.
         record_every: keep every this many trajectory samples in the result's `t`, `q`.
+        allowed_contacts: (robot body, obstacle name) pairs whose contacts are not counted (a grasp's hand and
+            fingers on its target, as the problem allows).
 
     Raises:
         ConfigurationError: a trajectory of the wrong dof, or a model without one actuator per joint.
@@ -144,6 +166,7 @@ def execute(m: mujoco.MjModel, robot: Robot, traj: Trajectory, settle_s: float =
     obstacle_geoms = (m.geom_group == OBSTACLE_GROUP) & (m.geom_bodyid > 0)
     obstacle_geoms &= np.array([m.body_parentid[b] == 0 and m.body(b).name.startswith("obstacle/") for b in m.geom_bodyid])
     robot_geoms = (m.geom_contype != 0) & ~obstacle_geoms
+    allowed = allowed_geom_pairs(m, allowed_contacts)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
     d = mujoco.MjData(m)
     d.qpos[qadr] = traj.q[0]
@@ -182,7 +205,7 @@ def execute(m: mujoco.MjModel, robot: Robot, traj: Trajectory, settle_s: float =
         if rec_at[k]:
             rec_q.append(q.copy())
         if d.ncon:
-            hits = robot_obstacle_contacts(m, d, obstacle_geoms, robot_geoms)
+            hits = robot_obstacle_contacts(m, d, obstacle_geoms, robot_geoms, allowed)
             if hits:
                 contact_steps += 1
                 if np.isnan(first):

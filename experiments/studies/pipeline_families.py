@@ -1,0 +1,223 @@
+"""Scan -> twin -> plan -> execute on every family's test problems (#31 item 4).
+
+    python -m experiments.studies.pipeline_families                            # 8 families x 50, D435 noise
+    python -m experiments.studies.pipeline_families --no-noise                 # clean depth images
+    python -m experiments.studies.pipeline_families --families shelf --n 2 --out /tmp/pf   # smoke
+
+Each query is test problem i of a family (`data/testsets/panda_<family>.json.gz`, the first ``--n``; the start,
+the goal and the allowed contacts as the problem states them):
+
+1. scan: the fixed rig (`perception.cameras.DEFAULT_RIG`: 8 cameras on a 2 m ring 1.4 m up and one 2.6 m
+   overhead, 320 x 240) ray casts the TRUE scene (the robot transparent), with the RealSense D435 depth noise
+   (`perception.noise.D435`, key `fold_in(key(--seed), i)`; ``--no-noise``: clean images);
+2. twin: the images carved on the twin's grid and turned into obstacle voxels by `perception.occupancy.TwinConfig`
+   (its defaults: the resolution and rule chosen on the validation sets, docs/studies.md; unseen space free unless
+   ``--unknown occupied``); where the problem lets the hand touch a grasp target, the target's voxels
+   (`occupancy.target_voxels`) are left out of the twin;
+3. plan: `gj.plan` on the twin's voxels (every voxel checked, the encoder's 1,024 of them as its input,
+   `occupancy.twin_voxel_sets`) with recovery (repair, then RRTConnect on the voxel cubes) and the ``--preset``
+   sampler (CPU: `experiments/presets/cpu_s8_i1.json`); the returned path is also re-checked against the true
+   scene (`HostChecker`, the problem's allowed contacts; `audit_free`);
+4. execute: the path time-parameterised at the arm's velocity and acceleration limits (`sim.timing`) and run in
+   MuJoCo physics (`sim.execution`, position servos) on the TRUE scene; *executed without contact*: no robot geom
+   touched an obstacle at any step, except the contacts the problem allows, and the arm ends within
+   `GOAL_TOL` rad of the goal (every joint) after settling.
+
+Records: ``--out``/``noise.jsonl`` or ``clean.jsonl`` (one per query, appended, fsync'd; a rerun with the same
+configuration resumes, another configuration is refused), ``summary_<noise|clean>.json`` and
+``table_<noise|clean>.md`` (written atomically), progress on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from gadget_jax.scene.files import atomic_write_text
+
+OUT = pathlib.Path("results/studies/pipeline_families")
+FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
+PRESET = "experiments/presets/cpu_s8_i1.json"
+GOAL_TOL = 0.01  # rad: |q - q_goal| after settling, every joint
+NOISE_STREAM = 31  # as experiments.studies.pipeline: the scan's noise key is fold_in(fold_in(key(seed), 31), i)
+
+
+def scan_twin(robot, prob, i: int, args, twin_cfg):
+    """Stages 1-2: (full VoxelSet, encoder VoxelSet, record fields)."""
+    import jax
+
+    from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
+    from gadget_jax.perception.carving import carve
+    from gadget_jax.perception.noise import D435
+    from gadget_jax.perception.occupancy import state_counts, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
+
+    t = time.perf_counter()
+    m, d = ray_model(robot, prob.scene)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), NOISE_STREAM), i)
+    depths = render_rig(m, d, DEFAULT_RIG, key, None if args.no_noise else D435)
+    grid = twin_grid(twin_cfg.voxel_size)
+    c = carve(depths, DEFAULT_RIG.cameras, grid)
+    occ = twin_occupancy(c, twin_cfg, grid=grid)
+    exclude = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
+    full, enc = twin_voxel_sets(occ, grid, args.num_points, exclude)
+    return full, enc, {"scan_s": time.perf_counter() - t, "twin_voxels": int(np.asarray(full.mask).sum()),
+                       "carve_states": state_counts(c), "returns": int(c.num_valid), "pixels": int(c.num_rays)}
+
+
+def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) -> dict:
+    import jax
+
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.planning.plan import plan
+    from gadget_jax.sim.execution import execute, execution_model
+    from gadget_jax.sim.timing import joint_limits, time_parameterise
+
+    full, enc, rec = scan_twin(robot, prob, i, args, twin_cfg)
+    rec = {"family": fam, "index": i, "name": prob.name, **rec}
+    qs, qg = np.asarray(prob.q_start, np.float64), np.asarray(prob.q_goal, np.float64)
+    t = time.perf_counter()
+    res = plan(robot, full, qs, qg, model=model, cfg=cfg, guide=guide, key=jax.random.fold_in(jax.random.key(args.seed), i),
+               voxels=enc, recover=True, time_budget=args.time_budget)
+    rec.update(plan_s=time.perf_counter() - t, status=res.status.value, source=res.source, planned=res.success,
+               plan_timings={k: float(v) for k, v in res.timings.items()})
+    if not res.success:
+        return rec
+    path = np.asarray(res.path, np.float64)
+    true_hc = HostChecker(robot, prob.scene, prob.allowed_contacts)
+    rec["audit_free"] = bool(true_hc.path_valid(path))
+    v_max, a_max = joint_limits(robot.name, robot.dof)
+    traj = time_parameterise(path, v_max, a_max)
+    t = time.perf_counter()
+    ex = execute(execution_model(robot, prob.scene), robot, traj, allowed_contacts=prob.allowed_contacts)
+    reached = ex.final_error <= GOAL_TOL
+    rec.update(executed=True, contact=ex.contact, reached=bool(reached), success=bool(reached and not ex.contact),
+               contact_obstacles=list(ex.contact_obstacles), max_penetration_m=ex.max_penetration,
+               num_contact_steps=ex.num_contact_steps, tracking_error_max_rad=ex.tracking_error_max,
+               tracking_error_rms_rad=ex.tracking_error_rms, tcp_error_max_m=ex.tcp_error_max,
+               final_error_rad=ex.final_error, duration_s=traj.duration, sim_s=time.perf_counter() - t)
+    return rec
+
+
+def summarise(records: list[dict]) -> dict[str, dict]:
+    out = {}
+    for fam in FAMILIES:
+        rs = [r for r in records if r["family"] == fam]
+        if not rs:
+            continue
+        ex = [r for r in rs if r.get("executed")]
+        pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else None  # noqa: E731
+        out[fam] = {"n": len(rs), "planned": sum(r["planned"] for r in rs),
+                    "executed_without_contact": sum(r.get("success", False) for r in rs),
+                    "contact": sum(r.get("contact", False) for r in ex), "not_reached": sum(not r["reached"] for r in ex),
+                    "audit_free": sum(r.get("audit_free", False) for r in ex),
+                    "statuses": {s: sum(r["status"] == s for r in rs) for s in sorted({r["status"] for r in rs})},
+                    "sources": {s: sum(r.get("source") == s for r in ex) for s in sorted({str(r.get("source")) for r in ex})},
+                    "tracking_error_max_rad_p50": pct([r["tracking_error_max_rad"] for r in ex], 50),
+                    "tracking_error_max_rad_max": max([r["tracking_error_max_rad"] for r in ex], default=None),
+                    "tcp_error_max_m_p50": pct([r["tcp_error_max_m"] for r in ex], 50),
+                    "scan_s_p50": pct([r["scan_s"] for r in rs], 50), "plan_s_p50": pct([r["plan_s"] for r in rs], 50),
+                    "plan_s_p95": pct([r["plan_s"] for r in rs], 95), "twin_voxels_p50": pct([r["twin_voxels"] for r in rs], 50),
+                    "duration_s_p50": pct([r["duration_s"] for r in ex], 50)}
+    return out
+
+
+def table(summary: dict[str, dict]) -> str:
+    f = lambda x, d=1, s=1.0: "-" if x is None else f"{x * s:.{d}f}"  # noqa: E731
+    rows = ["| family | n | planned | executed without contact (and at the goal) | planned but contact / not at goal | "
+            "path free of the true scene (re-check) | joint tracking error max [mrad] p50 / worst | TCP error [mm] p50 | "
+            "scan + twin [s] p50 | plan [s] p50 / p95 | twin voxels p50 | trajectory [s] p50 |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for fam, s in summary.items():
+        n = s["n"]
+        rows.append(f"| {fam} | {n} | {s['planned']} ({100 * s['planned'] / n:.0f} %) | {s['executed_without_contact']} "
+                    f"({100 * s['executed_without_contact'] / n:.0f} %) | {s['contact']} / {s['not_reached']} | "
+                    f"{s['audit_free']} of {s['planned']} | {f(s['tracking_error_max_rad_p50'], 1, 1e3)} / "
+                    f"{f(s['tracking_error_max_rad_max'], 1, 1e3)} | {f(s['tcp_error_max_m_p50'], 1, 1e3)} | "
+                    f"{f(s['scan_s_p50'], 2)} | {f(s['plan_s_p50'], 2)} / {f(s['plan_s_p95'], 2)} | "
+                    f"{f(s['twin_voxels_p50'], 0)} | {f(s['duration_s_p50'], 2)} |")
+    return "\n".join(rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-noise", action="store_true", help="clean depth images (default: the D435 model)")
+    ap.add_argument("--unknown", default=None, choices=("free", "occupied"), help="unseen space (default: TwinConfig's)")
+    ap.add_argument("--voxel-size", type=float, default=None, help="the twin's voxel, m (default: TwinConfig's)")
+    ap.add_argument("--rule", default=None, choices=("hits", "log_odds"), help="occupancy rule (default: TwinConfig's)")
+    ap.add_argument("--min-hits", type=int, default=None, help="returns an obstacle voxel needs (default: TwinConfig's)")
+    ap.add_argument("--preset", default=PRESET)
+    ap.add_argument("--time-budget", type=float, default=20.0)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--out", type=pathlib.Path, default=OUT)
+    args = ap.parse_args(argv)
+    import gadget_jax as gj
+    from experiments.bench.plan import _settings
+    from experiments.eval import append_record, devices_record, read_records
+    from gadget_jax.perception.occupancy import TwinConfig
+
+    fams = args.families.split(",")
+    bad = [f for f in fams if f not in FAMILIES]
+    if bad:
+        print(f"error: unknown families {bad}; choose from {FAMILIES}", file=sys.stderr)
+        return 2
+    robot = gj.load_robot("panda")
+    model = gj.load_model() if args.checkpoint is None else gj.load_model(args.checkpoint)
+    cfg, guide, settings = _settings(model, args.preset)
+    args.num_points = model.cfg.encoder.num_points
+    given = {"unknown": args.unknown, "voxel_size": args.voxel_size, "rule": args.rule, "min_hits": args.min_hits}
+    twin_cfg = dataclasses.replace(TwinConfig(), **{k: v for k, v in given.items() if v is not None})
+    config = {"twin": dataclasses.asdict(twin_cfg), "noise": None if args.no_noise else "D435", "seed": args.seed,
+              "preset": args.preset, "settings": dataclasses.asdict(settings), "checkpoint": args.checkpoint,
+              "time_budget": args.time_budget, "scan": "DEFAULT_RIG"}
+    cid = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
+    tag = "clean" if args.no_noise else "noise"
+    args.out.mkdir(parents=True, exist_ok=True)
+    rec_file = args.out / f"{tag}.jsonl"
+    done = read_records(rec_file, repair=True)
+    if any(r["config_id"] != cid for r in done):
+        print(f"error: {rec_file} holds records of another configuration; use another --out", file=sys.stderr)
+        return 2
+    have = {(r["family"], r["index"]) for r in done}
+    t0 = time.perf_counter()
+    gj.warmup(robot, model, cfg=cfg, voxel_input=True)
+    print(f"[pipeline_families] config {cid} ({tag}); warmup {time.perf_counter() - t0:.0f} s", flush=True)
+    total, k = len(fams) * args.n, 0
+    for fam in fams:
+        probs = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[: args.n]
+        for i, prob in enumerate(probs):
+            k += 1
+            if (fam, i) in have:
+                continue
+            rec = {**run_query(robot, model, cfg, guide, fam, i, prob, args, twin_cfg), "config_id": cid}
+            append_record(rec_file, rec)
+            outcome = "" if not rec["planned"] else (", executed without contact" if rec["success"] else
+                                                     f", contact {rec['contact_obstacles']}" if rec["contact"] else
+                                                     ", executed, not at the goal")
+            print(f"[pipeline_families] {k}/{total} {fam} {i}: {rec['status']}{outcome} (plan {rec['plan_s']:.1f} s; "
+                  f"{time.perf_counter() - t0:.0f} s)", flush=True)
+    records = [r for r in read_records(rec_file) if r["family"] in fams]
+    summary = summarise(records)
+    dev = devices_record()
+    meta = {"command": "python -m experiments.studies.pipeline_families " + " ".join(sys.argv[1:] if argv is None else argv),
+            "date": time.strftime("%Y-%m-%d", time.gmtime()), "device": f"{dev['cpu_count']}-core {dev['cpu']} CPU",
+            "config": config, "config_id": cid}
+    atomic_write_text(args.out / f"summary_{tag}.json", json.dumps({**meta, "families": summary}, indent=1))
+    text = (f"Command: `{meta['command']}`; {meta['device']}; {meta['date']}; depth noise {config['noise'] or 'off'}; "
+            f"twin {twin_cfg}.\n\n" + table(summary))
+    atomic_write_text(args.out / f"table_{tag}.md", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
