@@ -36,8 +36,10 @@ evaluation from the records present (appended per problem). A model folder made 
 ``model.json`` stops the run with a ConfigurationError (use another ``--out``). ``--deadline-s`` starts
 no training chunk (``--save-every`` steps) or evaluation chunk (`EVAL_CHUNK` problems) that the time
 measured so far says would end after that many seconds (a device call's budget); then the table is
-written from the records there are. The order of work gives complete rows early: ``all`` is trained
-first, then per unit the ``all`` model's records on its families, the held-out model, its records.
+written from the records there are. Order of work: ``all`` is trained and evaluated on every held-out
+family first (so its checkpoint need not travel with later device calls), then each unit's model is
+trained and evaluated; a model whose training has not started starts only if the longest training of
+the study so far fits before the deadline (`trained_seconds`).
 
 Code: the split is `gadget_jax.model.data.leave_out`, training `experiments.train.run`, evaluation
 `experiments.evaluation.run.run_method`; this module assembles them and writes the table.
@@ -71,6 +73,7 @@ from gadget_jax.scene.files import atomic_write_text, load_problems
 
 METHOD = "gadget"  # pure diffusion with CBF, no recovery (experiments.eval's method of that name)
 EVAL_CHUNK = 50  # problems per run_method call (the deadline is checked between chunks)
+TRAIN_OVERHEAD_S = 30.0  # s, loading the shards and compiling, which metrics.csv's time_s leaves out
 DEFAULT_SETTINGS = pathlib.Path("experiments/presets/default.json")
 ALL = "all"
 # the scene families the shipped checkpoints were trained on (their CARD.md files), for --mode finetune
@@ -215,6 +218,18 @@ def num_steps_of(study: Study) -> int:
     return configs_for(study.preset, study.robot, 64, 1, **dict(study.train_overrides))[1].num_steps  # T, N: any valid
 
 
+def trained_seconds(models: pathlib.Path, total: int) -> float | None:
+    """The longest training time (``metrics.csv``'s last ``time_s``) of the study's finished models, or None:
+    the estimate for a model that has not started (a partial training cannot travel between device calls,
+    so a model starts only where it can finish)."""
+    times = []
+    for f in models.glob("*/train/metrics.csv"):
+        rows = f.read_text().strip().splitlines()
+        if len(rows) > 1 and (latest_step(f.parent / CHECKPOINT_SUBDIR) or 0) >= total:
+            times.append(float(rows[-1].split(",")[4]))
+    return max(times) if times else None
+
+
 def train_model(mdir: pathlib.Path, split: FamilySplit, study: Study, clock: Clock) -> bool:
     """Train (or resume) the model in ``mdir/train`` in chunks of ``save_every`` steps while the deadline
     allows. Returns whether training is complete."""
@@ -223,6 +238,10 @@ def train_model(mdir: pathlib.Path, split: FamilySplit, study: Study, clock: Clo
     done = latest_step(tdir / CHECKPOINT_SUBDIR) or 0
     if done >= total:
         return True
+    before = trained_seconds(mdir.parent, total) if done == 0 else None
+    if before is not None and not clock.allows(before + TRAIN_OVERHEAD_S):
+        print(f"[generalize] {mdir.name}: deadline: a model took {before:.0f} s to train here, not starting", flush=True)
+        return False
     t0 = time.perf_counter()
     ds = load_shards(list(split.train))
     cfg, tcfg = train_configs(study, ds.horizon, ds.num_points)
@@ -396,13 +415,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for fam in unit:
             test_set(fam)
     going = train_model(all_dir, all_split, study, clock)
+    for fam in (f for unit in units for f in unit):  # the reference first: its checkpoint then need not travel on
+        going = going and (a.train_only or evaluate_model(all_dir, fam, *test_set(fam), robot, s, clock, a.query_batch))
     for unit in units:
         if not going:
             break
         mdir, split = prepare_model(a.out, study, unit, pool=all_split.train)
-        for fam in unit:
-            going = going and (a.train_only or evaluate_model(all_dir, fam, *test_set(fam), robot, s, clock, a.query_batch))
-        going = going and train_model(mdir, split, study, clock)
+        going = train_model(mdir, split, study, clock)
         for fam in unit:
             going = going and (a.train_only or evaluate_model(mdir, fam, *test_set(fam), robot, s, clock, a.query_batch))
     summary = summarize(a.out, study, units, a.n, s, command, device)

@@ -74,7 +74,8 @@ def pack_shard(src: pathlib.Path, dst: pathlib.Path) -> int:
     out = {"version": np.asarray(PACK_VERSION), "path_shape": np.asarray(p.shape, np.int64),
            "path_deltas_xz": np.frombuffer(lzma.compress(raw, preset=9 | lzma.PRESET_EXTREME), np.uint8),
            "scene_index": a["scene_index"].astype(np.int32), "family": a["family"], "scene_seed": a["scene_seed"],
-           "scene_sha256": np.asarray([scene_hash(bytes(s)) for s in a["scene_json"]], dtype="S32"),
+           # (K, 32) uint8, not S32: numpy strips a fixed-width bytes value's trailing NULs (a digest ending in 0)
+           "scene_sha256": np.asarray([np.frombuffer(scene_hash(bytes(s)), np.uint8) for s in a["scene_json"]]),
            "n_max": np.asarray(n_max)}
     tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}.npz")
     np.savez(tmp, **out)  # the paths are compressed already; the rest is small
@@ -100,7 +101,7 @@ def unpack_arrays(packed: pathlib.Path) -> dict[str, np.ndarray]:
     paths = np.ascontiguousarray(np.cumsum(np.cumsum(d, axis=1, dtype=np.uint32), axis=1, dtype=np.uint32)).view(np.float32)
     family, n_max = str(a["family"]), int(a["n_max"])
     scenes, voxels, masks = [], [], []
-    for seed, sha in zip(a["scene_seed"].tolist(), a["scene_sha256"].tolist(), strict=True):
+    for seed, sha in zip(a["scene_seed"].tolist(), (bytes(h) for h in a["scene_sha256"]), strict=True):
         scene = generate_scene(family, int(seed))
         text = json.dumps(scene.to_dict(), separators=(",", ":")).encode()
         if scene_hash(text) != sha:

@@ -121,6 +121,9 @@ def test_pack_unpack_gives_the_training_arrays_back_bit_for_bit(mixed, tmp_path)
     from gadget_jax.scene.files import parse_scene
 
     generalize_data.pack([str(mixed)], tmp_path / "pack", shards_per_family=1, command="test")
+    with np.load(tmp_path / "pack" / "shard_00000.npz") as z:  # whole digests, also one that ends in a NUL byte
+        assert z["scene_sha256"].shape == (SCENES, 32)
+        assert bytes(z["scene_sha256"][0]) == generalize_data.scene_hash(_scene_json("bin", 0).encode())
     assert generalize_data.unpack(tmp_path / "pack", tmp_path / "out", workers=1) == 3
     for k, src in enumerate(leave_out(mixed, (), shards_per_family=1).train):
         with np.load(src) as a, np.load(tmp_path / "out" / f"shard_{k:05d}.npz") as b:

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The leave-one-family-out study (python -m experiments.generalize) on a GPU, one device call at a time: each call
+# unpacks the carried training shards, restores what the calls before it brought back, runs the study until
+# BUDGET (seconds of this script) and brings back, in $OUT:
+#   state.tgz           every model's model.json, split.json, training curve and metrics, the eval records, the
+#                       table and summary, the call logs (no checkpoints);
+#   ckpt_<model>.tgz    the final EMA weights and configs (orbax, no optimiser state: ~5 MB) of each model whose
+#                       training finished in this call ('+' in a model's name becomes '-').
+# A partial training cannot travel (its optimiser state, ~21 MB, does not fit a call's 64 MiB with the data), so
+# the study starts a model only where the longest training so far fits before the deadline.
+#
+# Here, once (the shards of every family, ~40 KB each packed; 240 shards ~10 MiB):
+#   python -m experiments.generalize_data pack --data data/train_general --out .carry/gen_pack --shards-per-family 30
+#   mkdir -p .carry/gen_state
+# Each call (carry .carry/site312.tar.xz .carry/gen_pack .carry/gen_state):
+#   SITE_TAR=.carry/site312.tar.xz bash experiments/device/generalize.sh
+# After each call, put the returned state.tgz into .carry/gen_state (replacing the one there), and ckpt_all.tgz
+# while the 'all' model's records are incomplete (a held-out model's checkpoint only while its own are); nothing
+# else need travel back. ARGS replaces the study's arguments (default: gadget_panda's recipe, n = 1000); they
+# must stay the same from call to call (model.json is checked), e.g.
+#   ARGS="--mode finetune --init-from checkpoints/gadget_panda --steps 2000 --batch 128 --lr 2e-4 --n 1000" ...
+set -u; T0=$SECONDS; BUDGET=${BUDGET:-570}; OUT=${OUT:-/tmp/out}
+# shellcheck source=experiments/device/env.sh
+source "$(dirname "$0")/env.sh"; device_src || exit 2
+PACK=${PACK:-.carry/gen_pack}; STATE=${STATE:-.carry/gen_state}
+DATA=${DATA:-/tmp/gen_data}; GOUT=${GOUT:-/tmp/generalize}
+ARGS=${ARGS:---preset small --batch 512 --lr 7e-4 --steps 12000 --save-every 2000 --log-every 100 --n 1000 --query-batch 16}
+mkdir -p "$OUT" "$GOUT/logs"
+L=$GOUT/logs/call_$(date +%Y%m%d_%H%M%S); mkdir -p "$L"
+device_env || exit 3
+nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+for f in "$STATE"/*.tgz; do [ -e "$f" ] && tar xzf "$f" -C "$GOUT"; done
+echo "state restored at $((SECONDS - T0)) s: $(ls "$STATE" 2>/dev/null | tr '\n' ' ')" | tee -a "$L/jobs.log"
+JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
+    > "$L/unpack.log" 2>&1 || { echo "unpack failed (see unpack.log)" | tee -a "$L/jobs.log"; }
+echo "unpack done at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+pack_state() {
+    tar czf "$OUT/.state.tmp" -C "$GOUT" --exclude='*/train/checkpoints' . 2>/dev/null && mv -f "$OUT/.state.tmp" "$OUT/state.tgz"
+}
+( while sleep 60; do pack_state; done ) & sp=$!
+trap 'kill $sp 2>/dev/null' EXIT
+left=$((BUDGET - 60 - (SECONDS - T0)))  # the deadline leaves a minute for the last chunk's overrun and the packing
+# shellcheck disable=SC2086  # ARGS is a list of arguments
+timeout $((left + 40)) python3 -m experiments.generalize --data "$DATA" --out "$GOUT" --deadline-s "$left" $ARGS \
+    > "$L/generalize.log" 2>&1
+echo "generalize rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+kill $sp 2>/dev/null
+for run in "$GOUT"/models/*/train; do  # models trained in this call hold train_state; a restored one does not
+    step=$(ls "$run/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+    [ -n "$step" ] && [ -d "$run/checkpoints/$step/train_state" ] || continue
+    grep -q "\"num_steps\": $step," "$run/checkpoints/$step/train_config/metadata" 2>/dev/null || continue  # finished only
+    model=$(basename "$(dirname "$run")")
+    tar czf "$OUT/ckpt_${model//+/-}.tgz" -C "$GOUT" --exclude=train_state "models/$model/train/checkpoints/$step"
+done
+pack_state
+ls -la "$OUT" | tee -a "$L/jobs.log"
