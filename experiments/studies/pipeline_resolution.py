@@ -1,7 +1,8 @@
 """Which twin resolution and occupancy rule for the scan -> twin -> plan pipeline, measured on the VALIDATION sets.
 
-    python -m experiments.studies.pipeline_resolution                         # 20 val problems a family, D435 noise
-    python -m experiments.studies.pipeline_resolution --n 5 --out /tmp/res    # smoke
+    python -m experiments.studies.pipeline_resolution --round 1 --n 10        # round 1: 10 val problems a family, D435
+    python -m experiments.studies.pipeline_resolution --round 2 --n 10        # round 2 (the default)
+    python -m experiments.studies.pipeline_resolution --n 2 --out /tmp/res    # smoke
 
 For every validation problem (`data/valsets/panda_<family>.json`, the first ``--n``) the fixed camera rig
 (`perception.cameras.DEFAULT_RIG`, 8 ring cameras + 1 overhead, 320 x 240) images the scene with the D435 depth
@@ -16,7 +17,11 @@ calls free that collide with the true scene (false free) and the share collision
 twin calls blocked (false blocked); the obstacle voxels; and on shelves, per compartment, whether its interior
 less `PROBE_CLEARANCE` from every true wall (sampled every 5 mm) is free in the twin.
 
-Records: ``--out``/records.jsonl (one per problem, appended: a rerun resumes), summary table ``table.md``.
+Round 2 adds ``frames``: 8 frames a camera and their per-pixel median (`noise.median_depth`, a depth camera's temporal
+filter), and the false free share against the true scene less the grasp targets (the twin leaves the targets out
+by design, so a configuration through a target counts as false free in round 1's figure).
+
+Records: ``--out``/records[_clean][_r2].jsonl (one per problem, appended: a rerun resumes), tables table[...].md.
 """
 
 from __future__ import annotations
@@ -32,7 +37,9 @@ from gadget_jax.scene.files import atomic_write_text
 
 OUT = pathlib.Path("results/studies/pipeline_resolution")
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
-CANDIDATES = [(vs, rule, min_hits) for min_hits in (1, 2) for vs in (0.03, 0.02, 0.015) for rule in ("hits", "log_odds")]
+# (voxel size, rule, min_hits, frames a camera): round 1, then round 2 (docs/studies.md: each rule written before its runs)
+ROUNDS = {1: [(vs, rule, min_hits, 1) for min_hits in (1, 2) for vs in (0.03, 0.02, 0.015) for rule in ("hits", "log_odds")],
+          2: [(vs, rule, 2, frames) for frames in (1, 8) for vs in (0.02, 0.015) for rule in ("hits", "log_odds")]}
 NUM_RANDOM = 300
 PROBE_CLEARANCES = (0.02, 0.03)  # m: a compartment is kept if its interior this far from the true walls is free
 
@@ -65,40 +72,45 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
     from gadget_jax.perception.noise import D435
     from gadget_jax.perception.occupancy import TwinConfig, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
     from gadget_jax.scene.generate import generate_scene_with_regions
+    from gadget_jax.scene.primitives import Scene
 
     scene = prob.scene
     t = time.perf_counter()
     m, d = ray_model(robot, scene)
     key = jax.random.fold_in(jax.random.key(args.seed), i)
     noise = None if args.no_noise else D435
-    depths = render_rig(m, d, DEFAULT_RIG, key, noise)
+    images = {f: render_rig(m, d, DEFAULT_RIG, key, noise, f) for f in sorted({c[3] for c in ROUNDS[args.round]})}
     render_s = time.perf_counter() - t
     true_hc = HostChecker(robot, scene, prob.allowed_contacts)
     lim = np.asarray(robot.q_limits, np.float64)
     rng = np.random.default_rng(1000 + i)
     qs = rng.uniform(lim[:, 0], lim[:, 1], (NUM_RANDOM, robot.dof))
     true_free = np.asarray(true_hc.states_valid(qs), bool)
+    targets = {o for _, o in prob.allowed_contacts}  # round 2: false free also against the scene less the targets
+    rest = Scene(tuple(o for o, n in zip(scene.obstacles, scene.obstacle_names(), strict=True) if n not in targets))
+    rest_free = np.asarray(HostChecker(robot, rest).states_valid(qs), bool) if targets else true_free
     regions = ()
     if fam == "shelf":
         _, regions = generate_scene_with_regions("shelf", int(dict(prob.meta)["scene_seed"]))
     rec = {"family": fam, "index": i, "name": prob.name, "render_s": render_s, "true_free": int(true_free.sum()),
            "candidates": []}
     carves = {}
-    for vs, rule, min_hits in CANDIDATES:
+    for vs, rule, min_hits, frames in ROUNDS[args.round]:
         grid = twin_grid(vs)
         t = time.perf_counter()
-        if vs not in carves:
-            carves[vs] = carve(depths, DEFAULT_RIG.cameras, grid)
-        c = carves[vs]
+        if (vs, frames) not in carves:
+            carves[vs, frames] = carve(images[frames], DEFAULT_RIG.cameras, grid)
+        c = carves[vs, frames]
         occ = twin_occupancy(c, TwinConfig(voxel_size=vs, rule=rule, min_hits=min_hits))
         full, _ = twin_voxel_sets(occ, grid, 1024, target_voxels(scene, [o for _, o in prob.allowed_contacts], grid))
         twin_s = time.perf_counter() - t
         hc = HostChecker(robot, full)
         twin_free = np.asarray(hc.states_valid(qs), bool)
-        cand = {"voxel_size": vs, "rule": rule, "min_hits": min_hits, "voxels": int(np.asarray(full.mask).sum()), "twin_s": twin_s,
+        cand = {"voxel_size": vs, "rule": rule, "min_hits": min_hits, "frames": frames, "voxels": int(np.asarray(full.mask).sum()), "twin_s": twin_s,
                 "start_valid": bool(hc.is_valid(np.asarray(prob.q_start, np.float64))),
                 "goal_valid": bool(hc.is_valid(np.asarray(prob.q_goal, np.float64))),
-                "false_free": int((twin_free & ~true_free).sum()), "false_blocked": int((~twin_free & true_free).sum())}
+                "false_free": int((twin_free & ~true_free).sum()),
+                "false_free_less_targets": int((twin_free & ~rest_free).sum()), "false_blocked": int((~twin_free & true_free).sum())}
         if regions:
             cand["compartments_kept"] = {f"{cl:.3f}": sum(not points_in(occ, grid, compartment_probe(r, cl)).any()
                                                           for r in regions) for cl in PROBE_CLEARANCES}
@@ -107,16 +119,18 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
     return rec
 
 
-def table(records: list[dict], noise: bool) -> str:
-    rows = ["| family | n | voxel | rule | min hits | start and goal valid on the twin | false free (twin free, true collides) | "
-            "false blocked (true free, twin blocks) | obstacle voxels p50 | shelf compartments kept at 2 / 3 cm "
-            "clearance | twin build s p50 |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+def table(records: list[dict], noise: bool, rnd: int) -> str:
+    r2 = rnd == 2
+    head = ("| family | n | voxel | rule | min hits | frames | start and goal valid on the twin | false free (twin free, "
+            "true collides) | " + ("false free less the grasp targets | " if r2 else "") + "false blocked (true free, "
+            "twin blocks) | obstacle voxels p50 | shelf compartments kept at 2 / 3 cm clearance | twin build s p50 |")
+    rows = [head, "|" + " --- |" * head.count(" | ") + " --- |"]
     fams = [f for f in FAMILIES if any(r["family"] == f for r in records)]
-    for vs, rule, min_hits in CANDIDATES:
+    for vs, rule, min_hits, frames in ROUNDS[rnd]:
         for fam in fams:
             rs = [r for r in records if r["family"] == fam]
-            cs = [next(c for c in r["candidates"] if (c["voxel_size"], c["rule"], c["min_hits"]) == (vs, rule, min_hits))
-                  for r in rs]
+            cs = [next(c for c in r["candidates"] if (c["voxel_size"], c["rule"], c["min_hits"], c.get("frames", 1))
+                       == (vs, rule, min_hits, frames)) for r in rs]
             ends = sum(c["start_valid"] and c["goal_valid"] for c in cs)
             ff = sum(c["false_free"] for c in cs) / (NUM_RANDOM * len(cs))
             fb = sum(c["false_blocked"] for c in cs) / max(1, sum(r["true_free"] for r in rs))
@@ -125,11 +139,13 @@ def table(records: list[dict], noise: bool) -> str:
                 tot = sum(c["compartments"] for c in cs)
                 comp = " / ".join(f"{sum(c['compartments_kept'][f'{cl:.3f}'] for c in cs)} of {tot}"
                                   for cl in PROBE_CLEARANCES)
-            rows.append(f"| {fam} | {len(cs)} | {vs * 100:g} cm | {rule} | {min_hits} | {ends} of {len(cs)} | {100 * ff:.2f} % | "
-                        f"{100 * fb:.1f} % | {int(np.median([c['voxels'] for c in cs]))} | {comp} | "
-                        f"{np.median([c['twin_s'] for c in cs]):.2f} |")
-    return "\n".join([f"Depth noise: {'D435' if noise else 'off'}; NUM_RANDOM = {NUM_RANDOM} random configurations a "
-                      f"problem.", "", *rows, ""])
+            fnt = (f"{100 * sum(c['false_free_less_targets'] for c in cs) / (NUM_RANDOM * len(cs)):.2f} % | "
+                   if r2 else "")
+            rows.append(f"| {fam} | {len(cs)} | {vs * 100:g} cm | {rule} | {min_hits} | {frames} | {ends} of {len(cs)} | "
+                        f"{100 * ff:.2f} % | {fnt}{100 * fb:.1f} % | {int(np.median([c['voxels'] for c in cs]))} | "
+                        f"{comp} | {np.median([c['twin_s'] for c in cs]):.2f} |")
+    return "\n".join([f"Round {rnd}; depth noise: {'D435' if noise else 'off'}; NUM_RANDOM = {NUM_RANDOM} random "
+                      f"configurations a problem.", "", *rows, ""])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,13 +155,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-noise", action="store_true")
     ap.add_argument("--out", type=pathlib.Path, default=OUT)
+    ap.add_argument("--round", type=int, default=2, choices=sorted(ROUNDS), help="the candidate list (ROUNDS)")
     args = ap.parse_args(argv)
     import gadget_jax as gj
     from experiments.eval import append_record, read_records
 
     robot = gj.load_robot("panda")
     args.out.mkdir(parents=True, exist_ok=True)
-    rec_file = args.out / ("records_clean.jsonl" if args.no_noise else "records.jsonl")
+    tag = ("_clean" if args.no_noise else "") + ("" if args.round == 1 else f"_r{args.round}")
+    rec_file = args.out / f"records{tag}.jsonl"
     done = {(r["family"], r["index"]) for r in read_records(rec_file, repair=True)}
     fams = args.families.split(",")
     total = len(fams) * args.n
@@ -160,8 +178,8 @@ def main(argv: list[str] | None = None) -> int:
             append_record(rec_file, measure(robot, fam, i, prob, args))
             print(f"[resolution] {k}/{total} {fam} {i} ({time.perf_counter() - t0:.0f} s)", flush=True)
     records = read_records(rec_file)
-    text = table(records, not args.no_noise)
-    atomic_write_text(args.out / ("table_clean.md" if args.no_noise else "table.md"), text)
+    text = table(records, not args.no_noise, args.round)
+    atomic_write_text(args.out / f"table{tag}.md", text)
     print(text)
     return 0
 

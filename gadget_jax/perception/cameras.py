@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from gadget_jax.errors import GadgetError
-from gadget_jax.perception.noise import DepthNoiseConfig, noisy_depth
+from gadget_jax.perception.noise import DepthNoiseConfig, median_depth, noisy_depth
 from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.mjcf import scene_model
 from gadget_jax.scene.primitives import OBSTACLE_GROUP, Scene
@@ -203,7 +203,7 @@ def cast_rays(m: mujoco.MjModel, d: mujoco.MjData, origin: np.ndarray, dirs: np.
 
 
 def render_depth(m: mujoco.MjModel, d: mujoco.MjData, cam: CameraConfig, key: jax.Array | None = None,
-                 noise: DepthNoiseConfig | None = None) -> np.ndarray:
+                 noise: DepthNoiseConfig | None = None, frames: int = 1) -> np.ndarray:
     """A simulated depth image of the scene's obstacles.
 
     Noise (if the camera has any): range r -> r (1 + noise_std_per_m * eps), eps ~ N(0, 1), which
@@ -216,6 +216,9 @@ def render_depth(m: mujoco.MjModel, d: mujoco.MjData, cam: CameraConfig, key: ja
         cam: the camera.
         key: JAX PRNG key for the noise; required if the camera is noisy or `noise` is given (same key, same image).
         noise: the depth noise model, or None (default: the clean image).
+        frames: with `noise`, the camera streams this many frames of the static scene (independent noise: one
+            (frames, H, W) draw with `fold_in(key, 1)`) and the image is their per-pixel median
+            (`noise.median_depth`); 1 (default): the single noisy frame, as before.
 
     Returns:
         (H, W) float32 z-depth, m; 0 where invalid.
@@ -238,14 +241,21 @@ def render_depth(m: mujoco.MjModel, d: mujoco.MjData, cam: CameraConfig, key: ja
     if noise is not None:
         if key is None:
             raise GadgetError(f"camera {cam.name}: render_depth with a depth noise model needs a key")
-        depth = np.asarray(_NOISY_DEPTH(depth, jax.random.fold_in(key, 1), cfg=noise), np.float32)
+        if not (isinstance(frames, int) and not isinstance(frames, bool) and frames >= 1):
+            raise GadgetError(f"render_depth: frames must be an int >= 1, got {frames!r}")
+        if frames == 1:
+            depth = np.asarray(_NOISY_DEPTH(depth, jax.random.fold_in(key, 1), cfg=noise), np.float32)
+        else:
+            stack = np.broadcast_to(depth, (frames, *depth.shape))
+            depth = median_depth(np.asarray(_NOISY_DEPTH(stack, jax.random.fold_in(key, 1), cfg=noise)))
     return depth
 
 
 def render_rig(m: mujoco.MjModel, d: mujoco.MjData, rig: RigConfig, key: jax.Array | None = None,
-               noise: DepthNoiseConfig | None = None) -> tuple[np.ndarray, ...]:
-    """Depth images (H_i, W_i) of every camera of the rig (`render_depth`); camera i uses `fold_in(key, i)`."""
-    return tuple(render_depth(m, d, cam, None if key is None else jax.random.fold_in(key, i), noise)
+               noise: DepthNoiseConfig | None = None, frames: int = 1) -> tuple[np.ndarray, ...]:
+    """Depth images (H_i, W_i) of every camera of the rig (`render_depth`, `frames` a camera); camera i uses
+    `fold_in(key, i)`."""
+    return tuple(render_depth(m, d, cam, None if key is None else jax.random.fold_in(key, i), noise, frames)
                  for i, cam in enumerate(rig.cameras))
 
 

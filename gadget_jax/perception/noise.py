@@ -42,9 +42,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gadget_jax.errors import ConfigurationError
 
@@ -168,3 +170,30 @@ def noisy_depth(depth, key: jax.Array | int, cfg: DepthNoiseConfig = D435) -> ja
     z = z + axial_sigma(z, cfg) * jax.random.normal(k_noise, d.shape, d.dtype)
     drop = edge_drop | jax.random.bernoulli(k_drop, cfg.dropout, d.shape) | (z <= 0)
     return jnp.where(valid, jnp.where(drop, jnp.asarray(INVALID_DEPTH, d.dtype), z), d)
+
+
+def median_depth(frames) -> np.ndarray:
+    """The per-pixel temporal median of K depth frames of a static scene (a depth camera's temporal filter).
+
+    A pixel returns if at least half of its K frames do (0, NaN or inf mark no return); its depth is the
+    median of its returns. For Gaussian axial noise the median's std is about sqrt(pi / 2) sigma / sqrt(K)
+    (1.25 sigma / sqrt(K)); a flying pixel or a dropped return in fewer than half the frames is outvoted.
+
+    Args:
+        frames: (K, H, W) z-depths, m.
+
+    Returns:
+        (H, W) float32 z-depth, m; `INVALID_DEPTH` (0) where fewer than half the frames return.
+
+    Raises:
+        ConfigurationError: frames not (K, H, W) with K >= 1.
+    """
+    f = np.asarray(frames, np.float64)
+    if f.ndim != 3 or f.shape[0] < 1:
+        raise ConfigurationError(f"median_depth: frames must be (K, H, W) with K >= 1, got shape {f.shape}")
+    valid = np.isfinite(f) & (f > 0)
+    enough = 2 * valid.sum(axis=0) >= f.shape[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pixels without any return: masked below
+        med = np.nanmedian(np.where(valid, f, np.nan), axis=0)
+    return np.where(enough & np.isfinite(med), med, INVALID_DEPTH).astype(np.float32)
