@@ -32,7 +32,7 @@ def _thickness(o) -> float:
 
 def test_registered_and_deterministic(comps):
     assert "composed" in sg.ALL_FAMILIES and "composed" not in sg.TASK_FAMILIES
-    assert sg.start_mode("composed") == "mixed"
+    assert sg.start_mode("composed") == "varied"
     for s in (0, 7, 42):
         scene, targets = sg.generate_scene_with_regions("composed", s)
         assert scene == comps[s].scene == sc.composition(s).scene

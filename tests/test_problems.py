@@ -201,3 +201,77 @@ def test_ready_starts_are_near_home_and_valid(panda):
     # the original sampler's draws are unchanged with the default start: no start entry in the meta
     sphere_scene = generate_scene("spheres", 5)
     assert "start" not in dict(sample_problem(panda, sphere_scene, 11).meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Previous-grasp starts (start="previous_grasp" / "varied"; the composed family's start mode)
+
+
+@pytest.fixture(scope="module")
+def previous_grasp_problems(panda):
+    """(scene, targets, seed, problem) for the first three composed scenes (from seed 0) where a
+    previous-grasp start exists (about four in five scenes have one)."""
+    out = []
+    for seed in range(12):
+        scene, targets = generate_scene_with_regions("composed", seed)
+        try:
+            out.append((scene, targets, seed, sample_problem(panda, scene, seed * 1000, targets, start="previous_grasp")))
+        except PlanningError:
+            continue
+        if len(out) == 3:
+            return out
+    raise AssertionError(f"only {len(out)} of 12 composed scenes gave a previous-grasp start")
+
+
+def test_previous_grasp_starts_are_valid_under_mujoco_and_at_another_grasp(panda, panda_tcp, previous_grasp_problems):
+    from gadget_jax.check.reference import reference_check
+    from gadget_jax.planning.problems import PREVIOUS_GRASP_RETREAT
+
+    for scene, targets, seed, prob in previous_grasp_problems:
+        meta = dict(prob.meta)
+        assert meta["start"] == "previous_grasp" and meta["start_grasp"] != meta["grasp"], seed
+        assert meta["start_retreat"] in PREVIOUS_GRASP_RETREAT
+        qs, qg = np.asarray(prob.q_start), np.asarray(prob.q_goal)
+        validate_configs(panda, np.stack([qs, qg]))
+        assert np.linalg.norm(qg - qs) >= MIN_SEPARATION
+        # MuJoCo C: the start touches nothing (no allowed contacts), the goal nothing but its grasped object
+        coll, dscene, dself = reference_check(panda, scene, qs[None])
+        assert not coll[0] and dscene[0] > 0 and dself[0] > 0, seed
+        coll, _, dself = reference_check(panda, scene, qg[None], prob.allowed_contacts)
+        assert not coll[0] and dself[0] > 0, seed
+        assert HostChecker(panda, scene).is_valid(qs)
+        # the start's TCP is where the hand grasped the other target, backed off along its approach
+        other = {t.name: t for t in targets}[meta["start_grasp"]]
+        pos, rot = (np.asarray(a, np.float64) for a in panda_tcp(jnp.asarray(qs, jnp.float32)))
+        want = np.asarray(other.position) - meta["start_retreat"] * np.asarray(other.approach)
+        assert np.linalg.norm(pos - want) <= POS_TOL + FK_TOL
+        assert math.acos(float(np.clip(rot[:, 2] @ np.asarray(other.approach), -1.0, 1.0))) <= ROT_TOL + 1e-3
+
+
+def test_previous_grasp_starts_are_deterministic(panda, previous_grasp_problems):
+    scene, targets, seed, prob = previous_grasp_problems[0]
+    again = sample_problem(panda, scene, seed * 1000, targets, start="previous_grasp")
+    assert json.dumps(again.to_dict()) == json.dumps(prob.to_dict())
+
+
+def test_varied_start_shares_and_mixed_unchanged(panda):
+    from experiments.data.make_testsets import problem_seed
+    from gadget_jax.planning.problems import PREVIOUS_GRASP_SHARE, _start_kind
+    from gadget_jax.scene.files import load_problems
+
+    kinds = [_start_kind("varied", np.random.default_rng([s, 0x9A0B1E]), 2) for s in range(3000)]
+    share = kinds.count("previous_grasp") / len(kinds)
+    assert abs(share - PREVIOUS_GRASP_SHARE) < 0.03 and abs(kinds.count("ready") - kinds.count("random")) < 150
+    assert "previous_grasp" not in {_start_kind("varied", np.random.default_rng([s, 0x9A0B1E]), 1) for s in range(300)}
+    # "mixed" draws as before previous-grasp starts existed: the committed test sets' problems regenerate exactly
+    prob = load_problems("data/testsets/panda_tabletop.json")[0]
+    meta = dict(prob.meta)
+    scene, targets = generate_scene_with_regions("tabletop", meta["scene_seed"])
+    again = sample_problem(panda, scene, problem_seed(meta["scene_seed"]), targets, start="mixed")
+    assert again.q_start == prob.q_start and again.q_goal == prob.q_goal and dict(again.meta)["start"] == meta["start"]
+
+
+def test_previous_grasp_needs_two_targets(panda):
+    scene, targets = generate_scene_with_regions("composed", 0)
+    with pytest.raises(ConfigurationError, match="two grasp targets"):
+        sample_problem(panda, scene, 0, targets[:1], start="previous_grasp")

@@ -6,7 +6,7 @@
 Sets (`TEST_SETS`): ``spheres``, ``bin`` and ``shelf`` on the Panda, ``spheres`` on each of
 gen3_7dof, gen3_6dof and ur5, and the task families ``tabletop``, ``tabletop_under``, ``crate``,
 ``cage``, ``bookshelf`` and ``composed`` on the Panda (grasp goals with ``allowed_contacts``; starts half random,
-half ready-like, `gadget_jax.scene.generate.start_mode`). One problem per scene. Set ``s`` draws scene seeds
+half ready-like, and for ``composed`` a third previous-grasp starts, `gadget_jax.scene.generate.start_mode`). One problem per scene. Set ``s`` draws scene seeds
 ``TEST_SEED_BASE + s.offset, +1, ...`` (training uses seeds below `TEST_SEED_BASE`; offsets are
 1e6 apart so the sets never share a scene) and keeps the first `n` seeds for which
 `sample_problem(robot, scene, scene_seed * 1000, regions)` succeeds (``scene_seed * 1000`` is

@@ -21,7 +21,8 @@ keep-out of `gadget_jax.scene.generate` plus `STRUCTURE_CLEARANCE` and stays ins
 Objects (the task families' upright boxes and cylinders, `generate._standing_objects`) stand on
 every surface; those inside an enclosure are the targets (`GraspTarget`): side grasps along the depth
 axis of shelves and cabinets, top grasps in boxes, through each opening of a cage. Starts, goals and
-``allowed_contacts`` come from `gadget_jax.planning.problems.sample_problem` (`start_mode`: mixed).
+``allowed_contacts`` come from `gadget_jax.planning.problems.sample_problem` (`start_mode`: varied, i.e.
+random, ready-like and previous-grasp starts).
 
 Determinism: ``generate_scene_with_regions("composed", seed)`` draws from the family's own stream
 (family tag 9); `composition` gives the same scene with its pieces and enclosure interiors.

@@ -268,11 +268,13 @@ Target = GoalRegion | GraspTarget
 
 def start_mode(family: str) -> str:
     """How `gadget_jax.planning.problems.sample_problem` draws starts for a family: ``random`` (uniform valid
-    configurations: spheres, bin, shelf) or ``mixed`` (the task families: half random, half ready-like
-    poses near the robot's home configuration, chosen per problem)."""
+    configurations: spheres, bin, shelf), ``mixed`` (the task families: half random, half ready-like
+    poses near the robot's home configuration, chosen per problem) or ``varied`` (the composed family: a
+    third previous-grasp starts, the arm where it grasped another target of the scene, the rest half
+    random, half ready-like; `gadget_jax.planning.problems.PREVIOUS_GRASP_SHARE`)."""
     if family not in _FAMILY_TAGS:
         raise SceneError(f"unknown scene family {family!r}; allowed: {ALL_FAMILIES}")
-    return "mixed" if family in TASK_FAMILIES + COMPOSED_FAMILIES else "random"
+    return "varied" if family in COMPOSED_FAMILIES else "mixed" if family in TASK_FAMILIES else "random"
 
 
 # ---------------------------------------------------------------------------------------------
