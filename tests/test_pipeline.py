@@ -129,3 +129,26 @@ def test_execution_flags_a_path_through_an_obstacle_and_passes_a_free_one(panda)
     hit = execute(execution_model(panda, Scene((Sphere(position=tuple(mid), radius=0.06, name="ball"),))), panda, tr)
     assert hit.contact and hit.contact_obstacles == ("ball",) and hit.max_penetration > 0
     assert 0.0 < hit.first_contact_s < tr.duration
+
+
+def test_execution_does_not_count_allowed_contacts(panda):
+    """The ball on the hand's way is a contact, unless every robot body the ball touches may touch it; an allowed
+    pair naming a body or obstacle the model lacks is refused."""
+    from gadget_jax.sim.execution import allowed_geom_pairs
+
+    q0 = np.asarray(panda.q_home, float)
+    path = _line(q0, q0 + np.array([1.5, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0]))
+    tr = time_parameterise(path, *joint_limits("panda", panda.dof))
+    mid = tcp_pose(panda, path[len(path) // 2])[0]
+    m = execution_model(panda, Scene((Sphere(position=tuple(mid), radius=0.06, name="ball"),)))
+    hit = execute(m, panda, tr)
+    assert hit.contact
+    hand_only = execute(m, panda, tr, allowed_contacts=(("hand", "ball"),))
+    every = tuple((b, "ball") for b in panda.body_names[1:])
+    free = execute(m, panda, tr, allowed_contacts=every)
+    assert not free.contact and free.num_contact_steps == 0
+    assert hand_only.num_contact_steps <= hit.num_contact_steps
+    with pytest.raises(ConfigurationError):
+        allowed_geom_pairs(m, (("hand", "no_such_obstacle"),))
+    with pytest.raises(ConfigurationError):
+        allowed_geom_pairs(m, (("no_such_body", "ball"),))

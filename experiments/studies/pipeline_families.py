@@ -71,22 +71,29 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
                        "carve_states": state_counts(c), "returns": int(c.num_valid), "pixels": int(c.num_rays)}
 
 
-def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) -> dict:
+def plan_on_twin(robot, model, cfg, guide, prob, i: int, args, twin_cfg):
+    """Stages 1-3: (the `GadgetPlan`, record fields)."""
     import jax
 
-    from gadget_jax.check.host import HostChecker
     from gadget_jax.planning.plan import plan
-    from gadget_jax.sim.execution import execute, execution_model
-    from gadget_jax.sim.timing import joint_limits, time_parameterise
 
     full, enc, rec = scan_twin(robot, prob, i, args, twin_cfg)
-    rec = {"family": fam, "index": i, "name": prob.name, **rec}
     qs, qg = np.asarray(prob.q_start, np.float64), np.asarray(prob.q_goal, np.float64)
     t = time.perf_counter()
     res = plan(robot, full, qs, qg, model=model, cfg=cfg, guide=guide, key=jax.random.fold_in(jax.random.key(args.seed), i),
                voxels=enc, recover=True, time_budget=args.time_budget)
     rec.update(plan_s=time.perf_counter() - t, status=res.status.value, source=res.source, planned=res.success,
                plan_timings={k: float(v) for k, v in res.timings.items()})
+    return res, rec
+
+
+def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) -> dict:
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.sim.execution import execute, execution_model
+    from gadget_jax.sim.timing import joint_limits, time_parameterise
+
+    res, rec = plan_on_twin(robot, model, cfg, guide, prob, i, args, twin_cfg)
+    rec = {"family": fam, "index": i, "name": prob.name, **rec}
     if not res.success:
         return rec
     path = np.asarray(res.path, np.float64)

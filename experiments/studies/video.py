@@ -59,6 +59,51 @@ def render_matplotlib(robot, scene, states: np.ndarray, tcp_path: np.ndarray, wi
     return frames
 
 
+def pipeline_video(args, argv) -> int:
+    """`--pipeline FAMILY:INDEX`: the pipeline's query planned on the twin, executed and rendered on the true scene."""
+    import argparse as _argparse
+    import os
+
+    import gadget_jax as gj
+    from experiments.bench.plan import _settings
+    from experiments.studies.pipeline_families import PRESET, plan_on_twin
+    from gadget_jax.perception.occupancy import TwinConfig
+    from gadget_jax.sim.execution import execute, execution_model
+    from gadget_jax.sim.render import frame_states, path_camera, render_frames, tcp_positions, write_gif
+    from gadget_jax.sim.timing import joint_limits, time_parameterise
+
+    fam, _, index = args.pipeline.partition(":")
+    robot, model = gj.load_robot("panda"), gj.load_model()
+    cfg, guide, _ = _settings(model, PRESET)
+    prob = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[int(index)]
+    pargs = _argparse.Namespace(seed=args.seed, no_noise=False, num_points=model.cfg.encoder.num_points, time_budget=20.0)
+    res, rec = plan_on_twin(robot, model, cfg, guide, prob, int(index), pargs, TwinConfig())
+    if not res.success:
+        print(f"error: {fam} {index} was not planned on the twin ({res.status.value}: {res.message})", file=sys.stderr)
+        return 1
+    traj = time_parameterise(res.path, *joint_limits(robot.name, robot.dof))
+    m = execution_model(robot, prob.scene)
+    ex = execute(m, robot, traj, allowed_contacts=prob.allowed_contacts)
+    states = frame_states(ex.t, ex.q, args.fps)
+    hold = int(args.fps * 0.5)
+    states = np.concatenate([states[:1].repeat(hold, 0), states, states[-1:].repeat(hold, 0)])
+    tcp_path = tcp_positions(m, robot, traj.q)
+    frames = render_frames(m, robot, states, path_camera(tcp_path), size=(args.width, args.height), markers=tcp_path)
+    out = args.out if args.out != OUT else OUT.with_name(f"pipeline_{fam}_{index}.gif")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_gif(frames, out, args.fps)
+    info = {"command": "python -m experiments.studies.video " + " ".join(sys.argv[1:] if argv is None else argv),
+            "date": time.strftime("%Y-%m-%d", time.gmtime()), "renderer": f"mujoco ({os.environ.get('MUJOCO_GL', 'default GL')})",
+            "problem": prob.name, "twin": str(TwinConfig()), "twin_voxels": rec["twin_voxels"], "status": res.status.value,
+            "source": res.source, "frames": len(frames), "fps": args.fps, "size": [args.width, args.height],
+            "duration_s": traj.duration, "contact": ex.contact, "final_error_rad": ex.final_error,
+            "tracking_error_max_rad": ex.tracking_error_max, "bytes": out.stat().st_size}
+    out.with_suffix(".json").write_text(json.dumps(info, indent=1))
+    print(f"{out}: {len(frames)} frames, {info['bytes'] / 1e3:.0f} KB; {prob.name} planned on the twin "
+          f"({res.source}), executed {'with' if ex.contact else 'without'} contact on the true scene")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=pathlib.Path, default=OUT, help="GIF path")
@@ -67,8 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fps", type=float, default=12.0)
     ap.add_argument("--width", type=int, default=400)
     ap.add_argument("--height", type=int, default=300)
+    ap.add_argument("--pipeline", default=None, metavar="FAMILY:INDEX",
+                    help="render the scan -> twin -> plan -> execute query of experiments.studies.pipeline_families "
+                         "(test problem INDEX of FAMILY, D435 noise, the twin's defaults) instead of the demo")
     add_sampler_args(ap)
     args = ap.parse_args(argv)
+    if args.pipeline is not None:
+        return pipeline_video(args, argv)
     model = load_model_or_exit(args.checkpoint)
     import os
 
