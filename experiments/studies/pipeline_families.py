@@ -9,7 +9,8 @@ the goal and the allowed contacts as the problem states them):
 
 1. scan: the fixed rig (`perception.cameras.DEFAULT_RIG`: 8 cameras on a 2 m ring 1.4 m up and one 2.6 m
    overhead, 320 x 240) ray casts the TRUE scene (the robot transparent), with the RealSense D435 depth noise
-   (`perception.noise.D435`, key `fold_in(key(--seed), i)`; ``--no-noise``: clean images);
+   (`perception.noise.D435`, key `fold_in(fold_in(key(--seed), 31), i)`; ``--no-noise``: clean images), each image the
+   per-pixel median of ``--frames`` noisy frames (`SCAN_FRAMES` by default, docs/studies.md);
 2. twin: the images carved on the twin's grid and turned into obstacle voxels by `perception.occupancy.TwinConfig`
    (its defaults: the resolution and rule chosen on the validation sets, docs/studies.md; unseen space free unless
    ``--unknown occupied``); where the problem lets the hand touch a grasp target, the target's voxels
@@ -46,6 +47,7 @@ OUT = pathlib.Path("results/studies/pipeline_families")
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
 PRESET = "experiments/presets/cpu_s8_i1.json"
 GOAL_TOL = 0.01  # rad: |q - q_goal| after settling, every joint
+SCAN_FRAMES = 1  # frames a rig camera streams, their per-pixel median the image (noise.median_depth); docs/studies.md
 NOISE_STREAM = 31  # as experiments.studies.pipeline: the scan's noise key is fold_in(fold_in(key(seed), 31), i)
 
 
@@ -61,7 +63,7 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
     t = time.perf_counter()
     m, d = ray_model(robot, prob.scene)
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), NOISE_STREAM), i)
-    depths = render_rig(m, d, DEFAULT_RIG, key, None if args.no_noise else D435)
+    depths = render_rig(m, d, DEFAULT_RIG, key, None if args.no_noise else D435, 1 if args.no_noise else args.frames)
     grid = twin_grid(twin_cfg.voxel_size)
     c = carve(depths, DEFAULT_RIG.cameras, grid)
     occ = twin_occupancy(c, twin_cfg, grid=grid)
@@ -162,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--voxel-size", type=float, default=None, help="the twin's voxel, m (default: TwinConfig's)")
     ap.add_argument("--rule", default=None, choices=("hits", "log_odds"), help="occupancy rule (default: TwinConfig's)")
     ap.add_argument("--min-hits", type=int, default=None, help="returns an obstacle voxel needs (default: TwinConfig's)")
+    ap.add_argument("--frames", type=int, default=SCAN_FRAMES, help="frames a camera, median-filtered (with noise)")
     ap.add_argument("--preset", default=PRESET)
     ap.add_argument("--time-budget", type=float, default=20.0)
     ap.add_argument("--checkpoint", default=None)
@@ -185,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     twin_cfg = dataclasses.replace(TwinConfig(), **{k: v for k, v in given.items() if v is not None})
     config = {"twin": dataclasses.asdict(twin_cfg), "noise": None if args.no_noise else "D435", "seed": args.seed,
               "preset": args.preset, "settings": dataclasses.asdict(settings), "checkpoint": args.checkpoint,
-              "time_budget": args.time_budget, "scan": "DEFAULT_RIG"}
+              "time_budget": args.time_budget, "scan": "DEFAULT_RIG",
+              **({} if args.no_noise or args.frames == 1 else {"frames": args.frames})}
     cid = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
     tag = "clean" if args.no_noise else "noise"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -148,6 +148,36 @@ def table(records: list[dict], noise: bool, rnd: int) -> str:
                       f"configurations a problem.", "", *rows, ""])
 
 
+MAX_FALSE_FREE = 0.001  # the rules' bound on the false free share, every family
+
+
+def choose(records: list[dict], rnd: int) -> str:
+    """The rule of the round (docs/studies.md), applied: the candidates with the false free share (round 1: F; round
+    2: F less the grasp targets) <= `MAX_FALSE_FREE` in every family, the largest minimum over the families of E
+    (start and goal valid), ties within one problem to fewer frames, the coarser voxel, then ``hits``."""
+    key = "false_free" if rnd == 1 else "false_free_less_targets"
+    fams = [f for f in FAMILIES if any(r["family"] == f for r in records)]
+    scored = []
+    for vs, rule, min_hits, frames in ROUNDS[rnd]:
+        e_min, f_max = None, 0.0
+        for fam in fams:
+            cs = [next(c for c in r["candidates"] if (c["voxel_size"], c["rule"], c["min_hits"], c.get("frames", 1))
+                       == (vs, rule, min_hits, frames)) for r in records if r["family"] == fam]
+            e = sum(c["start_valid"] and c["goal_valid"] for c in cs)
+            e_min = e if e_min is None else min(e_min, e)
+            f_max = max(f_max, sum(c[key] for c in cs) / (NUM_RANDOM * len(cs)))
+        scored.append(((vs, rule, min_hits, frames), e_min, f_max))
+    passing = [x for x in scored if x[2] <= MAX_FALSE_FREE + 1e-12]
+    lines = [f"{c}: min E {e}, max F {100 * f:.2f} %{'' if f <= MAX_FALSE_FREE + 1e-12 else ' (fails the F bound)'}"
+             for c, e, f in scored]
+    if not passing:
+        return "\n".join([*lines, "no candidate passes the F bound"])
+    best = max(x[1] for x in passing)
+    tied = [x for x in passing if x[1] >= best - 1]
+    tied.sort(key=lambda x: (x[0][3], -x[0][0], x[0][1] != "hits"))
+    return "\n".join([*lines, f"chosen: {tied[0][0]} (voxel m, rule, min_hits, frames), min E {tied[0][1]}"])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--families", default=",".join(FAMILIES))
@@ -179,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[resolution] {k}/{total} {fam} {i} ({time.perf_counter() - t0:.0f} s)", flush=True)
     records = read_records(rec_file)
     text = table(records, not args.no_noise, args.round)
+    text += "\nThe rule (docs/studies.md), applied:\n\n```\n" + choose(records, args.round) + "\n```\n"
     atomic_write_text(args.out / f"table{tag}.md", text)
     print(text)
     return 0
