@@ -134,6 +134,17 @@ def model_record(study: Study, held: tuple[str, ...]) -> dict[str, Any]:
             "split_rule": "gadget_jax.model.data.leave_out: whole shards by their family array"}
 
 
+def shard_key(path: pathlib.Path) -> str:
+    """What identifies a shard's content for a resumed split: SHA-256 (16 hex) of its family, scene seeds
+    and path array shape (a repacked or regenerated folder under the same file names changes it)."""
+    import hashlib
+
+    with np.load(path, allow_pickle=False) as z:
+        seeds = z["scene_seed"] if "scene_seed" in z.files else np.zeros(0, np.int64)
+        h = hashlib.sha256(f"{shard_family(path)}|{z['paths'].shape}|".encode() + np.asarray(seeds, np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
 def prepare_model(out: pathlib.Path, study: Study, held: tuple[str, ...],
                   pool: tuple[pathlib.Path, ...] | None = None) -> tuple[pathlib.Path, FamilySplit]:
     """The model's folder with its ``model.json`` and ``split.json`` (written on the first run, checked after).
@@ -161,9 +172,12 @@ def prepare_model(out: pathlib.Path, study: Study, held: tuple[str, ...],
         split = FamilySplit(held_out=tuple(s["held_out"]), train=tuple(map(pathlib.Path, s["train"])),
                             excluded=tuple(map(pathlib.Path, s["excluded"])),
                             families=tuple((f, v["shards"]) for f, v in s["families"].items()))
-        for f in split.train:
+        for f, key in zip(split.train, s["shard_keys"], strict=True):
             if not f.is_file():
                 raise DatasetError(f"{sfile}: training shard {f} is missing (the split is fixed at the first run)")
+            if shard_key(f) != key:
+                raise DatasetError(f"{sfile}: training shard {f} holds other scenes than at the first run "
+                                   f"(another data folder or pack under the same name); use the same data or another --out")
     else:
         split = (leave_out(list(study.data), held, study.shards_per_family) if pool is None
                  else leave_out(list(pool), held))
@@ -173,6 +187,7 @@ def prepare_model(out: pathlib.Path, study: Study, held: tuple[str, ...],
                 trajectories[shard_family(f)] = trajectories.get(shard_family(f), 0) + int(z["scene_index"].shape[0])
         atomic_write_text(sfile, json.dumps({
             "held_out": list(held), "train": [str(f) for f in split.train], "excluded": [str(f) for f in split.excluded],
+            "shard_keys": [shard_key(f) for f in split.train],
             "families": {f: {"shards": n, "trajectories": trajectories[f]} for f, n in split.families},
             "trajectories": sum(trajectories.values())}, indent=1))
     if not mfile.exists():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 
 import numpy as np
 import pytest
@@ -91,19 +92,27 @@ def test_shard_without_family_is_spheres(tmp_path):
 
 
 def test_model_folders_split_from_the_all_pool_and_refuse_another_definition(mixed, tmp_path):
-    study = generalize.Study(data=(str(mixed),), robot="panda", preset="tiny", mode="scratch", init_from=None,
+    data = shutil.copytree(mixed, tmp_path / "data")  # a copy: one of its shards is replaced below
+    out = tmp_path / "out"
+    study = generalize.Study(data=(str(data),), robot="panda", preset="tiny", mode="scratch", init_from=None,
                              shards_per_family=None, train_overrides=(("num_steps", 4),))
-    _, all_split = generalize.prepare_model(tmp_path, study, ())
-    mdir, split = generalize.prepare_model(tmp_path, study, ("cage",), pool=all_split.train)
+    _, all_split = generalize.prepare_model(out, study, ())
+    mdir, split = generalize.prepare_model(out, study, ("cage",), pool=all_split.train)
     rec = json.loads((mdir / "split.json").read_text())
     assert mdir.name == "without_cage" and rec["held_out"] == ["cage"]
     assert set(rec["families"]) == {"bin", "tabletop"} and rec["trajectories"] == 2 * 2 * SCENES * 2
     assert all(shard_family(f) != "cage" for f in map(pathlib.Path, rec["train"]))
-    again = generalize.prepare_model(tmp_path, study, ("cage",), pool=all_split.train)[1]  # resumed: the same split
+    again = generalize.prepare_model(out, study, ("cage",), pool=all_split.train)[1]  # resumed: the same split
     assert again.train == split.train
+    victim = pathlib.Path(rec["train"][0])  # another shard under the same name: the recorded split refuses it
+    with np.load(victim) as z:
+        a = {k: z[k] for k in z.files}
+    np.savez(victim, **{**a, "scene_seed": a["scene_seed"] + 100})
+    with pytest.raises(DatasetError, match="other scenes"):
+        generalize.prepare_model(out, study, ("cage",), pool=all_split.train)
     other = generalize.Study(**{**study.__dict__, "train_overrides": (("num_steps", 8),)})
     with pytest.raises(ConfigurationError, match="defined otherwise"):
-        generalize.prepare_model(tmp_path, other, ("cage",), pool=all_split.train)
+        generalize.prepare_model(out, other, ("cage",), pool=all_split.train)
 
 
 def test_parse_holdouts():
