@@ -44,16 +44,15 @@ def test_rules_and_unseen_space():
     hits[0], free[0] = 1, 2  # 0.847 - 0.811 > 0: kept by log_odds
     hits[1], free[1] = 1, 3  # 0.847 - 1.216 < 0: dropped
     hits[2] = 2
-    # voxel 3 unknown (inside the box from 0 to 2... 4), voxel 4 free
-    hits[4], free[4] = 0, 1
+    free[4] = 1  # voxel 3 unknown, voxel 4 free
     c = _carve(hits, free)
-    assert twin_occupancy(c, TwinConfig(rule="hits"))[:, 0, 0].tolist() == [True, True, True, False, False]
-    assert twin_occupancy(c, TwinConfig(rule="log_odds"))[:, 0, 0].tolist() == [True, False, True, False, False]
+    assert twin_occupancy(c, TwinConfig(rule="hits", min_hits=1))[:, 0, 0].tolist() == [True, True, True, False, False]
+    assert twin_occupancy(c, TwinConfig(rule="log_odds", min_hits=1))[:, 0, 0].tolist() == [True, False, True, False, False]
     assert twin_occupancy(c, TwinConfig(min_hits=2))[:, 0, 0].tolist() == [False, False, True, False, False]
     hits[4], free[4] = 1, 0  # the bounding box now spans 0..4 and holds the unknown voxel 3
     c = _carve(hits, free)
     grid = twin_grid(0.015)
-    occ = twin_occupancy(c, TwinConfig(unknown="occupied"), grid=grid)
+    occ = twin_occupancy(c, TwinConfig(unknown="occupied", min_hits=1), grid=grid)
     assert occ[:, 0, 0].tolist() == [True, True, True, True, True]
     with pytest.raises(ConfigurationError):
         twin_occupancy(c, TwinConfig(unknown="occupied"))  # needs the grid
@@ -116,7 +115,8 @@ def _open(occ, grid, region) -> bool:
 
 def test_shelf_twin_at_the_chosen_resolution_keeps_every_compartment_opening(panda):
     """Every compartment's interior 3 cm from its true walls (the generator's geometry) is free in the twin the rig's
-    clean images give at `TWIN_VOXEL_SIZE`; the 3 cm twin of the same images closes some (what the test tells)."""
+    clean images give at `TWIN_VOXEL_SIZE` (the default rule); the 3 cm twin of the same images closes some (what the
+    test tells)."""
     occ, grid, regions = _shelf_twin(panda, TWIN_VOXEL_SIZE)
     assert len(regions) >= 3 and occ.sum() > 1000
     assert all(_open(occ, grid, r) for r in regions)

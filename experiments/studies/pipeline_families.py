@@ -114,6 +114,24 @@ def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) 
     return rec
 
 
+WARM_CAPACITIES = tuple(1 << k for k in range(10, 17))  # the twins' padded voxel counts (sensed.capacity), 1,024-65,536
+
+
+def warm(robot, model, cfg, guide, voxel_size: float, num_points: int) -> None:
+    """Plan once in empty twins of the twin's voxel size at each of `WARM_CAPACITIES`, so that no query's time
+    budget is spent compiling (the sampler, the checks and the certificate compile per voxel size and count)."""
+    import gadget_jax as gj
+    from gadget_jax.perception.voxels import VoxelSet
+
+    q0 = np.asarray(robot.q_home, np.float64)
+    lim = np.asarray(robot.q_limits, np.float64)
+    q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
+    enc = VoxelSet.empty(num_points, voxel_size)
+    for n in WARM_CAPACITIES:
+        gj.plan(robot, VoxelSet.empty(n, voxel_size), q0, q1, model=model, cfg=cfg, guide=guide, voxels=enc,
+                time_budget=600.0)
+
+
 def summarise(records: list[dict]) -> dict[str, dict]:
     out = {}
     for fam in FAMILIES:
@@ -200,12 +218,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     have = {(r["family"], r["index"]) for r in done}
     t0 = time.perf_counter()
-    gj.warmup(robot, model, cfg=cfg, voxel_input=True)
+    warm(robot, model, cfg, guide, twin_cfg.voxel_size, args.num_points)
     print(f"[pipeline_families] config {cid} ({tag}); warmup {time.perf_counter() - t0:.0f} s", flush=True)
-    total, k = len(fams) * args.n, 0
-    for fam in fams:
-        probs = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[: args.n]
-        for i, prob in enumerate(probs):
+    problems = {fam: gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[: args.n] for fam in fams}
+    total, k = sum(len(p) for p in problems.values()), 0
+    for i in range(args.n):  # problem i of every family, then i + 1: a run cut short has every family at ~one n
+        for fam in fams:
+            if i >= len(problems[fam]):
+                continue
+            prob = problems[fam][i]
             k += 1
             if (fam, i) in have:
                 continue

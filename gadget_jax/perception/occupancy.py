@@ -6,9 +6,10 @@ inside an obstacle, in a shadow, out of every camera's view, or where the rays r
 the set of obstacle voxels `twin_occupancy` picks from it, by `TwinConfig`:
 
 * ``voxel_size``: the twin's grid (`twin_grid`: the bounds of `DEFAULT_GRID`, rounded out to a whole number of
-  voxels). Default `TWIN_VOXEL_SIZE` = 1.5 cm, chosen on the validation sets by the rule in docs/studies.md
-  ("A twin fine enough for shelves"); the 3 cm grid the encoder was trained on inflates every obstacle by up to a
-  voxel per face, which closes shelf compartments.
+  voxels). Default `TWIN_VOXEL_SIZE` = 2 cm with rule ``"hits"`` and ``min_hits`` 2 (`TWIN_MIN_HITS`), chosen on
+  the validation sets by the rule in docs/studies.md ("A twin fine enough for shelves", round 2: the rig's images
+  with the D435 noise); the 3 cm grid the encoder was trained on inflates every obstacle by up to a voxel per face,
+  which closes shelf compartments.
 * ``rule``: which carved voxels are obstacles.
   ``"hits"``: every voxel holding >= ``min_hits`` returns (occupied wins over free: a hit lies on a surface).
   ``"log_odds"``: OctoMap's sensor model (Hornung et al. 2013, "OctoMap: an efficient probabilistic 3D
@@ -49,7 +50,8 @@ from gadget_jax.perception.voxels import (
 )
 from gadget_jax.scene.primitives import Scene
 
-TWIN_VOXEL_SIZE = 0.015  # m: the twin's default resolution (module docstring)
+TWIN_VOXEL_SIZE = 0.02  # m: the twin's default resolution (module docstring)
+TWIN_MIN_HITS = 2  # returns a default twin voxel needs (module docstring)
 RULES = ("hits", "log_odds")
 UNKNOWN_POLICIES = ("free", "occupied")
 P_HIT, P_MISS = 0.7, 0.4  # OctoMap's default sensor model (module docstring)
@@ -73,7 +75,7 @@ class TwinConfig:
     voxel_size: float = TWIN_VOXEL_SIZE
     rule: str = "hits"
     unknown: str = "free"
-    min_hits: int = 1
+    min_hits: int = TWIN_MIN_HITS
 
     def __post_init__(self):
         if not (isinstance(self.voxel_size, int | float) and math.isfinite(self.voxel_size)
@@ -188,5 +190,5 @@ def dilate(occ: np.ndarray, steps: int = 1) -> np.ndarray:
     return out
 
 
-__all__ = ["P_HIT", "P_MISS", "RULES", "TARGET_MARGIN", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig", "dilate",
+__all__ = ["P_HIT", "P_MISS", "RULES", "TARGET_MARGIN", "TWIN_MIN_HITS", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig", "dilate",
            "state_counts", "target_voxels", "twin_grid", "twin_occupancy", "twin_voxel_sets"]
