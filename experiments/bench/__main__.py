@@ -8,6 +8,7 @@ Sections (each a function returning a dict; medians over repeats, after a compil
   check       `check_paths` for 30 paths x 64 waypoints at 0.01 rad (and MJX collision with --mjx)
   host        `HostChecker` (compiled) beside `NumpyHostChecker`: states/s, ms per 0.3 rad motion, per family
   perception  carving / analytic voxelisation per scene (experiments.bench.perception)
+  field       the voxel check with and without its distance field, one problem a family (experiments.bench.voxel_field)
   train       training steps/s (experiments.bench.train)
   sampler     GADGET end-to-end latency beside RRTConnect (experiments.bench.sampler, when present)
 The device (CPU model or GPU name) is recorded with every result.
@@ -30,7 +31,7 @@ import numpy as np
 
 from experiments.machine import cpu_description
 
-SECTIONS = ("fk", "check", "host", "perception", "train", "sampler")
+SECTIONS = ("fk", "check", "host", "perception", "field", "train", "sampler")
 
 
 def device_name() -> str:
@@ -247,6 +248,10 @@ def run(sections: tuple[str, ...], mjx: bool) -> dict:
             results[s] = bench_host()
         elif s == "perception":
             results[s] = _optional("experiments.bench.perception", "bench_perception")()
+        elif s == "field":
+            from experiments.bench.voxel_field import bench_voxel_field
+
+            results[s] = bench_voxel_field(num_problems=1)["summary"]
         elif s == "train":
             results[s] = _optional("experiments.bench.train", "bench_train")()
         elif s == "sampler":

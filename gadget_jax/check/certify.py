@@ -42,7 +42,8 @@ from gadget_jax.check.device import (
     self_distances,
     sphere_scene_distances,
 )
-from gadget_jax.check.voxels import sphere_voxel_distances
+from gadget_jax.check.field import VoxelField, cached_field
+from gadget_jax.check.voxels import sphere_voxel_distances, voxel_sphere_vectors
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, fk_spheres, validate_configs
@@ -145,6 +146,15 @@ def state_vectors(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowM
     return d_obs, self_distances(robot, c)
 
 
+def states_vectors(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, qs: jax.Array,
+                   field: VoxelField | None = None) -> tuple[jax.Array, jax.Array]:
+    """`state_vectors` of (K, dof) states ((K, S), (K, P)); voxels with their `field` go through
+    `voxel_sphere_vectors` (the same values below `FIELD_EXACT_BELOW`, lower bounds of at least it above)."""
+    if field is not None and isinstance(obstacles, VoxelSet):
+        return voxel_sphere_vectors(robot, obstacles, field, qs)
+    return jax.vmap(lambda q: state_vectors(robot, obstacles, allow, q))(qs)
+
+
 def interval_bounds(levers: Levers, qa, qb, oa, ob, pa, pb):
     """(all pairs, obstacles only) lower bounds of intervals qa -> qb (I, dof) given the state vectors at
     their ends (oa, ob (I, S); pa, pb (I, P)); traced or numpy."""
@@ -156,13 +166,15 @@ def interval_bounds(levers: Levers, qa, qb, oa, ob, pa, pb):
 
 
 @jax.jit
-def _vectors_jit(robot: Robot, obstacles, allow, qs: jax.Array):
-    return jax.vmap(lambda q: state_vectors(robot, obstacles, allow, q))(qs)
+def _vectors_jit(robot: Robot, obstacles, allow, qs: jax.Array, field: VoxelField | None = None):
+    return states_vectors(robot, obstacles, allow, qs, field)
 
 
-def _vectors(robot: Robot, obstacles, allow, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`state_vectors` of (K, dof) states, in calls of the `CERT_CALLS` sizes (numpy)."""
-    return eval_states(lambda qs: _vectors_jit(robot, obstacles, allow, qs), np.asarray(states, np.float32), CERT_CALLS)
+def _vectors(robot: Robot, obstacles, allow, states: np.ndarray, field: VoxelField | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """`states_vectors` of (K, dof) states, in calls of the `CERT_CALLS` sizes (numpy)."""
+    return eval_states(lambda qs: _vectors_jit(robot, obstacles, allow, qs, field), np.asarray(states, np.float32),
+                       CERT_CALLS)
 
 
 @struct.dataclass
@@ -216,19 +228,20 @@ def certify_path(robot: Robot, obstacles: Scene | SceneArrays | VoxelSet, path, 
     if isinstance(obstacles, VoxelSet):
         if allowed_contacts:
             raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-        arrays, allow = obstacles, None
+        arrays, allow, field = obstacles, None, cached_field(obstacles)
     else:
+        field = None
         arrays, allow = scene_check_inputs(robot, obstacles, allowed_contacts)
         arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
     lev = jax.tree.map(np.asarray, robot_levers(robot) if levers is None else levers)
     lim = np.asarray(robot.q_limits)
     inside = bool(np.all((p >= lim[:, 0] - 1e-6) & (p <= lim[:, 1] + 1e-6)))
     qs = path_states(p, resolution)
-    o, pp = _vectors(robot, arrays, allow, qs)
-    return _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth)
+    o, pp = _vectors(robot, arrays, allow, qs, field)
+    return _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth, field)
 
 
-def _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth) -> Certificate:
+def _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth, field=None) -> Certificate:
     """Halve the intervals whose bound fails, level by level (`certify_path`)."""
     state_min = np.minimum(o.min(axis=1, initial=np.inf), pp.min(axis=1, initial=np.inf))
     n_states, worst, worst_scene = len(qs), np.inf, np.inf
@@ -254,7 +267,7 @@ def _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth) -> Certific
             return Certificate(certified=False, clearance=float(lb[keep].min()), scene_clearance=float(lb_o[keep].min()),
                                num_states=n_states, depth=depth - 1)
         mid = (0.5 * (a.astype(np.float64) + b)).astype(np.float32)
-        om, pm = _vectors(robot, arrays, allow, mid)
+        om, pm = _vectors(robot, arrays, allow, mid, field)
         n_states += len(mid)
         m_min = np.minimum(om.min(axis=1, initial=np.inf), pm.min(axis=1, initial=np.inf))
         if m_min.min() <= CERT_EPS:  # a state between two checked ones is (nearly) in contact: not certifiable
@@ -286,6 +299,16 @@ class DeviceCertificate:
     num_failing: jax.Array
 
 
+def _chunked_vectors(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`voxel_sphere_vectors` of (K, dof) states, `CERT_CHUNK` at a time (the last chunk padded)."""
+    K, dof = qs.shape
+    C = min(CERT_CHUNK, K)
+    n = -(-K // C)
+    q = jnp.concatenate([qs, jnp.broadcast_to(qs[:1], (n * C - K, dof))]).reshape(n, C, dof)
+    o, p = jax.lax.map(lambda x: voxel_sphere_vectors(robot, voxels, field, x), q)
+    return o.reshape(n * C, -1)[:K], p.reshape(n * C, -1)[:K]
+
+
 def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = MAX_SUBSTEPS
                    ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """`path_states` of a (T, dof) path in a fixed budget of (T - 1) max_substeps + 1 slots (traced).
@@ -310,13 +333,17 @@ def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = M
 
 
 def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, levers: Levers,
-                   path: jax.Array, resolution: jax.Array) -> DeviceCertificate:
+                   path: jax.Array, resolution: jax.Array, field: VoxelField | None = None) -> DeviceCertificate:
     """The certificate of one (T, dof) path on the device (traced): the base-level bounds of its ordered
-    states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts."""
+    states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts. Voxels with
+    their `field` read it (`states_vectors`)."""
     states, used, over = ordered_states(path, resolution)
     K, dof = states.shape
-    vec = lambda qs: jax.lax.map(lambda q: state_vectors(robot, obstacles, allow, q), qs,  # noqa: E731
-                                 batch_size=CERT_CHUNK)
+    if field is not None and isinstance(obstacles, VoxelSet):
+        vec = lambda qs: _chunked_vectors(robot, obstacles, field, qs)  # noqa: E731
+    else:
+        vec = lambda qs: jax.lax.map(lambda q: state_vectors(robot, obstacles, allow, q), qs,  # noqa: E731
+                                     batch_size=CERT_CHUNK)
     o, p = vec(states)
     lb, lb_o = interval_bounds(levers, states[:-1], states[1:], o[:-1], o[1:], p[:-1], p[1:])
     live = jnp.arange(K - 1) < used - 1

@@ -32,7 +32,8 @@ from gadget_jax.check.device import (
     segment_states,
     state_mins,
 )
-from gadget_jax.check.voxels import _voxel_state, _voxel_states, check_paths_voxels
+from gadget_jax.check.field import VoxelField, cached_field
+from gadget_jax.check.voxels import _voxel_state, _voxel_states, check_paths_voxels, voxel_state_mins
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
@@ -55,13 +56,13 @@ DEVICE_CHECK_CHUNK = 4096  # states per lax.map slice of `check_samples_device` 
 
 @functools.partial(jax.jit, static_argnames=("voxel_check",))
 def _check_samples_device(robot: Robot, arrays: SceneArrays | VoxelSet, allow, paths: jax.Array,
-                          resolution: jax.Array, voxel_check: bool) -> CheckResult:
+                          resolution: jax.Array, voxel_check: bool, field: VoxelField | None = None) -> CheckResult:
     """Jitted core of `check_samples_device`: the waypoints and every `segment_states` state of all B
     paths in one call, each path with the whole budget of (T - 1) (MAX_SUBSTEPS - 1) slots, i.e.
     `check_samples_packed` with a buffer no path within the budget can overflow."""
     T = paths.shape[1]
     return check_samples_packed(robot, arrays, allow, paths, resolution, voxel_check=voxel_check,
-                                per_path=(T - 1) * (MAX_SUBSTEPS - 1))
+                                per_path=(T - 1) * (MAX_SUBSTEPS - 1), field=field)
 
 
 PACKED_STATES_PER_PATH = 1024  # interior states per sample in the packed device check (B x this in all)
@@ -69,11 +70,14 @@ PACKED_STATES_PER_PATH = 1024  # interior states per sample in the packed device
 
 @functools.partial(jax.jit, static_argnames=("voxel_check", "per_path"))
 def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, paths: jax.Array, resolution: jax.Array,
-                         voxel_check: bool, per_path: int = PACKED_STATES_PER_PATH) -> CheckResult:
+                         voxel_check: bool, per_path: int = PACKED_STATES_PER_PATH,
+                         field: VoxelField | None = None) -> CheckResult:
     """`_check_samples_device` with every sample's interior states packed into one buffer of B x `per_path`
     slots (instead of (T - 1)(MAX_SUBSTEPS - 1) slots a path, mostly padding): the same states and verdicts
     while they fit; a sample whose states fall past the buffer's end (the samples together need more than
-    B x `per_path` states) is not verified (invalid), as is one over the per-path budget of `segment_states`."""
+    B x `per_path` states) is not verified (invalid), as is one over the per-path budget of `segment_states`.
+    With voxels and their `field` (`check.field.voxel_field`), the states go through `voxel_state_mins`
+    `DEVICE_CHECK_CHUNK` at a time (the same verdicts, and the same distances below `FIELD_EXACT_BELOW`)."""
     B, T, dof = paths.shape
     if voxel_check:
         state_fn = lambda q: _voxel_state(robot, arrays, q)  # noqa: E731
@@ -92,7 +96,10 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     u = ((j - (ends[seg] - counts[seg]) + 1) / n[seg]).astype(paths.dtype)
     states = paths[:, :-1].reshape(-1, dof)[seg] + u[:, None] * d.reshape(-1, dof)[seg]
     qs = jnp.concatenate([paths.reshape(B * T, dof), states])
-    d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
+    if voxel_check and field is not None:
+        d_all, d_scene = _field_state_chunks(robot, arrays, field, qs)
+    else:
+        d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
     w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
     s_all = jnp.where(used, d_all[B * T:], jnp.inf)
     s_scene = jnp.where(used, d_scene[B * T:], jnp.inf)
@@ -108,6 +115,16 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(segc, axis=1) & ~over & fits
     return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=segc, within_limits=inside,
                        min_distance=dmin, min_scene_distance=dsc, num_substeps=1)
+
+
+def _field_state_chunks(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`voxel_state_mins` of (K, dof) states, `DEVICE_CHECK_CHUNK` at a time (the last chunk padded)."""
+    K, dof = qs.shape
+    C = min(DEVICE_CHECK_CHUNK, K)
+    n = -(-K // C)
+    q = jnp.concatenate([qs, jnp.broadcast_to(qs[:1], (n * C - K, dof))]).reshape(n, C, dof)
+    d_all, d_scene = jax.lax.map(lambda x: voxel_state_mins(robot, voxels, field, x), q)
+    return d_all.reshape(-1)[:K], d_scene.reshape(-1)[:K]
 
 
 def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
@@ -132,7 +149,8 @@ def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | S
         return _check_samples_device(robot, arrays, allow, p, jnp.float32(resolution), voxel_check=False)
     if allowed_contacts:
         raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-    return _check_samples_device(robot, voxels, None, p, jnp.float32(resolution), voxel_check=True)
+    return _check_samples_device(robot, voxels, None, p, jnp.float32(resolution), voxel_check=True,
+                                 field=cached_field(voxels))
 
 
 def check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,
@@ -174,8 +192,9 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
     else:
         if allowed_contacts:
             raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-        run = lambda x, n: check_paths_voxels(robot, voxels, jnp.asarray(x), n)  # noqa: E731
-        states_fn = lambda qs: _voxel_states(robot, voxels, qs)  # noqa: E731
+        field = cached_field(voxels)
+        run = lambda x, n: check_paths_voxels(robot, voxels, jnp.asarray(x), n, field)  # noqa: E731
+        states_fn = lambda qs: _voxel_states(robot, voxels, qs, field)  # noqa: E731
     res = jax.tree.map(np.array, run(p, 1))  # pass 1: waypoints (segments only at their ends)
     keep = np.flatnonzero(res.valid)
     groups = [keep]

@@ -15,6 +15,7 @@ from gadget_jax.check.device import (
     interpolate_path,
     self_distances,
 )
+from gadget_jax.check.field import FIELD_EXACT_BELOW, VoxelField, field_bounds
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, fk_spheres
 
@@ -29,10 +30,14 @@ def _voxel_state(robot: Robot, voxels: VoxelSet, q: jax.Array) -> tuple[jax.Arra
     return (jnp.minimum(d_scene, jnp.min(d_self)) if d_self.shape[0] else d_scene), d_scene
 
 
-def _voxel_check_one(robot: Robot, voxels: VoxelSet, x: jax.Array, num_substeps: int):
+def _voxel_check_one(robot: Robot, voxels: VoxelSet, x: jax.Array, num_substeps: int,
+                     field: VoxelField | None = None):
     dense = interpolate_path(x, num_substeps)  # (M, dof)
-    d_all, d_scene = jax.lax.map(lambda q: _voxel_state(robot, voxels, q), dense,  # (M,) each
-                                  batch_size=voxel_state_batch())
+    if field is not None:
+        d_all, d_scene = voxel_state_mins(robot, voxels, field, dense)
+    else:
+        d_all, d_scene = jax.lax.map(lambda q: _voxel_state(robot, voxels, q), dense,  # (M,) each
+                                     batch_size=voxel_state_batch())
     coll = d_all < 0.0
     wp = coll[::num_substeps]
     seg = jnp.any(coll[:-1].reshape(x.shape[0] - 1, num_substeps), axis=1) | coll[num_substeps::num_substeps]
@@ -42,13 +47,79 @@ def _voxel_check_one(robot: Robot, voxels: VoxelSet, x: jax.Array, num_substeps:
 
 
 @jax.jit
-def _voxel_states(robot: Robot, voxels: VoxelSet, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`_voxel_state` for (K, dof) states, `voxel_state_batch` at a time (bounds the K x S x N pair memory)."""
+def _voxel_states(robot: Robot, voxels: VoxelSet, qs: jax.Array, field: VoxelField | None = None
+                  ) -> tuple[jax.Array, jax.Array]:
+    """`_voxel_state` for (K, dof) states: with a `field`, `voxel_state_mins` (the same values below
+    `FIELD_EXACT_BELOW`); without, the dense pass, `voxel_state_batch` states at a time (bounds the K x S x N
+    pair memory)."""
+    if field is not None:
+        return voxel_state_mins(robot, voxels, field, qs)
     return jax.lax.map(lambda q: _voxel_state(robot, voxels, q), qs, batch_size=voxel_state_batch())
 
 
+def voxel_state_mins(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(smallest signed distance over cubes and self pairs, over cubes only) at (K, dof) states, m: `_voxel_state`'s
+    values wherever the clearance to the cubes is below `FIELD_EXACT_BELOW`, and a lower bound of at least that
+    where it is not (so every verdict and every clearance under 10 cm is the dense pass's).
+
+    The field bounds each sphere's clearance (`check.field.field_bounds`); a sphere goes to the exact pass only if
+    its lower bound is below both `FIELD_EXACT_BELOW` and the state's smallest upper bound, i.e. only if it can be
+    the state's closest sphere. The flagged (state, sphere) rows of the whole batch are packed and run through
+    `sphere_voxel_distances` `_exact_rows(N)` at a time, as many passes as there are rows.
+    """
+    c = jax.vmap(lambda q: fk_spheres(robot, q))(qs)  # (K, S, 3)
+    r = robot.sphere_radius
+    lo, hi = field_bounds(field, c)
+    lo, hi = lo - r, hi - r
+    best = jnp.min(hi, axis=1, keepdims=True)
+    d_scene = jnp.min(_exact_where(voxels, c, r, (lo <= best) & (lo < FIELD_EXACT_BELOW), lo), axis=1)
+    d_self = jax.vmap(lambda x: self_distances(robot, x))(c)  # (K, P)
+    d_all = jnp.minimum(d_scene, jnp.min(d_self, axis=1)) if d_self.shape[1] else d_scene
+    return d_all, d_scene
+
+
+def voxel_sphere_vectors(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(per-sphere cube distance (K, S), per-self-pair distance (K, P)) at (K, dof) states, m: the dense
+    `sphere_voxel_distances` wherever a sphere's clearance is below `FIELD_EXACT_BELOW`, the field's lower bound
+    (at least that) where it is not. What the certificate and the shortcut read (a lower bound keeps their
+    interval bounds sound)."""
+    c = jax.vmap(lambda q: fk_spheres(robot, q))(qs)
+    r = robot.sphere_radius
+    lo = field_bounds(field, c)[0] - r
+    d_obs = _exact_where(voxels, c, r, lo < FIELD_EXACT_BELOW, lo)
+    return d_obs, jax.vmap(lambda x: self_distances(robot, x))(c)
+
+
+def _exact_where(voxels: VoxelSet, c: jax.Array, r: jax.Array, flag: jax.Array, other: jax.Array) -> jax.Array:
+    """(K, S): `sphere_voxel_distances` of the sphere centres c (K, S, 3) with radii r (S,) where `flag`, `other`
+    elsewhere. The flagged rows of the whole batch are packed and run `_exact_rows(N)` at a time, as many
+    passes as there are flagged rows."""
+    K, S = flag.shape
+    flag = flag.reshape(-1)
+    flat_c, flat_r = c.reshape(K * S, 3), jnp.broadcast_to(r, (K, S)).reshape(-1)
+    C = _exact_rows(voxels.points.shape[0])
+    count = jnp.sum(flag)
+    n_pad = -(-(K * S) // C) * C
+    idx = jnp.pad(jnp.nonzero(flag, size=K * S, fill_value=0)[0], (0, n_pad - K * S))
+
+    def chunk(i, d):
+        rows = jax.lax.dynamic_slice(idx, (i * C,), (C,))
+        ok = i * C + jnp.arange(C) < count
+        exact = sphere_voxel_distances(flat_c[rows], flat_r[rows], voxels)
+        return d.at[rows].min(jnp.where(ok, exact, jnp.inf))
+
+    d0 = jnp.where(flag, jnp.inf, other.reshape(-1))
+    return jax.lax.fori_loop(0, (count + C - 1) // C, chunk, d0).reshape(K, S)
+
+
+def _exact_rows(n_voxels: int) -> int:
+    """Sphere rows per pass of the exact pass behind the field: about 2^18 (row, cube) pairs, 16 to 512 rows."""
+    return int(min(512, max(16, 1 << max(0, (2 ** 18 // max(n_voxels, 1)).bit_length() - 1))))
+
+
 @functools.partial(jax.jit, static_argnames=("num_substeps",))
-def check_paths_voxels(robot: Robot, voxels: VoxelSet, paths: jax.Array, num_substeps: int) -> CheckResult:
+def check_paths_voxels(robot: Robot, voxels: VoxelSet, paths: jax.Array, num_substeps: int,
+                       field: VoxelField | None = None) -> CheckResult:
     """`check_paths` semantics against occupied voxel cubes instead of scene primitives.
 
     Exact sphere-vs-cube distances (`guidance.sphere_voxel_distances`) plus the robot's self pairs,
@@ -58,11 +129,14 @@ def check_paths_voxels(robot: Robot, voxels: VoxelSet, paths: jax.Array, num_sub
     Args:
         robot: the arm; voxels: the obstacles; paths: (B, T, dof) rad, T >= 2.
         num_substeps: states checked per segment (static).
+        field: None, or the voxels' `check.field.voxel_field`: the states go through `voxel_state_mins` (the
+            same verdicts; the same distances below `FIELD_EXACT_BELOW`, lower bounds of at least it above).
 
     Returns:
         `CheckResult` (JAX arrays).
     """
-    wp, seg, inside, dmin, dscene = jax.lax.map(lambda x: _voxel_check_one(robot, voxels, x, num_substeps), paths)
+    wp, seg, inside, dmin, dscene = jax.lax.map(lambda x: _voxel_check_one(robot, voxels, x, num_substeps, field),
+                                                paths)
     valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(seg, axis=1)
     return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=seg, within_limits=inside,
                        min_distance=dmin, min_scene_distance=dscene, num_substeps=num_substeps)

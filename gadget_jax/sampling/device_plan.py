@@ -22,6 +22,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gadget_jax.check.certify import DeviceCertificate, Levers, certify_device, robot_levers
 from gadget_jax.check.device import AllowMask, CheckResult, allow_mask
+from gadget_jax.check.field import VoxelField, voxel_field
 from gadget_jax.check.samples import check_samples_packed
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
@@ -109,12 +110,15 @@ REPAIR_DILATE = 3  # waypoints freed on each side of a colliding segment
 class DeviceScene:
     """A scene prepared once for device queries: what the encoder and the CBF see (`voxels`), what the
     checks and the certificate see (`obstacles`: `SceneArrays` without their static ids, or the voxel
-    cubes), the allow mask (None for voxels) and the robot's rate bounds (`Levers`)."""
+    cubes), the allow mask (None for voxels), the robot's rate bounds (`Levers`) and, for voxel cubes on one
+    lattice, their distance field (`check.field.voxel_field`: the sample check runs the exact pass only for
+    the spheres that can decide a state; None otherwise)."""
 
     voxels: VoxelSet
     obstacles: SceneArrays | VoxelSet
     allow: AllowMask | None
     levers: Levers
+    field: VoxelField | None = None
 
 
 def device_scene(robot: Robot, obstacles: Scene | VoxelSet, voxels: VoxelSet,
@@ -124,7 +128,9 @@ def device_scene(robot: Robot, obstacles: Scene | VoxelSet, voxels: VoxelSet,
     if isinstance(obstacles, VoxelSet):
         if allowed_contacts:
             raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-        return DeviceScene(voxels=voxels, obstacles=obstacles, allow=None, levers=_levers(robot))
+        field = voxel_field(obstacles)
+        voxels, obstacles, field = jax.device_put((voxels, obstacles, field))
+        return DeviceScene(voxels=voxels, obstacles=obstacles, allow=None, levers=_levers(robot), field=field)
     arrays = scene_arrays(obstacles, host=True)  # STANDARD_CAPACITY slots, or a larger power of two
     allow = allow_mask(robot, obstacles, arrays, allowed_contacts, host=True)
     arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
@@ -169,7 +175,7 @@ class DevicePlan:
 
 def _check_and_choose(robot: Robot, scene: DeviceScene, paths: jax.Array, resolution: jax.Array) -> SampleChoice:
     chk = check_samples_packed(robot, scene.obstacles, scene.allow, paths, resolution,
-                               voxel_check=isinstance(scene.obstacles, VoxelSet))
+                               voxel_check=isinstance(scene.obstacles, VoxelSet), field=scene.field)
     return _choose(paths, chk)
 
 
@@ -202,10 +208,11 @@ def _repair(params, robot: Robot, scene: DeviceScene, first: SampleChoice, q_sta
 def _finish(robot: Robot, scene: DeviceScene, res: SampleChoice, key, resolution):
     """Shortcut the chosen sample and certify it; the sample as it is when the shortcut one is not certified."""
     x = res.path
-    xs = shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution)
-    cs = certify_device(robot, scene.obstacles, scene.allow, scene.levers, xs, resolution)
+    xs = shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution, field=scene.field)
+    cs = certify_device(robot, scene.obstacles, scene.allow, scene.levers, xs, resolution, scene.field)
     c0 = jax.lax.cond(cs.certified, lambda: cs,
-                      lambda: certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution))
+                      lambda: certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution,
+                                             scene.field))
     return jnp.where(cs.certified, xs, x), cs.certified, c0
 
 
@@ -230,7 +237,8 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
         chosen = lambda: _finish(robot, scene, res, k_c, resolution)  # noqa: E731
     else:
         chosen = lambda: (res.path, jnp.bool_(False),  # noqa: E731
-                          certify_device(robot, scene.obstacles, scene.allow, scene.levers, res.path, resolution))
+                          certify_device(robot, scene.obstacles, scene.allow, scene.levers, res.path, resolution,
+                                         scene.field))
     path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
     repaired = (first.best < 0) if repair else jnp.bool_(False)
     return DevicePlan(path=path, sample=res.best, repaired=repaired, certified=cert.certified,
@@ -259,11 +267,14 @@ def device_plan_batch(params, robot: Robot, scenes: DeviceScene, q_start: jax.Ar
 
 def stack_scenes(scenes: Sequence[DeviceScene]) -> DeviceScene:
     """One `DeviceScene` with a leading query axis from Q of one layout (`device_scene` of Scenes within
-    `STANDARD_CAPACITY`, or voxel sets of one size).
+    `STANDARD_CAPACITY`, or voxel sets of one size). The voxel sets' distance fields are dropped unless all have
+    one shape (the dense pass then checks the batch: the same verdicts).
 
     Raises:
         ConfigurationError: the scenes' layouts differ (a scene over `STANDARD_CAPACITY`, or Scenes mixed with voxels).
     """
+    if len({None if s.field is None else s.field.values.shape for s in scenes}) > 1:
+        scenes = [s.replace(field=None) for s in scenes]
     shapes = {tuple((type(x).__name__, getattr(x, "shape", None)) for x in jax.tree.leaves(s)) for s in scenes}
     kinds = {type(s.obstacles).__name__ for s in scenes}
     if len(shapes) != 1 or len(kinds) != 1:

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 
 from gadget_jax.check.certify import state_vectors
 from gadget_jax.check.device import AllowMask
+from gadget_jax.check.field import VoxelField
+from gadget_jax.check.voxels import voxel_state_mins
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.arrays import SceneArrays
@@ -27,18 +29,23 @@ SHORTCUT_CHUNK = 4  # chords per lax.map slice (bounds the memory under vmap)
 SHORTCUT_MARGIN = 0.002  # m: a chord clears the obstacles and the self pairs by this at its checked states
 
 
-def _chord_clearance(robot: Robot, obstacles, allow, a: jax.Array, b: jax.Array) -> jax.Array:
-    """Smallest distance (obstacles and self pairs) over the chord a -> b's evenly spaced states, m."""
+def _chord_clearance(robot: Robot, obstacles, allow, a: jax.Array, b: jax.Array, field: VoxelField | None = None
+                     ) -> jax.Array:
+    """Smallest distance (obstacles and self pairs) over the chord a -> b's evenly spaced states, m (voxels with
+    their `field`: exact below `FIELD_EXACT_BELOW`, `voxel_state_mins`)."""
     u = (jnp.arange(SHORTCUT_CHORD_STATES + 1) / SHORTCUT_CHORD_STATES).astype(a.dtype)
     states = a[None] + u[:, None] * (b - a)[None]
+    if field is not None and isinstance(obstacles, VoxelSet):
+        return jnp.min(voxel_state_mins(robot, obstacles, field, states)[0])
     o, p = jax.vmap(lambda q: state_vectors(robot, obstacles, allow, q))(states)
     return jnp.minimum(jnp.min(o, initial=jnp.inf), jnp.min(p, initial=jnp.inf))
 
 
 def shortcut_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, path: jax.Array,
                     key: jax.Array, resolution: jax.Array, margin: float = SHORTCUT_MARGIN,
-                    rounds: int = SHORTCUT_ROUNDS) -> jax.Array:
+                    rounds: int = SHORTCUT_ROUNDS, field: VoxelField | None = None) -> jax.Array:
     """Shorten a (T, dof) path by `rounds` rounds of parallel chord tests (module docstring); traced.
+    Voxels with their `field` (`check.field.voxel_field`) read it for the chords' clearance.
 
     `allow` should hold no allowed contacts (a shortcut may not pass through the object a grasp touches).
     Returns a (T, dof) path with the same ends; waypoints outside every applied chord are kept exactly.
@@ -54,7 +61,7 @@ def shortcut_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: Allo
         j = jnp.minimum(i + jax.random.randint(kj, (SHORTCUT_PAIRS,), 2, T), T - 1)
         a, b = x[i], x[j]
         fits = jnp.max(jnp.abs(b - a), axis=-1) <= SHORTCUT_CHORD_STATES * resolution
-        clear = jax.lax.map(lambda ab: _chord_clearance(robot, obstacles, allow, ab[0], ab[1]), (a, b),
+        clear = jax.lax.map(lambda ab: _chord_clearance(robot, obstacles, allow, ab[0], ab[1], field), (a, b),
                             batch_size=SHORTCUT_CHUNK)
         cum = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.cumsum(jnp.linalg.norm(jnp.diff(x, axis=0), axis=-1))])
         saving = cum[j] - cum[i] - jnp.linalg.norm(b - a, axis=-1)

@@ -1,0 +1,181 @@
+"""A per-scene distance field over a `VoxelSet`'s cubes: bounds on every sphere's clearance from a few grid
+lookups, so that the exact sphere-vs-cube pass runs only for the spheres that can decide a state.
+
+The field holds, at the nodes of a lattice of pitch h = voxel_size / m aligned with the voxel centres,
+f(c) = min over the valid cubes of the cube's signed distance at c: the function `check.voxels`'
+exact pass evaluates at sphere centres. A minimum of Euclidean signed distance functions is 1-Lipschitz,
+so for a point p and any node c
+
+    f(c) - |p - c|  <=  d(p)  <=  f(c) + |p - c|,
+
+and over the 8 nodes of p's cell the largest lower and the smallest upper value bound d(p) (`field_bounds`).
+
+Built on the host (numpy, once per scene) by three windowed 1-D min-convolutions: the squared outside
+distance from a node to a lattice cube is separable, sum_i max(|k_i| h - s / 2, 0)^2 for an offset of k_i
+nodes per axis (s the voxel edge), so the minimum over cubes is taken one axis at a time (Felzenszwalb and
+Huttenlocher, "Distance transforms of sampled functions", Theory of Computing 8, 2012, for the separable
+scheme; here by brute force over a window of `FIELD_WINDOW` nodes, exact within it). A cube outside the
+window is at least `cap` = (W + 1) h - s / 2 away, so node values are exact below `cap` and are clipped to
+it; a clipped node gives no upper bound. Nodes inside a cube hold that cube's (negative) signed distance.
+
+A voxel set whose centres are not on one lattice of its edge gets no field (`voxel_field` returns None) and
+is checked by the dense pass.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from gadget_jax.perception.voxels import VoxelSet
+
+FIELD_PITCH = 0.015  # m, the largest node spacing: h = voxel_size / m for the smallest m with h <= this
+FIELD_EXACT_BELOW = 0.10  # m: clearances below this are computed exactly; the field bounds the rest
+FIELD_WINDOW_M = FIELD_EXACT_BELOW + 0.03  # m, the reach of the min-convolution window (cap >= EXACT_BELOW)
+LATTICE_TOL = 1e-3  # share of the edge by which a centre may miss the lattice (float32 centres)
+_BOUND_SLACK = 2e-5  # m, covers float32 rounding of the corner distances
+
+
+@struct.dataclass
+class VoxelField:
+    """Signed distances to a voxel set's cubes at the nodes of a lattice (module docstring).
+
+    Attributes:
+        origin: (3,) the first node, m.
+        pitch: () node spacing h, m.
+        values: (G0, G1, G2) f at the nodes, m: exact below `cap`, clipped to `cap` above it.
+        cap: () m, the clip value (a node at it gives only a lower bound).
+        box_lo, box_hi: (3,) the bounding box of the valid cubes' faces, m (a point outside the node
+            lattice is bounded below by its distance to this box).
+    """
+
+    origin: jax.Array
+    pitch: jax.Array
+    values: jax.Array
+    cap: jax.Array
+    box_lo: jax.Array
+    box_hi: jax.Array
+
+
+def lattice_origin(points: np.ndarray, voxel_size: float) -> np.ndarray | None:
+    """A voxel centre of `points` (K, 3) if every centre lies on the lattice of pitch `voxel_size` through
+    it (within `LATTICE_TOL` of the edge), else None."""
+    p0 = points[0].astype(np.float64)
+    k = (points.astype(np.float64) - p0) / voxel_size
+    return p0 if np.all(np.abs(k - np.round(k)) <= LATTICE_TOL) else None
+
+
+def _min_convolve(a: np.ndarray, axis: int, g: np.ndarray) -> np.ndarray:
+    """out[i] = min over |j| <= W of a[i - j] + g[|j|] along `axis` (outside the array: +inf)."""
+    W = len(g) - 1
+    out = a.copy()
+    n = a.shape[axis]
+    for j in range(1, min(W, n - 1) + 1):
+        lo = [slice(None)] * a.ndim
+        hi = [slice(None)] * a.ndim
+        lo[axis], hi[axis] = slice(j, None), slice(None, n - j)
+        out[tuple(lo)] = np.minimum(out[tuple(lo)], a[tuple(hi)] + g[j])  # from i - j
+        out[tuple(hi)] = np.minimum(out[tuple(hi)], a[tuple(lo)] + g[j])  # from i + j
+    return out
+
+
+def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIELD_WINDOW_M) -> VoxelField | None:
+    """The `VoxelField` of `voxels` (host numpy, once per scene), or None when it has no valid voxel or its
+    centres are not on one lattice.
+
+    Args:
+        voxels: the cubes (edge `voxel_size`, centres `points`, masked rows skipped).
+        pitch: the largest node spacing, m.
+        reach: m, the window of the transform: node values are exact below cap = (W + 1) h - s / 2 >= reach - s.
+    """
+    pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask, bool)]
+    if len(pts) == 0:
+        return None
+    s = float(voxels.voxel_size)
+    p0 = lattice_origin(pts, s)
+    if p0 is None:
+        return None
+    m = max(1, math.ceil(s / pitch - 1e-9))
+    h = s / m
+    W = max(1, math.ceil((reach + 0.5 * s) / h) - 1)
+    cap = (W + 1) * h - 0.5 * s
+    kv = np.round((pts - p0) / s).astype(np.int64) * m  # node index of each centre, relative to p0
+    pad = W + 1  # nodes beyond the outermost centres on each side (the window's reach, and a cell more)
+    lo = kv.min(axis=0) - pad
+    shape = tuple(int(v) for v in kv.max(axis=0) + pad - lo + 1)
+    occ = np.full(shape, np.inf)
+    idx = kv - lo
+    occ[idx[:, 0], idx[:, 1], idx[:, 2]] = 0.0
+    k = np.arange(W + 1)
+    g = np.maximum(k * h - 0.5 * s, 0.0) ** 2  # squared outside gap per axis, by offset
+    a = occ
+    for axis in range(3):
+        a = _min_convolve(a, axis, g)
+    values = np.minimum(np.sqrt(a), cap)
+    # nodes strictly inside a cube: its signed distance max_i |k_i| h - s / 2 < 0 (m // 2 nodes each side)
+    r = (m - 1) // 2 if m % 2 else m // 2 - 1  # offsets with |k| h < s / 2
+    if r >= 0:
+        for dx in range(-r, r + 1):
+            for dy in range(-r, r + 1):
+                for dz in range(-r, r + 1):
+                    inner = max(abs(dx), abs(dy), abs(dz)) * h - 0.5 * s
+                    ii = idx + np.array([dx, dy, dz])
+                    cur = values[ii[:, 0], ii[:, 1], ii[:, 2]]
+                    values[ii[:, 0], ii[:, 1], ii[:, 2]] = np.minimum(cur, inner)
+    origin = p0 + lo * h
+    return VoxelField(origin=jnp.asarray(origin, jnp.float32), pitch=jnp.float32(h),
+                      values=jnp.asarray(values, jnp.float32), cap=jnp.float32(cap),
+                      box_lo=jnp.asarray(pts.min(axis=0) - 0.5 * s, jnp.float32),
+                      box_hi=jnp.asarray(pts.max(axis=0) + 0.5 * s, jnp.float32))
+
+
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int32)  # (8, 3)
+
+
+def field_bounds(field: VoxelField, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(lower, upper) bounds on the signed distance from points p (..., 3) to the nearest cube, m (traced).
+
+    Inside the node lattice: the 8 nodes of p's cell (module docstring), and the distance to the cubes'
+    bounding box where p lies outside that box; outside the lattice (hence outside the box), that distance
+    below and no bound (+inf) above.
+    """
+    G = jnp.asarray(field.values.shape)
+    u = (p - field.origin) / field.pitch
+    inside = jnp.all((u >= 0.0) & (u <= (G - 1).astype(p.dtype)), axis=-1)
+    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, G - 2)
+    nodes = i0[..., None, :] + _CORNERS  # (..., 8, 3)
+    f = field.values[nodes[..., 0], nodes[..., 1], nodes[..., 2]]  # (..., 8)
+    c = field.origin + nodes.astype(p.dtype) * field.pitch
+    dist = jnp.sqrt(jnp.sum((p[..., None, :] - c) ** 2, axis=-1))
+    lo_in = jnp.max(f - dist, axis=-1)
+    hi_in = jnp.min(jnp.where(f < field.cap, f + dist, jnp.inf), axis=-1)
+    gap = jnp.maximum(jnp.maximum(field.box_lo - p, p - field.box_hi), 0.0)
+    lo_box = jnp.where(jnp.any(gap > 0.0, axis=-1), jnp.sqrt(jnp.sum(gap * gap, axis=-1)), -jnp.inf)  # inside: none
+    lower = jnp.where(inside, jnp.maximum(lo_in, lo_box), lo_box) - _BOUND_SLACK
+    upper = jnp.where(inside, hi_in + _BOUND_SLACK, jnp.inf)
+    return lower, upper
+
+
+_FIELDS: dict[tuple, VoxelField | None] = {}
+FIELD_CACHE = 8  # fields kept by `cached_field` (the most recent scenes)
+
+
+def cached_field(voxels: VoxelSet) -> VoxelField | None:
+    """`voxel_field(voxels)`, built once per voxel set: keyed by a digest of its points, mask and edge, the
+    `FIELD_CACHE` most recent kept (a host check of one scene's samples calls it per pass). None for a traced
+    set (inside a jit there is nothing to build it from) or one `voxel_field` declines."""
+    if isinstance(voxels.points, jax.core.Tracer) or isinstance(voxels.mask, jax.core.Tracer):
+        return None
+    pts, mask = np.asarray(voxels.points), np.asarray(voxels.mask)
+    key = (hashlib.blake2b(pts.tobytes() + mask.tobytes(), digest_size=16).digest(), pts.shape,
+           float(voxels.voxel_size))
+    if key not in _FIELDS:
+        if len(_FIELDS) >= FIELD_CACHE:
+            _FIELDS.pop(next(iter(_FIELDS)))
+        _FIELDS[key] = voxel_field(voxels)
+    return _FIELDS[key]

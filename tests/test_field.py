@@ -1,0 +1,181 @@
+"""The voxel distance field (`gadget_jax.check.field`) and the checks that read it: its node values are the exact
+cube distances, its bounds contain the exact distance everywhere, and the field-backed checks give the dense
+pass's verdicts, and its distances wherever they are below `FIELD_EXACT_BELOW` (a lower bound above)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gadget_jax.check.field import FIELD_EXACT_BELOW, cached_field, field_bounds, voxel_field
+from gadget_jax.check.samples import check_samples_packed
+from gadget_jax.check.voxels import _voxel_states, check_paths_voxels, sphere_voxel_distances, voxel_state_mins
+from gadget_jax.perception.voxels import (
+    DEFAULT_GRID,
+    VoxelGrid,
+    VoxelSet,
+    analytic_occupancy,
+    occupancy_to_voxel_set,
+    surface_mask,
+)
+from gadget_jax.robot.arm import random_configs
+from gadget_jax.scene.generate import generate_scene
+
+FINE = VoxelGrid(lo=(-1.0425, -1.0425, -0.3225), hi=(1.0425, 1.0425, 1.3725), voxel_size=0.015)
+
+
+def _surface(family: str, seed: int, grid: VoxelGrid = DEFAULT_GRID, pad: int = 0) -> VoxelSet:
+    """Every surface voxel of a generated scene, then `pad` masked rows with garbage (they must not count)."""
+    surf = surface_mask(analytic_occupancy(generate_scene(family, seed), grid))
+    v = occupancy_to_voxel_set(surf, grid, n_max=int(surf.sum()))
+    pts = np.concatenate([np.asarray(v.points), np.full((pad, 3), 0.4, np.float32)])
+    mask = np.concatenate([np.asarray(v.mask), np.zeros(pad, bool)])
+    return VoxelSet(points=jnp.asarray(pts), mask=jnp.asarray(mask), voxel_size=v.voxel_size)
+
+
+def _exact(vox: VoxelSet, p: np.ndarray) -> np.ndarray:
+    return np.asarray(sphere_voxel_distances(jnp.asarray(p, jnp.float32), jnp.zeros(len(p)), vox), np.float64)
+
+
+@pytest.mark.parametrize("family,seed,grid", [("shelf", 0, DEFAULT_GRID), ("cage", 1, DEFAULT_GRID),
+                                              ("bin", 2, FINE)])
+def test_field_nodes_are_exact_and_its_bounds_contain_the_distance(family, seed, grid):
+    vox = _surface(family, seed, grid, pad=7)
+    f = voxel_field(vox)
+    assert f is not None
+    rng = np.random.default_rng(seed)
+    G = np.array(f.values.shape)
+    ii = rng.integers(0, G, (4000, 3))
+    nodes = np.asarray(f.origin, np.float64) + ii * float(f.pitch)
+    exact, val = _exact(vox, nodes), np.asarray(f.values, np.float64)[ii[:, 0], ii[:, 1], ii[:, 2]]
+    below = exact < float(f.cap) - 1e-5
+    assert below.sum() > 500 and (exact < 0).sum() > 0  # exercised: near, far and inside-cube nodes
+    np.testing.assert_allclose(val[below], exact[below], atol=2e-6)
+    assert np.all(val <= exact + 2e-6)  # clipped nodes: a lower bound
+    # points anywhere, inside the lattice and beyond it (the box bound), inside cubes too
+    p = np.concatenate([nodes + rng.uniform(-0.6, 0.6, nodes.shape) * float(f.pitch),
+                        rng.uniform(-1.2, 1.5, (2000, 3))])
+    ex = _exact(vox, p)
+    lo, hi = (np.asarray(b, np.float64) for b in field_bounds(f, jnp.asarray(p, jnp.float32)))
+    assert np.all(lo <= ex + 1e-6) and np.all(hi >= ex - 1e-6)
+    near = ex < float(f.cap) - 2.0 * float(f.pitch)  # all 8 nodes of the cell exact: a gap of at most sqrt(3) h
+    assert near.sum() > 1000 and np.all((hi - lo)[near] <= np.sqrt(3.0) * float(f.pitch) + 1e-5)
+
+
+def test_field_declines_what_it_cannot_hold():
+    assert voxel_field(VoxelSet.empty()) is None
+    rng = np.random.default_rng(0)
+    off = VoxelSet(points=jnp.asarray(rng.uniform(0.2, 0.7, (50, 3)), jnp.float32), mask=jnp.ones(50, bool),
+                   voxel_size=0.05)
+    assert voxel_field(off) is None  # centres not on one lattice: the dense pass checks them
+    vox = _surface("shelf", 0)
+    assert cached_field(vox) is cached_field(VoxelSet(points=jnp.array(vox.points), mask=jnp.array(vox.mask),
+                                                      voxel_size=vox.voxel_size))
+
+
+def _near_states(robot, vox: VoxelSet, key: int, num: int) -> jnp.ndarray:
+    """Random states and states near home: collisions, contacts and clear states all occur."""
+    qs = np.asarray(random_configs(robot, jax.random.key(key), num))
+    home = np.asarray(robot.q_home) + np.random.default_rng(key).normal(0.0, 0.35, (num, robot.dof))
+    lim = np.asarray(robot.q_limits)
+    return jnp.asarray(np.concatenate([qs, np.clip(home, lim[:, 0], lim[:, 1])]), jnp.float32)
+
+
+@pytest.mark.parametrize("family,seed", [("shelf", 0), ("bookshelf", 2)])
+def test_field_states_equal_the_dense_pass(panda, family, seed):
+    """`voxel_state_mins` against the dense `_voxel_state` pass: the same verdicts, the same distances below
+    `FIELD_EXACT_BELOW`, a lower bound of at least it above."""
+    vox = _surface(family, seed, pad=5)
+    f = voxel_field(vox)
+    qs = _near_states(panda, vox, seed, 600)
+    a0, s0 = (np.asarray(x) for x in _voxel_states(panda, vox, qs))
+    a1, s1 = (np.asarray(x) for x in jax.jit(voxel_state_mins, static_argnums=())(panda, vox, f, qs))
+    assert 50 < np.sum(s0 < 0) < len(qs) - 50 and np.sum(s0 > FIELD_EXACT_BELOW) > 20
+    np.testing.assert_array_equal(a1 < 0, a0 < 0)
+    near = s0 < FIELD_EXACT_BELOW
+    np.testing.assert_allclose(s1[near], s0[near], atol=1e-6)
+    np.testing.assert_allclose(a1[a0 < FIELD_EXACT_BELOW], a0[a0 < FIELD_EXACT_BELOW], atol=1e-6)
+    assert np.all(s1[~near] <= s0[~near] + 1e-6) and np.all(s1[~near] >= FIELD_EXACT_BELOW - 1e-6)
+
+
+def test_field_checks_give_the_dense_verdicts(panda):
+    """`check_paths_voxels` and the packed device check with the field against without it, on paths through a
+    bin (valid and colliding ones)."""
+    vox = _surface("bin", 1)
+    f = voxel_field(vox)
+    rng = np.random.default_rng(3)
+    lim = np.asarray(panda.q_limits)
+    a = np.asarray(panda.q_home)
+    ends = np.clip(a + rng.normal(0.0, 0.6, (12, panda.dof)), lim[:, 0], lim[:, 1])
+    u = np.linspace(0.0, 1.0, 16)[None, :, None]
+    paths = jnp.asarray(a[None, None] * (1 - u) + ends[:, None] * u, jnp.float32)  # (12, 16, dof)
+    dense, fast = check_paths_voxels(panda, vox, paths, 4), check_paths_voxels(panda, vox, paths, 4, f)
+    v0 = np.asarray(dense.valid)
+    assert 0 < v0.sum() < len(v0)
+    np.testing.assert_array_equal(np.asarray(fast.valid), v0)
+    np.testing.assert_array_equal(np.asarray(fast.segment_collision), np.asarray(dense.segment_collision))
+    d0, d1 = np.asarray(dense.min_scene_distance), np.asarray(fast.min_scene_distance)
+    np.testing.assert_allclose(d1[d0 < FIELD_EXACT_BELOW], d0[d0 < FIELD_EXACT_BELOW], atol=1e-6)
+    res = jnp.float32(0.02)
+    p0 = check_samples_packed(panda, vox, None, paths, res, voxel_check=True, per_path=256)
+    p1 = check_samples_packed(panda, vox, None, paths, res, voxel_check=True, per_path=256, field=f)
+    np.testing.assert_array_equal(np.asarray(p1.valid), np.asarray(p0.valid))
+    np.testing.assert_array_equal(np.asarray(p1.segment_collision), np.asarray(p0.segment_collision))
+    m0, m1 = np.asarray(p0.min_distance), np.asarray(p1.min_distance)
+    np.testing.assert_allclose(m1[m0 < FIELD_EXACT_BELOW], m0[m0 < FIELD_EXACT_BELOW], atol=1e-6)
+
+
+def _bin_paths(panda):
+    """A bin's surface voxels, their field and 8 straight paths from home, some free and some not."""
+    vox = _surface("bin", 0)
+    rng = np.random.default_rng(5)
+    lim = np.asarray(panda.q_limits)
+    a = np.asarray(panda.q_home)
+    u = np.linspace(0.0, 1.0, 6)[:, None]
+    paths = [(a * (1 - u) + np.clip(a + rng.normal(0.0, 1.2, panda.dof), lim[:, 0], lim[:, 1]) * u).astype(np.float32)
+             for _ in range(8)]
+    return vox, voxel_field(vox), paths
+
+
+def test_certificate_with_the_field_equals_the_dense_one(panda, monkeypatch):
+    """The host certificate of voxel paths reads the field (its per-sphere values are the dense ones below
+    `FIELD_EXACT_BELOW`, lower bounds above): the same verdicts and clearances as with the dense pass."""
+    import gadget_jax.check.certify as certify
+    from gadget_jax.check.certify import certify_path
+
+    vox, _, paths = _bin_paths(panda)
+    with_field = [certify_path(panda, vox, p) for p in paths]
+    monkeypatch.setattr(certify, "cached_field", lambda v: None)
+    dense = [certify_path(panda, vox, p) for p in paths]
+    assert 0 < sum(c.certified for c in dense) < len(paths)
+    for c1, c0 in zip(with_field, dense, strict=True):
+        assert c1.certified == c0.certified
+        if c0.clearance < FIELD_EXACT_BELOW / 2:
+            assert abs(c1.clearance - c0.clearance) < 1e-6
+
+
+@pytest.mark.slow
+def test_device_certificate_and_shortcut_with_the_field_equal_the_dense_ones(panda):
+    """On the device: `certify_device` and `shortcut_device` with the field against the dense pass (the same
+    verdicts and clearances, the same chords). Slow on a CPU (four compilations of the whole certificate)."""
+    from gadget_jax.check.certify import certify_device, certify_path, robot_levers
+    from gadget_jax.sampling.smooth import shortcut_device
+
+    vox, f, paths = _bin_paths(panda)
+    dense = [certify_path(panda, vox, p) for p in paths]
+    lev, res = robot_levers(panda), jnp.float32(0.01)
+    run = jax.jit(certify_device)
+    for p in paths[:3]:
+        d0, d1 = run(panda, vox, None, lev, jnp.asarray(p), res), run(panda, vox, None, lev, jnp.asarray(p), res, f)
+        assert bool(d1.certified) == bool(d0.certified)
+        if float(d0.clearance) < FIELD_EXACT_BELOW / 2:
+            assert abs(float(d1.clearance) - float(d0.clearance)) < 1e-6
+    short = jax.jit(shortcut_device, static_argnames=("rounds",))
+    key = jax.random.key(0)
+    free = [p for p, c in zip(paths, dense, strict=True) if c.certified]
+    for p in free[:1]:
+        s0 = short(panda, vox, None, jnp.asarray(p), key, res, rounds=2)
+        s1 = short(panda, vox, None, jnp.asarray(p), key, res, rounds=2, field=f)
+        np.testing.assert_array_equal(np.asarray(s1), np.asarray(s0))
