@@ -155,3 +155,38 @@ def test_unpack_refuses_a_scene_that_regenerates_differently(mixed, tmp_path):
     np.savez(f, **a)
     with pytest.raises(DatasetError, match="regenerates differently"):
         generalize_data.unpack_arrays(f)
+
+
+@pytest.mark.slow
+def test_study_end_to_end_stops_at_the_deadline_and_resumes(tmp_path):
+    """`python -m experiments.generalize` on three families of synthetic paths (real scenes): `--deadline-s 0`
+    stops after the first training chunk; the rerun finishes both models and writes the table (~2 min on CPU)."""
+    from gadget_jax.model.config import PANDA_Q_LIMITS
+
+    data = tmp_path / "data"
+    data.mkdir()
+    rng = np.random.default_rng(2)
+    for k, fam in enumerate(("bin", "cage", "tabletop")):
+        a = synthetic_arrays(rng, 2, 4, 16, 32, np.asarray(PANDA_Q_LIMITS))
+        a.update(family=np.asarray(fam), scene_seed=np.arange(2, dtype=np.int64),
+                 scene_json=np.char.encode(np.asarray([_scene_json(fam, s) for s in range(2)]), "utf-8"))
+        np.savez(data / f"shard_{k:05d}.npz", **a)
+    settings = tmp_path / "settings.json"
+    d = json.loads(pathlib.Path("experiments/presets/default.json").read_text())["settings"]
+    settings.write_text(json.dumps({"settings": {**d, "steps": None}}))  # the tiny model's K = 20 steps
+    argv = ["--data", str(data), "--out", str(tmp_path / "out"), "--holdout", "cage", "--preset", "tiny",
+            "--steps", "4", "--batch", "8", "--save-every", "2", "--log-every", "2", "--n", "2", "--samples", "2",
+            "--query-batch", "1", "--settings", str(settings)]
+    first = generalize.main([*argv, "--deadline-s", "0"])
+    assert [r["unseen"]["n"] for r in first["rows"]] == [0] and first["rows"][0]["all"]["n"] == 0
+    models = tmp_path / "out" / "models"
+    assert (models / "all" / "train" / "checkpoints" / "2").is_dir() and not (models / "without_cage").exists()
+    summary = generalize.main(argv)
+    row = summary["rows"][0]
+    assert row["family"] == "cage" and row["unseen"]["complete"] and row["all"]["complete"]
+    assert row["unseen"]["n"] == row["all"]["n"] == 2
+    split = json.loads((models / "without_cage" / "split.json").read_text())
+    assert set(split["families"]) == {"bin", "tabletop"}
+    assert "| cage |" in (tmp_path / "out" / "table.md").read_text()
+    with pytest.raises(ConfigurationError, match="defined otherwise"):
+        generalize.main([*argv[:argv.index("--steps")], "--steps", "6", *argv[argv.index("--steps") + 2:]])
