@@ -152,3 +152,16 @@ def test_execution_does_not_count_allowed_contacts(panda):
         allowed_geom_pairs(m, (("hand", "no_such_obstacle"),))
     with pytest.raises(ConfigurationError):
         allowed_geom_pairs(m, (("no_such_body", "ball"),))
+
+
+def test_execution_model_excludes_allowed_pairs_from_collision(panda):
+    """An allowed (body, obstacle) pair is a MuJoCo exclude: the hand passes into its target instead of stopping."""
+    ball = Sphere(position=(0.5, 0.0, 0.5), radius=0.05, name="ball")
+    m = execution_model(panda, Scene((ball,)), allowed_contacts=(("hand", "ball"),))
+    plain = execution_model(panda, Scene((ball,)))
+    assert m.nexclude == plain.nexclude + 1  # the arm's own self-collision excludes, and this one
+    ids = sorted((m.body("hand").id, m.body("obstacle/ball").id))
+    assert (ids[0] << 16) + ids[1] in set(m.exclude_signature.tolist())
+    assert (ids[0] << 16) + ids[1] not in set(plain.exclude_signature.tolist())
+    with pytest.raises(ConfigurationError):
+        execution_model(panda, Scene((ball,)), allowed_contacts=(("hand", "nope"),))

@@ -20,8 +20,9 @@ the goal and the allowed contacts as the problem states them):
    sampler (CPU: `experiments/presets/cpu_s8_i1.json`); the returned path is also re-checked against the true
    scene (`HostChecker`, the problem's allowed contacts; `audit_free`);
 4. execute: the path time-parameterised at the arm's velocity and acceleration limits (`sim.timing`) and run in
-   MuJoCo physics (`sim.execution`, position servos) on the TRUE scene; *executed without contact*: no robot geom
-   touched an obstacle at any step, except the contacts the problem allows, and the arm ends within
+   MuJoCo physics (`sim.execution`, position servos) on the TRUE scene, the pairs the problem allows excluded from
+   collision (the hand enters its target); *executed without contact*: no robot geom touched an obstacle at any
+   step, except the contacts the problem allows, and the arm ends within
    `GOAL_TOL` rad of the goal (every joint) after settling.
 
 Records: ``--out``/``noise.jsonl`` or ``clean.jsonl`` (one per query, appended, fsync'd; a rerun with the same
@@ -104,7 +105,8 @@ def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) 
     v_max, a_max = joint_limits(robot.name, robot.dof)
     traj = time_parameterise(path, v_max, a_max)
     t = time.perf_counter()
-    ex = execute(execution_model(robot, prob.scene), robot, traj, allowed_contacts=prob.allowed_contacts)
+    ex = execute(execution_model(robot, prob.scene, allowed_contacts=prob.allowed_contacts), robot, traj,
+                 allowed_contacts=prob.allowed_contacts)
     reached = ex.final_error <= GOAL_TOL
     rec.update(executed=True, contact=ex.contact, reached=bool(reached), success=bool(reached and not ex.contact),
                contact_obstacles=list(ex.contact_obstacles), max_penetration_m=ex.max_penetration,

@@ -83,7 +83,7 @@ def pipeline_video(args, argv) -> int:
         print(f"error: {fam} {index} was not planned on the twin ({res.status.value}: {res.message})", file=sys.stderr)
         return 1
     traj = time_parameterise(res.path, *joint_limits(robot.name, robot.dof))
-    m = execution_model(robot, prob.scene)
+    m = execution_model(robot, prob.scene, allowed_contacts=prob.allowed_contacts)
     ex = execute(m, robot, traj, allowed_contacts=prob.allowed_contacts)
     states = frame_states(ex.t, ex.q, args.fps)
     hold = int(args.fps * 0.5)

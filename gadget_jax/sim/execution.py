@@ -25,7 +25,7 @@ import numpy as np
 
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot.arm import Robot
-from gadget_jax.scene.mjcf import add_obstacle_bodies
+from gadget_jax.scene.mjcf import add_obstacle_bodies, obstacle_body_name
 from gadget_jax.scene.primitives import OBSTACLE_GROUP, Scene
 from gadget_jax.sim.timing import Trajectory
 
@@ -69,7 +69,8 @@ class ExecutionResult:
     q: np.ndarray
 
 
-def execution_model(robot: Robot, scene: Scene, kp=None, kv=None) -> mujoco.MjModel:
+def execution_model(robot: Robot, scene: Scene, kp=None, kv=None,
+                    allowed_contacts: tuple[tuple[str, str], ...] = ()) -> mujoco.MjModel:
     """The robot with position actuators and gravity compensation, plus the scene (module docstring).
 
     Args:
@@ -77,6 +78,12 @@ def execution_model(robot: Robot, scene: Scene, kp=None, kv=None) -> mujoco.MjMo
         scene: the obstacles (for the true-scene execution).
         kp, kv: (dof,) servo gains; default the Panda's menagerie gains, or for other arms a stiffness of
             50 x the effort limit per rad (kv = kp / 10).
+        allowed_contacts: (robot body, obstacle name) pairs excluded from collision (MuJoCo ``<exclude>``): a
+            grasp's hand and fingers pass into their target as the planner allows, instead of being stopped by a
+            rigid obstacle short of the goal (a real target is grasped, not a wall).
+
+    Raises:
+        ConfigurationError: bad gains, or an allowed contact naming a body or obstacle the model lacks.
     """
     dof = robot.dof
     if kp is None:
@@ -98,6 +105,13 @@ def execution_model(robot: Robot, scene: Scene, kp=None, kv=None) -> mujoco.MjMo
             act.forcelimited = True
             act.forcerange = [-effort[j], effort[j]]
     add_obstacle_bodies(spec, scene)
+    bodies, obstacles = set(robot.body_names), set(scene.obstacle_names())
+    for body, obstacle in allowed_contacts:
+        if body not in bodies or obstacle not in obstacles:
+            raise ConfigurationError(f"execution_model: allowed contact ({body!r}, {obstacle!r}) names a body or "
+                                     f"obstacle the model lacks")
+        exclude = spec.add_exclude()
+        exclude.bodyname1, exclude.bodyname2 = body, obstacle_body_name(obstacle)
     return spec.compile()
 
 
