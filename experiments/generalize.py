@@ -72,7 +72,7 @@ from gadget_jax.model.data import DatasetError, FamilySplit, leave_out, load_sha
 from gadget_jax.scene.files import atomic_write_text, load_problems
 
 METHOD = "gadget"  # pure diffusion with CBF, no recovery (experiments.eval's method of that name)
-EVAL_CHUNK = 50  # problems per run_method call (the deadline is checked between chunks)
+EVAL_CHUNK = 50  # about this many problems per run_method call, whole query batches (the deadline is checked between chunks)
 TRAIN_OVERHEAD_S = 30.0  # s, loading the shards and compiling, which metrics.csv's time_s leaves out
 DEFAULT_SETTINGS = pathlib.Path("experiments/presets/default.json")
 ALL = "all"
@@ -295,8 +295,9 @@ def evaluate_model(mdir: pathlib.Path, family: str, problems: list, set_id: str,
             print(f"[generalize] {mdir.name} on {family}: deadline: {left} problems left", flush=True)
             return False
         t0 = time.perf_counter()
-        run_method(METHOD, robot, problems, env_dir, s, set_id=set_id, progress=False, stop_after=EVAL_CHUNK,
-                   query_batch=query_batch, timed_first=0)
+        # whole query batches per chunk: a short last batch is padded to the full batch (sample_paths_batch)
+        run_method(METHOD, robot, problems, env_dir, s, set_id=set_id, progress=False,
+                   stop_after=query_batch * max(1, round(EVAL_CHUNK / query_batch)), query_batch=query_batch, timed_first=0)
         chunk_s = time.perf_counter() - t0
         have = len(load_method_records(env_dir, METHOD, len(problems)))
         print(f"[generalize] {mdir.name} on {family}: {have}/{len(problems)} ({chunk_s:.0f} s this chunk, "
