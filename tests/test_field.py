@@ -47,7 +47,7 @@ def test_field_nodes_are_exact_and_its_bounds_contain_the_distance(family, seed,
     assert f is not None
     rng = np.random.default_rng(seed)
     G = np.array(f.values.shape)
-    ii = rng.integers(0, G, (4000, 3))
+    ii = rng.integers(0, G, (10000, 3))
     nodes = np.asarray(f.origin, np.float64) + ii * float(f.pitch)
     exact, val = _exact(vox, nodes), np.asarray(f.values, np.float64)[ii[:, 0], ii[:, 1], ii[:, 2]]
     below = exact < float(f.cap) - 1e-5
@@ -61,7 +61,7 @@ def test_field_nodes_are_exact_and_its_bounds_contain_the_distance(family, seed,
     lo, hi = (np.asarray(b, np.float64) for b in field_bounds(f, jnp.asarray(p, jnp.float32)))
     assert np.all(lo <= ex + 1e-6) and np.all(hi >= ex - 1e-6)
     near = ex < float(f.cap) - 2.0 * float(f.pitch)  # all 8 nodes of the cell exact: a gap of at most sqrt(3) h
-    assert near.sum() > 1000 and np.all((hi - lo)[near] <= np.sqrt(3.0) * float(f.pitch) + 1e-5)
+    assert near.sum() > 300 and np.all((hi - lo)[near] <= np.sqrt(3.0) * float(f.pitch) + 1e-5)
 
 
 def test_field_declines_what_it_cannot_hold():
@@ -71,6 +71,8 @@ def test_field_declines_what_it_cannot_hold():
                    voxel_size=0.05)
     assert voxel_field(off) is None  # centres not on one lattice: the dense pass checks them
     vox = _surface("shelf", 0)
+    # one padded node shape for scenes of one size class: the checks that read a field compile once for them
+    assert voxel_field(vox).values.shape == voxel_field(_surface("shelf", 1)).values.shape == (128, 128, 128)
     assert cached_field(vox) is cached_field(VoxelSet(points=jnp.array(vox.points), mask=jnp.array(vox.mask),
                                                       voxel_size=vox.voxel_size))
 

@@ -16,7 +16,9 @@ nodes per axis (s the voxel edge), so the minimum over cubes is taken one axis a
 Huttenlocher, "Distance transforms of sampled functions", Theory of Computing 8, 2012, for the separable
 scheme; here by brute force over a window of `FIELD_WINDOW` nodes, exact within it). A cube outside the
 window is at least `cap` = (W + 1) h - s / 2 away, so node values are exact below `cap` and are clipped to
-it; a clipped node gives no upper bound. Nodes inside a cube hold that cube's (negative) signed distance.
+it; a clipped node gives no upper bound. Nodes inside a cube hold that cube's (negative) signed distance. The
+lattice is padded with `cap` to a cube of a power-of-two side (`field_shape`), so the checks that read a field
+compile once per side (64 nodes for a bin at 1.5 cm, 128 for a shelf or a sphere scene), not once per scene.
 
 A voxel set whose centres are not on one lattice of its edge gets no field (`voxel_field` returns None) and
 is checked by the dense pass.
@@ -37,6 +39,7 @@ from gadget_jax.perception.voxels import VoxelSet
 FIELD_PITCH = 0.015  # m, the largest node spacing: h = voxel_size / m for the smallest m with h <= this
 FIELD_EXACT_BELOW = 0.10  # m: clearances below this are computed exactly; the field bounds the rest
 FIELD_WINDOW_M = FIELD_EXACT_BELOW + 0.03  # m, the reach of the min-convolution window (cap >= EXACT_BELOW)
+MIN_FIELD_NODES = 32  # the smallest padded side of a field's node lattice (`field_shape`)
 LATTICE_TOL = 1e-3  # share of the edge by which a centre may miss the lattice (float32 centres)
 _BOUND_SLACK = 2e-5  # m, covers float32 rounding of the corner distances
 
@@ -128,10 +131,20 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
                     cur = values[ii[:, 0], ii[:, 1], ii[:, 2]]
                     values[ii[:, 0], ii[:, 1], ii[:, 2]] = np.minimum(cur, inner)
     origin = p0 + lo * h
+    values = np.pad(values, [(0, n - g) for g, n in zip(values.shape, field_shape(values.shape), strict=True)],
+                    constant_values=cap)  # nodes at least W + 1 from every cube: cap is a lower bound there
     return VoxelField(origin=jnp.asarray(origin, jnp.float32), pitch=jnp.float32(h),
                       values=jnp.asarray(values, jnp.float32), cap=jnp.float32(cap),
                       box_lo=jnp.asarray(pts.min(axis=0) - 0.5 * s, jnp.float32),
                       box_hi=jnp.asarray(pts.max(axis=0) + 0.5 * s, jnp.float32))
+
+
+def field_shape(shape: tuple[int, ...]) -> tuple[int, int, int]:
+    """The padded node shape of a field whose lattice needs `shape` nodes: a cube of the next power of two of its
+    longest side, at least `MIN_FIELD_NODES`, so that a few shapes serve every scene (one compilation each of the
+    checks that take a field)."""
+    g = max(MIN_FIELD_NODES, 1 << max(0, max(shape) - 1).bit_length())
+    return g, g, g
 
 
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int32)  # (8, 3)
