@@ -116,7 +116,7 @@ def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) 
     return rec
 
 
-WARM_CAPACITIES = tuple(1 << k for k in range(10, 17))  # the twins' padded voxel counts (sensed.capacity), 1,024-65,536
+WARM_CAPACITIES = tuple(1 << k for k in range(12, 16))  # the twins' usual padded voxel counts (sensed.capacity), 4,096-32,768
 
 
 def warm(robot, model, cfg, guide, voxel_size: float, num_points: int) -> None:
