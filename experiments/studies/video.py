@@ -76,7 +76,7 @@ def pipeline_video(args, argv) -> int:
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, PRESET)
     prob = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[int(index)]
-    pargs = _argparse.Namespace(seed=args.seed, no_noise=False, num_points=model.cfg.encoder.num_points, time_budget=20.0,
+    pargs = _argparse.Namespace(seed=args.seed, no_noise=args.no_noise, num_points=model.cfg.encoder.num_points, time_budget=120.0,
                                  frames=SCAN_FRAMES)
     res, rec = plan_on_twin(robot, model, cfg, guide, prob, int(index), pargs, TwinConfig())
     if not res.success:
@@ -95,7 +95,7 @@ def pipeline_video(args, argv) -> int:
     write_gif(frames, out, args.fps)
     info = {"command": "python -m experiments.studies.video " + " ".join(sys.argv[1:] if argv is None else argv),
             "date": time.strftime("%Y-%m-%d", time.gmtime()), "renderer": f"mujoco ({os.environ.get('MUJOCO_GL', 'default GL')})",
-            "problem": prob.name, "twin": str(TwinConfig()), "twin_voxels": rec["twin_voxels"], "status": res.status.value,
+            "problem": prob.name, "depth_noise": None if args.no_noise else "D435", "twin": str(TwinConfig()), "twin_voxels": rec["twin_voxels"], "status": res.status.value,
             "source": res.source, "frames": len(frames), "fps": args.fps, "size": [args.width, args.height],
             "duration_s": traj.duration, "contact": ex.contact, "final_error_rad": ex.final_error,
             "tracking_error_max_rad": ex.tracking_error_max, "bytes": out.stat().st_size}
@@ -116,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pipeline", default=None, metavar="FAMILY:INDEX",
                     help="render the scan -> twin -> plan -> execute query of experiments.studies.pipeline_families "
                          "(test problem INDEX of FAMILY, D435 noise, the twin's defaults) instead of the demo")
+    ap.add_argument("--no-noise", action="store_true", help="with --pipeline: scan clean depth images")
     add_sampler_args(ap)
     args = ap.parse_args(argv)
     if args.pipeline is not None:
