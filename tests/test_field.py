@@ -47,7 +47,10 @@ def test_field_nodes_are_exact_and_its_bounds_contain_the_distance(family, seed,
     assert f is not None
     rng = np.random.default_rng(seed)
     G = np.array(f.values.shape)
-    ii = rng.integers(0, G, (10000, 3))
+    centres = np.asarray(vox.points, np.float64)[np.asarray(vox.mask)]
+    near_node = np.round((centres - np.asarray(f.origin, np.float64)) / float(f.pitch)).astype(int)
+    ii = near_node[rng.integers(0, len(centres), 6000)] + rng.integers(-14, 15, (6000, 3))  # around the cubes
+    ii = np.clip(np.concatenate([ii, rng.integers(0, G, (2000, 3))]), 0, G - 1)  # and anywhere
     nodes = np.asarray(f.origin, np.float64) + ii * float(f.pitch)
     exact, val = _exact(vox, nodes), np.asarray(f.values, np.float64)[ii[:, 0], ii[:, 1], ii[:, 2]]
     below = exact < float(f.cap) - 1e-5
@@ -72,7 +75,8 @@ def test_field_declines_what_it_cannot_hold():
     assert voxel_field(off) is None  # centres not on one lattice: the dense pass checks them
     vox = _surface("shelf", 0)
     # one padded node shape for scenes of one size class: the checks that read a field compile once for them
-    assert voxel_field(vox).values.shape == voxel_field(_surface("shelf", 1)).values.shape == (128, 128, 128)
+    assert voxel_field(vox).values.shape == voxel_field(_surface("bin", 1)).values.shape == (160, 160, 144)
+    assert voxel_field(_surface("bin", 1, FINE)).values.shape == (160, 160, 144)
     assert cached_field(vox) is cached_field(VoxelSet(points=jnp.array(vox.points), mask=jnp.array(vox.mask),
                                                       voxel_size=vox.voxel_size))
 

@@ -89,10 +89,11 @@ def compile_counts() -> dict[str, int]:
     return {k: int(f._cache_size()) for k, f in fns.items()}
 
 
-def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, device, voxel_input: bool = False
+def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, device, voxel_input: bool | str = False
               ) -> tuple[list[dict], int]:
     """One `plan` per problem (resumable: problems already in `records_path` are skipped), on the problem's `Scene`
-    or, with `voxel_input`, on its `scene_voxels` only (as perception output would be; the voxelisation is timed
+    or, with `voxel_input`, on its `scene_voxels` only (as perception output would be; with ``"all"``, on every
+    surface voxel, padded to `perception.sensed.capacity`, the encoder given its `scene_voxels`; the voxelisation is timed
     in ``wall_s``). Returns the records of every problem and how many this call planned."""
     import jax
 
@@ -106,9 +107,11 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
             if f"{fam}:{i}" in done:
                 continue
             t = time.perf_counter()
-            obstacles = scene_voxels(p.scene, n_max=model.cfg.encoder.num_points) if voxel_input else p.scene
+            enc = scene_voxels(p.scene, n_max=model.cfg.encoder.num_points) if voxel_input else None
+            obstacles = (enc if voxel_input is True else surface_voxels(p.scene)) if voxel_input else p.scene
             res = gj.plan(robot, obstacles, p.q_start, p.q_goal, model=model, cfg=cfg, guide=guide,
-                          key=jax.random.key(i), allowed_contacts=p.allowed_contacts, device=device)
+                          key=jax.random.key(i), allowed_contacts=p.allowed_contacts, device=device,
+                          voxels=enc if voxel_input == "all" else None)
             wall = time.perf_counter() - t
             rec = {"family": fam, "index": i, "status": res.status.value, "success": res.success,
                    "source": res.source, "wall_s": wall, "timings": res.timings,
@@ -123,6 +126,16 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
             if (k + 1) % 20 == 0:
                 print(f"plan {k + 1}/{len(problems)}: {fam} {i} {res.status.value} {wall * 1000:.0f} ms", flush=True)
     return [done[f"{fam}:{i}"] for fam, i, _ in problems], planned
+
+
+def surface_voxels(scene):
+    """Every surface voxel of a scene on the 3 cm grid, padded to `perception.sensed.capacity` (a few sizes, so a
+    few compilations), as a perception system that keeps all it sees would give them."""
+    from gadget_jax.perception.sensed import capacity
+    from gadget_jax.perception.voxels import DEFAULT_GRID, analytic_occupancy, occupancy_to_voxel_set, surface_mask
+
+    surf = surface_mask(analytic_occupancy(scene, DEFAULT_GRID))
+    return occupancy_to_voxel_set(surf, DEFAULT_GRID, n_max=capacity(int(surf.sum())))
 
 
 def paths_path(records_path: pathlib.Path) -> pathlib.Path:
@@ -273,13 +286,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rrt", action="store_true")
     ap.add_argument("--batch-sizes", type=int, nargs="*", default=None,
                     help="device_plan_batch sizes (default: 1 16 64 256 1024 on an accelerator, none on a CPU)")
-    ap.add_argument("--input", choices=("scene", "voxels"), default="scene",
-                    help="plan on each problem's Scene, or on its surface voxels only (as from perception: checks "
-                         "against the voxel cubes, no recovery yet); voxels take the families without allowed "
-                         f"contacts ({', '.join(VOXEL_FAMILIES)})")
+    ap.add_argument("--input", choices=("scene", "voxels", "voxels_all"), default="scene",
+                    help="plan on each problem's Scene, or on its surface voxels only (as from perception: checks, "
+                         "recovery and certificate against the voxel cubes): 'voxels' the encoder's 1,024 of them, "
+                         "'voxels_all' every one (the encoder still its 1,024); voxels take the families without "
+                         f"allowed contacts ({', '.join(VOXEL_FAMILIES)})")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    if args.input == "voxels":
+    if args.input != "scene":
         args.families = [f for f in args.families if f in VOXEL_FAMILIES]
     enable_compile_cache()
     import jax
@@ -287,7 +301,7 @@ def main(argv=None) -> int:
     import gadget_jax as gj
 
     dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
-    tag = ("" if args.input == "scene" else "_voxels") + ("" if args.split == "test" else "_val")
+    tag = ("" if args.input == "scene" else "_" + args.input) + ("" if args.split == "test" else "_val")
     out = pathlib.Path(args.out or f"results/bench/plan_{dev.replace(' ', '_').lower()}{tag}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     robot = gj.load_robot("panda")
@@ -295,11 +309,11 @@ def main(argv=None) -> int:
     cfg, guide, s = _settings(model, args.settings)
     device = {"auto": None, "on": True, "off": False}[args.device]
     use_device = jax.default_backend() != "cpu" if device is None else device
-    warm = gj.warmup(robot, model, cfg=cfg, device=use_device, voxel_input=args.input == "voxels")
+    warm = gj.warmup(robot, model, cfg=cfg, device=use_device, voxel_input=args.input != "scene")
     problems = _problems(args.families, args.num_problems, args.split)
     compiled_before = compile_counts()
     records, planned = run_plans(robot, model, cfg, guide, problems, out.with_suffix(".jsonl"), device,
-                                 args.input == "voxels")
+                                 {"scene": False, "voxels": True, "voxels_all": "all"}[args.input])
     host = run_host_jobs(problems, read_paths(out.with_suffix(".jsonl")), None if args.no_rrt else args.rrt_time,
                          args.rrt_workers)
     rrt = None if args.no_rrt else host

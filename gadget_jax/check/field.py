@@ -17,8 +17,10 @@ Huttenlocher, "Distance transforms of sampled functions", Theory of Computing 8,
 scheme; here by brute force over a window of `FIELD_WINDOW` nodes, exact within it). A cube outside the
 window is at least `cap` = (W + 1) h - s / 2 away, so node values are exact below `cap` and are clipped to
 it; a clipped node gives no upper bound. Nodes inside a cube hold that cube's (negative) signed distance. The
-lattice is padded with `cap` to a cube of a power-of-two side (`field_shape`), so the checks that read a field
-compile once per side (64 nodes for a bin at 1.5 cm, 128 for a shelf or a sphere scene), not once per scene.
+lattice spans at least `FIELD_BOX` (the arms' reach) and is padded with `cap` to a multiple of `FIELD_NODE_STEP`
+nodes a side (`field_shape`), so every voxel set within the box and of one edge gets one shape: the checks that
+read a field compile once, not once per scene (at 3 cm voxels, 1.5 cm nodes: 160 x 160 x 144, 15 MB). The
+transform runs on the voxels' own box grown by its window only; the rest of the lattice is `cap`.
 
 A voxel set whose centres are not on one lattice of its edge gets no field (`voxel_field` returns None) and
 is checked by the dense pass.
@@ -39,7 +41,11 @@ from gadget_jax.perception.voxels import VoxelSet
 FIELD_PITCH = 0.015  # m, the largest node spacing: h = voxel_size / m for the smallest m with h <= this
 FIELD_EXACT_BELOW = 0.10  # m: clearances below this are computed exactly; the field bounds the rest
 FIELD_WINDOW_M = FIELD_EXACT_BELOW + 0.03  # m, the reach of the min-convolution window (cap >= EXACT_BELOW)
-MIN_FIELD_NODES = 32  # the smallest padded side of a field's node lattice (`field_shape`)
+FIELD_NODE_STEP = 16  # a field's node lattice is padded to a multiple of this many nodes per side (`field_shape`)
+# m: the box every field's lattice spans, whatever its voxels: the default voxel grid's, which holds every arm's reach
+# (`perception.voxels.VoxelGrid`), grown by a transform window, so that sphere centres lie on the lattice and every
+# voxel set within the default grid shares one shape
+FIELD_BOX = ((-1.1775, -1.1775, -0.4725), (1.1775, 1.1775, 1.5075))  # grown by ~0.14 m; faces between 1.5 cm nodes
 LATTICE_TOL = 1e-3  # share of the edge by which a centre may miss the lattice (float32 centres)
 _BOUND_SLACK = 2e-5  # m, covers float32 rounding of the corner distances
 
@@ -130,9 +136,15 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
                     ii = idx + np.array([dx, dy, dz])
                     cur = values[ii[:, 0], ii[:, 1], ii[:, 2]]
                     values[ii[:, 0], ii[:, 1], ii[:, 2]] = np.minimum(cur, inner)
-    origin = p0 + lo * h
-    values = np.pad(values, [(0, n - g) for g, n in zip(values.shape, field_shape(values.shape), strict=True)],
-                    constant_values=cap)  # nodes at least W + 1 from every cube: cap is a lower bound there
+    # embed in the lattice over FIELD_BOX: its other nodes are W + 1 nodes or more from every cube, where cap is a
+    # lower bound (and gives no upper one)
+    box = np.asarray(FIELD_BOX, np.float64)
+    big_lo = np.minimum(lo, np.floor((box[0] - p0) / h).astype(np.int64))
+    big_hi = np.maximum(lo + np.asarray(shape) - 1, np.ceil((box[1] - p0) / h).astype(np.int64))
+    full = np.full(field_shape(tuple(big_hi - big_lo + 1)), cap)
+    o = lo - big_lo
+    full[o[0]:o[0] + shape[0], o[1]:o[1] + shape[1], o[2]:o[2] + shape[2]] = values
+    values, origin = full, p0 + big_lo * h
     return VoxelField(origin=jnp.asarray(origin, jnp.float32), pitch=jnp.float32(h),
                       values=jnp.asarray(values, jnp.float32), cap=jnp.float32(cap),
                       box_lo=jnp.asarray(pts.min(axis=0) - 0.5 * s, jnp.float32),
@@ -140,11 +152,10 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
 
 
 def field_shape(shape: tuple[int, ...]) -> tuple[int, int, int]:
-    """The padded node shape of a field whose lattice needs `shape` nodes: a cube of the next power of two of its
-    longest side, at least `MIN_FIELD_NODES`, so that a few shapes serve every scene (one compilation each of the
-    checks that take a field)."""
-    g = max(MIN_FIELD_NODES, 1 << max(0, max(shape) - 1).bit_length())
-    return g, g, g
+    """The padded node shape of a field whose lattice needs `shape` nodes: each side rounded up to a multiple of
+    `FIELD_NODE_STEP`. Every lattice spans `FIELD_BOX`, so the fields of all voxel sets within it and of one edge
+    have one shape (one compilation of the checks that read a field)."""
+    return tuple(-(-int(g) // FIELD_NODE_STEP) * FIELD_NODE_STEP for g in shape)
 
 
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int32)  # (8, 3)

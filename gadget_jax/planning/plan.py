@@ -198,10 +198,20 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     q0 = np.asarray(robot.q_home, np.float64)
     lim = np.asarray(robot.q_limits, np.float64)
     q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
-    target = VoxelSet(points=np.zeros((model.cfg.encoder.num_points, 3), np.float32),
-                      mask=np.zeros(model.cfg.encoder.num_points, bool), voxel_size=0.03) if voxel_input else empty
+    target = _warmup_voxels(model.cfg.encoder.num_points) if voxel_input else empty
     plan(robot, target, q0, q1, model=model, cfg=cfg, recover=recover, resolution=resolution, device=device)
     return time.perf_counter() - t
+
+
+WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: 3 cm lattice centres out of every arm's reach
+
+
+def _warmup_voxels(n: int) -> VoxelSet:
+    """`warmup`'s voxel scene: n rows, two of them voxels out of every arm's reach, so that the checks compile their
+    distance-field path (`check.field`: every 3 cm set within the default grid has one field shape)."""
+    pts = np.zeros((n, 3), np.float32)
+    pts[: len(WARMUP_VOXELS)] = WARMUP_VOXELS
+    return VoxelSet(points=pts, mask=np.arange(n) < len(WARMUP_VOXELS), voxel_size=0.03)
 
 
 def _device_choice(device: bool | None, prepared) -> bool:
