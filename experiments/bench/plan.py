@@ -291,8 +291,14 @@ def main(argv=None) -> int:
                          "recovery and certificate against the voxel cubes): 'voxels' the encoder's 1,024 of them, "
                          "'voxels_all' every one (the encoder still its 1,024); voxels take the families without "
                          f"allowed contacts ({', '.join(VOXEL_FAMILIES)})")
+    ap.add_argument("--no-field", action="store_true",
+                    help="voxel input: check with the dense pass, no distance field (check.field.USE_FIELD; A/B)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.no_field:
+        import gadget_jax.check.field
+
+        gadget_jax.check.field.USE_FIELD = False
     if args.input != "scene":
         args.families = [f for f in args.families if f in VOXEL_FAMILIES]
     enable_compile_cache()
@@ -321,7 +327,7 @@ def main(argv=None) -> int:
     sizes = sizes if args.input == "scene" else []  # the batched call is measured on Scenes
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
-               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "device_call": use_device,
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "device_call": use_device,
                "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
                "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
                "queries_planned_by_this_process": planned}

@@ -38,7 +38,7 @@ from flax import struct
 
 from gadget_jax.perception.voxels import VoxelSet
 
-FIELD_PITCH = 0.015  # m, the largest node spacing: h = voxel_size / m for the smallest m with h <= this
+FIELD_PITCH = 0.02  # m, the largest node spacing: h = voxel_size / m for the smallest m with h <= this
 FIELD_EXACT_BELOW = 0.10  # m: clearances below this are computed exactly; the field bounds the rest
 FIELD_WINDOW_M = FIELD_EXACT_BELOW + 0.03  # m, the reach of the min-convolution window (cap >= EXACT_BELOW)
 FIELD_NODE_STEP = 16  # a field's node lattice is padded to a multiple of this many nodes per side (`field_shape`)
@@ -47,6 +47,7 @@ FIELD_NODE_STEP = 16  # a field's node lattice is padded to a multiple of this m
 # voxel set within the default grid shares one shape
 FIELD_BOX = ((-1.1775, -1.1775, -0.4725), (1.1775, 1.1775, 1.5075))  # grown by ~0.14 m; faces between 1.5 cm nodes
 LATTICE_TOL = 1e-3  # share of the edge by which a centre may miss the lattice (float32 centres)
+USE_FIELD = True  # False: `voxel_field` builds none, so every voxel check runs the dense pass (for A/B benchmarks)
 _BOUND_SLACK = 2e-5  # m, covers float32 rounding of the corner distances
 
 
@@ -94,8 +95,8 @@ def _min_convolve(a: np.ndarray, axis: int, g: np.ndarray) -> np.ndarray:
 
 
 def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIELD_WINDOW_M) -> VoxelField | None:
-    """The `VoxelField` of `voxels` (host numpy, once per scene), or None when it has no valid voxel or its
-    centres are not on one lattice.
+    """The `VoxelField` of `voxels` (host numpy, once per scene), or None when it has no valid voxel, its centres
+    are not on one lattice, or `USE_FIELD` is off.
 
     Args:
         voxels: the cubes (edge `voxel_size`, centres `points`, masked rows skipped).
@@ -103,7 +104,7 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
         reach: m, the window of the transform: node values are exact below cap = (W + 1) h - s / 2 >= reach - s.
     """
     pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask, bool)]
-    if len(pts) == 0:
+    if len(pts) == 0 or not USE_FIELD:
         return None
     s = float(voxels.voxel_size)
     p0 = lattice_origin(pts, s)
@@ -197,7 +198,7 @@ def cached_field(voxels: VoxelSet) -> VoxelField | None:
         return None
     pts, mask = np.asarray(voxels.points), np.asarray(voxels.mask)
     key = (hashlib.blake2b(pts.tobytes() + mask.tobytes(), digest_size=16).digest(), pts.shape,
-           float(voxels.voxel_size))
+           float(voxels.voxel_size), USE_FIELD)
     if key not in _FIELDS:
         if len(_FIELDS) >= FIELD_CACHE:
             _FIELDS.pop(next(iter(_FIELDS)))
