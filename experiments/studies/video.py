@@ -92,7 +92,7 @@ def pipeline_video(args, argv) -> int:
     frames = render_frames(m, robot, states, path_camera(tcp_path), size=(args.width, args.height), markers=tcp_path)
     out = args.out if args.out != OUT else OUT.with_name(f"pipeline_{fam}_{index}.gif")
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_gif(frames, out, args.fps)
+    write_gif(frames, out, args.fps, args.colors)
     info = {"command": "python -m experiments.studies.video " + " ".join(sys.argv[1:] if argv is None else argv),
             "date": time.strftime("%Y-%m-%d", time.gmtime()), "renderer": f"mujoco ({os.environ.get('MUJOCO_GL', 'default GL')})",
             "problem": prob.name, "depth_noise": None if args.no_noise else "D435", "twin": str(TwinConfig()), "twin_voxels": rec["twin_voxels"], "status": res.status.value,
@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="render the scan -> twin -> plan -> execute query of experiments.studies.pipeline_families "
                          "(test problem INDEX of FAMILY, D435 noise, the twin's defaults) instead of the demo")
     ap.add_argument("--no-noise", action="store_true", help="with --pipeline: scan clean depth images")
+    ap.add_argument("--colors", type=int, default=128, help="GIF palette size (fewer: a smaller file)")
     add_sampler_args(ap)
     args = ap.parse_args(argv)
     if args.pipeline is not None:
@@ -165,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         used = "matplotlib"
     render_s = time.perf_counter() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_gif(frames, args.out, args.fps)
+    write_gif(frames, args.out, args.fps, args.colors)
     info = {"command": "python -m experiments.studies.video " + " ".join(sys.argv[1:] if argv is None else argv),
             "date": time.strftime("%Y-%m-%d", time.gmtime()), "renderer": used, "fallback_reason": why or None,
             "frames": len(frames), "fps": args.fps, "size": [args.width, args.height], "render_s": render_s,

@@ -156,15 +156,18 @@ def _add_markers(scn: mujoco.MjvScene, points: np.ndarray) -> None:
         scn.ngeom += 1
 
 
-def write_gif(frames, path: str | os.PathLike, fps: float) -> pathlib.Path:
-    """An animated GIF of (K, H, W, 3) uint8 frames at `fps`, looping, one adaptive palette per frame.
+def write_gif(frames, path: str | os.PathLike, fps: float, colors: int = 128) -> pathlib.Path:
+    """An animated GIF of (K, H, W, 3) uint8 frames at `fps`, looping, one adaptive palette of `colors` (2-256) per
+    frame.
 
     Pillow merges a frame identical to the one before it into that one (adding up their durations).
     """
     from PIL import Image
 
     path = pathlib.Path(path)
-    imgs = [Image.fromarray(np.asarray(f)).convert("P", palette=Image.Palette.ADAPTIVE, colors=128) for f in frames]
+    if not (isinstance(colors, int) and 2 <= colors <= 256):
+        raise RenderError(f"write_gif: colors must be an int in 2..256, got {colors!r}")
+    imgs = [Image.fromarray(np.asarray(f)).convert("P", palette=Image.Palette.ADAPTIVE, colors=colors) for f in frames]
     tmp = path.with_name(f".{path.stem}.tmp.gif")
     imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(round(1000 / fps)), loop=0, optimize=True)
     tmp.replace(path)
