@@ -76,7 +76,7 @@ def pipeline_video(args, argv) -> int:
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, PRESET)
     prob = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[int(index)]
-    pargs = _argparse.Namespace(seed=args.seed, no_noise=args.no_noise, num_points=model.cfg.encoder.num_points, time_budget=120.0,
+    pargs = _argparse.Namespace(seed=args.seed, no_noise=args.no_noise, num_points=model.cfg.encoder.num_points, time_budget=600.0,
                                  frames=SCAN_FRAMES)
     res, rec = plan_on_twin(robot, model, cfg, guide, prob, int(index), pargs, TwinConfig())
     if not res.success:
