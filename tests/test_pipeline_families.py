@@ -24,7 +24,8 @@ def test_summary_counts_planned_executed_and_failures():
     assert sh["audit_free"] == 2 and sh["statuses"] == {"no_valid_sample": 1, "success": 3}
     assert sh["plan_s_p50"] == 3.5
     text = pf.table(s)
-    assert "| shelf | 4 | 3 (75 %) | 1 (25 %) | 1 / 1 |" in text and "| cage | 1 | 1 (100 %) | 1 (100 %) |" in text
+    assert "| shelf | 4 | 3 (75 %) | 0 / 0 / 1 | 1 (25 %) | 1 / 1 |" in text
+    assert "| cage | 1 | 1 (100 %) | 0 / 0 / 0 | 1 (100 %) |" in text
 
 
 def test_cli_refuses_an_unknown_family(capsys):

@@ -27,7 +27,8 @@ the goal and the allowed contacts as the problem states them):
 
 Records: ``--out``/``noise.jsonl`` or ``clean.jsonl`` (one per query, appended, fsync'd; a rerun with the same
 configuration resumes, another configuration is refused), ``summary_<noise|clean>.json`` and
-``table_<noise|clean>.md`` (written atomically), progress on stdout.
+``table_<noise|clean>.md`` (written atomically at the end, or by ``--report`` from the records so far while a run
+goes on), progress on stdout.
 """
 
 from __future__ import annotations
@@ -159,13 +160,17 @@ def summarise(records: list[dict]) -> dict[str, dict]:
 
 def table(summary: dict[str, dict]) -> str:
     f = lambda x, d=1, s=1.0: "-" if x is None else f"{x * s:.{d}f}"  # noqa: E731
-    rows = ["| family | n | planned | executed without contact (and at the goal) | planned but contact / not at goal | "
+    rows = ["| family | n | planned | not planned: start / goal in collision on the twin, no path | "
+            "executed without contact (and at the goal) | planned but contact / not at goal | "
             "path free of the true scene (re-check) | joint tracking error max [mrad] p50 / worst | TCP error [mm] p50 | "
             "scan + twin [s] p50 | plan [s] p50 / p95 | twin voxels p50 | trajectory [s] p50 |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for fam, s in summary.items():
         n = s["n"]
-        rows.append(f"| {fam} | {n} | {s['planned']} ({100 * s['planned'] / n:.0f} %) | {s['executed_without_contact']} "
+        st = s["statuses"]
+        rest = n - s["planned"] - st.get("start_in_collision", 0) - st.get("goal_in_collision", 0)
+        rows.append(f"| {fam} | {n} | {s['planned']} ({100 * s['planned'] / n:.0f} %) | {st.get('start_in_collision', 0)} / "
+                    f"{st.get('goal_in_collision', 0)} / {rest} | {s['executed_without_contact']} "
                     f"({100 * s['executed_without_contact'] / n:.0f} %) | {s['contact']} / {s['not_reached']} | "
                     f"{s['audit_free']} of {s['planned']} | {f(s['tracking_error_max_rad_p50'], 1, 1e3)} / "
                     f"{f(s['tracking_error_max_rad_max'], 1, 1e3)} | {f(s['tcp_error_max_m_p50'], 1, 1e3)} | "
@@ -174,54 +179,19 @@ def table(summary: dict[str, dict]) -> str:
     return "\n".join(rows) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--families", default=",".join(FAMILIES))
-    ap.add_argument("--n", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-noise", action="store_true", help="clean depth images (default: the D435 model)")
-    ap.add_argument("--unknown", default=None, choices=("free", "occupied"), help="unseen space (default: TwinConfig's)")
-    ap.add_argument("--voxel-size", type=float, default=None, help="the twin's voxel, m (default: TwinConfig's)")
-    ap.add_argument("--rule", default=None, choices=("hits", "log_odds"), help="occupancy rule (default: TwinConfig's)")
-    ap.add_argument("--min-hits", type=int, default=None, help="returns an obstacle voxel needs (default: TwinConfig's)")
-    ap.add_argument("--frames", type=int, default=SCAN_FRAMES, help="frames a camera, median-filtered (with noise)")
-    ap.add_argument("--preset", default=PRESET)
-    ap.add_argument("--time-budget", type=float, default=20.0)
-    ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--out", type=pathlib.Path, default=OUT)
-    args = ap.parse_args(argv)
+def run(args, fams, rec_file, have, cid, twin_cfg) -> None:
+    """The queries not yet recorded, appended to `rec_file` one by one."""
     import gadget_jax as gj
     from experiments.bench.plan import _settings
-    from experiments.eval import append_record, devices_record, read_records
-    from gadget_jax.perception.occupancy import TwinConfig
+    from experiments.eval import append_record
 
-    fams = args.families.split(",")
-    bad = [f for f in fams if f not in FAMILIES]
-    if bad:
-        print(f"error: unknown families {bad}; choose from {FAMILIES}", file=sys.stderr)
-        return 2
     robot = gj.load_robot("panda")
     model = gj.load_model() if args.checkpoint is None else gj.load_model(args.checkpoint)
-    cfg, guide, settings = _settings(model, args.preset)
+    cfg, guide, _ = _settings(model, args.preset)
     args.num_points = model.cfg.encoder.num_points
-    given = {"unknown": args.unknown, "voxel_size": args.voxel_size, "rule": args.rule, "min_hits": args.min_hits}
-    twin_cfg = dataclasses.replace(TwinConfig(), **{k: v for k, v in given.items() if v is not None})
-    config = {"twin": dataclasses.asdict(twin_cfg), "noise": None if args.no_noise else "D435", "seed": args.seed,
-              "preset": args.preset, "settings": dataclasses.asdict(settings), "checkpoint": args.checkpoint,
-              "time_budget": args.time_budget, "scan": "DEFAULT_RIG",
-              **({} if args.no_noise or args.frames == 1 else {"frames": args.frames})}
-    cid = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
-    tag = "clean" if args.no_noise else "noise"
-    args.out.mkdir(parents=True, exist_ok=True)
-    rec_file = args.out / f"{tag}.jsonl"
-    done = read_records(rec_file, repair=True)
-    if any(r["config_id"] != cid for r in done):
-        print(f"error: {rec_file} holds records of another configuration; use another --out", file=sys.stderr)
-        return 2
-    have = {(r["family"], r["index"]) for r in done}
     t0 = time.perf_counter()
     warm(robot, model, cfg, guide, twin_cfg.voxel_size, args.num_points)
-    print(f"[pipeline_families] config {cid} ({tag}); warmup {time.perf_counter() - t0:.0f} s", flush=True)
+    print(f"[pipeline_families] config {cid} ({rec_file.stem}); warmup {time.perf_counter() - t0:.0f} s", flush=True)
     problems = {fam: gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[: args.n] for fam in fams}
     total, k = sum(len(p) for p in problems.values()), 0
     for i in range(args.n):  # problem i of every family, then i + 1: a run cut short has every family at ~one n
@@ -239,6 +209,53 @@ def main(argv: list[str] | None = None) -> int:
                                                      ", executed, not at the goal")
             print(f"[pipeline_families] {k}/{total} {fam} {i}: {rec['status']}{outcome} (plan {rec['plan_s']:.1f} s; "
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-noise", action="store_true", help="clean depth images (default: the D435 model)")
+    ap.add_argument("--unknown", default=None, choices=("free", "occupied"), help="unseen space (default: TwinConfig's)")
+    ap.add_argument("--voxel-size", type=float, default=None, help="the twin's voxel, m (default: TwinConfig's)")
+    ap.add_argument("--rule", default=None, choices=("hits", "log_odds"), help="occupancy rule (default: TwinConfig's)")
+    ap.add_argument("--min-hits", type=int, default=None, help="returns an obstacle voxel needs (default: TwinConfig's)")
+    ap.add_argument("--frames", type=int, default=SCAN_FRAMES, help="frames a camera, median-filtered (with noise)")
+    ap.add_argument("--preset", default=PRESET)
+    ap.add_argument("--time-budget", type=float, default=20.0)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--out", type=pathlib.Path, default=OUT)
+    ap.add_argument("--report", action="store_true", help="write the summary and table of the records so far, run nothing")
+    args = ap.parse_args(argv)
+    from experiments.eval import devices_record, read_records
+    from gadget_jax.perception.occupancy import TwinConfig
+
+    fams = args.families.split(",")
+    bad = [f for f in fams if f not in FAMILIES]
+    if bad:
+        print(f"error: unknown families {bad}; choose from {FAMILIES}", file=sys.stderr)
+        return 2
+    from experiments.evaluation.settings import EvalSettings, apply_settings_file
+
+    settings = apply_settings_file(EvalSettings(), pathlib.Path(args.preset)) if args.preset else EvalSettings()
+    given = {"unknown": args.unknown, "voxel_size": args.voxel_size, "rule": args.rule, "min_hits": args.min_hits}
+    twin_cfg = dataclasses.replace(TwinConfig(), **{k: v for k, v in given.items() if v is not None})
+    config = {"twin": dataclasses.asdict(twin_cfg), "noise": None if args.no_noise else "D435", "seed": args.seed,
+              "preset": args.preset, "settings": dataclasses.asdict(settings), "checkpoint": args.checkpoint,
+              "time_budget": args.time_budget, "scan": "DEFAULT_RIG",
+              **({} if args.no_noise or args.frames == 1 else {"frames": args.frames})}
+    cid = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
+    tag = "clean" if args.no_noise else "noise"
+    args.out.mkdir(parents=True, exist_ok=True)
+    rec_file = args.out / f"{tag}.jsonl"
+    done = read_records(rec_file, repair=not args.report)  # --report only reads: a running study may be appending
+    if any(r["config_id"] != cid for r in done):
+        print(f"error: {rec_file} holds records of another configuration; use another --out", file=sys.stderr)
+        return 2
+    have = {(r["family"], r["index"]) for r in done}
+    if not args.report:
+        run(args, fams, rec_file, have, cid, twin_cfg)
     records = [r for r in read_records(rec_file) if r["family"] in fams]
     summary = summarise(records)
     dev = devices_record()
