@@ -153,6 +153,13 @@ def allowed_geom_pairs(m: mujoco.MjModel, allowed_contacts: tuple[tuple[str, str
     return frozenset((int(a), int(r)) for a, r in out)
 
 
+def _contact_geoms(m: mujoco.MjModel, allowed_contacts) -> tuple[np.ndarray, np.ndarray, frozenset[tuple[int, int]]]:
+    """(obstacle geom mask, robot geom mask, allowed (obstacle geom, robot geom) pairs) of an execution model."""
+    obstacle_geoms = (m.geom_group == OBSTACLE_GROUP) & (m.geom_bodyid > 0)
+    obstacle_geoms &= np.array([m.body_parentid[b] == 0 and m.body(b).name.startswith("obstacle/") for b in m.geom_bodyid])
+    return obstacle_geoms, (m.geom_contype != 0) & ~obstacle_geoms, allowed_geom_pairs(m, allowed_contacts)
+
+
 def execute(m: mujoco.MjModel, robot: Robot, traj: Trajectory, settle_s: float = 0.3,
             record_every: int = 1, allowed_contacts: tuple[tuple[str, str], ...] = ()) -> ExecutionResult:
     """Run the trajectory on an `execution_model` in physics (module docstring).
@@ -177,10 +184,7 @@ def execute(m: mujoco.MjModel, robot: Robot, traj: Trajectory, settle_s: float =
     qadr = joint_qpos_addresses(m, robot)
     gain = m.actuator_gainprm[:, 0]
     kv_over_kp = -m.actuator_biasprm[:, 2] / gain  # position actuator: biasprm = (0, -kp, -kv)
-    obstacle_geoms = (m.geom_group == OBSTACLE_GROUP) & (m.geom_bodyid > 0)
-    obstacle_geoms &= np.array([m.body_parentid[b] == 0 and m.body(b).name.startswith("obstacle/") for b in m.geom_bodyid])
-    robot_geoms = (m.geom_contype != 0) & ~obstacle_geoms
-    allowed = allowed_geom_pairs(m, allowed_contacts)
+    obstacle_geoms, robot_geoms, allowed = _contact_geoms(m, allowed_contacts)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
     d = mujoco.MjData(m)
     d.qpos[qadr] = traj.q[0]
