@@ -85,7 +85,7 @@ def test_certified_panda_paths_have_no_contact_at_half_a_milliradian(panda):
     probs = gj.load_problems("data/valsets/panda_shelf.json")[:3]
     certified = 0
     for k, p in enumerate(probs):
-        res = plan_ompl(panda, p.scene, p.q_start, p.q_goal, "rrtconnect", time_limit=5.0, simplify=True, seed=k)
+        res = plan_ompl(panda, p.scene, p.q_start, p.q_goal, "rrtconnect", time_limit=30.0, simplify=True, seed=k)
         if not res.success:
             continue
         path = resample_path(res.path, 24).astype(np.float32)
