@@ -43,7 +43,7 @@ from gadget_jax.check.device import (
     sphere_scene_distances,
 )
 from gadget_jax.check.field import VoxelField, cached_field
-from gadget_jax.check.voxels import sphere_voxel_distances, voxel_sphere_vectors
+from gadget_jax.check.voxels import map_state_chunks, sphere_voxel_distances, voxel_sphere_vectors
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, fk_spheres, validate_configs
@@ -299,16 +299,6 @@ class DeviceCertificate:
     num_failing: jax.Array
 
 
-def _chunked_vectors(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`voxel_sphere_vectors` of (K, dof) states, `CERT_CHUNK` at a time (the last chunk padded)."""
-    K, dof = qs.shape
-    C = min(CERT_CHUNK, K)
-    n = -(-K // C)
-    q = jnp.concatenate([qs, jnp.broadcast_to(qs[:1], (n * C - K, dof))]).reshape(n, C, dof)
-    o, p = jax.lax.map(lambda x: voxel_sphere_vectors(robot, voxels, field, x), q)
-    return o.reshape(n * C, -1)[:K], p.reshape(n * C, -1)[:K]
-
-
 def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = MAX_SUBSTEPS
                    ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """`path_states` of a (T, dof) path in a fixed budget of (T - 1) max_substeps + 1 slots (traced).
@@ -340,7 +330,8 @@ def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: Allow
     states, used, over = ordered_states(path, resolution)
     K, dof = states.shape
     if field is not None and isinstance(obstacles, VoxelSet):
-        vec = lambda qs: _chunked_vectors(robot, obstacles, field, qs)  # noqa: E731
+        vec = lambda qs: map_state_chunks(lambda x: voxel_sphere_vectors(robot, obstacles, field, x),  # noqa: E731
+                                          qs, CERT_CHUNK)
     else:
         vec = lambda qs: jax.lax.map(lambda q: state_vectors(robot, obstacles, allow, q), qs,  # noqa: E731
                                      batch_size=CERT_CHUNK)

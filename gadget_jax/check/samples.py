@@ -33,7 +33,13 @@ from gadget_jax.check.device import (
     state_mins,
 )
 from gadget_jax.check.field import VoxelField, cached_field
-from gadget_jax.check.voxels import _voxel_state, _voxel_states, check_paths_voxels, voxel_state_mins
+from gadget_jax.check.voxels import (
+    _voxel_state,
+    _voxel_states,
+    check_paths_voxels,
+    map_state_chunks,
+    voxel_state_mins,
+)
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
@@ -97,7 +103,7 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     states = paths[:, :-1].reshape(-1, dof)[seg] + u[:, None] * d.reshape(-1, dof)[seg]
     qs = jnp.concatenate([paths.reshape(B * T, dof), states])
     if voxel_check and field is not None:
-        d_all, d_scene = _field_state_chunks(robot, arrays, field, qs)
+        d_all, d_scene = map_state_chunks(lambda x: voxel_state_mins(robot, arrays, field, x), qs, DEVICE_CHECK_CHUNK)
     else:
         d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
     w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
@@ -115,16 +121,6 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     valid = inside & ~jnp.any(wp, axis=1) & ~jnp.any(segc, axis=1) & ~over & fits
     return CheckResult(valid=valid, waypoint_collision=wp, segment_collision=segc, within_limits=inside,
                        min_distance=dmin, min_scene_distance=dsc, num_substeps=1)
-
-
-def _field_state_chunks(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`voxel_state_mins` of (K, dof) states, `DEVICE_CHECK_CHUNK` at a time (the last chunk padded)."""
-    K, dof = qs.shape
-    C = min(DEVICE_CHECK_CHUNK, K)
-    n = -(-K // C)
-    q = jnp.concatenate([qs, jnp.broadcast_to(qs[:1], (n * C - K, dof))]).reshape(n, C, dof)
-    d_all, d_scene = jax.lax.map(lambda x: voxel_state_mins(robot, voxels, field, x), q)
-    return d_all.reshape(-1)[:K], d_scene.reshape(-1)[:K]
 
 
 def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | SceneArrays | None = None,

@@ -112,6 +112,17 @@ def _exact_where(voxels: VoxelSet, c: jax.Array, r: jax.Array, flag: jax.Array, 
     return jax.lax.fori_loop(0, (count + C - 1) // C, chunk, d0).reshape(K, S)
 
 
+def map_state_chunks(fn, qs: jax.Array, chunk: int):
+    """fn over (K, dof) states `chunk` at a time (`lax.map`; the last chunk padded with the first state): the
+    outputs' leading axis K, as fn (C, dof) -> arrays with a leading axis C would give for all K at once."""
+    K, dof = qs.shape
+    C = min(chunk, K)
+    n = -(-K // C)
+    q = jnp.concatenate([qs, jnp.broadcast_to(qs[:1], (n * C - K, dof))]).reshape(n, C, dof)
+    out = jax.lax.map(fn, q)
+    return jax.tree.map(lambda a: a.reshape((n * C,) + a.shape[2:])[:K], out)
+
+
 def _exact_rows(n_voxels: int) -> int:
     """Sphere rows per pass of the exact pass behind the field: about 2^18 (row, cube) pairs, 16 to 512 rows."""
     return int(min(512, max(16, 1 << max(0, (2 ** 18 // max(n_voxels, 1)).bit_length() - 1))))
