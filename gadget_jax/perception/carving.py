@@ -305,13 +305,17 @@ def evaluate_carving(robot: Robot, scene: Scene, rig: RigConfig = DEFAULT_RIG, g
     return carving_metrics(result.occupied, occupied, visible), result
 
 
-def _dilate(occ: np.ndarray) -> np.ndarray:
-    p = np.pad(occ, 1)
-    out = np.zeros_like(occ)
-    for dx in range(3):
-        for dy in range(3):
-            for dz in range(3):
-                out |= p[dx: dx + occ.shape[0], dy: dy + occ.shape[1], dz: dz + occ.shape[2]]
+def dilate(occ: np.ndarray, steps: int = 1) -> np.ndarray:
+    """`occ` grown by `steps` voxels (26-neighbourhood each step)."""
+    out = np.asarray(occ, bool)
+    for _ in range(steps):
+        p = np.pad(out, 1)
+        grown = np.zeros_like(out)
+        for dx in range(3):
+            for dy in range(3):
+                for dz in range(3):
+                    grown |= p[dx: dx + out.shape[0], dy: dy + out.shape[1], dz: dz + out.shape[2]]
+        out = grown
     return out
 
 
@@ -328,5 +332,5 @@ def carving_metrics(carved: np.ndarray, occupied: np.ndarray, visible: np.ndarra
         num_carved=nc, num_visible=nv,
         recovery=float((carved & visible).sum() / nv) if nv else 1.0,
         false_occupancy=float((carved & ~occupied).sum() / nc) if nc else 0.0,
-        false_occupancy_1vox=float((carved & ~_dilate(occupied)).sum() / nc) if nc else 0.0,
+        false_occupancy_1vox=float((carved & ~dilate(occupied)).sum() / nc) if nc else 0.0,
     )

@@ -38,7 +38,7 @@ import math
 import numpy as np
 
 from gadget_jax.errors import ConfigurationError, SceneError
-from gadget_jax.perception.carving import FREE, OCCUPIED, UNKNOWN, CarveResult
+from gadget_jax.perception.carving import FREE, OCCUPIED, UNKNOWN, CarveResult, dilate
 from gadget_jax.perception.sensed import capacity
 from gadget_jax.perception.voxels import (
     DEFAULT_GRID,
@@ -176,19 +176,6 @@ def target_voxels(scene: Scene, names, grid: VoxelGrid, margin: float = TARGET_M
     return dilate(analytic_occupancy(target, grid), int(math.ceil(margin / grid.voxel_size - 1e-9)))
 
 
-def dilate(occ: np.ndarray, steps: int = 1) -> np.ndarray:
-    """`occ` grown by `steps` voxels (26-neighbourhood each step)."""
-    out = np.asarray(occ, bool)
-    for _ in range(steps):
-        p = np.pad(out, 1)
-        grown = np.zeros_like(out)
-        for dx in range(3):
-            for dy in range(3):
-                for dz in range(3):
-                    grown |= p[dx: dx + out.shape[0], dy: dy + out.shape[1], dz: dz + out.shape[2]]
-        out = grown
-    return out
 
-
-__all__ = ["P_HIT", "P_MISS", "RULES", "TARGET_MARGIN", "TWIN_MIN_HITS", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig", "dilate",
+__all__ = ["P_HIT", "P_MISS", "RULES", "TARGET_MARGIN", "TWIN_MIN_HITS", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig",
            "state_counts", "target_voxels", "twin_grid", "twin_occupancy", "twin_voxel_sets"]
