@@ -185,3 +185,20 @@ def test_device_certificate_and_shortcut_with_the_field_equal_the_dense_ones(pan
         s0 = short(panda, vox, None, jnp.asarray(p), key, res, rounds=2)
         s1 = short(panda, vox, None, jnp.asarray(p), key, res, rounds=2, field=f)
         np.testing.assert_array_equal(np.asarray(s1), np.asarray(s0))
+
+
+def test_a_large_voxel_set_gives_the_encoder_its_subsample():
+    """`plan`'s query on a `VoxelSet` of more than the encoder's voxels: the checks keep every cube, the encoder
+    gets `num_points` of them (the sensed-input rule), drawn from the set; a small set is its own encoder input."""
+    from gadget_jax.planning.query import _encoder_subset
+
+    vox = _surface("shelf", 0)
+    n_all = int(np.asarray(vox.mask).sum())
+    enc = _encoder_subset(vox, 1024)
+    assert n_all > 1024 and int(np.asarray(enc.mask).sum()) == 1024
+    kept = {tuple(p) for p in np.round(np.asarray(vox.points)[np.asarray(vox.mask)], 4)}
+    assert all(tuple(p) in kept for p in np.round(np.asarray(enc.points)[np.asarray(enc.mask)], 4))
+    fine = _surface("bin", 1, FINE)  # off the 3 cm grid: the Morton subsample at its own edge
+    sub = _encoder_subset(fine, 512)
+    assert int(np.asarray(sub.mask).sum()) == 512 and sub.voxel_size == fine.voxel_size
+    assert _encoder_subset(_surface("bin", 1), 4096) is None

@@ -109,7 +109,8 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud | DepthIma
             as the encoder and CBF input instead of `scene_voxels(scene)`; checks still use the scene. With a
             `VoxelSet` of any size (e.g. every voxel of a fine twin, `perception.occupancy.twin_voxel_sets`), the
             encoder's `num_points` of them: the samples are screened on these, and the host checks, recovery and
-            the certificate run on all of the `VoxelSet`'s cubes.
+            the certificate run on all of the `VoxelSet`'s cubes. Without it, a `VoxelSet` of more than
+            `num_points` voxels gives the encoder its Morton subsample (as sensed input does).
         check: "all" (every sample verified) or "shortest" (stop once the shortest free sample is
             known: the same path, less checking on a CPU; see `sample_paths`).
         recover: when no sample is valid, repair the best samples and then fall back to RRTConnect

@@ -19,7 +19,7 @@ from gadget_jax.check.samples import CHECK_MODES
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.model.config import ModelConfig, diff_configs
 from gadget_jax.perception.sensed import DepthImages, PointCloud, encoder_voxels, sensed_voxels
-from gadget_jax.perception.voxels import DEFAULT_GRID, VoxelSet, check_voxel_set
+from gadget_jax.perception.voxels import DEFAULT_GRID, VoxelSet, check_voxel_set, to_voxel_set
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.robot.arm import Robot, validate_configs
 from gadget_jax.robot.ik import solve_ik
@@ -64,6 +64,18 @@ def _joint_vector(robot: Robot, q, what: str) -> np.ndarray:
     if arr.shape != (robot.dof,):
         raise ConfigurationError(f"{what} must have shape ({robot.dof},), got {arr.shape}")
     return arr
+
+
+def _encoder_subset(voxels: VoxelSet, n: int) -> VoxelSet | None:
+    """None (the set itself is the encoder's input) for a set of at most n voxels; else its n-voxel Morton
+    subsample, as sensed input's (`encoder_voxels` on the 3 cm grid, `to_voxel_set` at the set's own edge)."""
+    mask = np.asarray(voxels.mask, bool)
+    if mask.sum() <= n:
+        return None
+    pts = np.asarray(voxels.points)[mask]
+    if math.isclose(voxels.voxel_size, DEFAULT_GRID.voxel_size) and np.all(DEFAULT_GRID.index(pts)[1]):
+        return encoder_voxels(voxels, DEFAULT_GRID, n)
+    return to_voxel_set(pts, n, voxels.voxel_size)
 
 
 def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, model_cfg: ModelConfig,
@@ -120,6 +132,8 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
                                  "builds its own)")
     if is_scene:  # before any work; the checkers' `allow_mask` would refuse them too, later
         check_allowed_contacts(robot, scene_or_voxels.obstacle_names(), allowed_contacts)
+    if isinstance(scene_or_voxels, VoxelSet) and voxels is None:  # checks on every voxel, the encoder on N of them
+        voxels = _encoder_subset(scene_or_voxels, model_cfg.encoder.num_points)
     if isinstance(scene_or_voxels, PointCloud | DepthImages):  # checks on every occupied voxel, the encoder on N
         scene_or_voxels = sensed_voxels(scene_or_voxels, DEFAULT_GRID)
         voxels = encoder_voxels(scene_or_voxels, DEFAULT_GRID, model_cfg.encoder.num_points)
