@@ -25,10 +25,11 @@ import pathlib
 import statistics
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.bench.device_stages import _time
+from experiments.bench.plan import _problems
 from gadget_jax.check.field import FIELD_EXACT_BELOW, voxel_field
 from gadget_jax.check.voxels import _voxel_states
 from gadget_jax.perception.voxels import (
@@ -40,7 +41,6 @@ from gadget_jax.perception.voxels import (
     surface_mask,
 )
 from gadget_jax.robot.arm import load_robot
-from gadget_jax.scene.files import load_problems
 
 FINE_GRID = VoxelGrid(lo=(-1.0425, -1.0425, -0.3225), hi=(1.0425, 1.0425, 1.3725), voxel_size=0.015)
 FAMILIES = ("shelf", "bin", "spheres")
@@ -56,44 +56,31 @@ def _sets(scene):
     return out
 
 
-def _median_time(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
 def bench_voxel_field(num_problems: int = 3, states: int = 4096, repeats: int = 3) -> dict:
     robot = load_robot("panda")
     lim = np.asarray(robot.q_limits)
     rows = []
-    for fam in FAMILIES:
-        name = f"data/testsets/panda_{fam}.json"
-        path = name if pathlib.Path(name).exists() else name + ".gz"
-        for i, p in enumerate(load_problems(path, robot)[:num_problems]):
-            rng = np.random.default_rng(i)
-            u = np.linspace(0.0, 1.0, states)[:, None]
-            qs = np.asarray(p.q_start) * (1 - u) + np.asarray(p.q_goal) * u + rng.normal(0.0, 0.3, (states, robot.dof))
-            qs = jnp.asarray(np.clip(qs, lim[:, 0], lim[:, 1]), jnp.float32)
-            for kind, vox in _sets(p.scene):
-                t0 = time.perf_counter()
-                field = voxel_field(vox)
-                build = time.perf_counter() - t0
-                dense = _median_time(lambda v=vox, q=qs: _voxel_states(robot, v, q), repeats)
-                fast = _median_time(lambda v=vox, f=field, q=qs: _voxel_states(robot, v, q, f), repeats)
-                a0, s0 = (np.asarray(x) for x in _voxel_states(robot, vox, qs))
-                a1, s1 = (np.asarray(x) for x in _voxel_states(robot, vox, qs, field))
-                near = s0 < FIELD_EXACT_BELOW
-                row = {"family": fam, "index": i, "voxels": kind, "num_voxels": int(np.asarray(vox.mask).sum()),
-                       "field_nodes": list(field.values.shape), "field_build_s": build, "dense_s": dense,
-                       "field_s": fast, "speedup": dense / fast, "same_verdicts": bool(np.all((a0 < 0) == (a1 < 0))),
-                       "max_abs_diff_m": float(np.abs(s0[near] - s1[near]).max(initial=0.0)),
-                       "states_in_collision": int((a0 < 0).sum())}
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    for fam, i, p in _problems(FAMILIES, num_problems, "test"):
+        rng = np.random.default_rng(i)
+        u = np.linspace(0.0, 1.0, states)[:, None]
+        qs = np.asarray(p.q_start) * (1 - u) + np.asarray(p.q_goal) * u + rng.normal(0.0, 0.3, (states, robot.dof))
+        qs = jnp.asarray(np.clip(qs, lim[:, 0], lim[:, 1]), jnp.float32)
+        for kind, vox in _sets(p.scene):
+            t0 = time.perf_counter()
+            field = voxel_field(vox)
+            build = time.perf_counter() - t0
+            dense = _time(lambda v=vox, q=qs: _voxel_states(robot, v, q), repeats)
+            fast = _time(lambda v=vox, f=field, q=qs: _voxel_states(robot, v, q, f), repeats)
+            a0, s0 = (np.asarray(x) for x in _voxel_states(robot, vox, qs))
+            a1, s1 = (np.asarray(x) for x in _voxel_states(robot, vox, qs, field))
+            near = s0 < FIELD_EXACT_BELOW
+            row = {"family": fam, "index": i, "voxels": kind, "num_voxels": int(np.asarray(vox.mask).sum()),
+                   "field_nodes": list(field.values.shape), "field_build_s": build, "dense_s": dense,
+                   "field_s": fast, "speedup": dense / fast, "same_verdicts": bool(np.all((a0 < 0) == (a1 < 0))),
+                   "max_abs_diff_m": float(np.abs(s0[near] - s1[near]).max(initial=0.0)),
+                   "states_in_collision": int((a0 < 0).sum())}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     summary = {}
     for kind in sorted({r["voxels"] for r in rows}):
         rs = [r for r in rows if r["voxels"] == kind]
