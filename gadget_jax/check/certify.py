@@ -325,16 +325,12 @@ def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = M
 def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, levers: Levers,
                    path: jax.Array, resolution: jax.Array, field: VoxelField | None = None) -> DeviceCertificate:
     """The certificate of one (T, dof) path on the device (traced): the base-level bounds of its ordered
-    states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts. Voxels with
-    their `field` read it (`states_vectors`)."""
+    states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts, `CERT_CHUNK`
+    states at a time (`states_vectors`: voxels with their `field` read it)."""
     states, used, over = ordered_states(path, resolution)
     K, dof = states.shape
-    if field is not None and isinstance(obstacles, VoxelSet):
-        vec = lambda qs: map_state_chunks(lambda x: voxel_sphere_vectors(robot, obstacles, field, x),  # noqa: E731
-                                          qs, CERT_CHUNK)
-    else:
-        vec = lambda qs: jax.lax.map(lambda q: state_vectors(robot, obstacles, allow, q), qs,  # noqa: E731
-                                     batch_size=CERT_CHUNK)
+    vec = lambda qs: map_state_chunks(lambda x: states_vectors(robot, obstacles, allow, x, field),  # noqa: E731
+                                      qs, CERT_CHUNK)
     o, p = vec(states)
     lb, lb_o = interval_bounds(levers, states[:-1], states[1:], o[:-1], o[1:], p[:-1], p[1:])
     live = jnp.arange(K - 1) < used - 1

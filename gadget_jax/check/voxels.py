@@ -32,12 +32,7 @@ def _voxel_state(robot: Robot, voxels: VoxelSet, q: jax.Array) -> tuple[jax.Arra
 
 def _voxel_check_one(robot: Robot, voxels: VoxelSet, x: jax.Array, num_substeps: int,
                      field: VoxelField | None = None):
-    dense = interpolate_path(x, num_substeps)  # (M, dof)
-    if field is not None:
-        d_all, d_scene = voxel_state_mins(robot, voxels, field, dense)
-    else:
-        d_all, d_scene = jax.lax.map(lambda q: _voxel_state(robot, voxels, q), dense,  # (M,) each
-                                     batch_size=voxel_state_batch())
+    d_all, d_scene = voxel_state_pass(robot, voxels, interpolate_path(x, num_substeps), field)  # (M,) each
     coll = d_all < 0.0
     wp = coll[::num_substeps]
     seg = jnp.any(coll[:-1].reshape(x.shape[0] - 1, num_substeps), axis=1) | coll[num_substeps::num_substeps]
@@ -46,15 +41,17 @@ def _voxel_check_one(robot: Robot, voxels: VoxelSet, x: jax.Array, num_substeps:
     return wp, seg, inside, jnp.min(d_all), jnp.min(d_scene)
 
 
-@jax.jit
-def _voxel_states(robot: Robot, voxels: VoxelSet, qs: jax.Array, field: VoxelField | None = None
-                  ) -> tuple[jax.Array, jax.Array]:
+def voxel_state_pass(robot: Robot, voxels: VoxelSet, qs: jax.Array, field: VoxelField | None = None
+                     ) -> tuple[jax.Array, jax.Array]:
     """`_voxel_state` for (K, dof) states: with a `field`, `voxel_state_mins` (the same values below
     `FIELD_EXACT_BELOW`); without, the dense pass, `voxel_state_batch` states at a time (bounds the K x S x N
     pair memory)."""
     if field is not None:
         return voxel_state_mins(robot, voxels, field, qs)
     return jax.lax.map(lambda q: _voxel_state(robot, voxels, q), qs, batch_size=voxel_state_batch())
+
+
+_voxel_states = jax.jit(voxel_state_pass)  # the pass of K states as one call (host checks, `eval_states`)
 
 
 def voxel_state_mins(robot: Robot, voxels: VoxelSet, field: VoxelField, qs: jax.Array) -> tuple[jax.Array, jax.Array]:
