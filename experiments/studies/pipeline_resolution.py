@@ -21,7 +21,13 @@ Round 2 adds ``frames``: 8 frames a camera and their per-pixel median (`noise.me
 filter), and the false free share against the true scene less the grasp targets (the twin leaves the targets out
 by design, so a configuration through a target counts as false free in round 1's figure).
 
-Records: ``--out``/records[_clean][_r2].jsonl (one per problem, appended: a rerun resumes), tables table[...].md.
+Round 3 adds a close look: the end-effector camera (`perception.twin.ee_camera`, the D435 noise) at `ROUND3_VIEWS`
+configurations looking at the goal's TCP (and, for the ``goal+start`` candidates, at the start's), each valid on the
+true scene (`twin.scan_configurations`), carved on the twin's grid and merged into the rig's twin (2 cm, `RIG_VOXEL`;
+on a 1 cm twin its voxels refined, `occupancy.refine_occupancy`) by `perception.occupancy.fuse_close_scan` with the
+candidate's ``guard``.
+
+Records: ``--out``/records[_clean][_r2|_r3].jsonl (one per problem, appended: a rerun resumes), tables table[...].md.
 """
 
 from __future__ import annotations
@@ -39,7 +45,19 @@ OUT = pathlib.Path("results/studies/pipeline_resolution")
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
 # (voxel size, rule, min_hits, frames a camera): round 1, then round 2 (docs/studies.md: each rule written before its runs)
 ROUNDS = {1: [(vs, rule, min_hits, 1) for min_hits in (1, 2) for vs in (0.03, 0.02, 0.015) for rule in ("hits", "log_odds")],
-          2: [(vs, rule, 2, frames) for frames in (1, 8) for vs in (0.02, 0.015) for rule in ("hits", "log_odds")]}
+          2: [(vs, rule, 2, frames) for frames in (1, 8) for vs in (0.02, 0.015) for rule in ("hits", "log_odds")],
+          3: [(0.02, "hits", 2, 1, "rig", 0)] + [(vs, "hits", 2, 1, views, guard) for vs in (0.02, 0.01)
+                                                  for views in ("goal", "goal+start") for guard in (0, 1)]}
+RIG_VOXEL = 0.02  # m: round 3's rig twin (round 2's choice); a finer candidate refines it (`occupancy.refine_occupancy`)
+SCANS = ("rig", "goal", "goal+start")  # round 3's views, fewest first (its tie rule)
+ROUND3_VIEWS = {"distance": 0.45, "num": 5}  # `twin.viewpoints`: one above the look-at point and five on a cap
+
+
+def candidate(c) -> tuple:
+    """A candidate (a ROUNDS entry, or a record's candidate dict) as (voxel, rule, min_hits, frames, scan, guard)."""
+    if isinstance(c, dict):
+        return (c["voxel_size"], c["rule"], c["min_hits"], c.get("frames", 1), c.get("scan", "rig"), c.get("guard", 0))
+    return tuple(c) + (("rig", 0) if len(c) == 4 else ())
 NUM_RANDOM = 300
 PROBE_CLEARANCES = (0.02, 0.03)  # m: a compartment is kept if its interior this far from the true walls is free
 
@@ -63,6 +81,27 @@ def points_in(occ: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def close_carve(robot, prob, views: str, grid, true_hc, key, noise):
+    """(the end-effector camera's carve at the scan configurations looking at the goal's TCP, and for
+    ``goal+start`` the start's too, or None if none is reachable; the number of configurations). Each configuration
+    is valid on the true scene (a workcell's taught scan poses); the images take the noise key `fold_in(key, 7)`."""
+    import jax
+
+    from gadget_jax.perception.twin import scan, scan_configurations, tcp_pose, viewpoints
+
+    ends = [prob.q_goal] + ([prob.q_start] if views == "goal+start" else [])
+    seeds = [np.asarray(prob.q_goal, np.float64), np.asarray(prob.q_start, np.float64),
+             np.asarray(robot.q_home, np.float64)]
+    qs = []
+    for q in ends:
+        centre = tcp_pose(robot, q)[0]
+        qs += scan_configurations(robot, centre, lambda x: bool(true_hc.is_valid(x)), seeds,
+                                  viewpoints(centre, **ROUND3_VIEWS))
+    if not qs:
+        return None, 0
+    return scan(robot, prob.scene, qs, grid, jax.random.fold_in(key, 7), noise)[0], len(qs)
+
+
 def measure(robot, fam: str, i: int, prob, args) -> dict:
     import jax
 
@@ -70,7 +109,15 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
     from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
     from gadget_jax.perception.carving import carve
     from gadget_jax.perception.noise import D435
-    from gadget_jax.perception.occupancy import TwinConfig, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
+    from gadget_jax.perception.occupancy import (
+        TwinConfig,
+        fuse_close_scan,
+        refine_occupancy,
+        target_voxels,
+        twin_grid,
+        twin_occupancy,
+        twin_voxel_sets,
+    )
     from gadget_jax.scene.generate import generate_scene_with_regions
     from gadget_jax.scene.primitives import Scene
 
@@ -94,19 +141,30 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
         _, regions = generate_scene_with_regions("shelf", int(dict(prob.meta)["scene_seed"]))
     rec = {"family": fam, "index": i, "name": prob.name, "render_s": render_s, "true_free": int(true_free.sum()),
            "candidates": []}
-    carves = {}
-    for vs, rule, min_hits, frames in ROUNDS[args.round]:
+    carves, close = {}, {}
+    for vs, rule, min_hits, frames, views, guard in map(candidate, ROUNDS[args.round]):
         grid = twin_grid(vs)
+        rig_vs = RIG_VOXEL if args.round == 3 else vs
         t = time.perf_counter()
-        if (vs, frames) not in carves:
-            carves[vs, frames] = carve(images[frames], DEFAULT_RIG.cameras, grid)
-        c = carves[vs, frames]
-        occ = twin_occupancy(c, TwinConfig(voxel_size=vs, rule=rule, min_hits=min_hits))
+        if (rig_vs, frames) not in carves:
+            carves[rig_vs, frames] = carve(images[frames], DEFAULT_RIG.cameras, twin_grid(rig_vs))
+        c = carves[rig_vs, frames]
+        occ = twin_occupancy(c, TwinConfig(voxel_size=rig_vs, rule=rule, min_hits=min_hits))
+        if rig_vs != vs:
+            occ = refine_occupancy(occ, twin_grid(rig_vs), grid)
+        scan_views = 0
+        if views != "rig":
+            if (vs, views) not in close:
+                close[vs, views] = close_carve(robot, prob, views, grid, true_hc, key, noise)
+            cc, scan_views = close[vs, views]
+            if cc is not None:
+                occ = fuse_close_scan(occ, cc, guard)
         full, _ = twin_voxel_sets(occ, grid, 1024, target_voxels(scene, [o for _, o in prob.allowed_contacts], grid))
         twin_s = time.perf_counter() - t
         hc = HostChecker(robot, full)
         twin_free = np.asarray(hc.states_valid(qs), bool)
-        cand = {"voxel_size": vs, "rule": rule, "min_hits": min_hits, "frames": frames, "voxels": int(np.asarray(full.mask).sum()), "twin_s": twin_s,
+        cand = {"voxel_size": vs, "rule": rule, "min_hits": min_hits, "frames": frames, "scan": views, "guard": guard,
+                "scan_views": scan_views, "voxels": int(np.asarray(full.mask).sum()), "twin_s": twin_s,
                 "start_valid": bool(hc.is_valid(np.asarray(prob.q_start, np.float64))),
                 "goal_valid": bool(hc.is_valid(np.asarray(prob.q_goal, np.float64))),
                 "false_free": int((twin_free & ~true_free).sum()),
@@ -120,17 +178,17 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
 
 
 def table(records: list[dict], noise: bool, rnd: int) -> str:
-    r2 = rnd == 2
-    head = ("| family | n | voxel | rule | min hits | frames | start and goal valid on the twin | false free (twin free, "
+    r2 = rnd >= 2
+    head = ("| family | n | voxel | rule | min hits | frames | close views | guard | start and goal valid on the twin | false free (twin free, "
             "true collides) | " + ("false free less the grasp targets | " if r2 else "") + "false blocked (true free, "
             "twin blocks) | obstacle voxels p50 | shelf compartments kept at 2 / 3 cm clearance | twin build s p50 |")
     rows = [head, "|" + " --- |" * head.count(" | ") + " --- |"]
     fams = [f for f in FAMILIES if any(r["family"] == f for r in records)]
-    for vs, rule, min_hits, frames in ROUNDS[rnd]:
+    for cand in map(candidate, ROUNDS[rnd]):
+        vs, rule, min_hits, frames, views, guard = cand
         for fam in fams:
             rs = [r for r in records if r["family"] == fam]
-            cs = [next(c for c in r["candidates"] if (c["voxel_size"], c["rule"], c["min_hits"], c.get("frames", 1))
-                       == (vs, rule, min_hits, frames)) for r in rs]
+            cs = [next(c for c in r["candidates"] if candidate(c) == cand) for r in rs]
             ends = sum(c["start_valid"] and c["goal_valid"] for c in cs)
             ff = sum(c["false_free"] for c in cs) / (NUM_RANDOM * len(cs))
             fb = sum(c["false_blocked"] for c in cs) / max(1, sum(r["true_free"] for r in rs))
@@ -141,7 +199,8 @@ def table(records: list[dict], noise: bool, rnd: int) -> str:
                                   for cl in PROBE_CLEARANCES)
             fnt = (f"{100 * sum(c['false_free_less_targets'] for c in cs) / (NUM_RANDOM * len(cs)):.2f} % | "
                    if r2 else "")
-            rows.append(f"| {fam} | {len(cs)} | {vs * 100:g} cm | {rule} | {min_hits} | {frames} | {ends} of {len(cs)} | "
+            rows.append(f"| {fam} | {len(cs)} | {vs * 100:g} cm | {rule} | {min_hits} | {frames} | {views} | {guard} | "
+                        f"{ends} of {len(cs)} | "
                         f"{100 * ff:.2f} % | {fnt}{100 * fb:.1f} % | {int(np.median([c['voxels'] for c in cs]))} | "
                         f"{comp} | {np.median([c['twin_s'] for c in cs]):.2f} |")
     return "\n".join([f"Round {rnd}; depth noise: {'D435' if noise else 'off'}; NUM_RANDOM = {NUM_RANDOM} random "
@@ -153,20 +212,20 @@ MAX_FALSE_FREE = 0.001  # the rules' bound on the false free share, every family
 
 def choose(records: list[dict], rnd: int) -> str:
     """The rule of the round (docs/studies.md), applied: the candidates with the false free share (round 1: F; round
-    2: F less the grasp targets) <= `MAX_FALSE_FREE` in every family, the largest minimum over the families of E
-    (start and goal valid), ties within one problem to fewer frames, the coarser voxel, then ``hits``."""
+    2-3: F less the grasp targets) <= `MAX_FALSE_FREE` in every family, the largest minimum over the families of E
+    (start and goal valid), ties within one problem to fewer frames, the coarser voxel, then ``hits``; round 3:
+    to fewer close views (`SCANS`), then the larger guard."""
     key = "false_free" if rnd == 1 else "false_free_less_targets"
     fams = [f for f in FAMILIES if any(r["family"] == f for r in records)]
     scored = []
-    for vs, rule, min_hits, frames in ROUNDS[rnd]:
+    for cand in map(candidate, ROUNDS[rnd]):
         e_min, f_max = None, 0.0
         for fam in fams:
-            cs = [next(c for c in r["candidates"] if (c["voxel_size"], c["rule"], c["min_hits"], c.get("frames", 1))
-                       == (vs, rule, min_hits, frames)) for r in records if r["family"] == fam]
+            cs = [next(c for c in r["candidates"] if candidate(c) == cand) for r in records if r["family"] == fam]
             e = sum(c["start_valid"] and c["goal_valid"] for c in cs)
             e_min = e if e_min is None else min(e_min, e)
             f_max = max(f_max, sum(c[key] for c in cs) / (NUM_RANDOM * len(cs)))
-        scored.append(((vs, rule, min_hits, frames), e_min, f_max))
+        scored.append((cand, e_min, f_max))
     passing = [x for x in scored if x[2] <= MAX_FALSE_FREE + 1e-12]
     lines = [f"{c}: min E {e}, max F {100 * f:.2f} %{'' if f <= MAX_FALSE_FREE + 1e-12 else ' (fails the F bound)'}"
              for c, e, f in scored]
@@ -174,8 +233,9 @@ def choose(records: list[dict], rnd: int) -> str:
         return "\n".join([*lines, "no candidate passes the F bound"])
     best = max(x[1] for x in passing)
     tied = [x for x in passing if x[1] >= best - 1]
-    tied.sort(key=lambda x: (x[0][3], -x[0][0], x[0][1] != "hits"))
-    return "\n".join([*lines, f"chosen: {tied[0][0]} (voxel m, rule, min_hits, frames), min E {tied[0][1]}"])
+    tied.sort(key=lambda x: (x[0][3], -x[0][0], x[0][1] != "hits", SCANS.index(x[0][4]), -x[0][5]))
+    return "\n".join([*lines, f"chosen: {tied[0][0]} (voxel m, rule, min_hits, frames, close views, guard), "
+                               f"min E {tied[0][1]}"])
 
 
 def main(argv: list[str] | None = None) -> int:

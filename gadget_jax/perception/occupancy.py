@@ -24,6 +24,11 @@ the set of obstacle voxels `twin_occupancy` picks from it, by `TwinConfig`:
   the bounding box of the obstacle voxels) is an obstacle too: obstacle interiors, shadows and unseen
   pockets are closed, which is safe but can leave no free space around a goal the cameras only half see.
 
+`fuse_close_scan` merges a close look (the end-effector camera at a few configurations around the goal) into the
+rig's twin: the close camera's returns are obstacles, and a voxel of the rig's twin that the close camera saw through
+(crossed by a close ray, with no close return in it or within ``guard`` voxels) is dropped. At 0.45 m the D435's
+axial sigma is ~0.8 mm against the rig's 8-34 mm, so where the close camera looked its word wins.
+
 `twin_voxel_sets` packs an occupancy as `plan` input: every obstacle voxel as the checked `VoxelSet` (the
 checks, recovery and the certificate use all of them) and the encoder's `num_points` of them (the Morton
 subsample, `occupancy_to_voxel_set`); voxels marked `exclude` (e.g. a grasp target's, which may touch the
@@ -177,5 +182,54 @@ def target_voxels(scene: Scene, names, grid: VoxelGrid, margin: float = TARGET_M
 
 
 
+def fuse_close_scan(far: np.ndarray, close: CarveResult, guard: int = 1, min_hits: int = 1) -> np.ndarray:
+    """The rig's twin `far` corrected by a close scan's carve on the same grid (module docstring).
+
+    A voxel is an obstacle iff it holds >= `min_hits` close returns, or `far` holds it and the close scan did not
+    see through it: no close ray crossed it, or a close return lies in it or within `guard` voxels
+    (26-neighbourhood; it keeps the voxels a close ray only grazed beside a wall it saw).
+
+    Args:
+        far: (nx, ny, nz) bool, the rig's obstacle voxels (`twin_occupancy`).
+        close: the close camera's carve on the same grid.
+        guard: voxels around a close return in which `far` is kept (>= 0).
+        min_hits: close returns a voxel needs to be an obstacle (>= 1).
+
+    Raises:
+        ConfigurationError: shapes that differ, guard < 0 or min_hits < 1.
+    """
+    far = np.asarray(far, bool)
+    if far.shape != close.hit_count.shape:
+        raise ConfigurationError(f"fuse_close_scan: the rig's twin has shape {far.shape} and the close carve "
+                                 f"{close.hit_count.shape}: carve both on the same grid")
+    if not (isinstance(guard, int | np.integer) and guard >= 0):
+        raise ConfigurationError(f"fuse_close_scan: guard must be an int >= 0 voxels, got {guard!r}")
+    if not (isinstance(min_hits, int | np.integer) and min_hits >= 1):
+        raise ConfigurationError(f"fuse_close_scan: min_hits must be an int >= 1, got {min_hits!r}")
+    returns = close.hit_count > 0
+    seen_through = (close.free_count > 0) & ~dilate(returns, int(guard))
+    return (close.hit_count >= min_hits) | (far & ~seen_through)
+
+
+def refine_occupancy(occupied: np.ndarray, coarse: VoxelGrid, fine: VoxelGrid) -> np.ndarray:
+    """`occupied` on `coarse` as the same union of cubes on `fine`: every coarse voxel becomes its k^3 children
+    (k = coarse edge / fine edge, a whole number; the grids share their lower corner, as `twin_grid`'s do), cropped
+    to the fine grid.
+
+    Raises:
+        ConfigurationError: the grids do not share their corner, or the edges are not a whole multiple.
+    """
+    k = coarse.voxel_size / fine.voxel_size
+    if abs(k - round(k)) > 1e-6 or round(k) < 1 or not np.allclose(coarse.lo, fine.lo, atol=1e-9):
+        raise ConfigurationError(f"refine_occupancy: need grids with one lower corner and a whole edge ratio, got "
+                                 f"corners {coarse.lo} / {fine.lo} and edges {coarse.voxel_size} / {fine.voxel_size} m")
+    k = int(round(k))
+    up = np.asarray(occupied, bool).repeat(k, 0).repeat(k, 1).repeat(k, 2)
+    out = np.zeros(fine.shape, bool)
+    n = [min(a, b) for a, b in zip(up.shape, fine.shape, strict=True)]
+    out[: n[0], : n[1], : n[2]] = up[: n[0], : n[1], : n[2]]
+    return out
+
+
 __all__ = ["P_HIT", "P_MISS", "RULES", "TARGET_MARGIN", "TWIN_MIN_HITS", "TWIN_VOXEL_SIZE", "UNKNOWN_POLICIES", "TwinConfig",
-           "state_counts", "target_voxels", "twin_grid", "twin_occupancy", "twin_voxel_sets"]
+           "fuse_close_scan", "refine_occupancy", "state_counts", "target_voxels", "twin_grid", "twin_occupancy", "twin_voxel_sets"]
