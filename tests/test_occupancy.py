@@ -11,6 +11,8 @@ from gadget_jax.perception.noise import median_depth
 from gadget_jax.perception.occupancy import (
     TWIN_VOXEL_SIZE,
     TwinConfig,
+    fuse_close_scan,
+    refine_occupancy,
     target_voxels,
     twin_grid,
     twin_occupancy,
@@ -79,6 +81,43 @@ def test_voxel_sets_hold_every_voxel_and_leave_the_target_out():
     assert target_voxels(scene, [], grid) is None
     with pytest.raises(SceneError):
         target_voxels(scene, ["nope"], grid)
+
+
+def test_close_scan_drops_only_what_it_saw_through():
+    """fuse_close_scan: close returns are obstacles; a rig voxel stays unless a close ray crossed it with no close
+    return in it or within `guard` voxels; unseen rig voxels stay."""
+    far = np.zeros((6, 1, 1), bool)
+    far[[0, 1, 2, 3], 0, 0] = True  # 0: unseen by the close camera, 1-3: crossed, 3 beside a close return at 4
+    hits = np.zeros((6, 1, 1), np.int32)
+    hits[4, 0, 0] = 2
+    free = np.zeros((6, 1, 1), np.int32)
+    free[[1, 2, 3, 5], 0, 0] = 3
+    c = _carve(hits, free)
+    assert fuse_close_scan(far, c, guard=0)[:, 0, 0].tolist() == [True, False, False, False, True, False]
+    assert fuse_close_scan(far, c, guard=1)[:, 0, 0].tolist() == [True, False, False, True, True, False]
+    assert fuse_close_scan(far, c, guard=0, min_hits=3)[:, 0, 0].tolist() == [True, False, False, False, False, False]
+    with pytest.raises(ConfigurationError, match="same grid"):
+        fuse_close_scan(np.zeros((5, 1, 1), bool), c)
+    with pytest.raises(ConfigurationError, match="guard"):
+        fuse_close_scan(far, c, guard=-1)
+
+
+def test_refined_occupancy_is_the_same_union_of_cubes():
+    """Every 2 cm voxel becomes its eight 1 cm children: the fine cubes' centres lie in occupied coarse cubes, and
+    each occupied coarse voxel has every child inside the fine grid (the last 2 cm column reaches past it)."""
+    coarse, fine = twin_grid(0.02), twin_grid(0.01)
+    occ = np.zeros(coarse.shape, bool)
+    idx = np.array([[0, 0, 0], [10, 20, 30], [50, 51, 52], [102, 103, 83]])
+    occ[tuple(idx.T)] = True
+    out = refine_occupancy(occ, coarse, fine)
+    fine_idx = np.argwhere(out)
+    centres = np.asarray(fine.lo) + (fine_idx + 0.5) * fine.voxel_size
+    back = np.floor((centres - np.asarray(coarse.lo)) / coarse.voxel_size).astype(int)
+    assert occ[tuple(back.T)].all()
+    children = sum(int(np.prod(np.clip(np.asarray(fine.shape) - 2 * i, 0, 2))) for i in idx)
+    assert children == 28 and len(fine_idx) == children  # three whole voxels and one cut to 2 x 1 x 2
+    with pytest.raises(ConfigurationError, match="whole edge ratio"):
+        refine_occupancy(occ, coarse, twin_grid(0.015))
 
 
 def test_median_depth_votes_and_reduces_noise():
