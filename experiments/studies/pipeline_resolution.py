@@ -21,7 +21,7 @@ Round 2 adds ``frames``: 8 frames a camera and their per-pixel median (`noise.me
 filter), and the false free share against the true scene less the grasp targets (the twin leaves the targets out
 by design, so a configuration through a target counts as false free in round 1's figure).
 
-Round 3 adds a close look: the end-effector camera (`perception.twin.ee_camera`, the D435 noise) at `ROUND3_VIEWS`
+Round 3 adds a close look: the end-effector camera (`perception.twin.ee_camera`, the D435 noise) at `twin.CLOSE_VIEWS`
 configurations looking at the goal's TCP (and, for the ``goal+start`` candidates, at the start's), each valid on the
 true scene (`twin.scan_configurations`), carved on the twin's grid and merged into the rig's twin (2 cm, `RIG_VOXEL`;
 on a 1 cm twin its voxels refined, `occupancy.refine_occupancy`) by `perception.occupancy.fuse_close_scan` with the
@@ -50,7 +50,6 @@ ROUNDS = {1: [(vs, rule, min_hits, 1) for min_hits in (1, 2) for vs in (0.03, 0.
                                                   for views in ("goal", "goal+start") for guard in (0, 1)]}
 RIG_VOXEL = 0.02  # m: round 3's rig twin (round 2's choice); a finer candidate refines it (`occupancy.refine_occupancy`)
 SCANS = ("rig", "goal", "goal+start")  # round 3's views, fewest first (its tie rule)
-ROUND3_VIEWS = {"distance": 0.45, "num": 5}  # `twin.viewpoints`: one above the look-at point and five on a cap
 
 
 def candidate(c) -> tuple:
@@ -82,24 +81,16 @@ def points_in(occ: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
 
 
 def close_carve(robot, prob, views: str, grid, true_hc, key, noise):
-    """(the end-effector camera's carve at the scan configurations looking at the goal's TCP, and for
-    ``goal+start`` the start's too, or None if none is reachable; the number of configurations). Each configuration
-    is valid on the true scene (a workcell's taught scan poses); the images take the noise key `fold_in(key, 7)`."""
+    """`perception.twin.close_scan` at the goal's TCP (and for ``goal+start`` the start's): configurations valid on the
+    true scene (a workcell's taught scan poses), IK seeds goal, start, home, the noise key `fold_in(key, 7)`."""
     import jax
 
-    from gadget_jax.perception.twin import scan, scan_configurations, tcp_pose, viewpoints
+    from gadget_jax.perception.twin import close_scan, tcp_pose
 
     ends = [prob.q_goal] + ([prob.q_start] if views == "goal+start" else [])
-    seeds = [np.asarray(prob.q_goal, np.float64), np.asarray(prob.q_start, np.float64),
-             np.asarray(robot.q_home, np.float64)]
-    qs = []
-    for q in ends:
-        centre = tcp_pose(robot, q)[0]
-        qs += scan_configurations(robot, centre, lambda x: bool(true_hc.is_valid(x)), seeds,
-                                  viewpoints(centre, **ROUND3_VIEWS))
-    if not qs:
-        return None, 0
-    return scan(robot, prob.scene, qs, grid, jax.random.fold_in(key, 7), noise)[0], len(qs)
+    seeds = [np.asarray(q, np.float64) for q in (prob.q_goal, prob.q_start, robot.q_home)]
+    return close_scan(robot, prob.scene, [tcp_pose(robot, q)[0] for q in ends], lambda x: bool(true_hc.is_valid(x)),
+                      seeds, grid, jax.random.fold_in(key, 7), noise)
 
 
 def measure(robot, fam: str, i: int, prob, args) -> dict:

@@ -10,6 +10,9 @@
   requested poses.
 * `scan`: one depth image per configuration (MuJoCo ray casting against the obstacles only,
   `gadget_jax.perception.cameras`), carved into the voxel grid (`gadget_jax.perception.carve`).
+* `close_scan`: the end-effector camera's close look at a few points (a goal's TCP, a start's): `viewpoints` around
+  each (`CLOSE_VIEWS`), `scan_configurations`, `scan`; what `perception.occupancy.fuse_close_scan` merges into a
+  rig's twin.
 * `merge_boxes` / `twin_scene`: the occupied voxels merged greedily into axis-aligned boxes (grow a
   run along one axis, then the run into a rectangle along a second, then the rectangle along the third,
   over voxels not yet covered; the axis order with the fewest boxes is kept): a set of boxes whose union is exactly the union of the occupied voxel cubes, as a `Scene`
@@ -34,6 +37,7 @@ from gadget_jax.robot.arm import Robot, fk_tcp
 from gadget_jax.scene.primitives import MAX_OBSTACLES, Box, Scene
 
 EE_CAMERA = dict(width=160, height=120, fov_y=58.0, max_range=2.0)  # a wrist RGB-D camera's depth stream, binned
+CLOSE_VIEWS = {"distance": 0.45, "num": 5}  # `close_scan`'s `viewpoints`: one above each point, five on a cap
 
 
 def tcp_pose(robot: Robot, q) -> tuple[np.ndarray, np.ndarray]:
@@ -112,6 +116,25 @@ def scan(robot: Robot, scene, qs: list[np.ndarray], grid: VoxelGrid = DEFAULT_GR
     depths = [render_depth(m, d, c, None if key is None else jax.random.fold_in(key, i), noise)
               for i, c in enumerate(cams)]
     return carve(depths, cams, grid), cams, depths
+
+
+def close_scan(robot: Robot, scene, centres, is_valid, seeds: list[np.ndarray], grid: VoxelGrid = DEFAULT_GRID,
+               key: jax.Array | None = None, noise: DepthNoiseConfig | None = None) -> tuple[CarveResult | None, int]:
+    """The end-effector camera's close look at each of `centres` (module docstring): (the carve of its images, or
+    None if no viewpoint is reachable by a valid configuration; the number of configurations imaged).
+
+    Args:
+        robot, scene: the arm and the obstacles the camera images.
+        centres: look-at points (3,), m (e.g. the goal's TCP).
+        is_valid, seeds: as `scan_configurations` (a workcell's taught scan poses are valid by construction).
+        grid, key, noise: as `scan`.
+    """
+    qs = []
+    for centre in centres:
+        qs += scan_configurations(robot, centre, is_valid, seeds, viewpoints(centre, **CLOSE_VIEWS))
+    if not qs:
+        return None, 0
+    return scan(robot, scene, qs, grid, key, noise)[0], len(qs)
 
 
 def _merge_in_order(occ: np.ndarray) -> list[tuple[tuple[int, int, int], tuple[int, int, int]]]:
