@@ -11,6 +11,10 @@ the goal and the allowed contacts as the problem states them):
    overhead, 320 x 240) ray casts the TRUE scene (the robot transparent), with the RealSense D435 depth noise
    (`perception.noise.D435`, key `fold_in(fold_in(key(--seed), 31), i)`; ``--no-noise``: clean images), each image the
    per-pixel median of ``--frames`` noisy frames (`SCAN_FRAMES` by default, docs/studies.md);
+   With ``--close goal`` (or ``goal+start``) the end-effector camera also looks at the goal's TCP (and the start's)
+   from `perception.twin.CLOSE_VIEWS` configurations valid on the true scene (`twin.close_scan`, the noise key
+   `fold_in(key, 7)`), and its carve is merged into the rig's twin (`occupancy.fuse_close_scan`, ``--close-guard``;
+   on a finer ``--close-voxel`` twin the rig's voxels are refined, `occupancy.refine_occupancy`);
 2. twin: the images carved on the twin's grid and turned into obstacle voxels by `perception.occupancy.TwinConfig`
    (its defaults: the resolution and rule chosen on the validation sets, docs/studies.md; unseen space free unless
    ``--unknown occupied``); where the problem lets the hand touch a grasp target, the target's voxels
@@ -49,6 +53,8 @@ OUT = pathlib.Path("results/studies/pipeline_families")
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
 PRESET = "experiments/presets/cpu_s8_i1.json"
 GOAL_TOL = 0.01  # rad: |q - q_goal| after settling, every joint
+CLOSE = "rig"  # the close look (`--close`): "rig" (none), "goal" or "goal+start" views of the end-effector camera
+CLOSE_GUARD = 1  # `occupancy.fuse_close_scan`'s guard, voxels
 SCAN_FRAMES = 1  # frames a rig camera streams, their per-pixel median the image (noise.median_depth); docs/studies.md
 NOISE_STREAM = 31  # as experiments.studies.pipeline: the scan's noise key is fold_in(fold_in(key(seed), 31), i)
 
@@ -57,22 +63,50 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
     """Stages 1-2: (full VoxelSet, encoder VoxelSet, record fields)."""
     import jax
 
+    from gadget_jax.check.host import HostChecker
     from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
     from gadget_jax.perception.carving import carve
     from gadget_jax.perception.noise import D435
-    from gadget_jax.perception.occupancy import state_counts, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
+    from gadget_jax.perception.occupancy import (
+        fuse_close_scan,
+        refine_occupancy,
+        state_counts,
+        target_voxels,
+        twin_grid,
+        twin_occupancy,
+        twin_voxel_sets,
+    )
+    from gadget_jax.perception.twin import close_scan, tcp_pose
 
     t = time.perf_counter()
     m, d = ray_model(robot, prob.scene)
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), NOISE_STREAM), i)
-    depths = render_rig(m, d, DEFAULT_RIG, key, None if args.no_noise else D435, 1 if args.no_noise else args.frames)
-    grid = twin_grid(twin_cfg.voxel_size)
-    c = carve(depths, DEFAULT_RIG.cameras, grid)
-    occ = twin_occupancy(c, twin_cfg, grid=grid)
+    noise = None if args.no_noise else D435
+    depths = render_rig(m, d, DEFAULT_RIG, key, noise, 1 if args.no_noise else args.frames)
+    rig_grid = twin_grid(twin_cfg.voxel_size)
+    c = carve(depths, DEFAULT_RIG.cameras, rig_grid)
+    occ = twin_occupancy(c, twin_cfg, grid=rig_grid)
+    grid, views = twin_grid(twin_voxel(args, twin_cfg)), 0
+    if args.close != "rig":
+        if grid.voxel_size != rig_grid.voxel_size:
+            occ = refine_occupancy(occ, rig_grid, grid)
+        true_hc = HostChecker(robot, prob.scene, prob.allowed_contacts)
+        ends = [prob.q_goal] + ([prob.q_start] if args.close == "goal+start" else [])
+        seeds = [np.asarray(q, np.float64) for q in (prob.q_goal, prob.q_start, robot.q_home)]
+        cc, views = close_scan(robot, prob.scene, [tcp_pose(robot, q)[0] for q in ends],
+                               lambda x: bool(true_hc.is_valid(x)), seeds, grid, jax.random.fold_in(key, 7), noise)
+        if cc is not None:
+            occ = fuse_close_scan(occ, cc, args.close_guard)
     exclude = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
     full, enc = twin_voxel_sets(occ, grid, args.num_points, exclude)
     return full, enc, {"scan_s": time.perf_counter() - t, "twin_voxels": int(np.asarray(full.mask).sum()),
-                       "carve_states": state_counts(c), "returns": int(c.num_valid), "pixels": int(c.num_rays)}
+                       "carve_states": state_counts(c), "returns": int(c.num_valid), "pixels": int(c.num_rays),
+                       "close_views": views}
+
+
+def twin_voxel(args, twin_cfg) -> float:
+    """The planned-on twin's voxel, m: the rig's (`TwinConfig.voxel_size`), or with a close look ``--close-voxel``."""
+    return twin_cfg.voxel_size if args.close == "rig" or args.close_voxel is None else args.close_voxel
 
 
 def plan_on_twin(robot, model, cfg, guide, prob, i: int, args, twin_cfg):
@@ -190,7 +224,7 @@ def run(args, fams, rec_file, have, cid, twin_cfg) -> None:
     cfg, guide, _ = _settings(model, args.preset)
     args.num_points = model.cfg.encoder.num_points
     t0 = time.perf_counter()
-    warm(robot, model, cfg, guide, twin_cfg.voxel_size, args.num_points)
+    warm(robot, model, cfg, guide, twin_voxel(args, twin_cfg), args.num_points)
     print(f"[pipeline_families] config {cid} ({rec_file.stem}); warmup {time.perf_counter() - t0:.0f} s", flush=True)
     problems = {fam: gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[: args.n] for fam in fams}
     total, k = sum(len(p) for p in problems.values()), 0
@@ -221,6 +255,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--voxel-size", type=float, default=None, help="the twin's voxel, m (default: TwinConfig's)")
     ap.add_argument("--rule", default=None, choices=("hits", "log_odds"), help="occupancy rule (default: TwinConfig's)")
     ap.add_argument("--min-hits", type=int, default=None, help="returns an obstacle voxel needs (default: TwinConfig's)")
+    ap.add_argument("--close", default=CLOSE, choices=("rig", "goal", "goal+start"),
+                    help="the end-effector camera's close look merged into the rig's twin (default CLOSE)")
+    ap.add_argument("--close-guard", type=int, default=CLOSE_GUARD, help="fuse_close_scan's guard, voxels")
+    ap.add_argument("--close-voxel", type=float, default=None,
+                    help="with a close look, the twin's voxel, m (the rig's refined to it; default: the rig's)")
     ap.add_argument("--frames", type=int, default=SCAN_FRAMES, help="frames a camera, median-filtered (with noise)")
     ap.add_argument("--preset", default=PRESET)
     ap.add_argument("--time-budget", type=float, default=20.0)
@@ -244,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     config = {"twin": dataclasses.asdict(twin_cfg), "noise": None if args.no_noise else "D435", "seed": args.seed,
               "preset": args.preset, "settings": dataclasses.asdict(settings), "checkpoint": args.checkpoint,
               "time_budget": args.time_budget, "scan": "DEFAULT_RIG",
+              **({} if args.close == "rig" else {"close": args.close, "close_guard": args.close_guard,
+                                                  "close_voxel": twin_voxel(args, twin_cfg)}),
               **({} if args.no_noise or args.frames == 1 else {"frames": args.frames})}
     cid = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
     tag = "clean" if args.no_noise else "noise"
