@@ -55,11 +55,13 @@ def setup(arm2):
     return {"scene": scene, "vox": vox, "cfg": cfg, "state": state, "losses": losses}
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_training_lowers_the_loss(setup):
     first, last = np.mean(setup["losses"][:3]), np.mean(setup["losses"][-5:])  # (random t and noise per step)
     assert np.isfinite(setup["losses"]).all() and last < 0.5 * first, (first, last)
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_loss_rejects_a_batch_of_the_wrong_shape(setup):
     cfg, params = setup["cfg"], setup["state"].params
     B, T, N = 2, cfg.horizon, cfg.num_points
@@ -70,6 +72,7 @@ def test_loss_rejects_a_batch_of_the_wrong_shape(setup):
         dp3_loss(params, batch.replace(paths=jnp.zeros((B, T + 1, 2))), jax.random.key(0), cfg)
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_sampling_is_deterministic_for_a_key_and_ends_at_the_query(arm2, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     run = lambda key: sample_dp3(params, cfg, arm2, vox, START, GOAL, key, 4, scene=scene)  # noqa: E731
@@ -103,6 +106,7 @@ def test_encoder_ignores_padding():
     np.testing.assert_allclose(apply(params, pts, mask), apply(params, garbage, mask), atol=1e-6)
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_bad_queries_raise_typed_errors(arm2, panda, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     key = jax.random.key(0)

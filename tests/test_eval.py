@@ -476,6 +476,7 @@ def test_every_preset_is_a_valid_settings_file(name):
     assert float(g.lambda_cbf) > 0.0  # GADGET with the CBF on
 
 
+@pytest.mark.slow  # a study harness (~18 s on 2 cores)
 def test_ablate_cbf_cells_hold_their_own_eps_alpha_and_resume(arm2, tmp_path, tiny_checkpoints):
     """experiments.studies.ablate_cbf: every cell runs the same problems with its own (eps, alpha_cbf) in the records'
     configuration, a rerun with other rounds resumes without new records, and a bad --query-batch exits 2."""

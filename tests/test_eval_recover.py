@@ -144,6 +144,7 @@ def test_recovery_table_uses_the_common_problems_and_counts_the_stages(tmp_path)
         rt.main([str(tmp_path), "--birrt-from", str(tmp_path / "missing")])
 
 
+@pytest.mark.slow  # ~12 s on 2 cores, a non-default encoder width
 def test_n_max_widens_the_encoder_and_cbf_without_new_parameters(arm2, tmp_path, tiny_gadget):
     """--n-max: the same trained weights see N voxel slots (the PointNet's parameters do not depend on N);
     the records carry the new N in their configuration, so they never mix with the trained N's."""

@@ -225,6 +225,7 @@ def test_pruned_pass_equals_the_full_pass(arm2, alpha):
     assert float(guidance.cbf_loss(arm2, x_t, x_prev, empty, g, egrid)) == 0.0
 
 
+@pytest.mark.slow  # the decay branch keeps the full pass; test_pruned_pass_equals_the_full_pass stays in the default suite
 def test_pruned_pass_with_decay_runs_in_row_chunks_and_equals_the_full_pass(arm2, monkeypatch):
     """With the reach grid and alpha_cbf < 1 the h_t pass runs ROW_CHUNK sphere centres at a time (its memory,
     not the whole (M, N) pairs, is what a batch of queries multiplies): loss and gradient equal the one-pass
@@ -248,6 +249,7 @@ def test_pruned_pass_with_decay_runs_in_row_chunks_and_equals_the_full_pass(arm2
     np.testing.assert_allclose(chunked_grad(x_t, x_prev), cbf_grad(*full), rtol=1e-4, atol=1e-9)
 
 
+@pytest.mark.slow  # ~40 s on 2 cores; the barrier loss and gradient tests stay in the default suite
 def test_substeps_put_the_barrier_between_waypoints(arm2):
     """A path whose waypoints all keep clear of a voxel but whose middle segment sweeps the outer
     sphere through it: no violation at substeps = 1, a violation with interior states (substeps = 4
@@ -321,8 +323,8 @@ def test_self_barrier_matches_the_check_distances(folded_ur5):
         assert np.array_equal(h < -1e-5, d < -1e-5)
 
 
-@pytest.mark.parametrize("alpha,substeps", [pytest.param(0.2, 1, marks=pytest.mark.slow),
-                                            pytest.param(1.0, 1, marks=pytest.mark.slow), (1.0, 3)])
+@pytest.mark.slow  # lambda_self is off by default (~45 s on 2 cores); the obstacle barrier's tests stay in the default suite
+@pytest.mark.parametrize("alpha,substeps", [(0.2, 1), (1.0, 1), (1.0, 3)])
 def test_self_term_matches_the_definition(folded_ur5, alpha, substeps):
     ur5, x_t, x_prev, vox = folded_ur5
     g = G.replace(alpha_cbf=jnp.float32(alpha), lambda_self=jnp.float32(10.0))
@@ -431,6 +433,7 @@ def test_end_relaxed_loss_matches_the_definition(arm2, goal_near_voxel, alpha, s
         cbf_loss_sub(arm2, x_t, x_prev, vox, g.replace(end_taper=jnp.float32(0.0)), None, substeps))
 
 
+@pytest.mark.slow  # ~14 s on 2 cores; the end-clearance relaxation test stays in the default suite
 def test_end_relaxation_removes_the_push_from_a_pinned_goal(arm2, goal_near_voxel):
     """Only the goal is within reach of the voxel: without the relaxation the barrier is violated there
     (and at the last interpolated states, which push the waypoint before the goal away); with it, the

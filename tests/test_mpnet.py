@@ -64,12 +64,14 @@ def setup(arm2):
             "batch": batch}
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_training_lowers_the_loss(setup):
     first, last = setup["loss0"], float(np.mean(setup["losses"][-10:]))
     assert np.isfinite(setup["losses"]).all()
     assert last < 0.5 * first, (first, last)
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_training_pairs_are_stride_apart_on_the_path(setup):
     cfg = setup["cfg"]
     x = jnp.asarray(np.random.default_rng(0).normal(size=(5, cfg.horizon, cfg.dof)), jnp.float32)
@@ -83,6 +85,7 @@ def test_training_pairs_are_stride_apart_on_the_path(setup):
             np.testing.assert_array_equal(n, path[k + cfg.stride])
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_plan_ends_at_the_query_and_success_passes_check_paths(arm2, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     assert not HostChecker(arm2, scene).motion_valid(START, GOAL)  # the straight line is blocked
@@ -101,6 +104,7 @@ def test_plan_ends_at_the_query_and_success_passes_check_paths(arm2, setup):
     assert successes >= 1  # the trained network finds the detour
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_free_straight_line_is_taken_at_once(arm2, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     a, b = np.array([-1.5, 0.0]), np.array([-1.0, 0.5])
@@ -109,6 +113,7 @@ def test_free_straight_line_is_taken_at_once(arm2, setup):
     np.testing.assert_array_equal(plan.path, np.stack([a, b]))
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_no_connection_within_budget_is_a_failure(arm2, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     plan = plan_mpnet(params, cfg, arm2, scene, vox, START, GOAL, jax.random.key(0),
@@ -126,6 +131,7 @@ def test_lazy_contract_keeps_the_ends_and_skips_only_free_spans():
     assert out == [0, 3, 5]
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_bad_queries_raise_typed_errors(arm2, setup):
     scene, vox, cfg, params = setup["scene"], setup["vox"], setup["cfg"], setup["state"].ema_params
     key = jax.random.key(0)
@@ -148,6 +154,7 @@ def test_bad_queries_raise_typed_errors(arm2, setup):
         MPNetPlannerConfig(max_steps=0)
 
 
+@pytest.mark.slow  # trains the tiny baseline in its fixture (~25-30 s on 2 cores): `make test-all`
 def test_checkpoint_round_trip_and_kind_check(setup, tmp_path):
     cfg, tcfg, state = setup["cfg"], setup["tcfg"], setup["state"]
     mngr = make_manager(tmp_path / "checkpoints")

@@ -253,6 +253,7 @@ def test_sample_paths_batch_matches_single_queries(tiny_model, arm2, voxels, cfg
     assert denoise_batch._cache_size() == n  # the 1-query batch is padded to the compiled 2
 
 
+@pytest.mark.slow  # an accelerator path (~40 s on 2 cores); batched equals single stays in the default suite
 def test_batched_queries_bound_the_cbf_chunk_on_accelerators(tiny_model, arm2, voxels, cfg, monkeypatch):
     """`batch_cbf_config`: on an accelerator Q queries get max(1, B // Q) samples per CBF chunk (so Q queries
     hold no more pairs at once than one), nothing changes on CPUs or where the chunk is set, and the

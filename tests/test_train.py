@@ -91,6 +91,7 @@ def test_resume_with_another_model_config_raises(uninterrupted, data_dir):
     assert (out / "metrics.csv").read_text() == before  # nothing touched
 
 
+@pytest.mark.slow  # ~20 s on 2 cores; train, kill and resume stay in the default suite
 def test_init_from_fine_tunes_the_checkpoint_weights(uninterrupted, data_dir, tmp_path):
     """--init-from: the run starts at the trained loss (not an untrained net's ~1), and its record names
     the source; a checkpoint of another model config is refused before anything is written."""
