@@ -13,13 +13,15 @@ at a corner) past it, so an end whose clearance is below e can fail.
 
 Queries: the first ``--n`` test problems of each family (`data/testsets/panda_<family>.json.gz`), the problems of
 `experiments.studies.pipeline_families`. Nothing is chosen from this: it explains that study's "goal in collision
-on the twin". Output: ``--out``/ceiling.json and ceiling.md (atomic).
+on the twin". Output: ``--out``/ceiling.json.gz (the records) and ceiling.md (the table), each written atomically.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
+import os
 import pathlib
 import sys
 
@@ -80,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         recs[fam] = [measure(robot, p) for p in probs]
         print(f"[ceiling] {fam}: {len(probs)} problems", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out / "ceiling.json", json.dumps(recs, indent=1))
+    tmp = args.out / ".ceiling.json.gz.tmp"
+    tmp.write_bytes(gzip.compress(json.dumps(recs, indent=1).encode(), mtime=0))
+    os.replace(tmp, args.out / "ceiling.json.gz")
     text = table(recs)
     atomic_write_text(args.out / "ceiling.md", text)
     print(text)
