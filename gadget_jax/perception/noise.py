@@ -24,8 +24,11 @@ Default figures and where they come from (facts only; the probabilities of step 
   the D435's horizontal field of view as 90 deg). For a D435 at 848 x 480, f = 424 px (90 deg over 848 px),
   B = 50 mm (D400-series datasheet), s = 0.08 px (the white paper's typical figure): sigma_2 = 0.08 / (424 *
   0.05) = 3.8e-3 1/m, i.e. 3.8 mm at 1 m, 15 mm at 2 m (0.75 %, inside the datasheet's RMS error of <= 2 % at
-  2 m). The end-effector camera of `gadget_jax.perception.twin` (58 deg vertical field of view) is a D435's
-  depth stream.
+  2 m). The D400-series datasheet's depth field of view of the D430 module (the D435's) is 85.2 x 58 deg
+  (H x V, HD 16:9), which gives f = 424 / tan(42.6 deg) = 461 px and sigma_2 = 3.5e-3 1/m: the default's 90 deg
+  overstates sigma by ~9 %, on the safe side, and is kept so that earlier records stay comparable. The 50 mm
+  baseline is the D435's published figure, not re-checked against the datasheet here. The end-effector camera of
+  `gadget_jax.perception.twin` (58 deg vertical field of view) is a D435's depth stream.
 * sigma(z), `KINECT_V1`: Nguyen, Izadi & Lovell 2012, "Modeling Kinect sensor noise for improved 3D
   reconstruction and tracking" (3DIMPVT): axial noise sigma_z = 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2 for surfaces
   at 10-60 deg to the camera (sigma_0 = 0.0012, sigma_2 = 0.0019, z_ref = 0.4).
