@@ -256,3 +256,41 @@ def test_warmup_compiles_what_the_first_host_query_runs(arm2, tiny_model, cfg):
     plan(arm2, ball_scene(0.5, 0.3), Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=RES, device=False,
          time_budget=2.0)
     assert (denoise._cache_size(), _check_paths_jit._cache_size()) == before
+
+
+def test_warmup_on_voxel_input_compiles_the_twins_field_path(arm2, tiny_model, cfg):
+    """`gj.warmup(voxel_input=True, voxel_size=, capacities=)` compiles the distance-field path of a twin's size and
+    row count, so a query on a real 2 cm set of that count (the encoder's subsample beside it) compiles neither the
+    reverse process, the voxel state pass nor the certificate again (a 2 cm shelf twin spent 12 of its 20 s budget
+    compiling them, when the warm-up planned on empty sets, which have no field)."""
+    from gadget_jax.check.certify import _vectors_jit
+    from gadget_jax.check.voxels import _voxel_states
+    from gadget_jax.perception.occupancy import twin_grid
+    from gadget_jax.perception.voxels import VoxelSet, analytic_occupancy, occupancy_to_voxel_set
+    from gadget_jax.planning.plan import plan, warmup
+
+    n_enc = tiny_model.cfg.encoder.num_points
+    cap = 2 * n_enc
+    warmup(arm2, tiny_model, cfg=cfg, resolution=RES, device=False, voxel_input=True, voxel_size=0.02,
+           capacities=(cap,))
+    before = denoise._cache_size(), _vectors_jit._cache_size(), _voxel_states._cache_size()
+    grid = twin_grid(0.02)
+    occ = analytic_occupancy(ball_scene(0.0, 0.5, r=0.05), grid)  # clear of the ends, in the samples' way
+    twin, enc = occupancy_to_voxel_set(occ, grid, cap), occupancy_to_voxel_set(occ, grid, n_enc)
+    assert 0 < int(np.asarray(twin.mask).sum()) <= cap
+    as_numpy = VoxelSet(points=np.asarray(twin.points), mask=np.asarray(twin.mask), voxel_size=twin.voxel_size)
+    for obstacles in (twin, as_numpy):  # numpy or JAX arrays: one compilation (`planning.query._as_jax`)
+        res = plan(arm2, obstacles, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=RES, device=False,
+                   voxels=enc, time_budget=5.0)
+        assert res.success, res.message  # so the stages after sampling ran: the check, shortcut and certificate
+    assert (denoise._cache_size(), _vectors_jit._cache_size(), _voxel_states._cache_size()) == before
+
+
+def test_warmup_refuses_bad_voxel_settings(arm2, tiny_model, cfg):
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.planning.plan import warmup
+
+    with pytest.raises(ConfigurationError, match="voxel_size"):
+        warmup(arm2, tiny_model, cfg=cfg, voxel_input=True, voxel_size=0.0)
+    with pytest.raises(ConfigurationError, match="capacities"):
+        warmup(arm2, tiny_model, cfg=cfg, voxel_input=True, capacities=(1,))

@@ -154,19 +154,13 @@ def run_query(robot, model, cfg, guide, fam: str, i: int, prob, args, twin_cfg) 
 WARM_CAPACITIES = tuple(1 << k for k in range(12, 16))  # the twins' usual padded voxel counts (sensed.capacity), 4,096-32,768
 
 
-def warm(robot, model, cfg, guide, voxel_size: float, num_points: int) -> None:
-    """Plan once in empty twins of the twin's voxel size at each of `WARM_CAPACITIES`, so that no query's time
-    budget is spent compiling (the sampler, the checks and the certificate compile per voxel size and count)."""
+def warm(robot, model, cfg, guide, voxel_size: float) -> None:
+    """`gj.warmup` on voxel input of the twin's voxel size at each of `WARM_CAPACITIES` (the encoder's subsample
+    beside it), so that no query's time budget is spent compiling (the sampler, the checks, the distance field and
+    the certificate compile per voxel size and count)."""
     import gadget_jax as gj
-    from gadget_jax.perception.voxels import VoxelSet
 
-    q0 = np.asarray(robot.q_home, np.float64)
-    lim = np.asarray(robot.q_limits, np.float64)
-    q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
-    enc = VoxelSet.empty(num_points, voxel_size)
-    for n in WARM_CAPACITIES:
-        gj.plan(robot, VoxelSet.empty(n, voxel_size), q0, q1, model=model, cfg=cfg, guide=guide, voxels=enc,
-                time_budget=600.0)
+    gj.warmup(robot, model, cfg=cfg, guide=guide, voxel_input=True, voxel_size=voxel_size, capacities=WARM_CAPACITIES)
 
 
 def summarise(records: list[dict]) -> dict[str, dict]:
@@ -224,7 +218,7 @@ def run(args, fams, rec_file, have, cid, twin_cfg) -> None:
     cfg, guide, _ = _settings(model, args.preset)
     args.num_points = model.cfg.encoder.num_points
     t0 = time.perf_counter()
-    warm(robot, model, cfg, guide, twin_voxel(args, twin_cfg), args.num_points)
+    warm(robot, model, cfg, guide, twin_voxel(args, twin_cfg))
     print(f"[pipeline_families] config {cid} ({rec_file.stem}); warmup {time.perf_counter() - t0:.0f} s", flush=True)
     problems = {fam: gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[: args.n] for fam in fams}
     total, k = sum(len(p) for p in problems.values()), 0

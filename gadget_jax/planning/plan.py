@@ -187,32 +187,57 @@ def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud |
     return device_scene(robot, scene_or_voxels, enc, allowed_contacts)
 
 
-def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, recover: bool = True,
-           resolution: float = DEFAULT_RESOLUTION, voxel_input: bool = False, device: bool | None = None) -> float:
-    """Compile what `plan` runs for this robot, model, setting and input kind (a `Scene` within
-    `scene.arrays.STANDARD_CAPACITY`, or a `VoxelSet` with `voxel_input`) by planning once in an empty scene, so
-    that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
+def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
+           recover: bool = True, resolution: float = DEFAULT_RESOLUTION, voxel_input: bool = False,
+           voxel_size: float = 0.03, capacities: tuple[int, ...] | None = None, device: bool | None = None) -> float:
+    """Compile what `plan` runs for this robot, model, setting and input kind by planning once in an empty scene,
+    so that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
     `plan`'s (None: the device call on an accelerator, the host stages on a CPU). Returns the seconds it took.
-    With the persistent compilation cache on (the CLIs' default) a later process reads the compiled programs."""
+    With the persistent compilation cache on (the CLIs' default) a later process reads the compiled programs.
+
+    Input kinds: a `Scene` within `scene.arrays.STANDARD_CAPACITY` (default), or with `voxel_input` a `VoxelSet` of
+    `voxel_size` voxels padded to each of `capacities` rows (default: the encoder's point count; sensed input and
+    twins pad to `perception.sensed.capacity`, so pass the counts you expect, e.g. 4,096-32,768 for a 2 cm twin).
+    Each compiles the distance-field path of the checks (`check.field`: one field shape per voxel size within the
+    default grid); a set of more rows than the encoder's points is planned with the encoder's subsample beside it,
+    as sensed input is.
+
+    Raises:
+        ConfigurationError: a voxel size that is not a finite edge > 0 m, or a capacity below 2 rows.
+    """
+    if not (isinstance(voxel_size, int | float) and np.isfinite(voxel_size) and voxel_size > 0):
+        raise ConfigurationError(f"warmup: voxel_size must be a finite edge > 0 m, got {voxel_size!r}")
+    n_enc = model.cfg.encoder.num_points
+    caps = (n_enc,) if capacities is None else tuple(capacities)
+    bad = [c for c in caps if not (isinstance(c, int | np.integer) and c >= len(WARMUP_VOXELS))]
+    if bad or not caps:
+        raise ConfigurationError(f"warmup: capacities must be row counts >= {len(WARMUP_VOXELS)}, got {capacities!r}")
     t = time.perf_counter()
-    empty = Scene(())
     q0 = np.asarray(robot.q_home, np.float64)
     lim = np.asarray(robot.q_limits, np.float64)
     q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
-    target = _warmup_voxels(model.cfg.encoder.num_points) if voxel_input else empty
-    plan(robot, target, q0, q1, model=model, cfg=cfg, recover=recover, resolution=resolution, device=device)
+    kw = dict(model=model, cfg=cfg, guide=guide, recover=recover, resolution=resolution, device=device,
+              time_budget=600.0)  # a slow first compilation must not cut the stages it is there to compile
+    if not voxel_input:
+        plan(robot, Scene(()), q0, q1, **kw)
+    for n in caps if voxel_input else ():
+        enc = None if n <= n_enc else _warmup_voxels(n_enc, voxel_size)
+        plan(robot, _warmup_voxels(int(n), voxel_size), q0, q1, voxels=enc, **kw)
     return time.perf_counter() - t
 
 
-WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: 3 cm lattice centres out of every arm's reach
+WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: out of every arm's reach (snapped to each lattice)
 
 
-def _warmup_voxels(n: int) -> VoxelSet:
-    """`warmup`'s voxel scene: n rows, two of them voxels out of every arm's reach, so that the checks compile their
-    distance-field path (`check.field`: every 3 cm set within the default grid has one field shape)."""
+def _warmup_voxels(n: int, voxel_size: float = 0.03) -> VoxelSet:
+    """`warmup`'s voxel scene: n rows, two of them voxels out of every arm's reach, at the centres of the lattice
+    of `voxel_size` on the default grid's corner (where the twins' and the scenes' voxels lie), so that the checks
+    compile their distance-field path (`check.field`)."""
+    lo = np.asarray(DEFAULT_GRID.lo, np.float64)
+    centres = lo + (np.floor((np.asarray(WARMUP_VOXELS) - lo) / voxel_size) + 0.5) * voxel_size
     pts = np.zeros((n, 3), np.float32)
-    pts[: len(WARMUP_VOXELS)] = WARMUP_VOXELS
-    return VoxelSet(points=pts, mask=np.arange(n) < len(WARMUP_VOXELS), voxel_size=0.03)
+    pts[: len(centres)] = centres
+    return VoxelSet(points=pts, mask=np.arange(n) < len(centres), voxel_size=float(voxel_size))
 
 
 def _device_choice(device: bool | None, prepared) -> bool:

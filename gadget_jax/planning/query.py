@@ -132,6 +132,9 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
                                  "builds its own)")
     if is_scene:  # before any work; the checkers' `allow_mask` would refuse them too, later
         check_allowed_contacts(robot, scene_or_voxels.obstacle_names(), allowed_contacts)
+    if isinstance(scene_or_voxels, VoxelSet):
+        scene_or_voxels = _as_jax(scene_or_voxels)
+    voxels = None if voxels is None else _as_jax(voxels)
     if isinstance(scene_or_voxels, VoxelSet) and voxels is None:  # checks on every voxel, the encoder on N of them
         voxels = _encoder_subset(scene_or_voxels, model_cfg.encoder.num_points)
     if isinstance(scene_or_voxels, PointCloud | DepthImages):  # checks on every occupied voxel, the encoder on N
@@ -141,6 +144,13 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
                  allowed_contacts=allowed_contacts, resolution=resolution, cfg=cfg, guide=guide,
                  key=_prng_key(key), check=check, recover=recover, recovery=rcfg,
                  ik_restarts=ik_restarts, deadline=t0 + time_budget)
+
+
+def _as_jax(voxels: VoxelSet) -> VoxelSet:
+    """The set with JAX arrays (float32 points, bool mask): numpy and JAX arrays then share one compilation of
+    every jitted stage (a set of numpy arrays compiled them all again after a warm-up on JAX arrays)."""
+    return VoxelSet(points=jnp.asarray(voxels.points, jnp.float32), mask=jnp.asarray(voxels.mask, bool),
+                    voxel_size=voxels.voxel_size)
 
 
 def _prng_key(key) -> jax.Array:
