@@ -133,6 +133,27 @@ def test_voxel_input_checks_against_voxels(arm2, tiny_model, cfg):
     assert np.all(res.samples.min_clearance < 1.0)  # distances to the ball's voxels, not +inf
 
 
+def test_an_end_in_collision_with_voxels_says_which_body_enters_which_cube(arm2, tiny_model, cfg):
+    """On voxels, GOAL_IN_COLLISION names the robot body, the cube and the depth (`explain_voxel_collision`): the
+    depth is the deepest sphere-vs-cube overlap (`sphere_voxel_distances`), the cube the one it enters."""
+    from gadget_jax.check.voxels import sphere_voxel_distances
+    from gadget_jax.perception.voxels import VoxelSet
+    from gadget_jax.robot.arm import fk_spheres
+
+    c = np.asarray(fk_spheres(arm2, jnp.asarray(Q_GOAL, jnp.float32)))
+    cube = np.round(c[-1] / 0.03) * 0.03 + 0.015  # a 3 cm lattice cube at (or beside) the last sphere
+    pts = np.zeros((8, 3), np.float32)
+    pts[0] = cube
+    vox = VoxelSet(points=jnp.asarray(pts), mask=jnp.arange(8) == 0, voxel_size=0.03)
+    depth = -1e3 * float(jnp.min(sphere_voxel_distances(jnp.asarray(c), arm2.sphere_radius, vox)))
+    assert depth > 0
+    res = plan(arm2, vox, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=0.5)
+    assert res.status == PlanStatus.GOAL_IN_COLLISION
+    at = ", ".join(f"{x:.3f}" for x in cube)
+    assert f"{depth:.1f} mm into the 3 cm voxel cube at ({at}) m" in res.message and "robot body '" in res.message, \
+        res.message
+
+
 def test_malformed_input_raises(arm2, tiny_model, cfg):
     kw = {"model": tiny_model, "cfg": cfg}
     pose = np.array([0.3, 0.2, 0.1, 1.0, 0.0, 0.0, 0.0])

@@ -9,6 +9,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gadget_jax.check.device import (
     CheckResult,
@@ -179,3 +180,34 @@ def voxel_state_batch() -> int:
     pairs of one state fit in cache: 4,096 Panda states on 1,024 voxels took 0.50 s one at a time, 1.0 s 16 at a
     time), 16 on accelerators (which need the parallel work)."""
     return 1 if jax.default_backend() == "cpu" else 16
+
+
+def explain_voxel_collision(robot: Robot, voxels: VoxelSet, q) -> str:
+    """Which sphere touches what at one configuration against voxel cubes, in words (as
+    `check.reference.explain_collision` says it for a `Scene`): the deepest overlap, a robot body and the centre of
+    the cube it enters, or two robot bodies, with the depth in mm; "" when nothing overlaps.
+
+    Args:
+        q: (nq,) rad.
+    """
+    c = np.asarray(fk_spheres(robot, jnp.asarray(q, jnp.float32)), np.float64)  # eager: one state
+    r = np.asarray(robot.sphere_radius, np.float64)
+    pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask, bool)]
+    best = (0.0, "")
+    if len(pts):
+        e = np.abs(c[:, None, :] - pts[None]) - 0.5 * voxels.voxel_size  # (S, N, 3)
+        d = np.linalg.norm(np.maximum(e, 0.0), axis=-1) + np.minimum(e.max(axis=-1), 0.0) - r[:, None]
+        s, n = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[s, n] < best[0]:
+            at = ", ".join(f"{x:.3f}" for x in pts[n])
+            body = robot.body_names[robot.sphere_body[s]]
+            best = (float(d[s, n]), f"robot body {body!r} is {-1e3 * d[s, n]:.1f} mm into the {100 * voxels.voxel_size:g} "
+                                    f"cm voxel cube at ({at}) m (a cube a surface touches reaches up to a voxel past "
+                                    f"it)")
+    d_self = np.asarray(self_distances(robot, jnp.asarray(c, jnp.float32)), np.float64)
+    if len(d_self) and d_self.min() < best[0]:
+        p = int(np.argmin(d_self))
+        i, j = (int(k) for k in np.asarray(robot.self_pairs)[p])
+        a, b = robot.body_names[robot.sphere_body[i]], robot.body_names[robot.sphere_body[j]]
+        best = (float(d_self[p]), f"robot body {a!r} touches robot body {b!r} (penetration {-1e3 * d_self[p]:.1f} mm)")
+    return best[1]
