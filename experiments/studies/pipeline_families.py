@@ -63,6 +63,7 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
     """Stages 1-2: (full VoxelSet, encoder VoxelSet, record fields)."""
     import jax
 
+    from experiments.studies.pipeline_resolution import close_carve
     from gadget_jax.check.host import HostChecker
     from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
     from gadget_jax.perception.carving import carve
@@ -76,7 +77,6 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
         twin_occupancy,
         twin_voxel_sets,
     )
-    from gadget_jax.perception.twin import close_scan, tcp_pose
 
     t = time.perf_counter()
     m, d = ray_model(robot, prob.scene)
@@ -91,10 +91,7 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
         if grid.voxel_size != rig_grid.voxel_size:
             occ = refine_occupancy(occ, rig_grid, grid)
         true_hc = HostChecker(robot, prob.scene, prob.allowed_contacts)
-        ends = [prob.q_goal] + ([prob.q_start] if args.close == "goal+start" else [])
-        seeds = [np.asarray(q, np.float64) for q in (prob.q_goal, prob.q_start, robot.q_home)]
-        cc, views = close_scan(robot, prob.scene, [tcp_pose(robot, q)[0] for q in ends],
-                               lambda x: bool(true_hc.is_valid(x)), seeds, grid, jax.random.fold_in(key, 7), noise)
+        cc, views = close_carve(robot, prob, args.close, grid, true_hc, key, noise)
         if cc is not None:
             occ = fuse_close_scan(occ, cc, args.close_guard)
     exclude = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
