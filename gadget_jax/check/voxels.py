@@ -190,20 +190,20 @@ def explain_voxel_collision(robot: Robot, voxels: VoxelSet, q) -> str:
     Args:
         q: (nq,) rad.
     """
-    c = np.asarray(fk_spheres(robot, jnp.asarray(q, jnp.float32)), np.float64)  # eager: one state
-    r = np.asarray(robot.sphere_radius, np.float64)
-    pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask, bool)]
+    cj = fk_spheres(robot, jnp.asarray(q, jnp.float32))  # eager: one state
+    c = np.asarray(cj, np.float64)
     best = (0.0, "")
-    if len(pts):
-        e = np.abs(c[:, None, :] - pts[None]) - 0.5 * voxels.voxel_size  # (S, N, 3)
-        d = np.linalg.norm(np.maximum(e, 0.0), axis=-1) + np.minimum(e.max(axis=-1), 0.0) - r[:, None]
-        s, n = np.unravel_index(int(np.argmin(d)), d.shape)
-        if d[s, n] < best[0]:
-            at = ", ".join(f"{x:.3f}" for x in pts[n])
-            body = robot.body_names[robot.sphere_body[s]]
-            best = (float(d[s, n]), f"robot body {body!r} is {-1e3 * d[s, n]:.1f} mm into the {100 * voxels.voxel_size:g} "
-                                    f"cm voxel cube at ({at}) m (a cube a surface touches reaches up to a voxel past "
-                                    f"it)")
+    d_s = np.asarray(sphere_voxel_distances(cj, robot.sphere_radius, voxels), np.float64)  # (S,), +inf if no voxel
+    s = int(np.argmin(d_s))
+    if d_s[s] < best[0]:  # the cube the deepest sphere enters: that sphere against every voxel, (N,) on the host
+        pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask, bool)]
+        e = np.abs(c[s] - pts) - 0.5 * voxels.voxel_size
+        d = np.linalg.norm(np.maximum(e, 0.0), axis=-1) + np.minimum(e.max(axis=-1), 0.0) - float(robot.sphere_radius[s])
+        n = int(np.argmin(d))
+        at = ", ".join(f"{x:.3f}" for x in pts[n])
+        body = robot.body_names[robot.sphere_body[s]]
+        best = (float(d_s[s]), f"robot body {body!r} is {-1e3 * d_s[s]:.1f} mm into the {100 * voxels.voxel_size:g} cm "
+                             f"voxel cube at ({at}) m (a cube a surface touches reaches up to a voxel past it)")
     d_self = np.asarray(self_distances(robot, jnp.asarray(c, jnp.float32)), np.float64)
     if len(d_self) and d_self.min() < best[0]:
         p = int(np.argmin(d_self))
