@@ -167,12 +167,18 @@ def sphere_voxel_distances(centres: jax.Array, radii: jax.Array, voxels: VoxelSe
         centres: (S, 3) sphere centres, m; radii: (S,) m.
         voxels: the voxel set (cubes of edge `voxel_size` centred at `points`; masked rows skipped).
     """
+    return jnp.min(sphere_cube_distances(centres, radii, voxels), axis=1)
+
+
+def sphere_cube_distances(centres: jax.Array, radii: jax.Array, voxels: VoxelSet) -> jax.Array:
+    """(S, N) signed distance of every sphere to every voxel cube, m (+inf at masked rows): the pairs that
+    `sphere_voxel_distances` reduces."""
     half = 0.5 * voxels.voxel_size
     q = [jnp.abs(centres[:, a, None] - voxels.points[None, :, a]) - half for a in range(3)]  # 3 x (S, N)
     outside = jnp.sqrt(jnp.maximum(q[0], 0.0) ** 2 + jnp.maximum(q[1], 0.0) ** 2 + jnp.maximum(q[2], 0.0) ** 2)
     inside = jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
     d = outside + inside - radii[:, None]
-    return jnp.min(jnp.where(voxels.mask[None, :], d, jnp.inf), axis=1)
+    return jnp.where(voxels.mask[None, :], d, jnp.inf)
 
 
 def voxel_state_batch() -> int:
@@ -190,24 +196,17 @@ def explain_voxel_collision(robot: Robot, voxels: VoxelSet, q) -> str:
     Args:
         q: (nq,) rad.
     """
-    cj = fk_spheres(robot, jnp.asarray(q, jnp.float32))  # eager: one state
-    c = np.asarray(cj, np.float64)
-    best = (0.0, "")
-    d_s = np.asarray(sphere_voxel_distances(cj, robot.sphere_radius, voxels), np.float64)  # (S,), +inf if no voxel
-    s = int(np.argmin(d_s))
-    if d_s[s] < best[0]:  # the cube the deepest sphere enters: that sphere against every voxel, (N,) on the host
-        pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask, bool)]
-        e = np.abs(c[s] - pts) - 0.5 * voxels.voxel_size
-        d = np.linalg.norm(np.maximum(e, 0.0), axis=-1) + np.minimum(e.max(axis=-1), 0.0) - float(robot.sphere_radius[s])
-        n = int(np.argmin(d))
-        at = ", ".join(f"{x:.3f}" for x in pts[n])
+    c = fk_spheres(robot, jnp.asarray(q, jnp.float32))  # eager: one state
+    d = np.asarray(sphere_cube_distances(c, robot.sphere_radius, voxels))  # (S, N), +inf at masked rows
+    d_self = np.asarray(self_distances(robot, c))  # (P,)
+    if d.size and d.min() < 0.0 and d.min() <= d_self.min(initial=np.inf):  # the deeper overlap; a tie: the cube
+        s, n = np.unravel_index(int(np.argmin(d)), d.shape)
+        at = ", ".join(f"{x:.3f}" for x in np.asarray(voxels.points)[n])
         body = robot.body_names[robot.sphere_body[s]]
-        best = (float(d_s[s]), f"robot body {body!r} is {-1e3 * d_s[s]:.1f} mm into the {100 * voxels.voxel_size:g} cm "
-                             f"voxel cube at ({at}) m (a cube a surface touches reaches up to a voxel past it)")
-    d_self = np.asarray(self_distances(robot, jnp.asarray(c, jnp.float32)), np.float64)
-    if len(d_self) and d_self.min() < best[0]:
-        p = int(np.argmin(d_self))
-        i, j = (int(k) for k in np.asarray(robot.self_pairs)[p])
+        return (f"robot body {body!r} is {-1e3 * d[s, n]:.1f} mm into the {100 * voxels.voxel_size:g} cm voxel cube at "
+                f"({at}) m (a cube a surface touches reaches up to a voxel past it)")
+    if d_self.min(initial=0.0) < 0.0:
+        i, j = (int(k) for k in np.asarray(robot.self_pairs)[int(np.argmin(d_self))])
         a, b = robot.body_names[robot.sphere_body[i]], robot.body_names[robot.sphere_body[j]]
-        best = (float(d_self[p]), f"robot body {a!r} touches robot body {b!r} (penetration {-1e3 * d_self[p]:.1f} mm)")
-    return best[1]
+        return f"robot body {a!r} touches robot body {b!r} (penetration {-1e3 * d_self.min():.1f} mm)"
+    return ""
