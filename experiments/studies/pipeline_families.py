@@ -63,20 +63,12 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
     """Stages 1-2: (full VoxelSet, encoder VoxelSet, record fields)."""
     import jax
 
-    from experiments.studies.pipeline_resolution import close_carve
+    from experiments.studies.pipeline_resolution import close_carve, merge_close
     from gadget_jax.check.host import HostChecker
     from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
     from gadget_jax.perception.carving import carve
     from gadget_jax.perception.noise import D435
-    from gadget_jax.perception.occupancy import (
-        fuse_close_scan,
-        refine_occupancy,
-        state_counts,
-        target_voxels,
-        twin_grid,
-        twin_occupancy,
-        twin_voxel_sets,
-    )
+    from gadget_jax.perception.occupancy import state_counts, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
 
     t = time.perf_counter()
     m, d = ray_model(robot, prob.scene)
@@ -86,14 +78,11 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
     rig_grid = twin_grid(twin_cfg.voxel_size)
     c = carve(depths, DEFAULT_RIG.cameras, rig_grid)
     occ = twin_occupancy(c, twin_cfg, grid=rig_grid)
-    grid, views = twin_grid(twin_voxel(args, twin_cfg)), 0
+    grid, cc, views = twin_grid(twin_voxel(args, twin_cfg)), None, 0
     if args.close != "rig":
-        if grid.voxel_size != rig_grid.voxel_size:
-            occ = refine_occupancy(occ, rig_grid, grid)
         true_hc = HostChecker(robot, prob.scene, prob.allowed_contacts)
         cc, views = close_carve(robot, prob, args.close, grid, true_hc, key, noise)
-        if cc is not None:
-            occ = fuse_close_scan(occ, cc, args.close_guard)
+    occ = merge_close(occ, rig_grid, grid, cc, args.close_guard)
     exclude = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
     full, enc = twin_voxel_sets(occ, grid, args.num_points, exclude)
     return full, enc, {"scan_s": time.perf_counter() - t, "twin_voxels": int(np.asarray(full.mask).sum()),

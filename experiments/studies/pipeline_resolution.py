@@ -51,14 +51,15 @@ ROUNDS = {1: [(vs, rule, min_hits, 1) for min_hits in (1, 2) for vs in (0.03, 0.
 RIG_VOXEL = 0.02  # m: round 3's rig twin (round 2's choice); a finer candidate refines it (`occupancy.refine_occupancy`)
 SCANS = ("rig", "goal", "goal+start")  # round 3's views, fewest first (its tie rule)
 
+NUM_RANDOM = 300
+PROBE_CLEARANCES = (0.02, 0.03)  # m: a compartment is kept if its interior this far from the true walls is free
+
 
 def candidate(c) -> tuple:
     """A candidate (a ROUNDS entry, or a record's candidate dict) as (voxel, rule, min_hits, frames, scan, guard)."""
     if isinstance(c, dict):
         return (c["voxel_size"], c["rule"], c["min_hits"], c.get("frames", 1), c.get("scan", "rig"), c.get("guard", 0))
     return tuple(c) + (("rig", 0) if len(c) == 4 else ())
-NUM_RANDOM = 300
-PROBE_CLEARANCES = (0.02, 0.03)  # m: a compartment is kept if its interior this far from the true walls is free
 
 
 def compartment_probe(region, clearance: float, spacing: float = 0.005) -> np.ndarray:
@@ -93,6 +94,16 @@ def close_carve(robot, prob, views: str, grid, true_hc, key, noise):
                       seeds, grid, jax.random.fold_in(key, 7), noise)
 
 
+def merge_close(occ: np.ndarray, rig_grid, grid, close, guard: int) -> np.ndarray:
+    """The rig's twin `occ` (on `rig_grid`) on the twin's `grid` (refined where it is finer,
+    `occupancy.refine_occupancy`), with a close carve on `grid` merged in (`occupancy.fuse_close_scan`; None: none)."""
+    from gadget_jax.perception.occupancy import fuse_close_scan, refine_occupancy
+
+    if grid.voxel_size != rig_grid.voxel_size:
+        occ = refine_occupancy(occ, rig_grid, grid)
+    return occ if close is None else fuse_close_scan(occ, close, guard)
+
+
 def measure(robot, fam: str, i: int, prob, args) -> dict:
     import jax
 
@@ -100,15 +111,7 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
     from gadget_jax.perception.cameras import DEFAULT_RIG, ray_model, render_rig
     from gadget_jax.perception.carving import carve
     from gadget_jax.perception.noise import D435
-    from gadget_jax.perception.occupancy import (
-        TwinConfig,
-        fuse_close_scan,
-        refine_occupancy,
-        target_voxels,
-        twin_grid,
-        twin_occupancy,
-        twin_voxel_sets,
-    )
+    from gadget_jax.perception.occupancy import TwinConfig, target_voxels, twin_grid, twin_occupancy, twin_voxel_sets
     from gadget_jax.scene.generate import generate_scene_with_regions
     from gadget_jax.scene.primitives import Scene
 
@@ -141,15 +144,12 @@ def measure(robot, fam: str, i: int, prob, args) -> dict:
             carves[rig_vs, frames] = carve(images[frames], DEFAULT_RIG.cameras, twin_grid(rig_vs))
         c = carves[rig_vs, frames]
         occ = twin_occupancy(c, TwinConfig(voxel_size=rig_vs, rule=rule, min_hits=min_hits))
-        if rig_vs != vs:
-            occ = refine_occupancy(occ, twin_grid(rig_vs), grid)
-        scan_views = 0
+        cc, scan_views = None, 0
         if views != "rig":
             if (vs, views) not in close:
                 close[vs, views] = close_carve(robot, prob, views, grid, true_hc, key, noise)
             cc, scan_views = close[vs, views]
-            if cc is not None:
-                occ = fuse_close_scan(occ, cc, guard)
+        occ = merge_close(occ, twin_grid(rig_vs), grid, cc, guard)
         full, _ = twin_voxel_sets(occ, grid, 1024, target_voxels(scene, [o for _, o in prob.allowed_contacts], grid))
         twin_s = time.perf_counter() - t
         hc = HostChecker(robot, full)

@@ -218,11 +218,12 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
     kw = dict(model=model, cfg=cfg, guide=guide, recover=recover, resolution=resolution, device=device,
               time_budget=600.0)  # a slow first compilation must not cut the stages it is there to compile
-    if not voxel_input:
+    if voxel_input:
+        for n in caps:
+            enc = None if n <= n_enc else _warmup_voxels(n_enc, voxel_size)
+            plan(robot, _warmup_voxels(int(n), voxel_size), q0, q1, voxels=enc, **kw)
+    else:
         plan(robot, Scene(()), q0, q1, **kw)
-    for n in caps if voxel_input else ():
-        enc = None if n <= n_enc else _warmup_voxels(n_enc, voxel_size)
-        plan(robot, _warmup_voxels(int(n), voxel_size), q0, q1, voxels=enc, **kw)
     return time.perf_counter() - t
 
 
