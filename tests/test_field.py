@@ -202,3 +202,84 @@ def test_a_large_voxel_set_gives_the_encoder_its_subsample():
     sub = _encoder_subset(fine, 512)
     assert int(np.asarray(sub.mask).sum()) == 512 and sub.voxel_size == fine.voxel_size
     assert _encoder_subset(_surface("bin", 1), 4096) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# The field built on the device (the CBF's), and its interpolation
+
+from gadget_jax.check.field import _value_and_gradient, field_distance, field_lattice, voxel_field_device  # noqa: E402
+
+_device_field = jax.jit(voxel_field_device)
+_distance = jax.jit(field_distance)
+
+
+@pytest.mark.parametrize("family,seed,grid", [("shelf", 0, DEFAULT_GRID), ("bin", 2, FINE)])
+def test_device_field_equals_the_host_field_at_every_node(family, seed, grid):
+    vox = _surface(family, seed, grid, pad=5)
+    host, dev = voxel_field(vox), _device_field(vox)
+    assert dev.values.shape == field_lattice(vox.voxel_size)[4]
+    off = np.round((np.asarray(dev.origin, np.float64) - np.asarray(host.origin, np.float64)) / float(host.pitch))
+    np.testing.assert_array_equal(off, 0)  # one lattice, one origin
+    n = [min(a, b) for a, b in zip(host.values.shape, dev.values.shape)]
+    a = np.asarray(host.values)[: n[0], : n[1], : n[2]]
+    b = np.asarray(dev.values)[: n[0], : n[1], : n[2]]
+    assert (b < 0).sum() > 0 and (b < float(dev.cap) - 1e-6).sum() > 1000  # inside, near and far nodes
+    np.testing.assert_allclose(b, a, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dev.box_lo), np.asarray(host.box_lo), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dev.box_hi), np.asarray(host.box_hi), atol=1e-6)
+
+
+def test_device_field_of_an_empty_set_is_far_everywhere():
+    f = _device_field(VoxelSet.empty(64))
+    assert np.all(np.asarray(f.values) == np.float32(f.cap))
+    p = jnp.asarray([[0.3, 0.1, 0.4], [5.0, 0.0, 0.0]], jnp.float32)
+    np.testing.assert_allclose(np.asarray(_distance(f, p)), float(f.cap))
+
+
+def test_interpolated_distance_is_exact_at_nodes_and_within_its_convexity_bound():
+    """Trilinear weights w_c sum to 1 and each node is exact, so for a 1-Lipschitz distance
+    |interpolant(p) - d(p)| <= sum_c w_c |p - c| (at most sqrt(3) h); it is checked against the exact cube distance."""
+    vox = _surface("cage", 1, pad=3)
+    f = _device_field(vox)
+    rng = np.random.default_rng(4)
+    centres = np.asarray(vox.points)[np.asarray(vox.mask)]
+    p = centres[rng.integers(0, len(centres), 3000)] + rng.normal(0.0, 0.04, (3000, 3))
+    d = np.asarray(_distance(f, jnp.asarray(p, jnp.float32)), np.float64)
+    h, o = float(f.pitch), np.asarray(f.origin, np.float64)
+    u = (p - o) / h
+    t = u - np.floor(u)
+    bound = np.zeros(len(p))
+    for c in np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]):
+        w = np.prod(np.where(c == 1, t, 1.0 - t), axis=1)
+        bound += w * np.linalg.norm(p - (o + (np.floor(u) + c) * h), axis=1)
+    exact = _exact(vox, p)
+    near = exact < float(f.cap) - np.sqrt(3) * h  # every node of the cell below the cap: all exact
+    assert near.sum() > 2000
+    assert np.all(np.abs(d - exact)[near] <= bound[near] + 2e-5)
+    assert np.median(np.abs(d - exact)[near]) < 1e-3
+    nodes = o + np.round(u) * h
+    np.testing.assert_allclose(np.asarray(_distance(f, jnp.asarray(nodes, jnp.float32))),
+                               np.clip(_exact(vox, nodes), None, float(f.cap)), atol=2e-5)
+
+
+def test_interpolation_gradient_is_the_derivative_of_the_interpolant():
+    """The custom JVP's gradient equals central differences of the value inside cells (away from their faces),
+    and is zero across the lattice's outer faces."""
+    f = _device_field(_surface("shelf", 3))
+    rng = np.random.default_rng(1)
+    h = float(f.pitch)
+    cell = rng.integers(30, 120, (400, 3))
+    p = np.asarray(f.origin, np.float64) + (cell + rng.uniform(0.1, 0.9, (400, 3))) * h
+    g = np.asarray(jax.jit(jax.grad(lambda x: jnp.sum(field_distance(f, x))))(jnp.asarray(p, jnp.float32)))
+    vals = np.asarray(f.values, np.float64)
+    fd = np.zeros_like(p)
+    for k in range(3):  # the interpolant in float64 from the same nodes
+        e = np.zeros(3)
+        e[k] = 0.05 * h
+        up = np.asarray(_value_and_gradient(vals, np.asarray(f.origin, np.float64), h, p + e)[0])
+        dn = np.asarray(_value_and_gradient(vals, np.asarray(f.origin, np.float64), h, p - e)[0])
+        fd[:, k] = (up - dn) / (0.1 * h)
+    assert np.abs(fd).max() > 0.5  # near the boards: slopes of about one
+    np.testing.assert_allclose(g, fd, atol=2e-3)
+    beyond = jnp.asarray([[9.0, 0.0, 0.5]], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda x: jnp.sum(field_distance(f, x)))(beyond)), 0.0)

@@ -97,7 +97,8 @@ def with_voxel_capacity(mcfg, n_max: int | None):
 def gadget_sampler(mcfg, s: EvalSettings) -> SamplerConfig:
     """GADGET's sampler configuration for a model and the settings (``gadget`` and ``gadget_recover``)."""
     return SamplerConfig(model=mcfg, num_samples=s.samples, num_steps=s.steps, cbf_iters=s.cbf_iters,
-                         cbf_substeps=s.cbf_substeps, cbf_last_steps=s.cbf_last_steps, cond_only=s.lambda_cfg == 0.0)
+                         cbf_substeps=s.cbf_substeps, cbf_last_steps=s.cbf_last_steps, cbf_field=s.cbf_field,
+                         cond_only=s.lambda_cfg == 0.0)
 
 
 def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callable[[int, Problem], dict], dict[str, Any]]:
@@ -169,7 +170,8 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
               # (added in 85a6249) only where it is not 1, so that older records keep their id
               "model": to_dict(mcfg),
               "sampler": {k: v for k, v in dataclasses.asdict(cfg).items()
-                          if k not in ("model", "cond_only", "cbf_prune") and not (k == "cbf_substeps" and v == 1)},
+                          if k not in ("model", "cond_only", "cbf_prune") and not (k == "cbf_substeps" and v == 1)
+                          and not (k == "cbf_field" and not v)},  # the field form (2026-12-24) only where it is on
               # the self-collision term (ca13cbf) only where it is on, so that older records keep their id
               "guide": guide_record(guide), "seed": s.seed,
               "key": "fold_in(key(seed), problem index)", "resolution": s.resolution,

@@ -54,6 +54,7 @@ class EvalSettings:
     cbf_iters: int = RECOMMENDED_CBF_ITERS
     cbf_substeps: int = RECOMMENDED_CBF_SUBSTEPS  # GADGET's barrier states per segment (1 = the waypoints only, the paper)
     cbf_last_steps: int | None = RECOMMENDED_CBF_LAST_STEPS  # GADGET's CBF only at the last this many steps (None = every step)
+    cbf_field: bool = False  # GADGET's barrier read from a distance field (sampling.cbf_field; False = the pair form, the paper)
     mpd_lambda: float | None = None  # None = the GADGET CBF's lambda_cbf (see `mpd_guide`)
     mpd_guide_fraction: float = 0.25
     mpd_guide_iters: int = 5

@@ -204,3 +204,111 @@ def cached_field(voxels: VoxelSet) -> VoxelField | None:
             _FIELDS.pop(next(iter(_FIELDS)))
         _FIELDS[key] = voxel_field(voxels)
     return _FIELDS[key]
+
+
+# ---------------------------------------------------------------------------------------------
+# The same field built on the device (traced), for the CBF of the reverse process
+
+
+def field_lattice(voxel_size: float, pitch: float = FIELD_PITCH, reach: float = FIELD_WINDOW_M
+                  ) -> tuple[int, float, int, float, tuple[int, int, int]]:
+    """The static geometry of a field of `voxel_size` cubes: (m nodes per edge, pitch h, window W in nodes, cap, the
+    node shape spanning `FIELD_BOX`), as `voxel_field` chooses them."""
+    s = float(voxel_size)
+    m = max(1, math.ceil(s / pitch - 1e-9))
+    h = s / m
+    W = max(1, math.ceil((reach + 0.5 * s) / h) - 1)
+    box = np.asarray(FIELD_BOX, np.float64)
+    shape = field_shape(tuple(int(v) for v in np.ceil((box[1] - box[0]) / h - 1e-9).astype(int) + 2))
+    return m, h, W, (W + 1) * h - 0.5 * s, shape
+
+
+def _min_convolve_traced(a: jax.Array, axis: int, g: np.ndarray) -> jax.Array:
+    """`_min_convolve` on a traced array (shifted copies, +inf beyond the array)."""
+    out, n = a, a.shape[axis]
+    for j in range(1, min(len(g) - 1, n - 1) + 1):
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (j, 0)
+        from_lo = jax.lax.slice_in_dim(jnp.pad(a, pad, constant_values=jnp.inf), 0, n, axis=axis)  # a[i - j]
+        pad[axis] = (0, j)
+        from_hi = jax.lax.slice_in_dim(jnp.pad(a, pad, constant_values=jnp.inf), j, n + j, axis=axis)  # a[i + j]
+        out = jnp.minimum(out, jnp.minimum(from_lo, from_hi) + jnp.float32(g[j]))
+    return out
+
+
+def voxel_field_device(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIELD_WINDOW_M) -> VoxelField:
+    """`voxel_field` of `voxels` as traced code (jit- and vmap-able: one shape per voxel edge, `field_lattice`), so a
+    field costs the device a few passes over its lattice and the host nothing. Every node within the lattice holds
+    the value `voxel_field` gives it (tests/test_field.py). Unlike `voxel_field` it assumes what it cannot check
+    under a trace: the centres are on one lattice of their edge (each is snapped to its nearest node) and inside
+    `FIELD_BOX` (a cube beyond the lattice is left out). So it is for guidance, the CBF; the checks take the host's
+    field, which tests both. An empty set gives `cap` everywhere and an empty box (every point is far)."""
+    s = float(voxels.voxel_size)
+    m, h, W, cap, shape = field_lattice(s, pitch, reach)
+    pts, mask = voxels.points.astype(jnp.float32), voxels.mask
+    box_lo = jnp.asarray(FIELD_BOX[0], jnp.float32)
+    p0 = jnp.where(jnp.any(mask), pts[jnp.argmax(mask)], 0.0)
+    origin = p0 + jnp.floor((box_lo - p0) / h) * h  # a node on the centres' lattice at or below the box
+    idx = jnp.round((pts - origin) / h).astype(jnp.int32)
+    idx = jnp.where(mask[:, None], idx, jnp.asarray(shape, jnp.int32))  # masked rows: past the end, dropped
+    occ = jnp.full(shape, jnp.inf, jnp.float32).at[idx[:, 0], idx[:, 1], idx[:, 2]].set(0.0, mode="drop")
+    g = np.maximum(np.arange(W + 1) * h - 0.5 * s, 0.0) ** 2
+    for axis in range(3):
+        occ = _min_convolve_traced(occ, axis, g)
+    values = jnp.minimum(jnp.sqrt(occ), jnp.float32(cap))
+    r = (m - 1) // 2 if m % 2 else m // 2 - 1  # as voxel_field: nodes strictly inside a cube
+    for off in ([dx, dy, dz] for dx in range(-r, r + 1) for dy in range(-r, r + 1) for dz in range(-r, r + 1)):
+        inner = np.float32(max(abs(v) for v in off) * h - 0.5 * s)
+        ii = jnp.where(mask[:, None], idx + jnp.asarray(off, jnp.int32), jnp.asarray(shape, jnp.int32))
+        values = values.at[ii[:, 0], ii[:, 1], ii[:, 2]].min(inner, mode="drop")
+    big = jnp.float32(1e6)
+    lo = jnp.min(jnp.where(mask[:, None], pts, big), axis=0) - 0.5 * s
+    hi = jnp.max(jnp.where(mask[:, None], pts, -big), axis=0) + 0.5 * s
+    return VoxelField(origin=origin, pitch=jnp.float32(h), values=values, cap=jnp.float32(cap), box_lo=lo, box_hi=hi)
+
+
+def field_distance(field: VoxelField, p: jax.Array) -> jax.Array:
+    """(...,) the field's trilinear interpolation at points p (..., 3), m, differentiable in p (the node values, origin
+    and pitch are constants: their tangents are ignored). Equal to f at the nodes; between them, since the weights w_c
+    are a convex combination of exact nodes of a 1-Lipschitz distance, within sum_c w_c |p - c| (<= sqrt(3) h) of the
+    exact distance: on a cage's 3 cm cubes at 1.5 cm nodes, a median of 0.5 mm and at most 6.4 mm (tests/test_field.py).
+    A guidance value, not a check's. Outside the lattice the nearest face's values (`cap` there: far) and a zero gradient
+    across it. Its JVP is the interpolant's gradient, computed with the value from the same 8 nodes, so a backward
+    pass costs a product, not the gathers again (autodiff of the gathers took 8x the forward on a CPU)."""
+    return _interpolate(field.values, field.origin, field.pitch, p)
+
+
+def _value_and_gradient(values: jax.Array, origin: jax.Array, pitch: jax.Array, p: jax.Array):
+    """(value (...,), gradient (..., 3)) of the trilinear interpolant of `values` at p."""
+    G = jnp.asarray(values.shape)
+    u = (p - origin) / pitch
+    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, G - 2)
+    t = u - i0
+    inside = (t >= 0.0) & (t <= 1.0)  # per axis: beyond a face the interpolant is constant along that axis
+    t = jnp.clip(t, 0.0, 1.0)
+    f = jnp.stack([values[i0[..., 0] + a, i0[..., 1] + b, i0[..., 2] + c] for a, b, c in _CORNERS], axis=-1)
+    f = f.reshape(p.shape[:-1] + (2, 2, 2))
+    tx, ty, tz = t[..., 0, None, None], t[..., 1, None], t[..., 2]
+    fx = f[..., 0, :, :] * (1.0 - tx) + f[..., 1, :, :] * tx  # (..., 2, 2): along x
+    fxy = fx[..., 0, :] * (1.0 - ty) + fx[..., 1, :] * ty  # (..., 2): along y
+    value = fxy[..., 0] * (1.0 - tz) + fxy[..., 1] * tz
+    dz = fxy[..., 1] - fxy[..., 0]
+    dfx = fx[..., 1, :] - fx[..., 0, :]  # (..., 2)
+    dy = dfx[..., 0] * (1.0 - tz) + dfx[..., 1] * tz
+    ex = f[..., 1, :, :] - f[..., 0, :, :]  # (..., 2, 2)
+    exy = ex[..., 0, :] * (1.0 - ty) + ex[..., 1, :] * ty
+    dx = exy[..., 0] * (1.0 - tz) + exy[..., 1] * tz
+    grad = jnp.where(inside, jnp.stack([dx, dy, dz], axis=-1), 0.0) / pitch
+    return value, grad
+
+
+@jax.custom_jvp
+def _interpolate(values, origin, pitch, p):
+    return _value_and_gradient(values, origin, pitch, p)[0]
+
+
+@_interpolate.defjvp
+def _interpolate_jvp(primals, tangents):
+    values, origin, pitch, p = primals
+    value, grad = _value_and_gradient(values, origin, pitch, p)
+    return value, jnp.sum(grad * tangents[3], axis=-1)

@@ -364,13 +364,17 @@ def state_reach(robot: Robot, x: jax.Array, voxels: VoxelSet, g: GuideParams, su
     (module docstring) applied when ``g.end_taper > 0``; x (T, dof) has its ends pinned (x[0], x[-1]).
 
     A constant of the loss (no gradient flows through it)."""
-    T = x.shape[0]
+    return _tapered_reach(_reach(robot, voxels, g), lambda: end_clearance(robot, jnp.stack([x[0], x[-1]]), voxels),
+                          x.shape[0], substeps, g)
+
+
+def _tapered_reach(reach: jax.Array, end_distance, T: int, substeps: int, g: GuideParams) -> jax.Array:
+    """(M, S) the reach (S,) of every densified state, relaxed near the pinned ends (`state_reach`); `end_distance`
+    () -> (2, S) gives each end sphere's distance to the obstacles (called only with ``g.end_taper > 0``)."""
     M = (T - 1) * substeps + 1
-    reach = _reach(robot, voxels, g)  # (S,)
 
     def relaxed() -> jax.Array:
-        d_end = end_clearance(robot, jnp.stack([x[0], x[-1]]), voxels)  # (2, S)
-        short = jax.nn.relu(reach[None, :] - d_end)  # how far inside its reach each end sphere already is
+        short = jax.nn.relu(reach[None, :] - end_distance())  # how far inside its reach each end sphere already is
         k = jnp.arange(M, dtype=reach.dtype) / substeps  # position along the path, in waypoints
         taper = jnp.maximum(g.end_taper, 1e-6)
         w_start = jax.nn.relu(1.0 - k / taper)

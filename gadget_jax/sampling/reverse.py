@@ -65,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gadget_jax.check.device import DEFAULT_RESOLUTION, STATE_CALLS
+from gadget_jax.check.field import VoxelField, voxel_field_device
 from gadget_jax.check.samples import (
     CHECK_MODES,
     DENSE_CHUNK,
@@ -85,6 +86,7 @@ from gadget_jax.model.schedule import Schedule, cosine_alphas_cumprod, make_sche
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, validate_configs
 from gadget_jax.sampling.cbf import GuideParams, ReachGrid, cbf_loss, clip_step, max_reach, reach_grid, smooth_step
+from gadget_jax.sampling.cbf_field import cbf_field_loss
 from gadget_jax.scene.arrays import SceneArrays
 from gadget_jax.scene.primitives import Scene
 
@@ -145,6 +147,10 @@ class SamplerConfig:
             the same update up to float rounding. None = on: a CBF gradient ~5x cheaper on a CPU (most of the
             arm is far from the obstacles), and the fast10_sub2 reverse process 19 ms against 33 ms dense on an
             H100 (2026-12-23, results/bench/device_stages_*.json; validation verdicts there too).
+        cbf_field: read the barrier from a distance field of the CBF's voxels, built on the device once per query
+            (`sampling.cbf_field`: one term per state and sphere, O(spheres) a state whatever the voxel count)
+            instead of pairing sphere centres with voxels (`sampling.cbf`, the paper's form). A different loss:
+            validate before it becomes a default. `cbf_prune` does not apply to it.
         cond_only: run the conditional prediction alone (a (B, T, D) network pass instead of (2B, T, D)),
             i.e. CFG weight 0: `GuideParams.lambda_cfg` must then be 0 (`sample_paths` raises otherwise;
             `denoise` ignores it). The same samples as lambda_cfg = 0 without it, up to float rounding of
@@ -159,6 +165,7 @@ class SamplerConfig:
     cbf_substeps: int = 1
     cbf_batch_size: int | None = None
     cbf_prune: bool | None = None
+    cbf_field: bool = False
     cond_only: bool = False
 
     def __post_init__(self) -> None:
@@ -232,14 +239,18 @@ def respaced_schedule(cfg: DiffusionConfig, num_steps: int | None = None) -> tup
 
 
 def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet, guide: GuideParams,
-                q_start_n: jax.Array, q_goal_n: jax.Array, cfg: SamplerConfig, grid: ReachGrid | None) -> jax.Array:
-    """`cfg.cbf_iters` CBF gradient steps on the candidates mu_n (B, T, D), normalised; tau_t = x_n."""
+                q_start_n: jax.Array, q_goal_n: jax.Array, cfg: SamplerConfig, grid: ReachGrid | None,
+                field: VoxelField | None = None) -> jax.Array:
+    """`cfg.cbf_iters` CBF gradient steps on the candidates mu_n (B, T, D), normalised; tau_t = x_n. With a `field`
+    the barrier is its field form (`cbf_field_loss`), else the pair form (`cbf_loss`, pruned by `grid`)."""
     dof = robot.dof
     to_q = lambda z: unnormalize(z[..., :dof], robot.q_limits)  # noqa: E731  drop padded joints
 
     def grad_one(xm: tuple[jax.Array, jax.Array]) -> jax.Array:
         x, mu = xm
         q_t = to_q(x)
+        if field is not None:
+            return jax.grad(lambda m: cbf_field_loss(robot, q_t, to_q(m), field, voxels, guide, cfg.cbf_substeps))(mu)
         return jax.grad(lambda m: cbf_loss(robot, q_t, to_q(m), voxels, guide, grid, cfg.cbf_substeps))(mu)
 
     bs = cfg.cbf_batch_size or (1 if jax.default_backend() == "cpu" else cfg.num_samples)
@@ -304,7 +315,8 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     n_cbf = n if cfg.cbf_last_steps is None else min(cfg.cbf_last_steps, n)
     obstacles = voxels if cbf_voxels is None else cbf_voxels
     prune = True if cfg.cbf_prune is None else cfg.cbf_prune
-    grid = reach_grid(obstacles, max_reach(robot, obstacles, guide)) if prune and n_cbf > 0 else None
+    field = voxel_field_device(obstacles) if cfg.cbf_field and n_cbf > 0 else None
+    grid = reach_grid(obstacles, max_reach(robot, obstacles, guide)) if prune and n_cbf > 0 and field is None else None
 
     def step(x: jax.Array, i: jax.Array) -> tuple[jax.Array, None]:
         if cfg.cond_only:
@@ -316,9 +328,9 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
         x0 = jnp.clip(predict_x0(sched, x, i, eps), -1.0, 1.0)
         mu = pin_ends(posterior_mean(sched, x0, x, i), qs_n, qg_n)
         if n_cbf == n:
-            mu = _cbf_update(robot, x, mu, obstacles, guide, qs_n, qg_n, cfg, grid)
+            mu = _cbf_update(robot, x, mu, obstacles, guide, qs_n, qg_n, cfg, grid, field)
         elif n_cbf > 0:
-            mu = jax.lax.cond(i < n_cbf, lambda m: _cbf_update(robot, x, m, obstacles, guide, qs_n, qg_n, cfg, grid),
+            mu = jax.lax.cond(i < n_cbf, lambda m: _cbf_update(robot, x, m, obstacles, guide, qs_n, qg_n, cfg, grid, field),
                               lambda m: m, mu)
         z = jax.random.normal(jax.random.fold_in(k_noise, i), (B, T, D))
         x_prev = mu + jnp.sqrt(sched.posterior_variance[i]) * z
