@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# One device call: the CBF's pair form against its field form (sampling/cbf_field.py) on the validation sets, each
+# preset of PRESETS in its own process: `plan` end to end (experiments.bench.plan --split val, N problems a family,
+# no RRTConnect, the batched call at BATCHES), then the device call's pieces (experiments.bench.device_stages
+# --valsets). JSON in results/bench/*_val_<preset>_<device>.json; $OUT/snap.tgz (records, summaries, logs) is rewritten
+# every 30 s and at the end. Validation problems only: the choice between the forms is made here, not on test sets.
+#
+#   SITE_TAR=.carry/site312.tar.xz bash experiments/device/cbf_field.sh
+#   PRESETS="fast10_sub2 fast10_sub2_field_i6" N=12 BATCHES="64" SITE_TAR=.carry/site312.tar.xz bash experiments/device/cbf_field.sh
+set -u; T0=$SECONDS; BUDGET=${BUDGET:-570}; OUT=${OUT:-/tmp/out}
+# shellcheck source=experiments/device/env.sh
+source "$(dirname "$0")/env.sh"
+L=${LOGDIR_RUN:-results/device/cbf_field_$(date +%F)}
+mkdir -p "$L" results/bench "$OUT"
+device_env || exit 3
+nvidia-smi -L > "$L/gpu.txt" 2>&1
+dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+snap() { tar czf "$OUT/.s.tmp" results/bench "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
+( while sleep 30; do snap; done ) & sp=$!
+trap 'kill $sp 2>/dev/null' EXIT
+left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
+cap() { local l; l=$(left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }
+PRESETS=${PRESETS:-fast10_sub2 fast10_sub2_field_i6 fast10_sub2_field}
+for p in $PRESETS; do
+    [ "$(left)" -gt 40 ] || break
+    # shellcheck disable=SC2086  # BATCHES is a list
+    timeout "$(cap "${PLAN_LIMIT:-130}")" python3 -m experiments.bench.plan --split val --num-problems "${N:-12}" \
+        --settings "experiments/presets/$p.json" --no-rrt --batch-sizes ${BATCHES:-64} \
+        --out "results/bench/plan_val_${p}_${dev}.json" > "$L/plan_$p.log" 2>&1
+    echo "plan $p rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+    snap
+done
+for p in $PRESETS; do
+    [ "$(left)" -gt 40 ] || break
+    timeout "$(cap "${STAGES_LIMIT:-60}")" python3 -m experiments.bench.device_stages --valsets --num-problems 1 \
+        --settings "experiments/presets/$p.json" --out "results/bench/device_stages_val_${p}_${dev}.json" \
+        > "$L/stages_$p.log" 2>&1
+    echo "stages $p rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+    snap
+done
+kill $sp 2>/dev/null; snap
+ls -la "$OUT"
