@@ -141,6 +141,27 @@ def test_sphere_voxels_are_exactly_the_cubes_it_meets():
     assert occ.sum() == (d <= s.radius).sum()
 
 
+def test_compiled_box_and_cylinder_loops_equal_the_numpy_tests(monkeypatch):
+    """`voxelize_kernels` gives the numpy path's cubes, index for index, on every obstacle of generated scenes."""
+    from gadget_jax.perception import voxelize_kernels, voxels
+
+    if not voxelize_kernels.COMPILED:
+        pytest.skip("numba is not installed")
+    tested = {"Box": 0, "Cylinder": 0}
+    for fam in FAMILIES + ("tabletop", "tabletop_under", "crate", "cage", "bookshelf", "composed"):
+        for seed in range(3):
+            for o in generate_scene(fam, seed).obstacles:
+                if isinstance(o, Sphere):
+                    continue
+                monkeypatch.setattr(voxels, "USE_KERNELS", True)
+                a = voxels.obstacle_voxels(o, DEFAULT_GRID)
+                monkeypatch.setattr(voxels, "USE_KERNELS", False)
+                b = voxels.obstacle_voxels(o, DEFAULT_GRID)
+                np.testing.assert_array_equal(a, b)
+                tested[type(o).__name__] += 1
+    assert tested["Box"] > 50 and tested["Cylinder"] > 10, tested
+
+
 def test_box_and_cylinder_voxels_match_sampled_ground_truth():
     g = DEFAULT_GRID
     solids = (Box((0.2, -0.33, 0.5), ROT, (0.2, 0.11, 0.013)), Cylinder((0.5, 0.1, 0.3), ROT, 0.07, 0.15))

@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 
 from gadget_jax.errors import GadgetError, SceneError
+from gadget_jax.perception import voxelize_kernels
 from gadget_jax.scene.arrays import quat_to_mat_np
 from gadget_jax.scene.primitives import Box, Cylinder, Obstacle, Scene, Sphere
 
@@ -37,6 +38,7 @@ if TYPE_CHECKING:  # trimesh is imported lazily: only mesh input needs it
     import trimesh
 
 DEFAULT_N_MAX = 1024
+USE_KERNELS = True  # False: the numpy loops of the box and cylinder tests instead of `voxelize_kernels` (A/B, tests)
 _TOL = 1e-9  # m: "touching" slack in the intersection tests
 _PAIR_CHUNK = 200_000  # (triangle, voxel) pairs per vectorised SAT batch: bounds the memory
 
@@ -228,11 +230,17 @@ def true_indices(occ: np.ndarray) -> np.ndarray:
 # Analytic voxelisation of primitives
 
 
-def _candidates(box_lo: np.ndarray, box_hi: np.ndarray, grid: VoxelGrid) -> np.ndarray:
-    """(K, 3) indices of the grid voxels whose cubes overlap the world AABB [box_lo, box_hi]."""
+def _candidate_range(box_lo: np.ndarray, box_hi: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(i0, i1): the inclusive index range of the grid voxels whose cubes overlap the world AABB [box_lo, box_hi]
+    (empty where some i1 < i0)."""
     i0 = np.floor((box_lo - _TOL - grid.origin) / grid.voxel_size).astype(np.int64)
     i1 = np.floor((box_hi + _TOL - grid.origin) / grid.voxel_size).astype(np.int64)
-    i0, i1 = np.maximum(i0, 0), np.minimum(i1, np.asarray(grid.shape) - 1)
+    return np.maximum(i0, 0), np.minimum(i1, np.asarray(grid.shape) - 1)
+
+
+def _candidates(box_lo: np.ndarray, box_hi: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """(K, 3) indices of the grid voxels whose cubes overlap the world AABB [box_lo, box_hi]."""
+    i0, i1 = _candidate_range(box_lo, box_hi, grid)
     if np.any(i1 < i0):
         return np.zeros((0, 3), np.int64)
     axes = [np.arange(a, b + 1) for a, b in zip(i0, i1, strict=True)]
@@ -250,14 +258,18 @@ def _sphere_hits(o: Sphere, grid: VoxelGrid) -> np.ndarray:
 def _box_hits(o: Box, grid: VoxelGrid) -> np.ndarray:
     c, rot, half, s = np.asarray(o.position), quat_to_mat_np(o.quaternion), np.asarray(o.half_extents), grid.voxel_size / 2
     ext = np.abs(rot) @ half
-    idx = _candidates(c - ext, c + ext, grid)
     # separating-axis test of two boxes (Gottschalk et al. 1996): 3 + 3 face axes and 9 edge crosses
     a = rot.T  # (3, 3) rows = box axes in world
     e = np.eye(3)
     axes = np.concatenate([a, e, np.cross(a[:, None, :], e[None, :, :]).reshape(9, 3)])  # (15, 3)
     rhs = np.abs(axes @ a.T) @ half + s * np.abs(axes).sum(1)  # (15,) sum of projected radii
+    bound = rhs + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
+    if voxelize_kernels.COMPILED and USE_KERNELS:
+        i0, i1 = _candidate_range(c - ext, c + ext, grid)
+        return voxelize_kernels.box_hits(i0, i1, grid.origin, float(grid.voxel_size), c, axes, bound)
+    idx = _candidates(c - ext, c + ext, grid)
     t = grid.centres(idx) - c
-    sep = np.abs(np.einsum("kj,aj->ka", t, axes)) > rhs + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
+    sep = np.abs(np.einsum("kj,aj->ka", t, axes)) > bound
     return idx[~np.any(sep, axis=1)]
 
 
@@ -301,8 +313,11 @@ def _cylinder_hits(o: Cylinder, grid: VoxelGrid) -> np.ndarray:
                            np.cross(e[:, None, :], cap_edge[None, :, :]).reshape(-1, 3)])  # (4N + 7, 3)
     pv = verts @ axes.T  # (2N, A)
     pmin, pmax = pv.min(0), pv.max(0)
-    pc = np.einsum("bj,aj->ba", v[band], axes)  # (B, A)
     r = s * np.abs(axes).sum(1) + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
+    if voxelize_kernels.COMPILED and USE_KERNELS:
+        hit[band[voxelize_kernels.cylinder_band_hits(np.ascontiguousarray(v[band]), axes, pmin, pmax, r)]] = True
+        return idx[hit]
+    pc = np.einsum("bj,aj->ba", v[band], axes)  # (B, A)
     sep = np.any((pc - r > pmax) | (pc + r < pmin), axis=1)
     hit[band[~sep]] = True
     return idx[hit]
