@@ -267,6 +267,8 @@ def test_batched_queries_bound_the_cbf_chunk_on_accelerators(tiny_model, arm2, v
     assert sm.batch_cbf_config(big, 4).cbf_batch_size == 7 and sm.batch_cbf_config(big, 256).cbf_batch_size == 1
     fixed = dataclasses.replace(big, cbf_batch_size=5)
     assert sm.batch_cbf_config(fixed, 64) is fixed
+    field = dataclasses.replace(big, cbf_field=True)  # no pairs to bound: every sample at once
+    assert sm.batch_cbf_config(field, 256) is field
     monkeypatch.undo()
     g = GuideParams.create(lambda_cfg=1.0, eps=0.05)
     whole = dataclasses.replace(cfg, cbf_batch_size=cfg.num_samples)

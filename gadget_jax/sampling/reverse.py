@@ -363,8 +363,9 @@ def batch_cbf_config(cfg: SamplerConfig, num_queries: int) -> SamplerConfig:
     that the queries together hold no more (sphere, voxel) pairs at once than one query does. Without it,
     16 queries at K = 100 asked an H100 for 141 GiB, and 16 fused queries at 10 steps for 43 GiB
     (2026-12-22, `results/device/tables_2026-12-22`). The same samples up to float rounding; on CPUs,
-    and where `cfg.cbf_batch_size` is set, `cfg` as it is."""
-    if cfg.cbf_batch_size is not None or num_queries <= 1 or jax.default_backend() == "cpu":
+    and where `cfg.cbf_batch_size` is set, `cfg` as it is; and with `cfg.cbf_field`, whose pass holds O(states x
+    spheres) per sample, no (sphere, voxel) pairs, so that all samples of every query run at once."""
+    if cfg.cbf_batch_size is not None or num_queries <= 1 or jax.default_backend() == "cpu" or cfg.cbf_field:
         return cfg
     return dataclasses.replace(cfg, cbf_batch_size=max(1, cfg.num_samples // num_queries))
 
