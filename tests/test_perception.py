@@ -160,6 +160,10 @@ def test_compiled_box_and_cylinder_loops_equal_the_numpy_tests(monkeypatch):
                 np.testing.assert_array_equal(a, b)
                 tested[type(o).__name__] += 1
     assert tested["Box"] > 50 and tested["Cylinder"] > 10, tested
+    # beyond the grid on two axes (two empty index ranges, whose product of sizes is positive): no cube
+    for o in (Box((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), (0.1, 0.1, 0.1)),
+              Cylinder((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), 0.05, 0.1)):
+        assert len(voxels.obstacle_voxels(o, DEFAULT_GRID)) == 0
 
 
 def test_box_and_cylinder_voxels_match_sampled_ground_truth():

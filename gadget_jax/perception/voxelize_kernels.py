@@ -3,8 +3,8 @@ in the same float64 arithmetic, over the same candidate cubes, written as loops 
 (candidate, axis) arrays. A scene's ~6 boxes and ~3 cylinders cost numpy ~0.4 ms each in array set-up; here the
 set-up (the 15 or 4N + 7 separating axes) stays in numpy and only the loop over the candidates is compiled.
 
-`box_hits` and `cylinder_band_hits` return what `voxels._box_hits` and the band step of `voxels._cylinder_hits` do
-(tests/test_perception.py compares them on every obstacle of generated scenes). Without numba `COMPILED` is False
+`box_hits`, `cylinder_distances` and `cylinder_band_hits` return what `voxels._box_hits`, the projection and the band
+step of `voxels._cylinder_hits` do (tests/test_perception.py compares the cubes on every obstacle of generated scenes). Without numba `COMPILED` is False
 and `perception.voxels` keeps its numpy path.
 """
 
@@ -64,3 +64,35 @@ def cylinder_band_hits(v: np.ndarray, axes: np.ndarray, pmin: np.ndarray, pmax: 
                 out[b] = False
                 break
     return out
+
+
+@_njit
+def cylinder_distances(i0: np.ndarray, i1: np.ndarray, origin: np.ndarray, voxel: float, c: np.ndarray,
+                       rot: np.ndarray, radius: float, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """(idx (K, 3) int64 in C order, d (K,)): the cubes in [i0, i1] and the distance from each centre to the solid
+    cylinder (`voxels._project_cylinder`: the disk and the interval projected apart, in the cylinder's frame)."""
+    n = max((i1[0] - i0[0] + 1) * (i1[1] - i0[1] + 1) * (i1[2] - i0[2] + 1), 0)
+    idx = np.empty((n, 3), np.int64)
+    d = np.empty(n)
+    k = 0
+    for i in range(i0[0], i1[0] + 1):
+        for j in range(i0[1], i1[1] + 1):
+            for m in range(i0[2], i1[2] + 1):
+                v0 = origin[0] + (i + 0.5) * voxel
+                v1 = origin[1] + (j + 0.5) * voxel
+                v2 = origin[2] + (m + 0.5) * voxel
+                p0, p1, p2 = v0 - c[0], v1 - c[1], v2 - c[2]
+                q0 = p0 * rot[0, 0] + p1 * rot[1, 0] + p2 * rot[2, 0]
+                q1 = p0 * rot[0, 1] + p1 * rot[1, 1] + p2 * rot[2, 1]
+                q2 = p0 * rot[0, 2] + p1 * rot[1, 2] + p2 * rot[2, 2]
+                rho = np.sqrt(q0 * q0 + q1 * q1)
+                f = min(1.0, radius / max(rho, 1e-300))
+                q0, q1 = q0 * f, q1 * f
+                q2 = min(max(q2, -half), half)
+                b0 = c[0] + (q0 * rot[0, 0] + q1 * rot[0, 1] + q2 * rot[0, 2]) - v0
+                b1 = c[1] + (q0 * rot[1, 0] + q1 * rot[1, 1] + q2 * rot[1, 2]) - v1
+                b2 = c[2] + (q0 * rot[2, 0] + q1 * rot[2, 1] + q2 * rot[2, 2]) - v2
+                idx[k, 0], idx[k, 1], idx[k, 2] = i, j, m
+                d[k] = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+                k += 1
+    return idx[:k], d[:k]

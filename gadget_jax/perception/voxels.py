@@ -294,9 +294,15 @@ def _cylinder_hits(o: Cylinder, grid: VoxelGrid) -> np.ndarray:
     c, rot, s = np.asarray(o.position), quat_to_mat_np(o.quaternion), grid.voxel_size / 2
     axis = rot[:, 2]
     ext = o.half_length * np.abs(axis) + o.radius * np.sqrt(np.maximum(0.0, 1.0 - axis**2))
-    idx = _candidates(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
+    if voxelize_kernels.COMPILED and USE_KERNELS:
+        i0, i1 = _candidate_range(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
+        idx, d = voxelize_kernels.cylinder_distances(i0, i1, grid.origin, float(grid.voxel_size), c, rot,
+                                                     float(o.radius), float(o.half_length))
+    else:
+        idx = _candidates(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
+        d = np.linalg.norm(_project_cylinder(grid.centres(idx), c, rot, o.radius, o.half_length) - grid.centres(idx),
+                           axis=1)
     v = grid.centres(idx)
-    d = np.linalg.norm(_project_cylinder(v, c, rot, o.radius, o.half_length) - v, axis=1)
     hit = d <= s + _TOL  # the cube's inscribed ball reaches the solid
     band = np.flatnonzero(~hit & (d <= np.sqrt(3.0) * s + CYLINDER_TOL))
     if len(band) == 0:
