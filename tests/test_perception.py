@@ -163,7 +163,9 @@ def test_compiled_box_and_cylinder_loops_equal_the_numpy_tests(monkeypatch):
     # beyond the grid on two axes (two empty index ranges, whose product of sizes is positive): no cube
     for o in (Box((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), (0.1, 0.1, 0.1)),
               Cylinder((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), 0.05, 0.1)):
-        assert len(voxels.obstacle_voxels(o, DEFAULT_GRID)) == 0
+        for compiled in (True, False):
+            monkeypatch.setattr(voxels, "USE_KERNELS", compiled)
+            assert len(voxels.obstacle_voxels(o, DEFAULT_GRID)) == 0
 
 
 def test_box_and_cylinder_voxels_match_sampled_ground_truth():
