@@ -283,3 +283,17 @@ def test_interpolation_gradient_is_the_derivative_of_the_interpolant():
     np.testing.assert_allclose(g, fd, atol=2e-3)
     beyond = jnp.asarray([[9.0, 0.0, 0.5]], jnp.float32)
     np.testing.assert_array_equal(np.asarray(jax.grad(lambda x: jnp.sum(field_distance(f, x)))(beyond)), 0.0)
+
+
+def test_device_field_under_vmap_equals_one_at_a_time():
+    """`device_plan_batch` vmaps the field build over queries: a batch of two sets gives each set's own field."""
+    a, b = _surface("bin", 0, pad=5), _surface("spheres", 1)
+    n = max(a.points.shape[0], b.points.shape[0])
+    pad = lambda v: VoxelSet(points=jnp.pad(v.points, ((0, n - v.points.shape[0]), (0, 0))),  # noqa: E731
+                             mask=jnp.pad(v.mask, (0, n - v.mask.shape[0])), voxel_size=v.voxel_size)
+    a, b = pad(a), pad(b)
+    both = jax.jit(jax.vmap(voxel_field_device))(jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b))
+    for k, v in enumerate((a, b)):
+        one = _device_field(v)
+        np.testing.assert_array_equal(np.asarray(both.values[k]), np.asarray(one.values))
+        np.testing.assert_array_equal(np.asarray(both.origin[k]), np.asarray(one.origin))
