@@ -9,10 +9,7 @@ set -u; T0=$SECONDS; BUDGET=${BUDGET:-570}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
 L=${LOGDIR_RUN:-results/device/bench_stages_$(date +%F)}
-mkdir -p "$L" results/bench "$OUT"
-device_env || exit 3
-nvidia-smi -L > "$L/gpu.txt" 2>&1
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+device_begin "$L" || exit 3
 snap() { tar czf "$OUT/.s.tmp" results/bench "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
 ( while sleep 30; do snap; done ) & sp=$!
 trap 'kill $sp 2>/dev/null' EXIT

@@ -56,3 +56,13 @@ device_src() {
     for d in checkpoints data results .carry; do ln -sfn "$here/$d" "$w/$d"; done
     cd "$w" || return 1
 }
+
+# device_begin LOGDIR: what every device script does first: the log folder and results/bench, the environment
+# (`device_env`, status 3 on failure), the GPU's name into LOGDIR/gpu.txt and the cores into LOGDIR/nproc.txt, and a
+# compilation cache the calls of one script share
+device_begin() {
+    mkdir -p "$1" results/bench "${OUT:-/tmp/out}"
+    device_env || return 3
+    nvidia-smi -L > "$1/gpu.txt" 2>&1; nproc > "$1/nproc.txt"
+    export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+}
