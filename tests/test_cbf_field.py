@@ -114,3 +114,18 @@ def test_the_sampler_field_form_shapes_samples_off_the_voxels(tiny_model, arm2):
 
     assert violation(plain) > 0.0
     assert violation(shaped) < 0.5 * violation(plain)
+
+
+def test_a_reach_beyond_the_field_is_a_typed_error(tiny_model, arm2):
+    """eps + the largest sphere radius at or past `FIELD_WINDOW_M` (where the field stops being exact) is refused with
+    what was wrong and what to do, before any work; the pair form takes it."""
+    from gadget_jax.check.field import FIELD_WINDOW_M
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling.reverse import resolve_guide
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2, cbf_field=True)
+    far = GuideParams.create(eps=FIELD_WINDOW_M)
+    with pytest.raises(ConfigurationError, match="cbf_field reads distances below"):
+        resolve_guide(far, cfg, arm2)
+    assert resolve_guide(far, dataclasses.replace(cfg, cbf_field=False), arm2) is far
+    assert resolve_guide(G, cfg, arm2) is G

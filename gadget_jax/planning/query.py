@@ -102,7 +102,7 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     rcfg = RecoveryConfig() if recovery is None else recovery
     if not isinstance(rcfg, RecoveryConfig):
         raise ConfigurationError(f"plan: recovery must be a RecoveryConfig, got {type(rcfg).__name__}")
-    guide = resolve_guide(guide, cfg)  # a CFG weight that cfg.cond_only cannot run fails here, before any work
+    guide = resolve_guide(guide, cfg, robot)  # a setting cfg cannot run fails here, before any work
     if not isinstance(scene_or_voxels, Scene | VoxelSet | PointCloud | DepthImages):
         hint = " (wrap an (N, 3) array of base-frame metres as gj.PointCloud(points))" if isinstance(
             scene_or_voxels, np.ndarray | jax.Array) else ""

@@ -65,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gadget_jax.check.device import DEFAULT_RESOLUTION, STATE_CALLS
-from gadget_jax.check.field import VoxelField, voxel_field_device
+from gadget_jax.check.field import FIELD_WINDOW_M, VoxelField, voxel_field_device
 from gadget_jax.check.samples import (
     CHECK_MODES,
     DENSE_CHUNK,
@@ -463,17 +463,26 @@ def validate_query(robot: Robot, voxels: VoxelSet, q_start, q_goal, cfg: Sampler
     return qs, qg
 
 
-def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig) -> GuideParams:
-    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only`.
+def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig, robot: Robot | None = None) -> GuideParams:
+    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only` and, with a `robot`,
+    against the distances the CBF's field form can read (`cfg.cbf_field`).
 
     Raises:
-        ConfigurationError: `cfg.cond_only` with a nonzero lambda_cfg.
+        ConfigurationError: `cfg.cond_only` with a nonzero lambda_cfg; with `cfg.cbf_field`, eps plus the robot's largest
+            sphere radius at or beyond `check.field.FIELD_WINDOW_M` (the field is exact, and has a gradient, only
+            below it).
     """
     if guide is None:
         guide = GuideParams.create(lambda_cfg=0.0) if cfg.cond_only else GuideParams.create()
     if cfg.cond_only and float(guide.lambda_cfg) != 0.0:
         raise ConfigurationError(f"SamplerConfig.cond_only runs no unconditional pass, so lambda_cfg must be 0, got "
                                  f"{float(guide.lambda_cfg)} (use cond_only=False for classifier-free guidance)")
+    if cfg.cbf_field and robot is not None:
+        reach = float(guide.eps) + float(np.max(np.asarray(robot.sphere_radius)))
+        if reach >= FIELD_WINDOW_M:
+            raise ConfigurationError(f"SamplerConfig.cbf_field reads distances below {FIELD_WINDOW_M} m, but eps + the "
+                                     f"largest sphere radius of {robot.name} is {reach:.3f} m: lower eps (now "
+                                     f"{float(guide.eps)} m) or use the pair form (cbf_field=False)")
     return guide
 
 
@@ -516,7 +525,7 @@ def sample_paths(params, robot: Robot, voxels: VoxelSet, q_start, q_goal, key: j
         raise ConfigurationError(f"check must be one of {CHECK_MODES}, got {check!r}")
     t0 = time.perf_counter()
     qs, qg = validate_query(robot, voxels, q_start, q_goal, cfg)
-    guide = resolve_guide(guide, cfg)
+    guide = resolve_guide(guide, cfg, robot)
     paths = denoise(params, robot, voxels, jnp.asarray(qs), jnp.asarray(qg), key, guide, cfg)
     paths = np.array(jax.block_until_ready(paths))
     t1 = time.perf_counter()
@@ -593,7 +602,7 @@ def sample_paths_batch(params, robot: Robot, voxels: Sequence[VoxelSet], q_start
     if batch_size is not None and batch_size < 1:
         raise ConfigurationError(f"sample_paths_batch: batch_size must be >= 1 or None, got {batch_size}")
     bs = qn if batch_size is None else batch_size
-    guide = resolve_guide(guide, cfg)
+    guide = resolve_guide(guide, cfg, robot)
     checked = [validate_query(robot, v, a, b, cfg) for v, a, b in zip(voxels, q_start, q_goal)]
     out: list[SampleResult] = []
     for lo in range(0, qn, bs):
