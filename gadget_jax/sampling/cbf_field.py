@@ -6,7 +6,8 @@ densified state k and robot sphere l instead of one per (state, sphere, voxel) p
 * ``d``: the trilinear interpolation of `check.field.VoxelField`'s node values, the signed distance to the nearest
   voxel cube (`check.field.field_distance`), built on the device once per query from the CBF's voxels
   (`check.field.voxel_field_device`). At the nodes it is exact below the field's cap (13.5 cm at 3 cm voxels);
-  between nodes it stays within the field's 1-Lipschitz bounds. A sphere thus keeps ``eps`` from the cubes, not from
+  between nodes within sum_c w_c |p - c| of the exact distance (a median 0.5 mm, at most 6.4 mm on a cage's cubes at
+  1.5 cm nodes; `check.field.field_distance`). A sphere thus keeps ``eps`` from the cubes, not from
   the balls of radius ``r_vox`` around their centres that `sampling.cbf` uses (those reach up to 1.1 cm past a 3 cm
   cube's face), and every voxel of the set counts at the cost of one: the field of all ~5,000 surface voxels of a
   shelf costs what the encoder's 1,024 do.
@@ -18,8 +19,12 @@ densified state k and robot sphere l instead of one per (state, sphere, voxel) p
   relaxation (`GuideParams.end_taper`) lowers the reach near the pinned ends by the ends' own field distance.
 
 Cost: the pair form pairs every sphere centre near the obstacles with every voxel (pruned by `cbf.reach_grid`); this
-form reads 8 nodes per centre, so it is O(M S) a gradient whatever the number of voxels, and its gradient is exact
-autodiff of the interpolation (no custom VJP needed: the node values are constants).
+form reads 8 nodes per centre, so it is O(M S) a gradient whatever the number of voxels, with no data-dependent loop;
+its gradient is autodiff through the FK of the interpolant's own gradient (`field_distance`'s JVP).
+
+Behaviour: each sphere is pushed from its nearest cube only, where the pair form pushes it from every voxel within
+reach, so in narrow spaces (shelves, cages, under tables) it needs more, smaller corrections: on the validation sets
+6 CBF iterations a guided step beat the pair form's 3, and 3 lost to it (docs/results.md, "The CBF's field form").
 
 `FIELD_CBF_SCALE` makes ``GuideParams.lambda_cbf`` keep its meaning: see its comment.
 """
