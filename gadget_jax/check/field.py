@@ -110,10 +110,7 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
     p0 = lattice_origin(pts, s)
     if p0 is None:
         return None
-    m = max(1, math.ceil(s / pitch - 1e-9))
-    h = s / m
-    W = max(1, math.ceil((reach + 0.5 * s) / h) - 1)
-    cap = (W + 1) * h - 0.5 * s
+    m, h, W, cap = _lattice_step(s, pitch, reach)
     kv = np.round((pts - p0) / s).astype(np.int64) * m  # node index of each centre, relative to p0
     pad = W + 1  # nodes beyond the outermost centres on each side (the window's reach, and a cell more)
     lo = kv.min(axis=0) - pad
@@ -127,16 +124,9 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
     for axis in range(3):
         a = _min_convolve(a, axis, g)
     values = np.minimum(np.sqrt(a), cap)
-    # nodes strictly inside a cube: its signed distance max_i |k_i| h - s / 2 < 0 (m // 2 nodes each side)
-    r = (m - 1) // 2 if m % 2 else m // 2 - 1  # offsets with |k| h < s / 2
-    if r >= 0:
-        for dx in range(-r, r + 1):
-            for dy in range(-r, r + 1):
-                for dz in range(-r, r + 1):
-                    inner = max(abs(dx), abs(dy), abs(dz)) * h - 0.5 * s
-                    ii = idx + np.array([dx, dy, dz])
-                    cur = values[ii[:, 0], ii[:, 1], ii[:, 2]]
-                    values[ii[:, 0], ii[:, 1], ii[:, 2]] = np.minimum(cur, inner)
+    for off, inner in _inner_nodes(m, h, s):
+        ii = idx + np.array(off)
+        values[ii[:, 0], ii[:, 1], ii[:, 2]] = np.minimum(values[ii[:, 0], ii[:, 1], ii[:, 2]], inner)
     # embed in the lattice over FIELD_BOX: its other nodes are W + 1 nodes or more from every cube, where cap is a
     # lower bound (and gives no upper one)
     box = np.asarray(FIELD_BOX, np.float64)
@@ -150,6 +140,22 @@ def voxel_field(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: float = FIE
                       values=jnp.asarray(values, jnp.float32), cap=jnp.float32(cap),
                       box_lo=jnp.asarray(pts.min(axis=0) - 0.5 * s, jnp.float32),
                       box_hi=jnp.asarray(pts.max(axis=0) + 0.5 * s, jnp.float32))
+
+
+def _lattice_step(s: float, pitch: float, reach: float) -> tuple[int, float, int, float]:
+    """(m nodes per voxel edge s, node spacing h = s / m <= pitch, window W in nodes, cap = (W + 1) h - s / 2 >= reach - s)."""
+    m = max(1, math.ceil(s / pitch - 1e-9))
+    h = s / m
+    W = max(1, math.ceil((reach + 0.5 * s) / h) - 1)
+    return m, h, W, (W + 1) * h - 0.5 * s
+
+
+def _inner_nodes(m: int, h: float, s: float) -> list[tuple[tuple[int, int, int], float]]:
+    """The node offsets strictly inside a cube from its centre node (|k_i| h < s / 2 on every axis: m // 2 nodes each
+    side) with the cube's signed distance there, max_i |k_i| h - s / 2 < 0."""
+    r = (m - 1) // 2 if m % 2 else m // 2 - 1
+    return [((dx, dy, dz), max(abs(dx), abs(dy), abs(dz)) * h - 0.5 * s)
+            for dx in range(-r, r + 1) for dy in range(-r, r + 1) for dz in range(-r, r + 1)]
 
 
 def field_shape(shape: tuple[int, ...]) -> tuple[int, int, int]:
@@ -214,13 +220,10 @@ def field_lattice(voxel_size: float, pitch: float = FIELD_PITCH, reach: float = 
                   ) -> tuple[int, float, int, float, tuple[int, int, int]]:
     """The static geometry of a field of `voxel_size` cubes: (m nodes per edge, pitch h, window W in nodes, cap, the
     node shape spanning `FIELD_BOX`), as `voxel_field` chooses them."""
-    s = float(voxel_size)
-    m = max(1, math.ceil(s / pitch - 1e-9))
-    h = s / m
-    W = max(1, math.ceil((reach + 0.5 * s) / h) - 1)
+    m, h, W, cap = _lattice_step(float(voxel_size), pitch, reach)
     box = np.asarray(FIELD_BOX, np.float64)
     shape = field_shape(tuple(int(v) for v in np.ceil((box[1] - box[0]) / h - 1e-9).astype(int) + 2))
-    return m, h, W, (W + 1) * h - 0.5 * s, shape
+    return m, h, W, cap, shape
 
 
 def _min_convolve_traced(a: jax.Array, axis: int, g: np.ndarray) -> jax.Array:
@@ -256,11 +259,9 @@ def voxel_field_device(voxels: VoxelSet, pitch: float = FIELD_PITCH, reach: floa
     for axis in range(3):
         occ = _min_convolve_traced(occ, axis, g)
     values = jnp.minimum(jnp.sqrt(occ), jnp.float32(cap))
-    r = (m - 1) // 2 if m % 2 else m // 2 - 1  # as voxel_field: nodes strictly inside a cube
-    for off in ([dx, dy, dz] for dx in range(-r, r + 1) for dy in range(-r, r + 1) for dz in range(-r, r + 1)):
-        inner = np.float32(max(abs(v) for v in off) * h - 0.5 * s)
+    for off, inner in _inner_nodes(m, h, s):
         ii = jnp.where(mask[:, None], idx + jnp.asarray(off, jnp.int32), jnp.asarray(shape, jnp.int32))
-        values = values.at[ii[:, 0], ii[:, 1], ii[:, 2]].min(inner, mode="drop")
+        values = values.at[ii[:, 0], ii[:, 1], ii[:, 2]].min(np.float32(inner), mode="drop")
     big = jnp.float32(1e6)
     lo = jnp.min(jnp.where(mask[:, None], pts, big), axis=0) - 0.5 * s
     hi = jnp.max(jnp.where(mask[:, None], pts, -big), axis=0) + 0.5 * s
