@@ -1,11 +1,11 @@
 """Compiled (numba) loops of the analytic voxelisation of boxes and cylinders (`perception.voxels`): the same tests,
 in the same float64 arithmetic, over the same candidate cubes, written as loops instead of numpy passes over
 (candidate, axis) arrays. A scene's ~6 boxes and ~3 cylinders cost numpy ~0.4 ms each in array set-up; here the
-set-up (the 15 or 4N + 7 separating axes) stays in numpy and only the loop over the candidates is compiled.
+set-up (the 15 or 4N + 7 separating axes) stays in numpy and only the loops over the candidates are compiled.
 
 `box_hits`, `cylinder_distances` and `cylinder_band_hits` return what `voxels._box_hits`, the projection and the band
-step of `voxels._cylinder_hits` do (tests/test_perception.py compares the cubes on every obstacle of generated scenes). Without numba `COMPILED` is False
-and `perception.voxels` keeps its numpy path.
+step of `voxels._cylinder_hits` do (tests/test_perception.py compares the cubes on every obstacle of generated
+scenes). Without numba `COMPILED` is False and `perception.voxels` keeps its numpy path.
 """
 
 from __future__ import annotations

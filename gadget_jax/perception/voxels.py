@@ -298,11 +298,11 @@ def _cylinder_hits(o: Cylinder, grid: VoxelGrid) -> np.ndarray:
         i0, i1 = _candidate_range(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
         idx, d = voxelize_kernels.cylinder_distances(i0, i1, grid.origin, float(grid.voxel_size), c, rot,
                                                      float(o.radius), float(o.half_length))
+        v = grid.centres(idx)
     else:
         idx = _candidates(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
-        d = np.linalg.norm(_project_cylinder(grid.centres(idx), c, rot, o.radius, o.half_length) - grid.centres(idx),
-                           axis=1)
-    v = grid.centres(idx)
+        v = grid.centres(idx)
+        d = np.linalg.norm(_project_cylinder(v, c, rot, o.radius, o.half_length) - v, axis=1)
     hit = d <= s + _TOL  # the cube's inscribed ball reaches the solid
     band = np.flatnonzero(~hit & (d <= np.sqrt(3.0) * s + CYLINDER_TOL))
     if len(band) == 0:
