@@ -68,6 +68,25 @@ def test_first_stage_equals_sample_paths_for_the_same_key(arm2, tiny_model, cfg)
     assert seen_mix  # a mix of verdicts, or the equalities above prove little
 
 
+@pytest.mark.slow  # slow: compiles the device call and the sampler again, with the CBF's field form
+def test_first_stage_with_the_field_cbf_equals_sample_paths(arm2, tiny_model, cfg):
+    """The device call builds the field once for its samples and its repair (`cbf_field_for`); `sample_paths` builds
+    it inside `denoise`: the same samples and verdicts for the same key."""
+    import dataclasses
+
+    fcfg = dataclasses.replace(cfg, cbf_field=True)
+    scene = ball_scene(0.0, 0.55, 0.06)
+    key = jax.random.key(0)
+    out, vox = _call(tiny_model, arm2, scene, fcfg, key, repair=False, shortcut=False)
+    host = sample_paths(tiny_model.params, arm2, vox, Q_START, Q_GOAL, jax.random.split(key, 3)[0], fcfg,
+                        GuideParams.create(), scene=scene, check="all", resolution=RES)
+    plain = sample_paths(tiny_model.params, arm2, vox, Q_START, Q_GOAL, jax.random.split(key, 3)[0], cfg,
+                         GuideParams.create(), scene=scene, check="all", resolution=RES)
+    assert np.abs(host.paths - plain.paths).max() > 1e-3  # the field form shaped these samples differently
+    np.testing.assert_allclose(out.samples.paths, host.paths, atol=1e-6)
+    np.testing.assert_array_equal(out.samples.valid, host.valid)
+
+
 def test_a_certified_device_path_is_free_at_twenty_times_finer_states(arm2, tiny_model, cfg):
     certified = 0
     for seed, scene in enumerate([ball_scene(0.0, 0.55, 0.06), ball_scene(0.35, 0.25), ball_scene(-0.2, 0.4, 0.06)]):

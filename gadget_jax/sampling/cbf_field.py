@@ -36,6 +36,7 @@ import jax.numpy as jnp
 
 from gadget_jax.check.device import interpolate_path
 from gadget_jax.check.field import VoxelField, field_distance
+from gadget_jax.check.voxels import sphere_voxel_distances
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, fk_spheres
 from gadget_jax.sampling.cbf import GuideParams, _self_violation_sum, _tapered_reach
@@ -76,9 +77,12 @@ def cbf_field_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, field: Voxel
     d_prev = field_distance(field, c_prev)  # (M, S)
     reach = field_reach(robot, g, sg(jnp.stack([d_prev[0], d_prev[-1]])), x_prev.shape[0], substeps)
     h_prev = d_prev - reach
-    c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(interpolate_path(sg(x_t), substeps)))
-    h_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(h_prev),
-                       lambda: decay * (field_distance(field, c_t) - reach))
+
+    def with_t() -> tuple[jax.Array, jax.Array]:  # alpha < 1 only: h_t drops out at alpha = 1 (a cond: not run)
+        c = fk(interpolate_path(sg(x_t), substeps))
+        return c, decay * (field_distance(field, c) - reach)
+
+    c_t, h_t = jax.lax.cond(decay == 0, lambda: (jnp.zeros_like(c_prev), jnp.zeros_like(h_prev)), with_t)
     v = jax.nn.relu(sg(h_t) - h_prev)
     n_valid = jnp.sum(voxels.mask)
     pair_w = sg(g.lambda_self) / (M * S * jnp.maximum(n_valid, 1))  # as `cbf_loss`: per self pair and state
@@ -92,8 +96,6 @@ def cbf_field_loss_reference(robot: Robot, x_t: jax.Array, x_prev: jax.Array, vo
                              substeps: int = 1) -> jax.Array:
     """The obstacle term of `cbf_field_loss` (lambda_self = 0) with the exact cube distances of `check.voxels` in place
     of the field (slow; for tests: the two agree where the field's interpolation is exact)."""
-    from gadget_jax.check.voxels import sphere_voxel_distances
-
     fk = jax.vmap(lambda q: fk_spheres(robot, q))
 
     def dist(x):

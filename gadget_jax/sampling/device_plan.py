@@ -28,7 +28,7 @@ from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, denoise
+from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, cbf_field_for, denoise
 from gadget_jax.sampling.smooth import no_contacts, shortcut_device
 from gadget_jax.scene.arrays import STANDARD_CAPACITY, SceneArrays, scene_arrays
 from gadget_jax.scene.primitives import Scene
@@ -193,7 +193,7 @@ def repair_mask(segment_collision: jax.Array, dilate: int = REPAIR_DILATE) -> ja
 
 
 def _repair(params, robot: Robot, scene: DeviceScene, first: SampleChoice, q_start, q_goal, key, guide, cfg,
-            resolution) -> SampleChoice:
+            resolution, field) -> SampleChoice:
     """Re-denoise the colliding stretches of the `REPAIR_SAMPLES` least colliding samples, their other
     waypoints held (`denoise(..., held=, hold=)`), as many copies as the sampler has samples."""
     order = jnp.argsort(first.collision_intensity + 1e3 * ~jnp.isfinite(first.clearance))
@@ -201,7 +201,7 @@ def _repair(params, robot: Robot, scene: DeviceScene, first: SampleChoice, q_sta
     pick = order[jnp.arange(B) % min(REPAIR_SAMPLES, B)]
     held = first.paths[pick]
     hold = repair_mask(first.segment_collision[pick])
-    paths = denoise(params, robot, scene.voxels, q_start, q_goal, key, guide, cfg, held=held, hold=hold)
+    paths = denoise(params, robot, scene.voxels, q_start, q_goal, key, guide, cfg, held=held, hold=hold, field=field)
     return _check_and_choose(robot, scene, paths, resolution)
 
 
@@ -224,11 +224,13 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
     the least colliding ones with their free waypoints held, and check those; shortcut (`shortcut`) the
     shortest valid sample and certify it (the sample as it is where the shortcut path is not certified)."""
     k_s, k_r, k_c = jax.random.split(key, 3)
+    field = cbf_field_for(scene.voxels, cfg)  # once for the samples and the repair (under vmap both run)
     first = _check_and_choose(robot, scene, _exact_ends(denoise(params, robot, scene.voxels, q_start, q_goal, k_s,
-                                                                 guide, cfg), q_start, q_goal), resolution)
+                                                                 guide, cfg, field=field), q_start, q_goal), resolution)
     if repair:
         res = jax.lax.cond(first.best >= 0, lambda: first,
-                           lambda: _repair(params, robot, scene, first, q_start, q_goal, k_r, guide, cfg, resolution))
+                           lambda: _repair(params, robot, scene, first, q_start, q_goal, k_r, guide, cfg, resolution,
+                                           field))
     else:
         res = first
     none = DeviceCertificate(certified=jnp.bool_(False), clearance=jnp.float32(-jnp.inf),

@@ -266,7 +266,7 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: jax.Array, key: jax.Array,
             guide: GuideParams, cfg: SamplerConfig, cbf_voxels: VoxelSet | None = None, held: jax.Array | None = None,
-            hold: jax.Array | None = None) -> jax.Array:
+            hold: jax.Array | None = None, field: VoxelField | None = None) -> jax.Array:
     """Run the guided reverse process (module docstring) for one query. Jitted; `cfg` is static.
 
     No input validation beyond shapes (traced values): use `sample_paths` for checked input.
@@ -282,6 +282,8 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
         cbf_voxels: the obstacles of the CBF term, any size; None = `voxels`. The encoder's set is
             subsampled to N points when a scene has more surface voxels (shelves: ~5000 for N = 1024),
             so a denser set here closes the gaps between barrier balls, at proportional cost.
+        field: with `cfg.cbf_field`, the CBF obstacles' field (`cbf_field_for`) when a caller that denoises the same
+            query twice (`device_plan`'s repair) built it once; None = built here. Ignored without `cfg.cbf_field`.
         held, hold: inpainting (both or neither): (B, T, dof) rad paths and a (B, T) bool mask of the
             waypoints to keep. At every reverse step the held waypoints are replaced by their forward-noised
             values at the step's noise level (RePaint, Lugmayr et al. 2022), so the network fills in the
@@ -315,7 +317,7 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     n_cbf = n if cfg.cbf_last_steps is None else min(cfg.cbf_last_steps, n)
     obstacles = voxels if cbf_voxels is None else cbf_voxels
     prune = True if cfg.cbf_prune is None else cfg.cbf_prune
-    field = voxel_field_device(obstacles) if cfg.cbf_field and n_cbf > 0 else None
+    field = cbf_field_for(obstacles, cfg) if field is None or not cfg.cbf_field else field
     grid = reach_grid(obstacles, max_reach(robot, obstacles, guide)) if prune and n_cbf > 0 and field is None else None
 
     def step(x: jax.Array, i: jax.Array) -> tuple[jax.Array, None]:
@@ -341,6 +343,12 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     x0, _ = jax.lax.scan(step, x_T, jnp.arange(n - 1, -1, -1))
     out = unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
     return out if hold is None else jnp.where(hold[..., None], held, out)
+
+
+def cbf_field_for(obstacles: VoxelSet, cfg: SamplerConfig) -> VoxelField | None:
+    """The distance field the CBF reads (`check.field.voxel_field_device` of its obstacles, traced), or None where the
+    sampler takes no field-form CBF step (`cfg.cbf_field` off, or `cfg.cbf_last_steps` = 0)."""
+    return voxel_field_device(obstacles) if cfg.cbf_field and cfg.cbf_last_steps != 0 else None
 
 
 def _known_region(robot: Robot, held: jax.Array | None, hold: jax.Array | None, D: int):
@@ -463,9 +471,9 @@ def validate_query(robot: Robot, voxels: VoxelSet, q_start, q_goal, cfg: Sampler
     return qs, qg
 
 
-def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig, robot: Robot | None = None) -> GuideParams:
-    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only` and, with a `robot`,
-    against the distances the CBF's field form can read (`cfg.cbf_field`).
+def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig, robot: Robot) -> GuideParams:
+    """The guidance parameters of a host call (None = defaults), checked against `cfg.cond_only` and against the
+    distances the CBF's field form can read for `robot` (`cfg.cbf_field`).
 
     Raises:
         ConfigurationError: `cfg.cond_only` with a nonzero lambda_cfg; with `cfg.cbf_field`, eps plus the robot's largest
@@ -477,7 +485,7 @@ def resolve_guide(guide: GuideParams | None, cfg: SamplerConfig, robot: Robot | 
     if cfg.cond_only and float(guide.lambda_cfg) != 0.0:
         raise ConfigurationError(f"SamplerConfig.cond_only runs no unconditional pass, so lambda_cfg must be 0, got "
                                  f"{float(guide.lambda_cfg)} (use cond_only=False for classifier-free guidance)")
-    if cfg.cbf_field and robot is not None:
+    if cfg.cbf_field:
         reach = float(guide.eps) + float(np.max(np.asarray(robot.sphere_radius)))
         if reach >= FIELD_WINDOW_M:
             raise ConfigurationError(f"SamplerConfig.cbf_field reads distances below {FIELD_WINDOW_M} m, but eps + the "
