@@ -164,8 +164,12 @@ def test_bad_sensed_input_raises_typed_errors(arm2, tiny_model):
         PointCloud(pts, min_points=0)
     with pytest.raises(ConfigurationError, match="PointCloud"):  # a bare array: say how to wrap it
         plan(arm2, pts, Q_START, Q_GOAL, model=tiny_model)
-    with pytest.raises(ConfigurationError, match="allowed_contacts needs a Scene"):
+    with pytest.raises(ConfigurationError, match="name the target voxels"):
         plan(arm2, PointCloud(pts), Q_START, Q_GOAL, model=tiny_model, allowed_contacts=(("link2", "ball"),))
+    with pytest.raises(ConfigurationError, match="need the grasp target's voxels"):  # no target= mask given
+        plan(arm2, PointCloud(pts), Q_START, Q_GOAL, model=tiny_model, allowed_contacts=(("link2", "target"),))
+    with pytest.raises(SceneError, match=r"target: must be a bool mask of shape \(\d+,\)"):
+        PointCloud(pts, target=np.ones(3, bool))
     rig = ring_rig(num_ring=2, width=32, image_height=24)
     cams = DepthImages.from_rig([np.full((24, 32), 1.5)] * 3, rig)  # 2 ring cameras and the overhead one
     with pytest.raises(SceneError, match=r"\(K, H, W\)"):

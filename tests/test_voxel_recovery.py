@@ -163,9 +163,9 @@ def test_plan_ompl_and_the_checkers_take_voxels(arm2, ball):
     vox = scene_voxels(ball, n_max=64)
     res = plan_ompl(arm2, vox, Q_START, Q_GOAL, time_limit=5.0, seed=3)
     assert res.success and HostChecker(arm2, vox).path_valid(res.path)
-    with pytest.raises(ConfigurationError, match="allowed_contacts needs a Scene"):
+    with pytest.raises(ConfigurationError, match="name the target voxels 'target'"):  # voxels have no names
         HostChecker(arm2, vox, (("link2", "ball"),))
-    with pytest.raises(ConfigurationError, match="allowed_contacts needs a Scene"):
-        plan_ompl(arm2, vox, Q_START, Q_GOAL, allowed_contacts=(("link2", "ball"),))
+    with pytest.raises(ConfigurationError, match="need the grasp target's voxels"):  # and this set no target
+        plan_ompl(arm2, vox, Q_START, Q_GOAL, allowed_contacts=(("link2", "target"),))
     empty = VoxelSet.empty(16)
     assert HostChecker(arm2, empty).is_valid(Q_START) and np.isinf(HostChecker(arm2, empty).scene_distances(Q_START))

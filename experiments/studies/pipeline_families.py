@@ -18,7 +18,9 @@ the goal and the allowed contacts as the problem states them):
 2. twin: the images carved on the twin's grid and turned into obstacle voxels by `perception.occupancy.TwinConfig`
    (its defaults: the resolution and rule chosen on the validation sets, docs/studies.md; unseen space free unless
    ``--unknown occupied``); where the problem lets the hand touch a grasp target, the target's voxels
-   (`occupancy.target_voxels`) are left out of the twin;
+   (`occupancy.target_voxels`) are the twin's target voxels (``--target mark``, the default: obstacles for every body
+   but the gripper's, which `plan` may bring into contact with them, ``allowed_contacts`` = the gripper bodies with
+   "target"), or are left out of the twin (``--target exclude``: no body sees them);
 3. plan: `gj.plan` on the twin's voxels (every voxel checked, the encoder's 1,024 of them as its input,
    `occupancy.twin_voxel_sets`) with recovery (repair, then RRTConnect on the voxel cubes) and the ``--preset``
    sampler (CPU: `experiments/presets/cpu_s8_i1.json`); the returned path is also re-checked against the true
@@ -56,6 +58,7 @@ GOAL_TOL = 0.01  # rad: |q - q_goal| after settling, every joint
 CLOSE = "rig"  # the close look (`--close`): "rig" (none), "goal" or "goal+start" views of the end-effector camera
 CLOSE_GUARD = 1  # `occupancy.fuse_close_scan`'s guard, voxels
 SCAN_FRAMES = 1  # frames a rig camera streams, their per-pixel median the image (noise.median_depth); docs/studies.md
+TARGET_RULE = "mark"  # a grasp target's twin voxels (`--target`): "mark" (only the gripper may touch) or "exclude"
 NOISE_STREAM = 31  # as experiments.studies.pipeline: the scan's noise key is fold_in(fold_in(key(seed), 31), i)
 
 
@@ -83,9 +86,11 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
         true_hc = HostChecker(robot, prob.scene, prob.allowed_contacts)
         cc, views = close_carve(robot, prob, args.close, grid, true_hc, key, noise)
     occ = merge_close(occ, rig_grid, grid, cc, args.close_guard)
-    exclude = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
-    full, enc = twin_voxel_sets(occ, grid, args.num_points, exclude)
+    tgt = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
+    mark = getattr(args, "target", TARGET_RULE) == "mark"
+    full, enc = twin_voxel_sets(occ, grid, args.num_points, None if mark else tgt, tgt if mark else None)
     return full, enc, {"scan_s": time.perf_counter() - t, "twin_voxels": int(np.asarray(full.mask).sum()),
+                       "target_voxels": 0 if full.target is None else int(np.asarray(full.target).sum()),
                        "carve_states": state_counts(c), "returns": int(c.num_valid), "pixels": int(c.num_rays),
                        "close_views": views}
 
@@ -99,13 +104,16 @@ def plan_on_twin(robot, model, cfg, guide, prob, i: int, args, twin_cfg):
     """Stages 1-3: (the `GadgetPlan`, record fields)."""
     import jax
 
+    from gadget_jax.perception.voxels import TARGET
     from gadget_jax.planning.plan import plan
+    from gadget_jax.planning.problems import grasp_contacts
 
     full, enc, rec = scan_twin(robot, prob, i, args, twin_cfg)
     qs, qg = np.asarray(prob.q_start, np.float64), np.asarray(prob.q_goal, np.float64)
+    contacts = grasp_contacts(robot, TARGET) if full.target is not None and bool(np.any(full.target)) else ()
     t = time.perf_counter()
     res = plan(robot, full, qs, qg, model=model, cfg=cfg, guide=guide, key=jax.random.fold_in(jax.random.key(args.seed), i),
-               voxels=enc, recover=True, time_budget=args.time_budget)
+               voxels=enc, recover=True, time_budget=args.time_budget, allowed_contacts=contacts)
     rec.update(plan_s=time.perf_counter() - t, status=res.status.value, source=res.source, planned=res.success,
                plan_timings={k: float(v) for k, v in res.timings.items()})
     return res, rec
@@ -241,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--close-voxel", type=float, default=None,
                     help="with a close look, the twin's voxel, m (the rig's refined to it; default: the rig's)")
     ap.add_argument("--frames", type=int, default=SCAN_FRAMES, help="frames a camera, median-filtered (with noise)")
+    ap.add_argument("--target", default=TARGET_RULE, choices=("mark", "exclude"),
+                    help="a grasp target's twin voxels: marked (only the gripper may touch them) or left out")
     ap.add_argument("--preset", default=PRESET)
     ap.add_argument("--time-budget", type=float, default=20.0)
     ap.add_argument("--checkpoint", default=None)
@@ -265,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
               "time_budget": args.time_budget, "scan": "DEFAULT_RIG",
               **({} if args.close == "rig" else {"close": args.close, "close_guard": args.close_guard,
                                                   "close_voxel": twin_voxel(args, twin_cfg)}),
-              **({} if args.no_noise or args.frames == 1 else {"frames": args.frames})}
+              **({} if args.no_noise or args.frames == 1 else {"frames": args.frames}),
+              **({} if args.target == "exclude" else {"target": args.target})}  # records before marking: exclude
     cid = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
     tag = "clean" if args.no_noise else "noise"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -43,7 +43,7 @@ from gadget_jax.check.device import (
     sphere_scene_distances,
 )
 from gadget_jax.check.field import VoxelField, cached_field
-from gadget_jax.check.voxels import map_state_chunks, sphere_voxel_distances, voxel_sphere_vectors
+from gadget_jax.check.voxels import map_state_chunks, sphere_voxel_distances, voxel_allow, voxel_sphere_vectors
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, fk_spheres, validate_configs
@@ -135,23 +135,24 @@ def interval_bound(d_a, d_b, L):
         jnp.minimum(jnp.minimum(d_a, d_b), 0.5 * (d_a + d_b - L))
 
 
-def state_vectors(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, q: jax.Array
+def state_vectors(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | jax.Array | None, q: jax.Array
                   ) -> tuple[jax.Array, jax.Array]:
-    """(per-sphere obstacle distance (S,), per-self-pair distance (P,)) at q, m (traced)."""
+    """(per-sphere obstacle distance (S,), per-self-pair distance (P,)) at q, m (traced). `allow`: a Scene's
+    `AllowMask`, or for voxels the (S,) spheres that may touch the target voxels (`check.voxels.voxel_allow`)."""
     c = fk_spheres(robot, q)
     if isinstance(obstacles, VoxelSet):
-        d_obs = sphere_voxel_distances(c, robot.sphere_radius, obstacles)
+        d_obs = sphere_voxel_distances(c, robot.sphere_radius, obstacles, allow)
     else:
         d_obs = sphere_scene_distances(c, robot.sphere_radius, obstacles, allow)
     return d_obs, self_distances(robot, c)
 
 
-def states_vectors(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, qs: jax.Array,
+def states_vectors(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | jax.Array | None, qs: jax.Array,
                    field: VoxelField | None = None) -> tuple[jax.Array, jax.Array]:
     """`state_vectors` of (K, dof) states ((K, S), (K, P)); voxels with their `field` go through
     `voxel_sphere_vectors` (the same values below `FIELD_EXACT_BELOW`, lower bounds of at least it above)."""
     if field is not None and isinstance(obstacles, VoxelSet):
-        return voxel_sphere_vectors(robot, obstacles, field, qs)
+        return voxel_sphere_vectors(robot, obstacles, field, qs, allow)
     return jax.vmap(lambda q: state_vectors(robot, obstacles, allow, q))(qs)
 
 
@@ -226,9 +227,7 @@ def certify_path(robot: Robot, obstacles: Scene | SceneArrays | VoxelSet, path, 
     if not (np.isfinite(resolution) and resolution > 0):
         raise ConfigurationError(f"resolution must be a positive number of rad, got {resolution}")
     if isinstance(obstacles, VoxelSet):
-        if allowed_contacts:
-            raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-        arrays, allow, field = obstacles, None, cached_field(obstacles)
+        arrays, allow, field = obstacles, voxel_allow(robot, obstacles, allowed_contacts), cached_field(obstacles)
     else:
         field = None
         arrays, allow = scene_check_inputs(robot, obstacles, allowed_contacts)
@@ -322,7 +321,7 @@ def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = M
     return states, ends[-1] + 1, over
 
 
-def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, levers: Levers,
+def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | jax.Array | None, levers: Levers,
                    path: jax.Array, resolution: jax.Array, field: VoxelField | None = None) -> DeviceCertificate:
     """The certificate of one (T, dof) path on the device (traced): the base-level bounds of its ordered
     states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts, `CERT_CHUNK`

@@ -13,6 +13,8 @@ in float64; tested equal to it). A thousand cubes would cost ~30x a scene's prim
 (~70 us a Panda state), so they are sorted along the Morton curve of their lattice and cut into chunks of
 `CUBE_CHUNK` spatial neighbours, and a body's spheres meet a chunk only when their bounding sphere reaches
 the chunk's bounding box (~5 us a state at 1,024 voxels, ~2x a scene of primitives; docs/host_checker.md).
+A grasp target's voxels that some spheres may touch (`VoxelSet.target` with allowed contacts) are oriented
+boxes instead, with the per-sphere thresholds of a scene's allowed contacts.
 
 One state is a serial-chain forward kinematics of the collision spheres from the MuJoCo model's body
 tree (`body_pos`, `body_quat`, and for each hinge `jnt_axis`, `jnt_pos`, `qpos0`, as `mj_kinematics`
@@ -76,7 +78,7 @@ def _njit(fn):
 #   pair_r2 (P, 1): (r_i + r_j)^2 of the self pairs; gpair_r2 (Q, 1): (R_a + R_b + slack)^2 of their groups
 #   cube (nv, 6): the voxel cubes of a VoxelSet (axis-aligned), centre (3), half sizes (3), in chunks of spatial
 #     neighbours (Morton order); cchunk (K, 6): each chunk's bounding box, centre (3), half sizes (3)
-#   cube_r2 (S, 1): r^2 (voxels allow no contacts)
+#   cube_r2 (S, 1): r^2 (a voxel some sphere may touch, a grasp target's, is an obox instead)
 #   body_i (nb, 2): parent body, qpos address of its hinge (-1: fixed)
 #   grp_i (G, 3): body, first sphere, end sphere
 #   pair (P, 2): self pairs, sorted by their groups; gpair (Q, 4): group a, group b, first pair, end pair
@@ -513,12 +515,13 @@ class HostChecker(NumpyHostChecker):
 
     Args:
         robot: the arm; scene: its obstacles, a `Scene` or a `VoxelSet` (its voxel cubes, module docstring).
-        allowed_contacts: (robot body, obstacle name) pairs that may touch (a `Scene` only).
+        allowed_contacts: (robot body, obstacle name) pairs that may touch; with a `VoxelSet`, (robot body,
+            "target") pairs for its target voxels (`check.voxels.voxel_allow`).
         resolution: max joint step between checked states of a motion, rad.
 
     Raises:
-        ConfigurationError: resolution <= 0, an allowed contact naming an unknown body or obstacle, or any with
-            a `VoxelSet`.
+        ConfigurationError: resolution <= 0, an allowed contact naming an unknown body or obstacle (with a
+            `VoxelSet`: anything but "target", or a set without target voxels).
         SceneError: a malformed `VoxelSet`.
     """
 
@@ -621,17 +624,21 @@ def _robot_blocks(robot: Robot, ref: NumpyHostChecker) -> tuple[dict[str, np.nda
     gpair_r2 = ((grp[gpair[:, 0], 3] + grp[gpair[:, 1], 3] + BOUND_SLACK) ** 2).reshape(-1, 1)
     pair_r2 = ((ref.radii[pair[:, 0]] + ref.radii[pair[:, 1]]) ** 2).reshape(-1, 1)
     pos, rot, half = ref._box
+    box_r2 = ref._box_r2
     voxels = isinstance(ref.scene, VoxelSet)
-    cube, cchunk, cchunk_i = _cube_chunks(pos, half[:, 0], ref.scene.voxel_size if voxels else 1.0, voxels)
-    if voxels:  # the cubes go to the cube kernels, not to the oriented boxes'
-        pos, rot, half = pos[:0], rot[:0], half[:0]
+    # voxel cubes go to the cube kernels; those some sphere may touch (a grasp target's), with their per-sphere
+    # thresholds, to the oriented boxes' (the same distance for an identity rotation)
+    boxed = np.any(box_r2 < 0.0, axis=0) if voxels else np.ones(len(pos), bool)
+    cube, cchunk, cchunk_i = _cube_chunks(pos[~boxed], half[~boxed, 0], ref.scene.voxel_size if voxels else 1.0,
+                                          voxels)
+    pos, rot, half, box_r2 = pos[boxed], rot[boxed], half[boxed], box_r2[:, boxed]
     obox = np.concatenate([pos, rot.reshape(-1, 9), half, np.linalg.norm(half, axis=1, keepdims=True)], axis=1)
     pos, rot, size = ref._cyl
     ocyl = np.concatenate([pos, rot.reshape(-1, 9), size[:, :2], np.linalg.norm(size[:, :2], axis=1, keepdims=True)],
                           axis=1)
     floats = {"lim": np.stack([ref._lo, ref._hi], axis=1), "body": body, "sph": sph, "grp": grp,
               "osph": ref._sph.reshape(-1, 4), "osph_r2": ref._sph_r2.reshape(num_s, -1),
-              "obox": obox.reshape(-1, 16), "obox_r2": ref._box_r2[:, :len(obox)].reshape(num_s, -1),
+              "obox": obox.reshape(-1, 16), "obox_r2": box_r2.reshape(num_s, -1),
               "ocyl": ocyl.reshape(-1, 15), "ocyl_r2": ref._cyl_r2.reshape(num_s, -1),
               "pair_r2": pair_r2, "gpair_r2": gpair_r2, "cube": cube, "cube_r2": (ref.radii ** 2).reshape(-1, 1),
               "cchunk": cchunk}

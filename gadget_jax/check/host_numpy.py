@@ -3,7 +3,8 @@
 The reference implementation of the compiled `gadget_jax.check.host.HostChecker` (same API and
 verdicts, tested equal) and its fallback where numba is missing. The obstacles are a `Scene` (exact
 primitives) or a `VoxelSet` (sensed geometry: each unmasked voxel an axis-aligned cube of edge
-`voxel_size`, held as a box, so the checks are `check_paths_voxels`' exact sphere-vs-cube distances).
+`voxel_size`, held as a box, so the checks are `check_paths_voxels`' exact sphere-vs-cube distances; its target
+voxels skipped for the spheres of the bodies ``allowed_contacts`` pairs with "target", `check.voxels.voxel_allow`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from gadget_jax.check.certify import certify_path
 from gadget_jax.check.device import DEFAULT_RESOLUTION, allow_mask
-from gadget_jax.errors import ConfigurationError
+from gadget_jax.check.voxels import voxel_allow
 from gadget_jax.perception.voxels import VoxelSet, check_voxel_set
 from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.arrays import scene_arrays
@@ -35,23 +36,26 @@ def obstacle_arrays(robot: Robot, obstacles: Scene | VoxelSet, allowed_contacts:
 
     A `VoxelSet` gives boxes only: one per unmasked voxel, centred at its point (float32, exact in float64),
     identity rotation, half extents `voxel_size / 2`, so the box distance |max(|c - p| - h, 0)| +
-    min(max_i(|c - p|_i - h), 0) is `check.voxels.sphere_voxel_distances`' formula term for term.
+    min(max_i(|c - p|_i - h), 0) is `check.voxels.sphere_voxel_distances`' formula term for term. With allowed
+    contacts (robot body, "target"), the keep mask is False for those bodies' spheres and the target's voxels.
 
     Raises:
-        ConfigurationError: allowed contacts with a `VoxelSet` (voxels carry no obstacle names), or a bad one.
+        ConfigurationError: a bad allowed contact (with a `VoxelSet`: not (robot body, "target"), or no target).
         SceneError: a malformed `VoxelSet` (`check_voxel_set`).
     """
     num_s = robot.num_spheres
     if isinstance(obstacles, VoxelSet):
-        if allowed_contacts:
-            raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
         check_voxel_set(obstacles, "voxels")
-        pos = np.asarray(obstacles.points, np.float64)[np.asarray(obstacles.mask)]
+        allowed = voxel_allow(robot, obstacles, allowed_contacts)
+        real = np.asarray(obstacles.mask)
+        pos = np.asarray(obstacles.points, np.float64)[real]
         n = len(pos)
         boxes = (pos, np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), np.full((n, 3), 0.5 * obstacles.voxel_size))
         none = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 2)))
-        return (np.zeros((0, 4)), np.ones((num_s, 0), bool), boxes, np.ones((num_s, n), bool), none,
-                np.ones((num_s, 0), bool))
+        keep = np.ones((num_s, n), bool)
+        if allowed is not None:
+            keep &= ~(allowed[:, None] & np.asarray(obstacles.target)[real][None, :])
+        return (np.zeros((0, 4)), np.ones((num_s, 0), bool), boxes, keep, none, np.ones((num_s, 0), bool))
     a = scene_arrays(obstacles, host=True)
     allow = allow_mask(robot, obstacles, a, allowed_contacts, host=True)
     f64 = lambda x, m: x[m].astype(np.float64)  # noqa: E731
@@ -74,7 +78,8 @@ class NumpyHostChecker:
 
     Args:
         robot: the arm; scene: its obstacles, a `Scene` or a `VoxelSet` (`obstacle_arrays`).
-        allowed_contacts: (robot body, obstacle name) pairs that may touch (a `Scene` only).
+        allowed_contacts: (robot body, obstacle name) pairs that may touch; with a `VoxelSet`, (robot body,
+            "target") pairs for its target voxels.
         resolution: max joint step between checked states of a motion, rad.
     """
 

@@ -38,9 +38,9 @@ from gadget_jax.check.voxels import (
     _voxel_states,
     check_paths_voxels,
     map_state_chunks,
+    voxel_allow,
     voxel_state_mins,
 )
-from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
 from gadget_jax.scene.arrays import SceneArrays
@@ -86,7 +86,7 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     `DEVICE_CHECK_CHUNK` at a time (the same verdicts, and the same distances below `FIELD_EXACT_BELOW`)."""
     B, T, dof = paths.shape
     if voxel_check:
-        state_fn = lambda q: _voxel_state(robot, arrays, q)  # noqa: E731
+        state_fn = lambda q: _voxel_state(robot, arrays, q, allow)  # noqa: E731
     else:
         state_fn = lambda q: state_mins(robot, arrays, q, allow)  # noqa: E731
     d = paths[:, 1:] - paths[:, :-1]
@@ -103,7 +103,8 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     states = paths[:, :-1].reshape(-1, dof)[seg] + u[:, None] * d.reshape(-1, dof)[seg]
     qs = jnp.concatenate([paths.reshape(B * T, dof), states])
     if voxel_check and field is not None:
-        d_all, d_scene = map_state_chunks(lambda x: voxel_state_mins(robot, arrays, field, x), qs, DEVICE_CHECK_CHUNK)
+        d_all, d_scene = map_state_chunks(lambda x: voxel_state_mins(robot, arrays, field, x, allow), qs,
+                                          DEVICE_CHECK_CHUNK)
     else:
         d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
     w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
@@ -143,9 +144,8 @@ def check_samples_device(robot: Robot, paths, voxels: VoxelSet, scene: Scene | S
         arrays, allow = scene_check_inputs(robot, scene, allowed_contacts)
         arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())  # one compilation per capacity bucket
         return _check_samples_device(robot, arrays, allow, p, jnp.float32(resolution), voxel_check=False)
-    if allowed_contacts:
-        raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-    return _check_samples_device(robot, voxels, None, p, jnp.float32(resolution), voxel_check=True,
+    allowed = voxel_allow(robot, voxels, allowed_contacts)
+    return _check_samples_device(robot, voxels, allowed, p, jnp.float32(resolution), voxel_check=True,
                                  field=cached_field(voxels))
 
 
@@ -186,11 +186,9 @@ def _check_samples(robot: Robot, paths: np.ndarray, voxels: VoxelSet, scene: Sce
         run = lambda x, n: check_paths_arrays(robot, arrays, allow, jnp.asarray(x), n, batch_size=len(x))  # noqa: E731
         states_fn = lambda qs: check_states_arrays(robot, arrays, allow, qs)  # noqa: E731
     else:
-        if allowed_contacts:
-            raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
-        field = cached_field(voxels)
-        run = lambda x, n: check_paths_voxels(robot, voxels, jnp.asarray(x), n, field)  # noqa: E731
-        states_fn = lambda qs: _voxel_states(robot, voxels, qs, field)  # noqa: E731
+        field, allowed = cached_field(voxels), voxel_allow(robot, voxels, allowed_contacts)
+        run = lambda x, n: check_paths_voxels(robot, voxels, jnp.asarray(x), n, field, allowed)  # noqa: E731
+        states_fn = lambda qs: _voxel_states(robot, voxels, qs, field, allowed)  # noqa: E731
     res = jax.tree.map(np.array, run(p, 1))  # pass 1: waypoints (segments only at their ends)
     keep = np.flatnonzero(res.valid)
     groups = [keep]

@@ -31,8 +31,9 @@ axial sigma is ~0.8 mm against the rig's 8-34 mm, so where the close camera look
 
 `twin_voxel_sets` packs an occupancy as `plan` input: every obstacle voxel as the checked `VoxelSet` (the
 checks, recovery and the certificate use all of them) and the encoder's `num_points` of them (the Morton
-subsample, `occupancy_to_voxel_set`); voxels marked `exclude` (e.g. a grasp target's, which may touch the
-hand) are left out of both.
+subsample, `occupancy_to_voxel_set`); voxels marked `target` (a grasp target's) stay in both as the set's target
+voxels, which only the bodies ``allowed_contacts`` pairs with "target" may touch, and voxels marked `exclude` are
+left out of both.
 """
 
 from __future__ import annotations
@@ -148,7 +149,7 @@ def state_counts(carve: CarveResult) -> dict[str, int]:
 
 
 def twin_voxel_sets(occupied: np.ndarray, grid: VoxelGrid, num_encoder: int,
-                    exclude: np.ndarray | None = None) -> tuple[VoxelSet, VoxelSet]:
+                    exclude: np.ndarray | None = None, target: np.ndarray | None = None) -> tuple[VoxelSet, VoxelSet]:
     """(every obstacle voxel, padded to `sensed.capacity`; the encoder's `num_encoder` of them) (module docstring).
 
     Args:
@@ -156,15 +157,19 @@ def twin_voxel_sets(occupied: np.ndarray, grid: VoxelGrid, num_encoder: int,
         grid: the twin's grid.
         num_encoder: the encoder's point count.
         exclude: (nx, ny, nz) bool voxels left out of both (None: none).
+        target: (nx, ny, nz) bool voxels marked as the grasp target's in both (`VoxelSet.target`: obstacles for
+            every body but those ``allowed_contacts`` pairs with "target"); None: no target.
     """
     occ = occupied if exclude is None else occupied & ~exclude
     k = int(occ.sum())
-    return occupancy_to_voxel_set(occ, grid, capacity(k)), occupancy_to_voxel_set(occ, grid, num_encoder)
+    tgt = None if target is None else occ & target
+    return (occupancy_to_voxel_set(occ, grid, capacity(k), tgt),
+            occupancy_to_voxel_set(occ, grid, num_encoder, tgt))
 
 
 def target_voxels(scene: Scene, names, grid: VoxelGrid, margin: float = TARGET_MARGIN) -> np.ndarray | None:
     """The voxels of the named obstacles (a grasp target the hand may touch), grown by `margin` (rounded up to
-    whole voxels): the mask `twin_voxel_sets` leaves out. The obstacles' geometry stands for what a grasp pipeline
+    whole voxels): the mask `twin_voxel_sets` marks as the target's (or leaves out). The obstacles' geometry stands for what a grasp pipeline
     knows of its target (its model and pose, or an instance mask of its points); growing it by ~the depth noise
     keeps the target's noisy returns out too. None: no names.
 

@@ -42,13 +42,17 @@ class PointCloud:
         points: (N, 3) float64 points, m, base frame; every row finite (drop a sensor's NaN rows first:
             `points[np.isfinite(points).all(axis=1)]`).
         min_points: points a voxel needs to count as occupied (> 1 rejects isolated outliers).
+        target: None, or (N,) bool: the points of a grasp target (e.g. an instance mask). Their voxels become the
+            `VoxelSet`'s target (`voxels_from_points`), which the robot bodies ``allowed_contacts`` pairs with
+            `voxels.TARGET` may touch.
 
     Raises:
-        SceneError: points not (N, 3), not numeric, or not finite; min_points < 1.
+        SceneError: points not (N, 3), not numeric, or not finite; min_points < 1; a target not (N,) bool.
     """
 
     points: np.ndarray
     min_points: int = 1
+    target: np.ndarray | None = None
 
     def __post_init__(self):
         p = _float_array(self.points, "PointCloud: points")
@@ -62,6 +66,12 @@ class PointCloud:
                              f"(points[np.isfinite(points).all(axis=1)])")
         _check_min_points(self.min_points, "PointCloud")
         object.__setattr__(self, "points", p)
+        if self.target is not None:
+            object.__setattr__(self, "target", _bool_mask(self.target, (len(p),), "PointCloud: target"))
+
+    def target_points(self) -> np.ndarray | None:
+        """(N,) bool: which of `points` are the grasp target's (None: no target)."""
+        return self.target
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -77,6 +87,8 @@ class DepthImages:
         intrinsics: (K, 3, 3) pinhole matrices [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels.
         poses: (K, 4, 4) base-from-camera transforms (rotation columns = the camera axes in the base frame), m.
         min_points: returns a voxel needs to count as occupied (> 1 suppresses isolated noisy returns).
+        target: None, or (K, H, W) bool: the pixels that see a grasp target (an instance mask per image); their
+            returns are the target's points (`PointCloud.target`).
 
     Raises:
         SceneError: shapes that do not match, non-finite intrinsics or poses, negative depths, a pose whose
@@ -87,6 +99,7 @@ class DepthImages:
     intrinsics: np.ndarray
     poses: np.ndarray
     min_points: int = 1
+    target: np.ndarray | None = None
 
     def __post_init__(self):
         d = _float_array(self.depths, "DepthImages: depths")
@@ -111,10 +124,15 @@ class DepthImages:
         _check_min_points(self.min_points, "DepthImages")
         for name, value in (("depths", d), ("intrinsics", k), ("poses", t)):
             object.__setattr__(self, name, value)
+        if self.target is not None:
+            m = np.asarray(self.target)
+            object.__setattr__(self, "target", _bool_mask(m[None] if m.ndim == 2 else m, d.shape,
+                                                          "DepthImages: target"))
 
     @staticmethod
-    def from_rig(depths, rig: RigConfig, min_points: int = 1) -> DepthImages:
-        """The images of a simulated rig (`cameras.render_rig`), with its cameras' intrinsics and poses."""
+    def from_rig(depths, rig: RigConfig, min_points: int = 1, target=None) -> DepthImages:
+        """The images of a simulated rig (`cameras.render_rig`), with its cameras' intrinsics and poses (and
+        `target`, (K, H, W) bool, as the class's)."""
         cams = rig.cameras
         poses = np.tile(np.eye(4), (len(cams), 1, 1))
         for i, cam in enumerate(cams):
@@ -122,7 +140,8 @@ class DepthImages:
         if len({(c.height, c.width) for c in cams}) != 1:
             raise SceneError("DepthImages.from_rig: the rig's cameras must share one image size")
         return DepthImages(depths=np.stack([np.asarray(x, np.float64) for x in depths]),
-                           intrinsics=np.stack([c.intrinsics for c in cams]), poses=poses, min_points=min_points)
+                           intrinsics=np.stack([c.intrinsics for c in cams]), poses=poses, min_points=min_points,
+                           target=target)
 
     def points(self) -> np.ndarray:
         """The base-frame points (M, 3) of every pixel with a return (finite depth > 0), image by image.
@@ -132,6 +151,13 @@ class DepthImages:
         """
         return np.concatenate([ray_points(depth, pose[:3, 3], *rays(k, pose[:3, :3], *depth.shape))
                                for depth, k, pose in zip(self.depths, self.intrinsics, self.poses, strict=True)])
+
+    def target_points(self) -> np.ndarray | None:
+        """(M,) bool: which rows of `points()` come from target pixels (None: no target)."""
+        if self.target is None:
+            return None
+        z = self.depths.reshape(len(self.depths), -1)
+        return self.target.reshape(len(z), -1)[np.isfinite(z) & (z > 0)]  # row-major, image by image, as points()
 
 
 SensedGeometry = PointCloud | DepthImages
@@ -159,25 +185,34 @@ def sensed_voxels(sensed: SensedGeometry, grid: VoxelGrid = DEFAULT_GRID, n_max:
     if not isinstance(sensed, PointCloud | DepthImages):
         raise SceneError(f"sensed_voxels: expected a PointCloud or DepthImages, got {type(sensed).__name__}")
     points = sensed.points if isinstance(sensed, PointCloud) else sensed.points()
+    target = sensed.target_points()
     if n_max is not None:
         return voxels_from_points(points, grid, n_max, min_points=sensed.min_points,
-                                  max_out_of_bounds=max_out_of_bounds)[0]
+                                  max_out_of_bounds=max_out_of_bounds, target=target)[0]
     full, stats = voxels_from_points(points, grid, int(np.prod(grid.shape)), min_points=sensed.min_points,
-                                     max_out_of_bounds=max_out_of_bounds)
+                                     max_out_of_bounds=max_out_of_bounds, target=target)
     n = min(capacity(stats.num_voxels), len(full.mask))  # the valid rows lead, in Morton order: cut the padding
-    return VoxelSet(points=full.points[:n], mask=full.mask[:n], voxel_size=full.voxel_size)
+    return VoxelSet(points=full.points[:n], mask=full.mask[:n], voxel_size=full.voxel_size,
+                    target=None if full.target is None else full.target[:n])
 
 
 def encoder_voxels(voxels: VoxelSet, grid: VoxelGrid, n_max: int) -> VoxelSet:
     """A set of voxels of `grid` as the encoder's `n_max` (`occupancy_to_voxel_set`: all if they fit, else the
-    Morton subsample of the grid's lattice, as `scene_voxels` gives a Scene's)."""
-    pts = np.asarray(voxels.points, np.float64)[np.asarray(voxels.mask)]
+    Morton subsample of the grid's lattice, as `scene_voxels` gives a Scene's), its target kept (the samples are
+    screened on these voxels)."""
+    mask = np.asarray(voxels.mask)
+    pts = np.asarray(voxels.points, np.float64)[mask]
     idx, inside = grid.index(pts)
     if not np.all(inside):
         raise SceneError(f"encoder_voxels: {int(np.sum(~inside))} voxels lie outside the grid")
     occ = grid.empty()
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return occupancy_to_voxel_set(occ, grid, n_max)
+    target = None
+    if voxels.target is not None:
+        target = grid.empty()
+        t = idx[np.asarray(voxels.target)[mask]]
+        target[t[:, 0], t[:, 1], t[:, 2]] = True
+    return occupancy_to_voxel_set(occ, grid, n_max, target)
 
 
 def _float_array(x, what: str) -> np.ndarray:
@@ -185,6 +220,14 @@ def _float_array(x, what: str) -> np.ndarray:
         return np.array(x, np.float64)
     except (TypeError, ValueError) as e:
         raise SceneError(f"{what}: not a numeric array ({e})") from e
+
+
+def _bool_mask(x, shape: tuple[int, ...], what: str) -> np.ndarray:
+    m = np.asarray(x)
+    if m.dtype != np.bool_ or m.shape != tuple(shape):
+        raise SceneError(f"{what}: must be a bool mask of shape {tuple(shape)} (True = the grasp target's), got "
+                         f"{m.dtype} {m.shape}")
+    return m
 
 
 def _check_min_points(n, what: str) -> None:

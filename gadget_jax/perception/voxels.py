@@ -113,11 +113,15 @@ class VoxelSet:
         points: (N_max, 3) float32 voxel centres, m, robot base frame; padding rows are 0.
         mask: (N_max,) bool, True for real voxels.
         voxel_size: edge of the voxels, m (static).
+        target: None, or (N_max,) bool: the voxels of a grasp target (a subset of `mask`). They are obstacles
+            like the others, except for the robot bodies that ``allowed_contacts`` pairs with `TARGET`
+            (e.g. ``grasp_contacts(robot, TARGET)``: the hand and fingers may touch the object they grasp).
     """
 
     points: jax.Array
     mask: jax.Array
     voxel_size: float = struct.field(pytree_node=False, default=0.03)
+    target: jax.Array | None = None
 
     def __post_init__(self):
         size = self.voxel_size
@@ -131,8 +135,12 @@ class VoxelSet:
                         voxel_size=float(voxel_size))
 
 
+TARGET = "target"  # the obstacle name ``allowed_contacts`` gives a VoxelSet's target voxels (`VoxelSet.target`)
+
+
 def check_voxel_set(voxels: VoxelSet, what: str = "voxels") -> None:
-    """A `VoxelSet` that can be planned on: points (N, 3), mask (N,), every unmasked point finite.
+    """A `VoxelSet` that can be planned on: points (N, 3), mask (N,), every unmasked point finite; a target, if
+    any, (N,) bool and only on real voxels.
 
     Raises:
         SceneError: what is wrong, and what is allowed.
@@ -146,6 +154,14 @@ def check_voxel_set(voxels: VoxelSet, what: str = "voxels") -> None:
     bad = int(np.sum(~np.all(np.isfinite(points[mask]), axis=1)))
     if bad:
         raise SceneError(f"{what}: {bad} voxel point(s) are not finite (NaN or inf); drop them before packing")
+    if voxels.target is not None:
+        target = np.asarray(voxels.target)
+        if target.shape != mask.shape or target.dtype != np.bool_:
+            raise SceneError(f"{what}: the VoxelSet target must be a bool mask of shape {mask.shape} (True = a voxel "
+                             f"of the grasp target), got {target.dtype} {target.shape}")
+        if np.any(target & ~mask):
+            raise SceneError(f"{what}: {int(np.sum(target & ~mask))} target voxel(s) are padding rows (mask False); "
+                             f"the target must be a subset of the real voxels")
 
 
 def _part1by2(x: np.ndarray) -> np.ndarray:
@@ -164,7 +180,8 @@ def morton_order(idx: np.ndarray) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
-def to_voxel_set(centres: np.ndarray, n_max: int = DEFAULT_N_MAX, voxel_size: float = 0.03) -> VoxelSet:
+def to_voxel_set(centres: np.ndarray, n_max: int = DEFAULT_N_MAX, voxel_size: float = 0.03,
+                 target: np.ndarray | None = None) -> VoxelSet:
     """Pack voxel centres into a `VoxelSet`: deduplicated, canonically ordered, padded or subsampled.
 
     The centres are snapped to their lattice (voxel_size, anchored at the smallest coordinate),
@@ -179,12 +196,15 @@ def to_voxel_set(centres: np.ndarray, n_max: int = DEFAULT_N_MAX, voxel_size: fl
         centres: (K, 3) voxel centres, m (finite).
         n_max: static capacity N_max.
         voxel_size: the lattice spacing, m.
+        target: None, or (K,) bool: the centres that are a grasp target's (`VoxelSet.target`); a lattice cell
+            holding both kinds is not the target's (only the hand may touch the target, so a shared cell stays
+            an obstacle for every body).
 
     Returns:
         The `VoxelSet` with min(K_unique, n_max) valid rows.
 
     Raises:
-        SceneError: centres not of shape (K, 3) or not finite.
+        SceneError: centres not of shape (K, 3) or not finite; a target not (K,) bool.
     """
     c = np.asarray(centres, np.float64)
     if c.ndim != 2 or c.shape[1] != 3:
@@ -193,15 +213,28 @@ def to_voxel_set(centres: np.ndarray, n_max: int = DEFAULT_N_MAX, voxel_size: fl
         raise SceneError("to_voxel_set: centres must be finite (drop NaN points with voxels_from_points)")
     if n_max < 1:
         raise GadgetError(f"to_voxel_set: n_max must be >= 1, got {n_max}")
+    t = None if target is None else _target_mask(target, len(c), "to_voxel_set")
     if len(c) == 0:
-        return VoxelSet.empty(n_max, voxel_size)
+        empty = VoxelSet.empty(n_max, voxel_size)
+        return empty if t is None else empty.replace(target=empty.mask)
     lattice = np.round((c - c.min(0)) / voxel_size).astype(np.int64)
-    lattice, first = np.unique(lattice, axis=0, return_index=True)
-    return _pack(lattice, c[first], n_max, voxel_size)
+    lattice, first, inverse = np.unique(lattice, axis=0, return_index=True, return_inverse=True)
+    if t is not None:  # a cell is the target's only if every centre in it is
+        t = np.bincount(inverse.reshape(-1), weights=(~t).astype(np.float64), minlength=len(lattice)) == 0
+    return _pack(lattice, c[first], n_max, voxel_size, t)
 
 
-def _pack(lattice: np.ndarray, centres: np.ndarray, n_max: int, voxel_size: float) -> VoxelSet:
-    """`to_voxel_set` for unique lattice indices (K, 3) and their centres (K, 3)."""
+def _target_mask(target, n: int, what: str) -> np.ndarray:
+    """(n,) bool target mask, or a SceneError saying what it has to be."""
+    t = np.asarray(target)
+    if t.shape != (n,) or t.dtype != np.bool_:
+        raise SceneError(f"{what}: target must be a ({n},) bool mask (True = a grasp target's), got {t.dtype} {t.shape}")
+    return t
+
+
+def _pack(lattice: np.ndarray, centres: np.ndarray, n_max: int, voxel_size: float,
+          target: np.ndarray | None = None) -> VoxelSet:
+    """`to_voxel_set` for unique lattice indices (K, 3), their centres (K, 3) and their target flags (K,)."""
     order = morton_order(lattice)
     k = len(order)
     if k > n_max:
@@ -209,15 +242,28 @@ def _pack(lattice: np.ndarray, centres: np.ndarray, n_max: int, voxel_size: floa
     points = np.zeros((n_max, 3), np.float32)
     points[: len(order)] = centres[order]
     mask = np.arange(n_max) < len(order)
-    return VoxelSet(points=jnp.asarray(points), mask=jnp.asarray(mask), voxel_size=float(voxel_size))
+    tgt = None
+    if target is not None:
+        tgt = np.zeros(n_max, bool)
+        tgt[: len(order)] = target[order]
+        tgt = jnp.asarray(tgt)
+    return VoxelSet(points=jnp.asarray(points), mask=jnp.asarray(mask), voxel_size=float(voxel_size), target=tgt)
 
 
-def occupancy_to_voxel_set(occ: np.ndarray, grid: VoxelGrid, n_max: int = DEFAULT_N_MAX) -> VoxelSet:
-    """The centres of the True voxels of an (nx, ny, nz) grid as a `VoxelSet` (see `to_voxel_set`)."""
+def occupancy_to_voxel_set(occ: np.ndarray, grid: VoxelGrid, n_max: int = DEFAULT_N_MAX,
+                           target: np.ndarray | None = None) -> VoxelSet:
+    """The centres of the True voxels of an (nx, ny, nz) grid as a `VoxelSet` (see `to_voxel_set`); `target`, an
+    (nx, ny, nz) bool grid, marks the grasp target's voxels among them (`VoxelSet.target`)."""
     if n_max < 1:
         raise GadgetError(f"occupancy_to_voxel_set: n_max must be >= 1, got {n_max}")
     idx = true_indices(occ)
-    return _pack(idx, grid.centres(idx), n_max, grid.voxel_size)
+    t = None
+    if target is not None:
+        if np.shape(target) != np.shape(occ):
+            raise SceneError(f"occupancy_to_voxel_set: target must be a grid of the occupancy's shape {np.shape(occ)}, "
+                             f"got {np.shape(target)}")
+        t = np.asarray(target, bool)[tuple(idx.T)]
+    return _pack(idx, grid.centres(idx), n_max, grid.voxel_size, t)
 
 
 def true_indices(occ: np.ndarray) -> np.ndarray:
@@ -584,7 +630,8 @@ def point_counts(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID) -> tuple[np
 
 def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max: int = DEFAULT_N_MAX,
                        transform: np.ndarray | None = None, min_points: int = 1,
-                       max_out_of_bounds: float = MAX_OUT_OF_BOUNDS) -> tuple[VoxelSet, PointStats]:
+                       max_out_of_bounds: float = MAX_OUT_OF_BOUNDS, target: np.ndarray | None = None
+                       ) -> tuple[VoxelSet, PointStats]:
     """Occupied voxels of a point cloud (e.g. from a real RGB-D camera) as a `VoxelSet`.
 
     Points with a NaN or inf coordinate, and points outside the grid, are dropped and counted in
@@ -598,15 +645,18 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
         min_points: points a voxel needs to count as occupied (> 1 rejects isolated outliers).
         max_out_of_bounds: the largest share of the finite points that may fall outside the grid (a cloud
             mostly outside it is surely in the wrong units or frame, and would plan as an empty scene).
+        target: None, or (N,) bool: the grasp target's points (e.g. an instance mask). An occupied voxel is the
+            target's (`VoxelSet.target`) iff the other points alone would not occupy it (fewer than `min_points`).
 
     Raises:
-        SceneError: a malformed cloud or transform, or more than `max_out_of_bounds` of it outside the grid.
+        SceneError: a malformed cloud, transform or target, or more than `max_out_of_bounds` of it outside the grid.
     """
     p = np.asarray(points, np.float64)
     if p.size == 0:
         p = p.reshape(0, 3)
     if p.ndim != 2 or p.shape[1] != 3:
         raise SceneError(f"voxels_from_points: points must have shape (N, 3), got {p.shape}")
+    t = None if target is None else _target_mask(target, len(p), "voxels_from_points")
     if transform is not None:
         t = np.asarray(transform, np.float64)
         if t.shape != (4, 4) or not np.all(np.isfinite(t)):
@@ -623,7 +673,8 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
                          f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}. Raise max_out_of_bounds "
                          f"(now {max_out_of_bounds}) to accept it.")
     occ = counts >= max(1, min_points)
-    vs = occupancy_to_voxel_set(occ, grid, n_max)
+    tgt = None if t is None else occ & (point_counts(p[~t], grid)[0] < max(1, min_points))
+    vs = occupancy_to_voxel_set(occ, grid, n_max, tgt)
     num_vox = int(occ.sum())
     return vs, PointStats(num_input=len(p), num_nonfinite=num_nan, num_out_of_bounds=num_out,
                           num_voxels=num_vox, num_kept=min(num_vox, n_max))

@@ -102,7 +102,9 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud | DepthIma
             steps, 3 iterations each). Its `model` must equal `model.cfg`.
         guide: guidance parameters; None = `GuideParams.create()` (lambda_cfg 0 when `cfg.cond_only`).
         key: PRNG key for sampling and IK restarts; None = `jax.random.key(0)`.
-        allowed_contacts: (robot body, obstacle name) pairs that may touch (Scene only).
+        allowed_contacts: (robot body, obstacle name) pairs that may touch. With voxels or sensed input, (robot
+            body, "target") pairs (`gj.TARGET`; e.g. `grasp_contacts(robot, gj.TARGET)`): those bodies may touch
+            the target voxels (`VoxelSet.target`, or the `target` mask of a `PointCloud` or `DepthImages`).
         resolution: max joint step between checked states, rad.
         ik_restarts: IK attempts for a goal pose.
         voxels: with a `Scene`, use these voxels (e.g. from the cameras, `carved_voxels`, or cached)
@@ -169,15 +171,17 @@ def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud |
     if not isinstance(model, GadgetModel):
         raise ConfigurationError(f"prepare_scene: model must be a GadgetModel, got {type(model).__name__}")
     if isinstance(scene_or_voxels, PointCloud | DepthImages):  # as plan: checks on all, the encoder on N
-        if allowed_contacts or voxels is not None:
-            raise ConfigurationError("prepare_scene: allowed_contacts and voxels= go with a Scene, not sensed input")
+        if voxels is not None:
+            raise ConfigurationError("prepare_scene: voxels= goes with a Scene, not sensed input (which builds its own)")
         full = sensed_voxels(scene_or_voxels, DEFAULT_GRID)
-        return device_scene(robot, full, encoder_voxels(full, DEFAULT_GRID, model.cfg.encoder.num_points))
+        return device_scene(robot, full, encoder_voxels(full, DEFAULT_GRID, model.cfg.encoder.num_points),
+                            allowed_contacts)
     if isinstance(scene_or_voxels, VoxelSet):
         check_voxel_set(scene_or_voxels, "scene_or_voxels")
-        if allowed_contacts or voxels is not None:
-            raise ConfigurationError("prepare_scene: allowed_contacts and voxels= go with a Scene, not a VoxelSet")
-        return device_scene(robot, scene_or_voxels, scene_or_voxels)
+        if voxels is not None:
+            raise ConfigurationError("prepare_scene: voxels= goes with a Scene, not a VoxelSet (the set is the "
+                                     "encoder's input)")
+        return device_scene(robot, scene_or_voxels, scene_or_voxels, allowed_contacts)
     if not isinstance(scene_or_voxels, Scene):
         raise ConfigurationError(f"prepare_scene: expected a Scene or a VoxelSet, got {type(scene_or_voxels).__name__}")
     check_allowed_contacts(robot, scene_or_voxels.obstacle_names(), allowed_contacts)

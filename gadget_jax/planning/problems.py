@@ -31,9 +31,11 @@ GRASP_IK_HOME_NOISE = 0.5  # rad, uniform per-joint noise around q_home of such 
 # converged in 25-95 % of calls, from uniform random configurations in 35-65 %)
 
 
-def grasp_contacts(robot: Robot, target: GraspTarget) -> tuple[tuple[str, str], ...]:
-    """The ``allowed_contacts`` of a grasp: every gripper body with the grasped obstacle."""
-    return tuple((b, target.obstacle) for b in gripper_bodies(robot))
+def grasp_contacts(robot: Robot, target: GraspTarget | str) -> tuple[tuple[str, str], ...]:
+    """The ``allowed_contacts`` of a grasp: every gripper body with the grasped obstacle (a `GraspTarget`, or an
+    obstacle's name: `perception.voxels.TARGET` for a `VoxelSet`'s target voxels)."""
+    name = target if isinstance(target, str) else target.obstacle
+    return tuple((b, name) for b in gripper_bodies(robot))
 
 
 def _random_valid(robot: Robot, checker: HostChecker, rng: np.random.Generator, tries: int) -> np.ndarray | None:

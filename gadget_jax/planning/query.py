@@ -16,6 +16,7 @@ import numpy as np
 from gadget_jax.check.device import check_allowed_contacts
 from gadget_jax.check.host import HostChecker
 from gadget_jax.check.samples import CHECK_MODES
+from gadget_jax.check.voxels import voxel_allow
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.model.config import ModelConfig, diff_configs
 from gadget_jax.perception.sensed import DepthImages, PointCloud, encoder_voxels, sensed_voxels
@@ -75,7 +76,7 @@ def _encoder_subset(voxels: VoxelSet, n: int) -> VoxelSet | None:
     pts = np.asarray(voxels.points)[mask]
     if math.isclose(voxels.voxel_size, DEFAULT_GRID.voxel_size) and np.all(DEFAULT_GRID.index(pts)[1]):
         return encoder_voxels(voxels, DEFAULT_GRID, n)
-    return to_voxel_set(pts, n, voxels.voxel_size)
+    return to_voxel_set(pts, n, voxels.voxel_size, None if voxels.target is None else np.asarray(voxels.target)[mask])
 
 
 def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, model_cfg: ModelConfig,
@@ -125,8 +126,6 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     qg = None if q_goal is None else _joint_vector(robot, q_goal, "q_goal")
     pose = parse_goal_pose(goal_pose) if goal_pose is not None else None
     is_scene = isinstance(scene_or_voxels, Scene)
-    if allowed_contacts and not is_scene:
-        raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
     if voxels is not None and not is_scene and not isinstance(scene_or_voxels, VoxelSet):
         raise ConfigurationError("plan: voxels= goes with a Scene or a VoxelSet, not with sensed input (which "
                                  "builds its own)")
@@ -140,6 +139,8 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     if isinstance(scene_or_voxels, PointCloud | DepthImages):  # checks on every occupied voxel, the encoder on N
         scene_or_voxels = sensed_voxels(scene_or_voxels, DEFAULT_GRID)
         voxels = encoder_voxels(scene_or_voxels, DEFAULT_GRID, model_cfg.encoder.num_points)
+    if not is_scene:  # (robot body, "target") pairs with target voxels, before any work
+        voxel_allow(robot, scene_or_voxels, allowed_contacts)
     return Query(robot=robot, obstacles=scene_or_voxels, q_start=qs, q_goal=qg, pose=pose, voxels=voxels,
                  allowed_contacts=allowed_contacts, resolution=resolution, cfg=cfg, guide=guide,
                  key=_prng_key(key), check=check, recover=recover, recovery=rcfg,
@@ -150,7 +151,8 @@ def _as_jax(voxels: VoxelSet) -> VoxelSet:
     """The set with JAX arrays (float32 points, bool mask): numpy and JAX arrays then share one compilation of
     every jitted stage (a set of numpy arrays compiled them all again after a warm-up on JAX arrays)."""
     return VoxelSet(points=jnp.asarray(voxels.points, jnp.float32), mask=jnp.asarray(voxels.mask, bool),
-                    voxel_size=voxels.voxel_size)
+                    voxel_size=voxels.voxel_size,
+                    target=None if voxels.target is None else jnp.asarray(voxels.target, bool))
 
 
 def _prng_key(key) -> jax.Array:

@@ -20,7 +20,7 @@ import numpy as np
 
 from gadget_jax.check.host import HostChecker
 from gadget_jax.check.reference import explain_collision
-from gadget_jax.check.voxels import explain_voxel_collision
+from gadget_jax.check.voxels import explain_voxel_collision, voxel_allow
 from gadget_jax.perception.voxels import VoxelSet, scene_voxels
 from gadget_jax.planning import recovery as recovery_stages
 from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
@@ -96,7 +96,8 @@ def _where(query: Query, q: np.ndarray) -> str:
     self overlap, `check.voxels.explain_voxel_collision`); the ends are within the joint
     limits (`prepare_query`, `solve_ik`), so a collision is what makes one invalid."""
     if not query.is_scene:
-        what = explain_voxel_collision(query.robot, query.obstacles, q)
+        what = explain_voxel_collision(query.robot, query.obstacles, q,
+                                       voxel_allow(query.robot, query.obstacles, query.allowed_contacts))
         return f": {what}" if what else " (with the voxels or itself)"
     what = explain_collision(query.robot, query.obstacles, q, query.allowed_contacts)
     return f": {what}" if what else " (a sphere of the base, which MuJoCo does not collide)"

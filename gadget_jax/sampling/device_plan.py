@@ -24,6 +24,7 @@ from gadget_jax.check.certify import DeviceCertificate, Levers, certify_device, 
 from gadget_jax.check.device import AllowMask, CheckResult, allow_mask
 from gadget_jax.check.field import VoxelField, voxel_field
 from gadget_jax.check.samples import check_samples_packed
+from gadget_jax.check.voxels import voxel_allow
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
@@ -110,13 +111,14 @@ REPAIR_DILATE = 3  # waypoints freed on each side of a colliding segment
 class DeviceScene:
     """A scene prepared once for device queries: what the encoder and the CBF see (`voxels`), what the
     checks and the certificate see (`obstacles`: `SceneArrays` without their static ids, or the voxel
-    cubes), the allow mask (None for voxels), the robot's rate bounds (`Levers`) and, for voxel cubes on one
+    cubes), the allow mask (for voxels the (S,) spheres that may touch the target voxels, `voxel_allow`, or
+    None), the robot's rate bounds (`Levers`) and, for voxel cubes on one
     lattice, their distance field (`check.field.voxel_field`: the sample check runs the exact pass only for
     the spheres that can decide a state; None otherwise)."""
 
     voxels: VoxelSet
     obstacles: SceneArrays | VoxelSet
-    allow: AllowMask | None
+    allow: AllowMask | jax.Array | None
     levers: Levers
     field: VoxelField | None = None
 
@@ -126,11 +128,10 @@ def device_scene(robot: Robot, obstacles: Scene | VoxelSet, voxels: VoxelSet,
     """A `DeviceScene` of a `Scene` (exact primitives, `STANDARD_CAPACITY` slots) or of a `VoxelSet` (its cubes),
     built on the host and moved to the device in one transfer."""
     if isinstance(obstacles, VoxelSet):
-        if allowed_contacts:
-            raise ConfigurationError("allowed_contacts needs a Scene (obstacle names), not voxels")
+        allowed = voxel_allow(robot, obstacles, allowed_contacts)  # None, or the (S,) spheres the target may touch
         field = voxel_field(obstacles)
-        voxels, obstacles, field = jax.device_put((voxels, obstacles, field))
-        return DeviceScene(voxels=voxels, obstacles=obstacles, allow=None, levers=_levers(robot), field=field)
+        voxels, obstacles, field, allowed = jax.device_put((voxels, obstacles, field, allowed))
+        return DeviceScene(voxels=voxels, obstacles=obstacles, allow=allowed, levers=_levers(robot), field=field)
     arrays = scene_arrays(obstacles, host=True)  # STANDARD_CAPACITY slots, or a larger power of two
     allow = allow_mask(robot, obstacles, arrays, allowed_contacts, host=True)
     arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
