@@ -12,6 +12,11 @@ power of two (`capacity`, so that similar scenes share compiled checkers). `plan
 against all of them, and gives the encoder its `num_points` of them (`encoder_voxels`: the deterministic Morton
 subsample of `to_voxel_set`, as for a Scene), so a thin wall the encoder's subsample thins out stays whole for
 the checks. An int `n_max` subsamples as `voxels_from_points` does.
+
+A grasp target: a `PointCloud`'s ``target`` marks its points, a `DepthImages`' ``target`` its pixels (an instance
+mask per image). An occupied voxel is the target's iff the other points alone would not occupy it, so a voxel the
+target shares with its support stays an obstacle for every body; ``allowed_contacts`` = (gripper body, "target")
+pairs (`planning.problems.grasp_contacts(robot, TARGET)`) let those bodies touch the target's voxels only.
 """
 
 from __future__ import annotations
