@@ -115,7 +115,8 @@ def plan_on_twin(robot, model, cfg, guide, prob, i: int, args, twin_cfg):
     res = plan(robot, full, qs, qg, model=model, cfg=cfg, guide=guide, key=jax.random.fold_in(jax.random.key(args.seed), i),
                voxels=enc, recover=True, time_budget=args.time_budget, allowed_contacts=contacts)
     rec.update(plan_s=time.perf_counter() - t, status=res.status.value, source=res.source, planned=res.success,
-               plan_timings={k: float(v) for k, v in res.timings.items()})
+               plan_timings={k: float(v) for k, v in res.timings.items()},
+               **({} if res.success else {"message": res.message}))  # e.g. which body enters which twin cube
     return res, rec
 
 
