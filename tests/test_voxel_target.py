@@ -28,7 +28,7 @@ from gadget_jax.perception.voxels import (
     to_voxel_set,
 )
 from gadget_jax.planning.ompl import plan_ompl
-from gadget_jax.planning.plan import plan
+from gadget_jax.planning.plan import plan, warmup
 from gadget_jax.planning.problems import grasp_contacts
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene.files import load_problems
@@ -184,6 +184,7 @@ def test_plan_on_voxels_with_a_grasp_target_touches_only_the_target(panda, grasp
     grasp, and its path touches nothing but the target, by the hand."""
     prob, vox, contacts = grasp
     cfg = SamplerConfig(model=tiny_model.cfg, num_samples=4)
+    assert warmup(panda, tiny_model, cfg=cfg, voxel_input=True, capacities=(len(vox.mask),), grasp=True) > 0.0
     res = plan(panda, vox, prob.q_start, prob.q_goal, model=tiny_model, cfg=cfg, allowed_contacts=contacts,
                time_budget=30.0)
     assert res.success, res.message

@@ -152,10 +152,11 @@ WARM_CAPACITIES = tuple(1 << k for k in range(12, 16))  # the twins' usual padde
 def warm(robot, model, cfg, guide, voxel_size: float) -> None:
     """`gj.warmup` on voxel input of the twin's voxel size at each of `WARM_CAPACITIES` (the encoder's subsample
     beside it), so that no query's time budget is spent compiling (the sampler, the checks, the distance field and
-    the certificate compile per voxel size and count)."""
+    the certificate compile per voxel size and count, and with a grasp target's voxels once more)."""
     import gadget_jax as gj
 
-    gj.warmup(robot, model, cfg=cfg, guide=guide, voxel_input=True, voxel_size=voxel_size, capacities=WARM_CAPACITIES)
+    gj.warmup(robot, model, cfg=cfg, guide=guide, voxel_input=True, voxel_size=voxel_size, capacities=WARM_CAPACITIES,
+              grasp=True)
 
 
 def summarise(records: list[dict]) -> dict[str, dict]:

@@ -40,8 +40,9 @@ from gadget_jax.errors import ConfigurationError
 from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
 from gadget_jax.perception.sensed import DepthImages, PointCloud, encoder_voxels, sensed_voxels
-from gadget_jax.perception.voxels import DEFAULT_GRID, VoxelSet, check_voxel_set, scene_voxels
+from gadget_jax.perception.voxels import DEFAULT_GRID, TARGET, VoxelSet, check_voxel_set, scene_voxels
 from gadget_jax.planning import stages
+from gadget_jax.planning.problems import grasp_contacts
 from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, path_clearance, path_length
@@ -193,7 +194,8 @@ def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud |
 
 def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
            recover: bool = True, resolution: float = DEFAULT_RESOLUTION, voxel_input: bool = False,
-           voxel_size: float = 0.03, capacities: tuple[int, ...] | None = None, device: bool | None = None) -> float:
+           voxel_size: float = 0.03, capacities: tuple[int, ...] | None = None, device: bool | None = None,
+           grasp: bool = False) -> float:
     """Compile what `plan` runs for this robot, model, setting and input kind by planning once in an empty scene,
     so that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
     `plan`'s (None: the device call on an accelerator, the host stages on a CPU). Returns the seconds it took.
@@ -204,7 +206,8 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     twins pad to `perception.sensed.capacity`, so pass the counts you expect, e.g. 4,096-32,768 for a 2 cm twin).
     Each compiles the distance-field path of the checks (`check.field`: one field shape per voxel size within the
     default grid); a set of more rows than the encoder's points is planned with the encoder's subsample beside it,
-    as sensed input is.
+    as sensed input is. With `grasp`, each voxel set is also planned with a target voxel (`VoxelSet.target`) and the
+    gripper allowed to touch it (`grasp_contacts(robot, TARGET)`), which compiles the checks' allowed-contact path.
 
     Raises:
         ConfigurationError: a voxel size that is not a finite edge > 0 m, or a capacity below 2 rows.
@@ -223,9 +226,11 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     kw = dict(model=model, cfg=cfg, guide=guide, recover=recover, resolution=resolution, device=device,
               time_budget=600.0)  # a slow first compilation must not cut the stages it is there to compile
     if voxel_input:
+        contacts = grasp_contacts(robot, TARGET) if grasp else ()
         for n in caps:
-            enc = None if n <= n_enc else _warmup_voxels(n_enc, voxel_size)
-            plan(robot, _warmup_voxels(int(n), voxel_size), q0, q1, voxels=enc, **kw)
+            for ac in ((), contacts) if contacts else ((),):
+                enc = None if n <= n_enc else _warmup_voxels(n_enc, voxel_size, bool(ac))
+                plan(robot, _warmup_voxels(int(n), voxel_size, bool(ac)), q0, q1, voxels=enc, allowed_contacts=ac, **kw)
     else:
         plan(robot, Scene(()), q0, q1, **kw)
     return time.perf_counter() - t
@@ -234,15 +239,16 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
 WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: out of every arm's reach (snapped to each lattice)
 
 
-def _warmup_voxels(n: int, voxel_size: float = 0.03) -> VoxelSet:
+def _warmup_voxels(n: int, voxel_size: float = 0.03, target: bool = False) -> VoxelSet:
     """`warmup`'s voxel scene: n rows, two of them voxels out of every arm's reach, at the centres of the lattice
     of `voxel_size` on the default grid's corner (where the twins' and the scenes' voxels lie), so that the checks
-    compile their distance-field path (`check.field`)."""
+    compile their distance-field path (`check.field`); with `target`, the second is a target voxel."""
     lo = np.asarray(DEFAULT_GRID.lo, np.float64)
     centres = lo + (np.floor((np.asarray(WARMUP_VOXELS) - lo) / voxel_size) + 0.5) * voxel_size
     pts = np.zeros((n, 3), np.float32)
     pts[: len(centres)] = centres
-    return VoxelSet(points=pts, mask=np.arange(n) < len(centres), voxel_size=float(voxel_size))
+    return VoxelSet(points=pts, mask=np.arange(n) < len(centres), voxel_size=float(voxel_size),
+                    target=(np.arange(n) == 1) if target else None)
 
 
 def _device_choice(device: bool | None, prepared) -> bool:

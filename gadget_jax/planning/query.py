@@ -139,8 +139,10 @@ def prepare_query(robot: Robot, scene_or_voxels, q_start, q_goal, goal_pose, *, 
     if isinstance(scene_or_voxels, PointCloud | DepthImages):  # checks on every occupied voxel, the encoder on N
         scene_or_voxels = sensed_voxels(scene_or_voxels, DEFAULT_GRID)
         voxels = encoder_voxels(scene_or_voxels, DEFAULT_GRID, model_cfg.encoder.num_points)
-    if not is_scene:  # (robot body, "target") pairs with target voxels, before any work
-        voxel_allow(robot, scene_or_voxels, allowed_contacts)
+    if not is_scene:  # (robot body, "target") pairs with target voxels (the encoder's too: samples are screened on
+        voxel_allow(robot, scene_or_voxels, allowed_contacts)  # them), before any work
+        if voxels is not None:
+            voxel_allow(robot, voxels, allowed_contacts)
     return Query(robot=robot, obstacles=scene_or_voxels, q_start=qs, q_goal=qg, pose=pose, voxels=voxels,
                  allowed_contacts=allowed_contacts, resolution=resolution, cfg=cfg, guide=guide,
                  key=_prng_key(key), check=check, recover=recover, recovery=rcfg,
