@@ -24,6 +24,7 @@ from gadget_jax.perception.voxels import (
     TARGET,
     VoxelSet,
     analytic_occupancy,
+    mark_target_box,
     occupancy_to_voxel_set,
     to_voxel_set,
 )
@@ -139,6 +140,11 @@ def test_a_point_cloud_and_depth_images_carry_the_target():
     want = np.array([tuple(i) in cells_a and tuple(i) not in cells_b for i in idx])
     np.testing.assert_array_equal(tgt, want)
     assert want.sum() == len(cells_a) - 1
+    # a box around the target's cluster marks the same voxels (the shared cell too: a box knows no points)
+    boxed = mark_target_box(sensed_voxels(PointCloud(pts)), a.min(0) - 0.015, a.max(0) + 0.015)
+    assert np.asarray(boxed.target)[real].sum() == len(cells_a)
+    with pytest.raises(SceneError, match="exceeds"):
+        mark_target_box(vs, a.max(0), a.min(0))
     # to_voxel_set's rule is the same: a lattice cell is the target's only if every centre in it is
     tv = to_voxel_set(np.array([[0.0, 0, 0], [0.0, 0, 0], [0.03, 0, 0]]), 4, 0.03, np.array([True, False, True]))
     assert np.asarray(tv.target)[np.asarray(tv.mask)].tolist() == [False, True]

@@ -224,6 +224,24 @@ def to_voxel_set(centres: np.ndarray, n_max: int = DEFAULT_N_MAX, voxel_size: fl
     return _pack(lattice, c[first], n_max, voxel_size, t)
 
 
+def mark_target_box(voxels: VoxelSet, lo, hi) -> VoxelSet:
+    """The set with its voxels whose centres lie in the axis-aligned box [lo, hi] (m, base frame; e.g. around a
+    grasp's object from its pose and size) marked as the target's (`VoxelSet.target`, joined with any target it has).
+
+    Raises:
+        SceneError: lo or hi not finite (3,) vectors, or lo > hi on some axis.
+    """
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise SceneError(f"mark_target_box: lo and hi must be finite (3,) corners in m, got {lo.shape} and {hi.shape}")
+    if np.any(lo > hi):
+        raise SceneError(f"mark_target_box: lo {lo.tolist()} exceeds hi {hi.tolist()} on some axis")
+    pts = np.asarray(voxels.points, np.float64)
+    inside = np.asarray(voxels.mask) & np.all((pts >= lo) & (pts <= hi), axis=1)
+    old = np.zeros_like(inside) if voxels.target is None else np.asarray(voxels.target, bool)
+    return voxels.replace(target=jnp.asarray(inside | old))
+
+
 def _target_mask(target, n: int, what: str) -> np.ndarray:
     """(n,) bool target mask, or a SceneError saying what it has to be."""
     t = np.asarray(target)
