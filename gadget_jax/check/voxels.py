@@ -54,6 +54,7 @@ def voxel_allow(robot: Robot, voxels: VoxelSet, allowed_contacts: tuple[tuple[st
                                  f"in VoxelSet.target (PointCloud/DepthImages target=, or occupancy_to_voxel_set(target=))")
     return np.isin(np.asarray(robot.sphere_body), sorted(bodies))
 
+
 # Checking against voxels (when no Scene is at hand, e.g. perception output)
 
 
