@@ -27,6 +27,7 @@ from gadget_jax.perception.voxels import (
     mark_target_box,
     occupancy_to_voxel_set,
     to_voxel_set,
+    voxels_from_points,
 )
 from gadget_jax.planning.ompl import plan_ompl
 from gadget_jax.planning.plan import plan, warmup
@@ -140,6 +141,11 @@ def test_a_point_cloud_and_depth_images_carry_the_target():
     want = np.array([tuple(i) in cells_a and tuple(i) not in cells_b for i in idx])
     np.testing.assert_array_equal(tgt, want)
     assert want.sum() == len(cells_a) - 1
+    # a cloud in another frame, moved by its transform, marks the same voxels
+    t = np.eye(4)
+    t[:3, 3] = [0.0, 0.0, 0.3]
+    moved = voxels_from_points(pts - t[:3, 3], DEFAULT_GRID, len(vs.mask), transform=t, target=mask)[0]
+    np.testing.assert_array_equal(np.asarray(moved.target), np.asarray(vs.target))
     # a box around the target's cluster marks the same voxels (the shared cell too: a box knows no points)
     boxed = mark_target_box(sensed_voxels(PointCloud(pts)), a.min(0) - 0.015, a.max(0) + 0.015)
     assert np.asarray(boxed.target)[real].sum() == len(cells_a)

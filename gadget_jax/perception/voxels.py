@@ -674,7 +674,7 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
         p = p.reshape(0, 3)
     if p.ndim != 2 or p.shape[1] != 3:
         raise SceneError(f"voxels_from_points: points must have shape (N, 3), got {p.shape}")
-    t = None if target is None else _target_mask(target, len(p), "voxels_from_points")
+    on_target = None if target is None else _target_mask(target, len(p), "voxels_from_points")
     if transform is not None:
         t = np.asarray(transform, np.float64)
         if t.shape != (4, 4) or not np.all(np.isfinite(t)):
@@ -691,7 +691,7 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
                          f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}. Raise max_out_of_bounds "
                          f"(now {max_out_of_bounds}) to accept it.")
     occ = counts >= max(1, min_points)
-    tgt = None if t is None else occ & (point_counts(p[~t], grid)[0] < max(1, min_points))
+    tgt = None if on_target is None else occ & (point_counts(p[~on_target], grid)[0] < max(1, min_points))
     vs = occupancy_to_voxel_set(occ, grid, n_max, tgt)
     num_vox = int(occ.sum())
     return vs, PointStats(num_input=len(p), num_nonfinite=num_nan, num_out_of_bounds=num_out,
