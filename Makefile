@@ -69,6 +69,11 @@ train-baselines: $(STAMP)
 
 # a GADGET trajectory on the demo problem, executed in MuJoCo physics, as a GIF (MuJoCo's renderer: OSMesa on a
 # CPU, EGL on a GPU; matplotlib frames when neither starts): docs/figures/studies/video_demo.gif
-.PHONY: video
+.PHONY: video video-pipeline
 video: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=$${PYOPENGL_PLATFORM:-$${MUJOCO_GL:-osmesa}} $(PY) -m experiments.studies.video
+
+# scan -> twin -> plan -> execute of a shelf and a cage test problem (experiments.studies.pipeline_families), as GIFs
+video-pipeline: $(STAMP)
+	for q in shelf:5 cage:2; do MUJOCO_GL=$${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=$${PYOPENGL_PLATFORM:-$${MUJOCO_GL:-osmesa}} \
+		$(PY) -m experiments.studies.video --pipeline $$q --width 240 --height 180 --fps 5 --colors 32 || exit 1; done

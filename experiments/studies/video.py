@@ -66,7 +66,14 @@ def pipeline_video(args, argv) -> int:
 
     import gadget_jax as gj
     from experiments.bench.plan import _settings
-    from experiments.studies.pipeline_families import PRESET, SCAN_FRAMES, plan_on_twin
+    from experiments.studies.pipeline_families import (
+        CLOSE,
+        CLOSE_GUARD,
+        PRESET,
+        SCAN_FRAMES,
+        TARGET_RULE,
+        plan_on_twin,
+    )
     from gadget_jax.perception.occupancy import TwinConfig
     from gadget_jax.sim.execution import execute, execution_model
     from gadget_jax.sim.render import frame_states, path_camera, render_frames, tcp_positions, write_gif
@@ -77,7 +84,8 @@ def pipeline_video(args, argv) -> int:
     cfg, guide, _ = _settings(model, PRESET)
     prob = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[int(index)]
     pargs = _argparse.Namespace(seed=args.seed, no_noise=args.no_noise, num_points=model.cfg.encoder.num_points, time_budget=600.0,
-                                 frames=SCAN_FRAMES)
+                                 frames=SCAN_FRAMES, close=CLOSE, close_guard=CLOSE_GUARD, close_voxel=None,
+                                 target=TARGET_RULE)  # the study's defaults
     res, rec = plan_on_twin(robot, model, cfg, guide, prob, int(index), pargs, TwinConfig())
     if not res.success:
         print(f"error: {fam} {index} was not planned on the twin ({res.status.value}: {res.message})", file=sys.stderr)
