@@ -31,3 +31,26 @@ def test_summary_counts_planned_executed_and_failures():
 def test_cli_refuses_an_unknown_family(capsys):
     assert pf.main(["--families", "shelf,nope", "--n", "1", "--out", "/tmp/unused"]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_a_grasp_query_scans_into_a_twin_with_its_target_marked(panda):
+    """`scan_twin` with the study's default arguments (what `video --pipeline` plans with): the twin keeps the
+    grasp target as target voxels, every one of them an obstacle voxel of the twin, near the target object."""
+    import numpy as np
+
+    from gadget_jax.perception.occupancy import TwinConfig
+    from gadget_jax.scene.files import load_problems
+
+    prob = next(p for p in load_problems("data/testsets/panda_tabletop.json.gz")[:5] if p.allowed_contacts)
+    args = pf.parser().parse_args([])
+    args.num_points = 64
+    full, enc, rec = pf.scan_twin(panda, prob, 0, args, TwinConfig())
+    target = np.asarray(full.target)
+    assert rec["twin_voxels"] > 100 and 0 < rec["target_voxels"] == int(target.sum())
+    assert not np.any(target & ~np.asarray(full.mask)) and enc.target is not None
+    obj = next(o for o, n in zip(prob.scene.obstacles, prob.scene.obstacle_names(), strict=True)
+               if n == prob.allowed_contacts[0][1])
+    near = np.linalg.norm(np.asarray(full.points)[target] - np.asarray(obj.position), axis=1)
+    assert near.max() < 0.2  # the object's voxels grown by the 2 cm margin, not the table's far side
+    args.target = "exclude"
+    assert pf.scan_twin(panda, prob, 0, args, TwinConfig())[0].target is None

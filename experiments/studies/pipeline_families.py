@@ -235,7 +235,8 @@ def run(args, fams, rec_file, have, cid, twin_cfg) -> None:
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The study's arguments (also what `experiments.studies.video --pipeline` plans a query with)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--n", type=int, default=50)
@@ -258,7 +259,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--out", type=pathlib.Path, default=OUT)
     ap.add_argument("--report", action="store_true", help="write the summary and table of the records so far, run nothing")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
     from experiments.eval import devices_record, read_records
     from gadget_jax.perception.occupancy import TwinConfig
 

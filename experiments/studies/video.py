@@ -61,19 +61,11 @@ def render_matplotlib(robot, scene, states: np.ndarray, tcp_path: np.ndarray, wi
 
 def pipeline_video(args, argv) -> int:
     """`--pipeline FAMILY:INDEX`: the pipeline's query planned on the twin, executed and rendered on the true scene."""
-    import argparse as _argparse
     import os
 
     import gadget_jax as gj
     from experiments.bench.plan import _settings
-    from experiments.studies.pipeline_families import (
-        CLOSE,
-        CLOSE_GUARD,
-        PRESET,
-        SCAN_FRAMES,
-        TARGET_RULE,
-        plan_on_twin,
-    )
+    from experiments.studies.pipeline_families import PRESET, parser, plan_on_twin
     from gadget_jax.perception.occupancy import TwinConfig
     from gadget_jax.sim.execution import execute, execution_model
     from gadget_jax.sim.render import frame_states, path_camera, render_frames, tcp_positions, write_gif
@@ -83,9 +75,8 @@ def pipeline_video(args, argv) -> int:
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, PRESET)
     prob = gj.load_problems(f"data/testsets/panda_{fam}.json.gz")[int(index)]
-    pargs = _argparse.Namespace(seed=args.seed, no_noise=args.no_noise, num_points=model.cfg.encoder.num_points, time_budget=600.0,
-                                 frames=SCAN_FRAMES, close=CLOSE, close_guard=CLOSE_GUARD, close_voxel=None,
-                                 target=TARGET_RULE)  # the study's defaults
+    pargs = parser().parse_args([])  # the study's defaults, with this query's seed, noise and a budget for rendering
+    pargs.seed, pargs.no_noise, pargs.num_points, pargs.time_budget = args.seed, args.no_noise, model.cfg.encoder.num_points, 600.0
     res, rec = plan_on_twin(robot, model, cfg, guide, prob, int(index), pargs, TwinConfig())
     if not res.success:
         print(f"error: {fam} {index} was not planned on the twin ({res.status.value}: {res.message})", file=sys.stderr)
