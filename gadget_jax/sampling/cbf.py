@@ -15,6 +15,10 @@ Barrier (one per robot collision sphere l, waypoint k and occupied voxel o), in 
   have ~5000 for N_max = 1024), leaving gaps the barrier balls only partly cover.
 * ``eps``: the safety margin, m (`GuideParams.eps`). The squared distance keeps h smooth and its
   gradient finite everywhere, coincident points included (no square root).
+* The barrier knows no allowed contacts: it keeps every sphere off every voxel, a grasp target's too (a Scene's
+  allowed obstacle, a `VoxelSet`'s target voxels). The start and goal are held (inpainted), so a grasp goal stays
+  where it is; only the waypoints before it are pushed away from the object, and the checks, which do honour the
+  allowed contacts, judge the result.
 
 Discrete CBF condition (Ames et al. 2019, discrete-time form ``h_{t-1} >= (1 - alpha) h_t``):
 between two reverse steps the barrier may decrease by at most a fraction ``alpha`` of its value
