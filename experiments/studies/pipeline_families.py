@@ -87,7 +87,7 @@ def scan_twin(robot, prob, i: int, args, twin_cfg):
         cc, views = close_carve(robot, prob, args.close, grid, true_hc, key, noise)
     occ = merge_close(occ, rig_grid, grid, cc, args.close_guard)
     tgt = target_voxels(prob.scene, [o for _, o in prob.allowed_contacts], grid)
-    mark = getattr(args, "target", TARGET_RULE) == "mark"
+    mark = args.target == "mark"
     full, enc = twin_voxel_sets(occ, grid, args.num_points, None if mark else tgt, tgt if mark else None)
     return full, enc, {"scan_s": time.perf_counter() - t, "twin_voxels": int(np.asarray(full.mask).sum()),
                        "target_voxels": 0 if full.target is None else int(np.asarray(full.target).sum()),

@@ -18,6 +18,7 @@ import numpy as np
 
 from gadget_jax.check.device import (
     CheckResult,
+    check_allowed_contacts,
     interpolate_path,
     self_distances,
 )
@@ -37,18 +38,12 @@ def voxel_allow(robot: Robot, voxels: VoxelSet, allowed_contacts: tuple[tuple[st
     """
     if not allowed_contacts:
         return None
-    bodies = set()
-    for pair in allowed_contacts:
-        if not (isinstance(pair, tuple | list) and len(pair) == 2):
-            raise ConfigurationError(f"allowed_contacts must be (robot body, obstacle name) pairs, got {pair!r}")
-        body, obstacle = pair
-        if obstacle != TARGET:
+    for pair in allowed_contacts:  # the one name voxels have first, so that the message says what they allow
+        if isinstance(pair, tuple | list) and len(pair) == 2 and pair[1] != TARGET:
             raise ConfigurationError(f"allowed_contacts on voxels name the target voxels {TARGET!r} (VoxelSet.target), "
-                                     f"not {obstacle!r}: voxels carry no other obstacle names")
-        if body not in robot.body_names:
-            raise ConfigurationError(f"allowed_contacts names robot body {body!r}, which {robot.name} does not have; "
-                                     f"bodies: {list(robot.body_names)}")
-        bodies.add(robot.body_names.index(body))
+                                     f"not {pair[1]!r}: voxels carry no other obstacle names")
+    check_allowed_contacts(robot, (TARGET,), allowed_contacts)  # the pairs' form and robot bodies, as a Scene's
+    bodies = {robot.body_names.index(body) for body, _ in allowed_contacts}
     if voxels.target is None or not bool(np.any(np.asarray(voxels.target))):
         raise ConfigurationError(f"allowed_contacts {list(allowed_contacts)} need the grasp target's voxels: mark them "
                                  f"in VoxelSet.target (PointCloud/DepthImages target=, or occupancy_to_voxel_set(target=))")

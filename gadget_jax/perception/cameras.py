@@ -162,10 +162,16 @@ def rays(intrinsics: np.ndarray, rotation: np.ndarray, height: int, width: int) 
     return np.einsum("kj,ij->ki", xc / norm[:, None], rotation), 1.0 / norm
 
 
+def has_return(depth: np.ndarray) -> np.ndarray:
+    """Which pixels of a z-depth image (or a stack of them) have a return: finite depth > 0 (0 or NaN: none)."""
+    z = np.asarray(depth, np.float64)
+    return np.isfinite(z) & (z > 0)
+
+
 def ray_points(depth: np.ndarray, origin, dirs: np.ndarray, z_per_range: np.ndarray) -> np.ndarray:
-    """The points (M, 3) of the pixels with a return (finite z-depth > 0) along their `rays` from `origin`."""
+    """The points (M, 3) of the pixels with a return (`has_return`) along their `rays` from `origin`."""
     z = np.asarray(depth, np.float64).reshape(-1)
-    ok = np.isfinite(z) & (z > 0)
+    ok = has_return(z)
     return np.asarray(origin, float) + dirs[ok] * (z[ok] / z_per_range[ok])[:, None]
 
 

@@ -162,9 +162,8 @@ def twin_voxel_sets(occupied: np.ndarray, grid: VoxelGrid, num_encoder: int,
     """
     occ = occupied if exclude is None else occupied & ~exclude
     k = int(occ.sum())
-    tgt = None if target is None else occ & target
-    return (occupancy_to_voxel_set(occ, grid, capacity(k), tgt),
-            occupancy_to_voxel_set(occ, grid, num_encoder, tgt))
+    return (occupancy_to_voxel_set(occ, grid, capacity(k), target),
+            occupancy_to_voxel_set(occ, grid, num_encoder, target))
 
 
 def target_voxels(scene: Scene, names, grid: VoxelGrid, margin: float = TARGET_MARGIN) -> np.ndarray | None:

@@ -26,13 +26,14 @@ import dataclasses
 import numpy as np
 
 from gadget_jax.errors import SceneError
-from gadget_jax.perception.cameras import RigConfig, ray_points, rays
+from gadget_jax.perception.cameras import RigConfig, has_return, ray_points, rays
 from gadget_jax.perception.voxels import (
     DEFAULT_GRID,
     MAX_OUT_OF_BOUNDS,
     VoxelGrid,
     VoxelSet,
     occupancy_to_voxel_set,
+    target_mask,
     voxels_from_points,
 )
 
@@ -72,11 +73,7 @@ class PointCloud:
         _check_min_points(self.min_points, "PointCloud")
         object.__setattr__(self, "points", p)
         if self.target is not None:
-            object.__setattr__(self, "target", _bool_mask(self.target, (len(p),), "PointCloud: target"))
-
-    def target_points(self) -> np.ndarray | None:
-        """(N,) bool: which of `points` are the grasp target's (None: no target)."""
-        return self.target
+            object.__setattr__(self, "target", target_mask(self.target, (len(p),), "PointCloud: target"))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -131,7 +128,7 @@ class DepthImages:
             object.__setattr__(self, name, value)
         if self.target is not None:
             m = np.asarray(self.target)
-            object.__setattr__(self, "target", _bool_mask(m[None] if m.ndim == 2 else m, d.shape,
+            object.__setattr__(self, "target", target_mask(m[None] if m.ndim == 2 else m, d.shape,
                                                           "DepthImages: target"))
 
     @staticmethod
@@ -161,8 +158,7 @@ class DepthImages:
         """(M,) bool: which rows of `points()` come from target pixels (None: no target)."""
         if self.target is None:
             return None
-        z = self.depths.reshape(len(self.depths), -1)
-        return self.target.reshape(len(z), -1)[np.isfinite(z) & (z > 0)]  # row-major, image by image, as points()
+        return self.target[has_return(self.depths)]  # row-major, image by image, as points()
 
 
 SensedGeometry = PointCloud | DepthImages
@@ -189,8 +185,8 @@ def sensed_voxels(sensed: SensedGeometry, grid: VoxelGrid = DEFAULT_GRID, n_max:
     """
     if not isinstance(sensed, PointCloud | DepthImages):
         raise SceneError(f"sensed_voxels: expected a PointCloud or DepthImages, got {type(sensed).__name__}")
-    points = sensed.points if isinstance(sensed, PointCloud) else sensed.points()
-    target = sensed.target_points()
+    cloud = isinstance(sensed, PointCloud)
+    points, target = (sensed.points, sensed.target) if cloud else (sensed.points(), sensed.target_points())
     if n_max is not None:
         return voxels_from_points(points, grid, n_max, min_points=sensed.min_points,
                                   max_out_of_bounds=max_out_of_bounds, target=target)[0]
@@ -225,14 +221,6 @@ def _float_array(x, what: str) -> np.ndarray:
         return np.array(x, np.float64)
     except (TypeError, ValueError) as e:
         raise SceneError(f"{what}: not a numeric array ({e})") from e
-
-
-def _bool_mask(x, shape: tuple[int, ...], what: str) -> np.ndarray:
-    m = np.asarray(x)
-    if m.dtype != np.bool_ or m.shape != tuple(shape):
-        raise SceneError(f"{what}: must be a bool mask of shape {tuple(shape)} (True = the grasp target's), got "
-                         f"{m.dtype} {m.shape}")
-    return m
 
 
 def _check_min_points(n, what: str) -> None:

@@ -213,7 +213,7 @@ def to_voxel_set(centres: np.ndarray, n_max: int = DEFAULT_N_MAX, voxel_size: fl
         raise SceneError("to_voxel_set: centres must be finite (drop NaN points with voxels_from_points)")
     if n_max < 1:
         raise GadgetError(f"to_voxel_set: n_max must be >= 1, got {n_max}")
-    t = None if target is None else _target_mask(target, len(c), "to_voxel_set")
+    t = None if target is None else target_mask(target, (len(c),), "to_voxel_set: target")
     if len(c) == 0:
         empty = VoxelSet.empty(n_max, voxel_size)
         return empty if t is None else empty.replace(target=empty.mask)
@@ -242,12 +242,13 @@ def mark_target_box(voxels: VoxelSet, lo, hi) -> VoxelSet:
     return voxels.replace(target=jnp.asarray(inside | old))
 
 
-def _target_mask(target, n: int, what: str) -> np.ndarray:
-    """(n,) bool target mask, or a SceneError saying what it has to be."""
-    t = np.asarray(target)
-    if t.shape != (n,) or t.dtype != np.bool_:
-        raise SceneError(f"{what}: target must be a ({n},) bool mask (True = a grasp target's), got {t.dtype} {t.shape}")
-    return t
+def target_mask(x, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """`x` as a grasp target's bool mask of `shape`, or a SceneError saying what it has to be (`what` names it)."""
+    m = np.asarray(x)
+    if m.dtype != np.bool_ or m.shape != tuple(shape):
+        raise SceneError(f"{what}: must be a bool mask of shape {tuple(shape)} (True = the grasp target's), got "
+                         f"{m.dtype} {m.shape}")
+    return m
 
 
 def _pack(lattice: np.ndarray, centres: np.ndarray, n_max: int, voxel_size: float,
@@ -674,7 +675,7 @@ def voxels_from_points(points: np.ndarray, grid: VoxelGrid = DEFAULT_GRID, n_max
         p = p.reshape(0, 3)
     if p.ndim != 2 or p.shape[1] != 3:
         raise SceneError(f"voxels_from_points: points must have shape (N, 3), got {p.shape}")
-    on_target = None if target is None else _target_mask(target, len(p), "voxels_from_points")
+    on_target = None if target is None else target_mask(target, (len(p),), "voxels_from_points: target")
     if transform is not None:
         t = np.asarray(transform, np.float64)
         if t.shape != (4, 4) or not np.all(np.isfinite(t)):
