@@ -9,16 +9,17 @@ bin / shelf goal regions, grasp goals for the task families) on scene seeds
 ``VAL_SEED_BASE + family offset + i``: 20,000,000+ for spheres, 21,000,000+ for bin, 22,000,000+ for
 shelf, 23,000,000+ tabletop, 24,000,000+ tabletop_under, 25,000,000+ crate, 26,000,000+ cage,
 27,000,000+ bookshelf, 28,000,000+ composed (training uses seeds below 10,000,000, the test sets 10,000,000-19,999,999 and
-30,000,000+). Writes ``<out>/<robot>_<family>.json`` (problems named
-``val_<robot>_<family>_<i>``). Tune on these, evaluate on the test sets once. The zero-shot arms
+30,000,000+). Writes ``<out>/<robot>_<family>.json.gz`` (gzip-compressed JSON, problems named
+``val_<robot>_<family>_<i>``; `load_problems` reads it for ``<robot>_<family>.json`` too). Tune on these, evaluate on the test sets once. The zero-shot arms
 (``--robots``) get the scenes of the same seeds with their own start and goal configurations, as
 their test sets do. ``<out>/valsets.json`` is the card of the sets written (counts, seeds, start
-kinds, time, machine, hash; entries of sets not rewritten are kept).
+kinds, time, machine, the size and sha256 of the JSON before compression; entries of sets not rewritten are kept).
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import hashlib
 import json
 import pathlib
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
         for family in families:
             t0 = time.perf_counter()
             probs = validation_set(robot, family, a.n)
-            path = a.out / f"{robot}_{family}.json"
+            path = a.out / f"{robot}_{family}.json.gz"
             save_problems(probs, path)
             dt = time.perf_counter() - t0
             print(f"{path}: {len(probs)} problems in {dt:.0f} s", flush=True)
@@ -87,8 +88,8 @@ def _update_card(out: pathlib.Path, path: pathlib.Path, probs: list, robot: str,
         kind = dict(p.meta).get("start")
         if kind is not None:
             starts[kind] = starts.get(kind, 0) + 1
-    data = path.read_bytes()
-    card["sets"][path.stem] = {
+    data = gzip.decompress(path.read_bytes())  # the JSON: its hash is that of the problems, not of the compressor's bytes
+    card["sets"][f"{robot}_{family}"] = {
         "robot": robot, "family": family, "file": path.name, "problems": len(probs),
         "first_seed": VAL_SEED_BASE + FAMILY_OFFSETS[family], "last_seed": max(seeds) if seeds else None,
         "seeds_skipped": (max(seeds) - min(seeds) + 1 - len(seeds)) if seeds else None, "starts": starts,

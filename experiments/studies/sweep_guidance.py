@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(text)
         return out
     sets = [(e, a.valsets / f"{a.robot}_{e}.json") for e in a.envs.split(",")]
-    missing = [str(f) for _, f in sets if not f.is_file()]
+    missing = [str(f) for _, f in sets if not (f.is_file() or f.with_name(f.name + ".gz").is_file())]  # as load_problems
     if missing:
         raise ConfigurationError(f"no validation set {', '.join(missing)}: make it with "
                                  f"`python -m experiments.data.make_valsets --robots {a.robot} --families {a.envs}`")
