@@ -116,3 +116,60 @@ def test_the_pure_planner_on_the_panda_returns_a_sample_free_under_mujoco(panda)
     assert res.success and res.source == "diffusion", res.message
     assert 0 < int(res.samples.valid.sum()) <= len(res.samples.valid)
     assert mujoco_free(panda, prob.scene, res.path)
+
+
+def _signatures(*modules) -> dict[str, int]:
+    """The compiled signatures of every numba function of the modules (name -> count)."""
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in modules for k, v in vars(m).items()
+            if hasattr(v, "signatures") and hasattr(v, "py_func")}
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5"])
+def test_the_warm_up_runs_recovery_on_a_blocked_sample_and_its_path_is_free(robots, tiny_model, name):
+    """`warmup`'s recovery stage (`_warm_recovery`): the straight sample collides half-way, the repair takes it
+    round the sphere, and the path is free under MuJoCo; its scene's three obstacles lie out of the arm's reach
+    (no contact at 2,000 random states within the limits), so they change no plan."""
+    from gadget_jax.planning.plan import WARMUP_SCENE, _warm_recovery, warm_recovery_problem
+
+    robot = robots[name]
+    scene, line = warm_recovery_problem(robot, tiny_model.cfg.denoiser.horizon, 0.01)
+    assert not HostChecker(robot, scene, (), 0.01).path_valid(line)  # the straight sample collides
+    res = _warm_recovery(robot, tiny_model, SamplerConfig(model=tiny_model.cfg, num_samples=4), None, 0.01)
+    assert res is not None and res.success and res.source == "repaired", None if res is None else res.message
+    assert np.allclose(res.path[[0, -1]], line[[0, -1]], atol=1e-6)  # the ends, to float32
+    assert mujoco_free(robot, scene, res.path)
+    lim = np.asarray(robot.q_limits)
+    qs = np.random.default_rng(0).uniform(lim[:, 0], lim[:, 1], (2000, len(lim)))
+    assert np.min(HostChecker(robot, WARMUP_SCENE, (), 0.01).scene_distances(qs)) > 0.05
+
+
+@pytest.mark.parametrize("device", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_after_the_warm_up_a_repaired_query_compiles_nothing(panda, device):
+    """`warmup` compiles every numba kernel and jitted function that a query needing recovery runs, in a scene of
+    boxes and cylinders (tabletop_under), so that the first such query does not pay 0.4-16 s of compilation in its
+    budget. The committed model at a crude setting (2 samples, 4 steps): its warm-up plan in the empty scene is
+    served by diffusion, as on a GPU, so the recovery stages run first in the query (without `_warm_recovery` the
+    repair's three `colliding_stretches` kernels compiled there, 7 s on this CPU; without the warm-up scene's
+    box and cylinder the voxeliser's kernels did). Host stages and the device call."""
+    import jax
+
+    from gadget_jax.check import host as host_check
+    from gadget_jax.perception import voxelize_kernels
+
+    model = load_model()
+    cfg = SamplerConfig.recommended(model.cfg, num_steps=4, cbf_last_steps=2, cbf_substeps=2, num_samples=2)
+    warmup(panda, model, cfg=cfg, device=device)
+    before = _signatures(host_check, voxelize_kernels)
+    lowered: list[str] = []
+    on = [True]
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, _s, **kw: lowered.append(kw.get("fun_name", "?"))
+        if on[0] and event == "/jax/core/compile/jaxpr_to_mlir_module_duration" else None)
+    prob = load_problems("data/valsets/panda_tabletop_under.json")[1]  # boxes and cylinders; repaired at this setting
+    res = plan(panda, prob.scene, prob.q_start, prob.q_goal, model=model, cfg=cfg, time_budget=30.0,
+               allowed_contacts=prob.allowed_contacts, device=device)
+    on[0] = False
+    assert res.success and res.source in ("repaired", "fallback"), (res.source, res.message)
+    after = _signatures(host_check, voxelize_kernels)
+    assert after == before, {k: (before.get(k), n) for k, n in after.items() if before.get(k) != n}
+    assert not lowered, lowered  # nor any jitted JAX function

@@ -36,6 +36,7 @@ import jax
 import numpy as np
 
 from gadget_jax.check.device import DEFAULT_RESOLUTION, check_allowed_contacts
+from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
@@ -49,8 +50,8 @@ from gadget_jax.planning.result import GadgetPlan, PlanStatus, path_clearance, p
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import DeviceScene, device_scene
-from gadget_jax.sampling.reverse import SamplerConfig
-from gadget_jax.scene.primitives import Scene
+from gadget_jax.sampling.reverse import SamplerConfig, SampleResult, Timings
+from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
 
 __all__ = ["DEFAULT_CHECKPOINT", "GadgetModel", "GadgetPlan", "PlanStatus", "load_model", "path_clearance",
            "path_length", "plan", "prepare_scene", "warmup"]
@@ -232,11 +233,56 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
                 enc = None if n <= n_enc else _warmup_voxels(n_enc, voxel_size, bool(ac))
                 plan(robot, _warmup_voxels(int(n), voxel_size, bool(ac)), q0, q1, voxels=enc, allowed_contacts=ac, **kw)
     else:
-        plan(robot, Scene(()), q0, q1, **kw)
+        plan(robot, WARMUP_SCENE, q0, q1, **kw)
+    if recover:
+        _warm_recovery(robot, model, cfg, guide, resolution)
     return time.perf_counter() - t
 
 
 WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: out of every arm's reach (snapped to each lattice)
+# one obstacle of each type out of every arm's reach, so that the voxeliser's and the host checker's kernels of
+# each type compile (the empty scene left them to the first query with a box or a cylinder: 0.4-1 s); the
+# cylinder is tilted and off the lattice so that its band test (`voxelize_kernels.cylinder_band_hits`) runs
+WARMUP_SCENE = Scene((Sphere(WARMUP_VOXELS[0], 0.03), Box(WARMUP_VOXELS[1], (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03)),
+                      Cylinder((-0.83, 0.83, 1.19), (0.9239, 0.3827, 0.0, 0.0), 0.045, 0.05)))
+
+
+def warm_recovery_problem(robot: Robot, horizon: int, resolution: float) -> tuple[Scene, np.ndarray]:
+    """`_warm_recovery`'s problem: `WARMUP_SCENE` with a 3 cm sphere where the arm's widest-sweeping sphere is
+    half-way along a 1.2 rad turn of the first joint from home, and that straight (horizon, dof) path."""
+    q0 = np.asarray(robot.q_home, np.float64)
+    lim = np.asarray(robot.q_limits, np.float64)
+    q1 = q0.copy()
+    q1[0] = np.clip(q0[0] + 1.2, lim[0, 0], lim[0, 1])
+    line = q0 + np.linspace(0.0, 1.0, horizon)[:, None] * (q1 - q0)
+    centres = HostChecker(robot, WARMUP_SCENE, (), resolution).sphere_centres(line[horizon // 2])
+    far = centres[int(np.argmax(np.linalg.norm(centres[:, :2], axis=1)))]  # the sphere that sweeps the widest
+    return Scene(WARMUP_SCENE.obstacles + (Sphere(tuple(float(c) for c in far), 0.03),)), line
+
+
+def _warm_recovery(robot: Robot, model: GadgetModel, cfg: SamplerConfig | None, guide: GuideParams | None,
+                   resolution: float) -> GadgetPlan | None:
+    """Run `plan`'s recovery stages once (repair, shortcut, certificate; `stages.recover`) on a straight sample
+    that a sphere blocks half-way, so that the host checker's motion kernels and the repair's planner are compiled
+    before the first query that needs them (on a GPU the device call serves the warm-up plan, and the first
+    repaired query paid 8-16 s: results/device/cbf_field_2026-12-24/). Where the arm's ends touch the sphere
+    (an arm this construction does not fit), nothing runs. Returns the warm-up's plan (None: nothing ran)."""
+    scene, line = warm_recovery_problem(robot, model.cfg.denoiser.horizon, resolution)
+    q0, q1 = line[0], line[-1]
+    t0 = time.perf_counter()
+    query = prepare_query(robot, scene, q0, q1, None, model_cfg=model.cfg, cfg=cfg, guide=guide, key=jax.random.key(0),
+                          allowed_contacts=(), resolution=resolution, ik_restarts=8, voxels=None, check="all",
+                          recover=True, time_budget=600.0, recovery=None, t0=t0)
+    timings, hc, _, done, key, qg, failure = stages.begin(query, t0)
+    if failure is not None:
+        return None
+    paths = line[None].astype(np.float32)
+    hit = ~hc.states_valid(line)
+    res = SampleResult(paths=paths, valid=np.zeros(1, bool), collision_intensity=np.asarray([hit.mean()], np.float32),
+                       path_length=np.asarray([path_length(line)], np.float64),
+                       min_clearance=np.full(1, -0.03, np.float32), min_distance=np.full(1, -0.03, np.float32),
+                       within_limits=np.ones(1, bool), best=-1, timings=Timings(sample_s=0.0, check_s=0.0, total_s=0.0))
+    return stages.recover(query, hc, res, qg, key, timings, done, "warm-up sample")
 
 
 def _warmup_voxels(n: int, voxel_size: float = 0.03, target: bool = False) -> VoxelSet:
