@@ -38,7 +38,11 @@ from gadget_jax.scene.files import atomic_write_text
 
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
 AUDIT_RESOLUTION = 0.001  # rad: the re-check of every returned path, 10x the planning resolution
-PRESET = "experiments/presets/fast10_sub2.json"
+# the sampler presets, each chosen on the validation sets: on an accelerator the CBF's field form with 6 iterations
+# (docs/results.md, "The CBF's field form": H200, 2026-12-24, p50 59.5 against 60.8 ms and p95 90 against 779 ms of
+# fast10_sub2, SR 100 % both, 96 validation queries), on a CPU the 8-sample preset ("A CPU preset")
+PRESET = "experiments/presets/fast10_sub2_field_i6.json"
+CPU_PRESET = "experiments/presets/cpu_s8_i1.json"
 VOXEL_FAMILIES = ("spheres", "bin", "shelf")  # no allowed contacts: plannable from voxels, which carry no names
 
 
@@ -277,7 +281,8 @@ def main(argv=None) -> int:
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     ap.add_argument("--split", choices=tuple(SPLITS), default="test",
                     help="the test sets (report) or the validation sets (choose settings): %(default)s")
-    ap.add_argument("--settings", default=PRESET, help="eval preset of the sampler (default: %(default)s)")
+    ap.add_argument("--settings", default=None,
+                    help=f"eval preset of the sampler (default: {PRESET} on an accelerator, {CPU_PRESET} on a CPU)")
     ap.add_argument("--checkpoint", default=None, help="default: gj.DEFAULT_CHECKPOINT")
     ap.add_argument("--device", choices=("auto", "on", "off"), default="auto",
                     help="plan's device call: auto = on an accelerator")
@@ -312,6 +317,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     robot = gj.load_robot("panda")
     model = gj.load_model(args.checkpoint or gj.DEFAULT_CHECKPOINT)
+    args.settings = args.settings or (PRESET if jax.default_backend() != "cpu" else CPU_PRESET)
     cfg, guide, s = _settings(model, args.settings)
     device = {"auto": None, "on": True, "off": False}[args.device]
     use_device = jax.default_backend() != "cpu" if device is None else device
