@@ -40,6 +40,7 @@ from gadget_jax.check.host import HostChecker
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
+from gadget_jax.perception.occupancy import twin_grid
 from gadget_jax.perception.sensed import DepthImages, PointCloud, encoder_voxels, sensed_voxels
 from gadget_jax.perception.voxels import DEFAULT_GRID, TARGET, VoxelSet, check_voxel_set, scene_voxels
 from gadget_jax.planning import stages
@@ -235,7 +236,7 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     else:
         plan(robot, WARMUP_SCENE, q0, q1, **kw)
     if recover:
-        _warm_recovery(robot, model, cfg, guide, resolution)
+        _warm_recovery(robot, model, cfg, guide, resolution, voxel_size if voxel_input else None)
     return time.perf_counter() - t
 
 
@@ -247,30 +248,39 @@ WARMUP_SCENE = Scene((Sphere(WARMUP_VOXELS[0], 0.03), Box(WARMUP_VOXELS[1], (1.0
                       Cylinder((-0.83, 0.83, 1.19), (0.9239, 0.3827, 0.0, 0.0), 0.045, 0.05)))
 
 
+WARM_RECOVERY_VOXELS = 2048  # rows of `_warm_recovery`'s voxel set (its surface voxels at 1.5 cm: ~700)
+
+
 def warm_recovery_problem(robot: Robot, horizon: int, resolution: float) -> tuple[Scene, np.ndarray]:
-    """`_warm_recovery`'s problem: `WARMUP_SCENE` with a 3 cm sphere where the arm's widest-sweeping sphere is
-    half-way along a 1.2 rad turn of the first joint from home, and that straight (horizon, dof) path."""
+    """`_warm_recovery`'s problem: `WARMUP_SCENE` with a 3 cm sphere at one of the arm's sphere centres half-way
+    along a 1.2 rad turn of the first joint from home (the one farthest from the arm at both ends), and that
+    straight (horizon, dof) path."""
     q0 = np.asarray(robot.q_home, np.float64)
     lim = np.asarray(robot.q_limits, np.float64)
     q1 = q0.copy()
     q1[0] = np.clip(q0[0] + 1.2, lim[0, 0], lim[0, 1])
     line = q0 + np.linspace(0.0, 1.0, horizon)[:, None] * (q1 - q0)
-    centres = HostChecker(robot, WARMUP_SCENE, (), resolution).sphere_centres(line[horizon // 2])
-    far = centres[int(np.argmax(np.linalg.norm(centres[:, :2], axis=1)))]  # the sphere that sweeps the widest
-    return Scene(WARMUP_SCENE.obstacles + (Sphere(tuple(float(c) for c in far), 0.03),)), line
+    hc = HostChecker(robot, WARMUP_SCENE, (), resolution)
+    mid = hc.sphere_centres(line[horizon // 2])
+    ends = np.concatenate([hc.sphere_centres(line[0]), hc.sphere_centres(line[-1])])
+    r = np.tile(np.asarray(robot.sphere_radius, np.float64), 2)
+    gap = np.min(np.linalg.norm(mid[:, None] - ends[None], axis=-1) - r[None], axis=1)  # to the ends' spheres, m
+    return Scene(WARMUP_SCENE.obstacles + (Sphere(tuple(float(c) for c in mid[int(np.argmax(gap))]), 0.03),)), line
 
 
 def _warm_recovery(robot: Robot, model: GadgetModel, cfg: SamplerConfig | None, guide: GuideParams | None,
-                   resolution: float) -> GadgetPlan | None:
+                   resolution: float, voxel_size: float | None = None) -> GadgetPlan | None:
     """Run `plan`'s recovery stages once (repair, shortcut, certificate; `stages.recover`) on a straight sample
     that a sphere blocks half-way, so that the host checker's motion kernels and the repair's planner are compiled
     before the first query that needs them (on a GPU the device call serves the warm-up plan, and the first
     repaired query paid 8-16 s: results/device/cbf_field_2026-12-24/). Where the arm's ends touch the sphere
-    (an arm this construction does not fit), nothing runs. Returns the warm-up's plan (None: nothing ran)."""
+    (an arm this construction does not fit), nothing runs. With `voxel_size`, on the scene's surface voxels of that
+    size (the checks of voxel input: its cubes). Returns the warm-up's plan (None: nothing ran)."""
     scene, line = warm_recovery_problem(robot, model.cfg.denoiser.horizon, resolution)
+    obstacles = scene if voxel_size is None else scene_voxels(scene, twin_grid(voxel_size), n_max=WARM_RECOVERY_VOXELS)
     q0, q1 = line[0], line[-1]
     t0 = time.perf_counter()
-    query = prepare_query(robot, scene, q0, q1, None, model_cfg=model.cfg, cfg=cfg, guide=guide, key=jax.random.key(0),
+    query = prepare_query(robot, obstacles, q0, q1, None, model_cfg=model.cfg, cfg=cfg, guide=guide, key=jax.random.key(0),
                           allowed_contacts=(), resolution=resolution, ik_restarts=8, voxels=None, check="all",
                           recover=True, time_budget=600.0, recovery=None, t0=t0)
     timings, hc, _, done, key, qg, failure = stages.begin(query, t0)
