@@ -5,7 +5,8 @@
 #   table1  Table 1's diffusion rows (gadget, gadget_nocbf, mpd) on TABLE_ENVS to n = 1000 -> results/eval
 #   robots  the cross-robot rows: GADGET and MPD with default.json on ROBOTS' spheres test sets to ROB_N (default 1000),
 #           then GADGET with each arm's validated preset (Gen3: self1.json, UR5: self1_smooth.json), each robot
-#           capped at ROB_LIMIT s -> results/eval
+#           capped at ROB_LIMIT s -> results/eval (default.json), results/self_barrier/test_gpu (the arms' presets:
+#           a record file holds one configuration, so the second run cannot share the first's folder)
 # $OUT/snap.tgz (records, benches, logs) is rewritten every 30 s and at the end.
 #
 #   SITE_TAR=.carry/site312.tar.xz JOBS="ablate table1" bash experiments/device/tables.sh
@@ -17,7 +18,7 @@ mkdir -p "$L" "$OUT" results/device
 device_env || exit 3
 nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-snap() { tar czf "$OUT/.s.tmp" results/eval "$ABL_OUT" "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
+snap() { tar czf "$OUT/.s.tmp" results/eval results/self_barrier/test_gpu "$ABL_OUT" "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
 ( while sleep 30; do snap; done ) & sp=$!
 trap 'kill $sp 2>/dev/null' EXIT
 left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
@@ -42,7 +43,8 @@ for job in ${JOBS:-ablate table1}; do
                 --method gadget,mpd --n ${ROB_N:-1000} --settings experiments/presets/default.json --query-batch 16 \
                 --timed-first 100 --out results/eval --no-plot --quiet && python3 -m experiments.eval --robot $r \
                 --env spheres --method gadget --n ${ROB_N:-1000} --settings experiments/presets/$arm.json \
-                --query-batch 16 --timed-first 100 --out results/eval --no-plot --quiet" >> "$L/robots.log" 2>&1
+                --query-batch 16 --timed-first 100 --out results/self_barrier/test_gpu --no-plot --quiet" \
+                >> "$L/robots.log" 2>&1
             echo "robots $r rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
         done ;;
     *) echo "unknown job $job" | tee -a "$L/jobs.log" ;;
