@@ -199,8 +199,17 @@ def run_host_jobs(problems, paths: dict[str, np.ndarray], time_limit: float | No
         return list(ex.map(_host_job, jobs, chunksize=4))
 
 
-def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
-    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one)."""
+def run_batches(robot, model, cfg, guide, problems, sizes, samples: tuple[int, ...] = ()) -> dict[str, dict]:
+    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one); with
+    `samples`, at each of those sample counts a query instead (keys ``"<Q>x<B>"``: a batch trades samples for queries)."""
+    import dataclasses
+
+    out = {}
+    for b in samples:
+        part = run_batches(robot, model, dataclasses.replace(cfg, num_samples=b), guide, problems, sizes)
+        out |= {f"{q}x{b}": dict(r, samples=b) for q, r in part.items()}
+    if samples:
+        return out
     import jax
     import jax.numpy as jnp
 
@@ -237,7 +246,7 @@ def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
         cert = int(np.asarray(dp.certified)[:q].sum())
         out[str(q)] = {"queries": q, "repair": False, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
                        "verified_plans_per_s": cert / wall, "queries_per_s": q / wall}
-        print(f"batch Q={q}: {cert}/{q} certified in {wall:.3f} s: {cert / wall:.1f} verified plans/s", flush=True)
+        print(f"batch Q={q} (B = {cfg.num_samples}): {cert}/{q} certified in {wall:.3f} s: {cert / wall:.1f} verified plans/s", flush=True)
     return out
 
 
@@ -291,6 +300,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rrt", action="store_true")
     ap.add_argument("--batch-sizes", type=int, nargs="*", default=None,
                     help="device_plan_batch sizes (default: 1 16 64 256 1024 on an accelerator, none on a CPU)")
+    ap.add_argument("--batch-samples", type=int, nargs="*", default=[],
+                    help="samples a query in the batched call, each in turn (default: the preset's only)")
     ap.add_argument("--input", choices=("scene", "voxels", "voxels_all"), default="scene",
                     help="plan on each problem's Scene, or on its surface voxels only (as from perception: checks, "
                          "recovery and certificate against the voxel cubes): 'voxels' the encoder's 1,024 of them, "
@@ -339,7 +350,7 @@ def main(argv=None) -> int:
                "queries_planned_by_this_process": planned}
     atomic_write_text(out, json.dumps(summary, indent=1))  # before the batches, which may run out of time
     if sizes:
-        summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes)
+        summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes, tuple(args.batch_samples))
         atomic_write_text(out, json.dumps(summary, indent=1))
     p = summary["plan"]
     print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "
