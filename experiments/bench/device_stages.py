@@ -10,6 +10,8 @@ path), ``shortcut`` (`shortcut_device`), ``device_plan`` (all of it, one call), 
 each family's test set. Two layouts of the obstacle pass beside them: ``*_chunked`` (the CPU's chunked pass,
 `check.device.CHUNKED_PASS` on, traced afresh) and ``check_packed_own_capacity`` (the scene padded to its own
 power-of-two counts instead of `STANDARD_CAPACITY`), to say what the standard layout costs on this device.
+With ``--chunk Q``, also the batched call's pieces on one chunk of Q queries (`measure_chunk`): where a batch's
+time goes.
 """
 
 from __future__ import annotations
@@ -117,6 +119,46 @@ def _layouts(robot, model, p, sc, paths, qs, qg, key, guide, cfg, res, repeats) 
     return out
 
 
+def measure_chunk(probs, robot, model, cfg, guide, repeats: int) -> dict[str, float]:
+    """The pieces of `device_plan_batch`'s work for one chunk of len(probs) queries, each vmapped over the chunk and
+    jitted alone, as the batched call runs them (`batch_cbf_config` for the CBF pass): ``chunk_denoise``,
+    ``chunk_check`` (the packed check of every sample), ``chunk_shortcut`` and ``chunk_certify`` (of each query's
+    sample 0, the chosen one's cost), and ``chunk_device_plan`` (`device_plan_batch` itself, repair off, the chunk
+    in one `lax.map` step); median seconds of `repeats` calls after a warm one."""
+    import jax
+    import jax.numpy as jnp
+
+    import gadget_jax as gj
+    from gadget_jax.check.certify import certify_device
+    from gadget_jax.check.samples import check_samples_packed
+    from gadget_jax.sampling.device_plan import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.reverse import batch_cbf_config, denoise
+    from gadget_jax.sampling.smooth import no_contacts, shortcut_device
+
+    q = len(probs)
+    res = jnp.float32(0.01)
+    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+                       for *_, p in probs])
+    qs = jnp.asarray(np.stack([p.q_start for *_, p in probs]), jnp.float32)
+    qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
+    keys = jax.random.split(jax.random.key(0), q)
+    bcfg = batch_cbf_config(cfg, q)
+    den = jax.jit(jax.vmap(lambda s, a, b, k: denoise(model.params, robot, s.voxels, a, b, k, guide, bcfg)))
+    paths = den(sc, qs, qg, keys)
+    paths = paths.at[:, :, 0].set(qs[:, None]).at[:, :, -1].set(qg[:, None])
+    chk = jax.jit(jax.vmap(lambda s, x: check_samples_packed(robot, s.obstacles, s.allow, x, res, voxel_check=False)))
+    short = jax.jit(jax.vmap(lambda s, x, k: shortcut_device(robot, s.obstacles, no_contacts(s.allow), x, k, res)))
+    cert = jax.jit(jax.vmap(lambda s, x: certify_device(robot, s.obstacles, s.allow, s.levers, x, res)))
+    best = paths[:, 0]
+    return {"chunk_queries": q,
+            "chunk_denoise_s": _time(lambda: den(sc, qs, qg, keys), repeats),
+            "chunk_check_s": _time(lambda: chk(sc, paths), repeats),
+            "chunk_shortcut_s": _time(lambda: short(sc, best, keys), repeats),
+            "chunk_certify_s": _time(lambda: cert(sc, best), repeats),
+            "chunk_device_plan_s": _time(lambda: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, cfg,
+                                                                   res, repair=False, chunk=q), repeats)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--num-problems", type=int, default=4, help="per family")
@@ -125,6 +167,9 @@ def main(argv=None) -> int:
     ap.add_argument("--valsets", action="store_true",
                     help="the validation sets (data/valsets/panda_<family>.json) instead of the test sets: for choices")
     ap.add_argument("--settings", default=PRESET)
+    ap.add_argument("--chunk", type=int, default=0,
+                    help="also time the batched call's pieces on one chunk of this many queries (the first problem of "
+                         "each family in turn; `device_plan_batch` runs 16 at a time): where a batch's time goes")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     enable_compile_cache()
@@ -144,13 +189,17 @@ def main(argv=None) -> int:
         row = _measure(fam, i, p, robot, model, cfg, guide, dense, pruned, args.repeats)
         rows.append(row)
         print(json.dumps(row), flush=True)
+    chunk = None
+    if args.chunk:
+        chunk = measure_chunk([probs[k % len(probs)] for k in range(args.chunk)], robot, model, cfg, guide, args.repeats)
+        print(json.dumps(chunk), flush=True)
     keys = [k for k in rows[0] if k.endswith("_s")]
     agree = {"valid_dense": sum(r["valid_dense"] for r in rows), "valid_pruned": sum(r["valid_pruned"] for r in rows),
              "max_abs_diff_pruned_rad": max(r["max_abs_diff_pruned_rad"] for r in rows)}
     summary = {"command": "python -m experiments.bench.device_stages " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings, "n": len(rows),
                "problems": "valsets" if args.valsets else "testsets", "pruned_vs_dense": agree,
-               "median_s": {k: float(np.median([r[k] for r in rows])) for k in keys}, "rows": rows}
+               "median_s": {k: float(np.median([r[k] for r in rows])) for k in keys}, "chunk": chunk, "rows": rows}
     out = pathlib.Path(args.out or f"results/bench/device_stages_{dev.replace(' ', '_').lower()}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(summary, indent=1))
