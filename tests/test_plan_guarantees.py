@@ -124,10 +124,13 @@ def _signatures(*modules) -> dict[str, int]:
             if hasattr(v, "signatures") and hasattr(v, "py_func")}
 
 
-@pytest.mark.parametrize(("name", "voxel_size"), [("panda", None), ("ur5", None), ("panda", 0.02)])
-def test_the_warm_up_runs_recovery_on_a_blocked_sample_and_its_path_is_free(robots, tiny_model, name, voxel_size):
+@pytest.mark.parametrize(("name", "voxel_size", "grasp"), [("panda", None, False), ("ur5", None, False),
+                                                          ("panda", 0.02, False), ("panda", 0.02, True)])
+def test_the_warm_up_runs_recovery_on_a_blocked_sample_and_its_path_is_free(robots, tiny_model, name, voxel_size,
+                                                                              grasp):
     """`warmup`'s recovery stage (`_warm_recovery`): the straight sample collides half-way, the repair takes it
-    round the sphere (for voxel input round its 2 cm cubes), and the path is free of the sphere under MuJoCo; the
+    round the sphere (for voxel input round its 2 cm cubes; with `grasp`, the warm-up box's cubes a target the
+    gripper may touch), and the path is free of the sphere under MuJoCo; the
     warm-up scene's three obstacles lie out of the arm's reach
     (no contact at 2,000 random states within the limits), so they change no plan."""
     from gadget_jax.planning.plan import WARMUP_SCENE, _warm_recovery, warm_recovery_problem
@@ -135,7 +138,8 @@ def test_the_warm_up_runs_recovery_on_a_blocked_sample_and_its_path_is_free(robo
     robot = robots[name]
     scene, line = warm_recovery_problem(robot, tiny_model.cfg.denoiser.horizon, 0.01)
     assert not HostChecker(robot, scene, (), 0.01).path_valid(line)  # the straight sample collides
-    res = _warm_recovery(robot, tiny_model, SamplerConfig(model=tiny_model.cfg, num_samples=4), None, 0.01, voxel_size)
+    res = _warm_recovery(robot, tiny_model, SamplerConfig(model=tiny_model.cfg, num_samples=4), None, 0.01, voxel_size,
+                         grasp=grasp)
     assert res is not None and res.success and res.source == "repaired", None if res is None else res.message
     assert np.allclose(res.path[[0, -1]], line[[0, -1]], atol=1e-6)  # the ends, to float32
     assert mujoco_free(robot, scene, res.path)

@@ -42,7 +42,7 @@ from gadget_jax.model import checkpoint
 from gadget_jax.model.config import ModelConfig
 from gadget_jax.perception.occupancy import twin_grid
 from gadget_jax.perception.sensed import DepthImages, PointCloud, encoder_voxels, sensed_voxels
-from gadget_jax.perception.voxels import DEFAULT_GRID, TARGET, VoxelSet, check_voxel_set, scene_voxels
+from gadget_jax.perception.voxels import DEFAULT_GRID, TARGET, VoxelSet, check_voxel_set, mark_target_box, scene_voxels
 from gadget_jax.planning import stages
 from gadget_jax.planning.problems import grasp_contacts
 from gadget_jax.planning.query import prepare_query
@@ -237,6 +237,8 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
         plan(robot, WARMUP_SCENE, q0, q1, **kw)
     if recover:
         _warm_recovery(robot, model, cfg, guide, resolution, voxel_size if voxel_input else None)
+        if voxel_input and grasp:
+            _warm_recovery(robot, model, cfg, guide, resolution, voxel_size, grasp=True)
     return time.perf_counter() - t
 
 
@@ -269,19 +271,25 @@ def warm_recovery_problem(robot: Robot, horizon: int, resolution: float) -> tupl
 
 
 def _warm_recovery(robot: Robot, model: GadgetModel, cfg: SamplerConfig | None, guide: GuideParams | None,
-                   resolution: float, voxel_size: float | None = None) -> GadgetPlan | None:
+                   resolution: float, voxel_size: float | None = None, grasp: bool = False) -> GadgetPlan | None:
     """Run `plan`'s recovery stages once (repair, shortcut, certificate; `stages.recover`) on a straight sample
     that a sphere blocks half-way, so that the host checker's motion kernels and the repair's planner are compiled
     before the first query that needs them (on a GPU the device call serves the warm-up plan, and the first
     repaired query paid 8-16 s: results/device/cbf_field_2026-12-24/). Where the arm's ends touch the sphere
     (an arm this construction does not fit), nothing runs. With `voxel_size`, on the scene's surface voxels of that
-    size (the checks of voxel input: its cubes). Returns the warm-up's plan (None: nothing ran)."""
+    size (the checks of voxel input: its cubes); with `grasp` too, the warm-up box's voxels are a grasp target that
+    the gripper may touch (the checks' allowed-contact path on cubes). Returns the warm-up's plan (None: nothing ran)."""
     scene, line = warm_recovery_problem(robot, model.cfg.denoiser.horizon, resolution)
     obstacles = scene if voxel_size is None else scene_voxels(scene, twin_grid(voxel_size), n_max=WARM_RECOVERY_VOXELS)
+    contacts = ()
+    if grasp and voxel_size is not None:
+        box = np.asarray(WARMUP_VOXELS[1])
+        obstacles = mark_target_box(obstacles, box - 0.06, box + 0.06)
+        contacts = grasp_contacts(robot, TARGET)
     q0, q1 = line[0], line[-1]
     t0 = time.perf_counter()
     query = prepare_query(robot, obstacles, q0, q1, None, model_cfg=model.cfg, cfg=cfg, guide=guide, key=jax.random.key(0),
-                          allowed_contacts=(), resolution=resolution, ik_restarts=8, voxels=None, check="all",
+                          allowed_contacts=contacts, resolution=resolution, ik_restarts=8, voxels=None, check="all",
                           recover=True, time_budget=600.0, recovery=None, t0=t0)
     timings, hc, _, done, key, qg, failure = stages.begin(query, t0)
     if failure is not None:
