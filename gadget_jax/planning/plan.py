@@ -198,8 +198,9 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
            recover: bool = True, resolution: float = DEFAULT_RESOLUTION, voxel_input: bool = False,
            voxel_size: float = 0.03, capacities: tuple[int, ...] | None = None, device: bool | None = None,
            grasp: bool = False) -> float:
-    """Compile what `plan` runs for this robot, model, setting and input kind by planning once in an empty scene,
-    so that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
+    """Compile what `plan` runs for this robot, model, setting and input kind by planning once in `WARMUP_SCENE`
+    (obstacles out of reach) and running the recovery stages once on a blocked sample (`_warm_recovery`, with
+    `recover`), so that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
     `plan`'s (None: the device call on an accelerator, the host stages on a CPU). Returns the seconds it took.
     With the persistent compilation cache on (the CLIs' default) a later process reads the compiled programs.
 
