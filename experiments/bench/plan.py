@@ -120,6 +120,8 @@ def run_plans(robot, model, cfg, guide, problems, records_path: pathlib.Path, de
             rec = {"family": fam, "index": i, "status": res.status.value, "success": res.success,
                    "source": res.source, "wall_s": wall, "timings": res.timings,
                    "certified_clearance": res.certified_clearance, "path_length": res.path_length}
+            if not res.success or res.source != "diffusion":  # what the stages did: why a query failed or went to the host
+                rec["message"] = res.message
             if res.success:
                 with paths_path(records_path).open("a") as fp:
                     fp.write(json.dumps({"family": fam, "index": i, "path": np.round(res.path, 7).tolist()}) + "\n")
