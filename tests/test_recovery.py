@@ -101,7 +101,7 @@ def test_shortcut_keeps_the_path_valid_and_never_longer(panda, shelf_case):
     zigzag = zigzag[[k for k in range(len(zigzag)) if k in (0, len(zigzag) - 1) or hc.is_valid(zigzag[k])]]
     if not hc.path_valid(zigzag):
         zigzag = path
-    out = shortcut(hc, zigzag, np.random.default_rng(1), RecoveryConfig(shortcut_time=2.0))
+    out = shortcut(hc, zigzag, np.random.default_rng(1), RecoveryConfig(shortcut_time=600.0))  # iterations, not time, end it
     length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=-1).sum())  # noqa: E731
     assert length(out) <= length(zigzag) + 1e-9
     np.testing.assert_array_equal(out[0], zigzag[0])
@@ -293,3 +293,32 @@ def test_plan_rejects_a_bad_budget_or_recovery_config(arm2, tiny_model, cfg):
         plan(arm2, parse_scene({"obstacles": []}), Q_START, Q_GOAL, model=tiny_model, cfg=cfg, recovery={"pad": 1})
     with pytest.raises(ConfigurationError, match="RecoveryConfig"):
         RecoveryConfig(stretch_time=0.0)
+
+
+class _GrazeChecker:
+    """A checker of 2-D points that cuts a segment into states no more than `res` apart from its first end (as
+    `HostChecker.motion_valid` does) and forbids two discs: a thin one that a segment can pass between its states
+    while a piece of it fails, and one that keeps the L's diagonal from being a shortcut."""
+
+    res = 0.1
+    discs = ((np.array([0.55, 0.0]), 0.012), (np.array([0.4, 0.4]), 0.3))  # the thin one, and one in the L's corner
+
+    def motion_valid(self, q0, q1) -> bool:
+        n = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / self.res)))
+        states = q0 + np.linspace(0.0, 1.0, n + 1)[:, None] * (q1 - q0)
+        return all(bool(np.all(np.linalg.norm(states - c, axis=1) > r)) for c, r in self.discs)
+
+    def path_valid(self, path) -> bool:
+        return all(self.motion_valid(path[k], path[k + 1]) for k in range(len(path) - 1))
+
+
+def test_shortcut_checks_the_pieces_of_the_segments_it_cuts():
+    """An L-shaped path whose first segment misses a thin disc between its states: every shortcut of it, over 200
+    seeds, passes the same checker segment by segment (the pieces p[k0] -> a and b -> p[k1 + 1] that a shortcut
+    leaves are cut into other states than their segments were; before the fix some outputs failed here)."""
+    hc = _GrazeChecker()
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    assert hc.path_valid(path) and not hc.motion_valid(path[0], np.array([0.56, 0.0]))  # a piece that hits it
+    for seed in range(200):
+        out = shortcut(hc, path, np.random.default_rng(seed), RecoveryConfig(shortcut_time=600.0, shortcut_iters=5))
+        assert hc.path_valid(out), (seed, out)

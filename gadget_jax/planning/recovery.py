@@ -193,8 +193,8 @@ def shortcut(checker: HostChecker, path: np.ndarray, rng: np.random.Generator, c
     A greedy pass links each kept vertex to the farthest later vertex reachable by a valid straight
     segment; then up to `cfg.shortcut_iters` random shortcuts between two points along the path (by arc
     length) replace the part between them when the straight segment is valid and shorter. Stops at
-    `cfg.shortcut_time`. Every accepted segment passed `HostChecker.motion_valid`, so the result is
-    valid where the input was.
+    `cfg.shortcut_time`. Every segment of the result passed `HostChecker.motion_valid` (the pieces of old segments
+    that a shortcut leaves too), so the result is valid under `checker` where the input was.
     """
     p = np.asarray(path, np.float64)
     if len(p) <= 2:
@@ -219,7 +219,11 @@ def shortcut(checker: HostChecker, path: np.ndarray, rng: np.random.Generator, c
             continue
         a = p[k0] + (p[k0 + 1] - p[k0]) * ((u0 - s[k0]) / max(seg[k0], 1e-12))
         b = p[k1] + (p[k1 + 1] - p[k1]) * ((u1 - s[k1]) / max(seg[k1], 1e-12))
-        if np.linalg.norm(b - a) < u1 - u0 - 1e-9 and checker.motion_valid(a, b):
+        # the pieces p[k0] -> a and b -> p[k1 + 1] lie on valid segments, but the checker cuts them into other states
+        # than it cut those segments into, so they are checked too (a graze between the old states failed
+        # tests/test_recovery.py's shortcut test under load, when the timed loop ran further)
+        if (np.linalg.norm(b - a) < u1 - u0 - 1e-9 and checker.motion_valid(a, b)
+                and checker.motion_valid(p[k0], a) and checker.motion_valid(b, p[k1 + 1])):
             p = np.concatenate([p[: k0 + 1], a[None], b[None], p[k1 + 1:]], axis=0)
     # points that split a straight segment in two add nothing: drop exact duplicates only
     dup = np.concatenate([[False], np.all(np.abs(np.diff(p, axis=0)) < 1e-12, axis=1)])
