@@ -152,7 +152,7 @@ def test_the_warm_up_runs_recovery_on_a_blocked_sample_and_its_path_is_free(robo
 def test_after_the_warm_up_a_repaired_query_compiles_nothing(panda, device):
     """`warmup` compiles every numba kernel and jitted function that a query needing recovery runs, in a scene of
     boxes and cylinders (tabletop_under), so that the first such query does not pay 0.4-16 s of compilation in its
-    budget. The committed model at a crude setting (2 samples, 4 steps): its warm-up plan in the empty scene is
+    budget. The committed model at a crude setting (2 samples, 4 steps): its warm-up plan in `WARMUP_SCENE` is
     served by diffusion, as on a GPU, so the recovery stages run first in the query (without `_warm_recovery` the
     repair's three `colliding_stretches` kernels compiled there, 7 s on this CPU; without the warm-up scene's
     box and cylinder the voxeliser's kernels did). Host stages and the device call."""
@@ -166,14 +166,18 @@ def test_after_the_warm_up_a_repaired_query_compiles_nothing(panda, device):
     warmup(panda, model, cfg=cfg, device=device)
     before = _signatures(host_check, voxelize_kernels)
     lowered: list[str] = []
-    on = [True]
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda event, _s, **kw: lowered.append(kw.get("fun_name", "?"))
-        if on[0] and event == "/jax/core/compile/jaxpr_to_mlir_module_duration" else None)
+
+    def listen(event, _s, **kw):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            lowered.append(kw.get("fun_name", "?"))
+
     prob = load_problems("data/valsets/panda_tabletop_under.json")[1]  # boxes and cylinders; repaired at this setting
-    res = plan(panda, prob.scene, prob.q_start, prob.q_goal, model=model, cfg=cfg, time_budget=30.0,
-               allowed_contacts=prob.allowed_contacts, device=device)
-    on[0] = False
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        res = plan(panda, prob.scene, prob.q_start, prob.q_goal, model=model, cfg=cfg, time_budget=30.0,
+                   allowed_contacts=prob.allowed_contacts, device=device)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
     assert res.success and res.source in ("repaired", "fallback"), (res.source, res.message)
     after = _signatures(host_check, voxelize_kernels)
     assert after == before, {k: (before.get(k), n) for k, n in after.items() if before.get(k) != n}

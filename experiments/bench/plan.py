@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import dataclasses
 import functools
 import gzip
 import json
@@ -201,17 +202,8 @@ def run_host_jobs(problems, paths: dict[str, np.ndarray], time_limit: float | No
         return list(ex.map(_host_job, jobs, chunksize=4))
 
 
-def run_batches(robot, model, cfg, guide, problems, sizes, samples: tuple[int, ...] = ()) -> dict[str, dict]:
-    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one); with
-    `samples`, at each of those sample counts a query instead (keys ``"<Q>x<B>"``: a batch trades samples for queries)."""
-    import dataclasses
-
-    out = {}
-    for b in samples:
-        part = run_batches(robot, model, dataclasses.replace(cfg, num_samples=b), guide, problems, sizes)
-        out |= {f"{q}x{b}": dict(r, samples=b) for q, r in part.items()}
-    if samples:
-        return out
+def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
+    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one)."""
     import jax
     import jax.numpy as jnp
 
@@ -352,7 +344,11 @@ def main(argv=None) -> int:
                "queries_planned_by_this_process": planned}
     atomic_write_text(out, json.dumps(summary, indent=1))  # before the batches, which may run out of time
     if sizes:
-        summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes, tuple(args.batch_samples))
+        if args.batch_samples:  # each sample count a query in turn (keys "<Q>x<B>": a batch trades samples for queries)
+            summary["batched"] = {f"{q}x{b}": dict(r, samples=b) for b in args.batch_samples for q, r in run_batches(
+                robot, model, dataclasses.replace(cfg, num_samples=b), guide, problems, sizes).items()}
+        else:
+            summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes)
         atomic_write_text(out, json.dumps(summary, indent=1))
     p = summary["plan"]
     print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "
