@@ -129,3 +129,50 @@ def test_a_reach_beyond_the_field_is_a_typed_error(tiny_model, arm2):
         resolve_guide(far, cfg, arm2)
     assert resolve_guide(far, dataclasses.replace(cfg, cbf_field=False), arm2) is far
     assert resolve_guide(G, cfg, arm2) is G
+
+
+@pytest.mark.parametrize("setting", ["default", "alpha", "self", "taper"])
+def test_select_and_cond_branches_give_one_loss_and_gradient(arm2, case, setting):
+    """`cbf.BRANCHES`: the accelerators' select and the CPU's cond compute the same loss and gradient, for each term
+    a traced guidance value switches on (alpha < 1, the self barrier, the end relaxation) and with all off."""
+    from gadget_jax.sampling import cbf
+
+    x_t, x_prev, vox, f = case
+    g = {"default": G, "alpha": G.replace(alpha_cbf=jnp.float32(0.6)), "self": G.replace(lambda_self=jnp.float32(1e3)),
+         "taper": G.replace(end_taper=jnp.float32(2.0))}[setting]
+    out = {}
+    for mode in ("cond", "select"):
+        cbf.BRANCHES = mode
+        try:  # traced afresh in each mode (the jitted `loss` / `grad` above would reuse one trace)
+            out[mode] = (float(cbf_field_loss(arm2, x_t, x_prev, f, vox, g)),
+                         np.asarray(jax.grad(cbf_field_loss, argnums=2)(arm2, x_t, x_prev, f, vox, g)))
+        finally:
+            cbf.BRANCHES = None
+    assert out["cond"][0] > 0.0
+    assert out["select"][0] == pytest.approx(out["cond"][0], rel=1e-6)
+    np.testing.assert_allclose(out["select"][1], out["cond"][1], rtol=1e-5, atol=1e-12)
+    assert np.isfinite(out["select"][1]).all()
+
+
+def test_select_and_cond_branches_give_one_sample(tiny_model, arm2):
+    """The reverse process with the smoothed CBF step (smooth_width > 0) and without: the same samples in both modes."""
+    from gadget_jax.sampling import cbf
+
+    g = np.linspace(-0.06, 0.06, 5)
+    pts = np.array([[0.3, a, 0.12 + b] for a in g for b in g], np.float32)
+    p = np.zeros((64, 3), np.float32)
+    p[: len(pts)] = pts
+    vox = VoxelSet(points=jnp.asarray(p), mask=jnp.arange(64) < len(pts), voxel_size=0.03)
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=3, cbf_iters=2, cbf_field=True, num_steps=6, cbf_last_steps=3)
+    key, qs, qg = jax.random.key(2), jnp.asarray([0.3, -0.5]), jnp.asarray([-1.2, 1.0])
+    for width in (0.0, 2.0):
+        g0 = GuideParams.create(lambda_cfg=1.0, lambda_cbf=1e8, eps=0.05, smooth_width=width)
+        out = {}
+        for mode in ("cond", "select"):
+            cbf.BRANCHES = mode
+            try:
+                fresh = jax.jit(denoise.__wrapped__, static_argnames=("cfg",))  # traced in this mode
+                out[mode] = np.asarray(fresh(tiny_model.params, arm2, vox, qs, qg, key, g0, cfg))
+            finally:
+                cbf.BRANCHES = None
+        np.testing.assert_allclose(out["select"], out["cond"], atol=1e-5)

@@ -91,6 +91,25 @@ from gadget_jax.robot.arm import Robot, fk_spheres
 VOXEL_RADIUS_FACTOR = math.sqrt(3.0) / 2.0  # r_vox = this * voxel_size (circumscribed ball)
 
 
+# How `branch` switches a term of the barrier on or off by a traced guidance value: "cond" (`lax.cond`, the off
+# branch not run), "select" (both run, one kept) or None, per backend: a cond on a CPU, where compute is dear, and
+# a select on an accelerator, where each `lax.cond` reads its predicate back to the host, which drains the queue
+# of the device: the CBF pass holds several a gradient step ("Branches of the CBF" in docs/results.md).
+BRANCHES: str | None = None
+
+
+def branch(pred: jax.Array, on, off):
+    """`off()` where the traced () bool `pred` is False, else `on()`: both thunks return pytrees of one structure and
+    shapes (`lax.cond`'s contract). Evaluated as `BRANCHES` says; the value (and its gradient, where the unselected
+    thunk's is finite) is the same either way."""
+    mode = BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select")
+    if mode == "cond":
+        return jax.lax.cond(pred, on, off)
+    if mode != "select":
+        raise ConfigurationError(f"cbf.BRANCHES is {mode!r}; allowed: 'cond', 'select' or None (per backend)")
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on(), off())
+
+
 # Defaults from a sweep with the small Panda checkpoint (8 samples, K = 100 steps, CBF at every step, a
 # training, a shelf and a bin problem): lambda 1e9 with the 0.1 trust region gave 2/8, 0/8, 5/8 valid
 # samples (0/8, 0/8, 0/8 without CBF, collision intensity 0.25 / 0.11 / 0.15 -> 0.14 / 0.06 / 0.002);
@@ -210,10 +229,11 @@ def smoothing_matrix(T: int, width: jax.Array) -> jax.Array:
     return G / jnp.diag(G)[None, :]
 
 
-def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array) -> jax.Array:
+def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array, matrix: jax.Array | None = None) -> jax.Array:
     """The CBF update (..., T, D) with each interior waypoint's step spread over its neighbours by
     `smoothing_matrix`, then clipped per waypoint to `max_norm` again (`clip_step`); the end rows
-    (pinned) are dropped to zero. width 0 returns `step` unchanged (a cond: nothing is computed).
+    (pinned) are dropped to zero. width 0 returns `step` unchanged (`branch`). `matrix`: `smoothing_matrix(T, width)`
+    where a caller that smooths many steps built it once; None = built here.
 
     Why: the barrier's gradient acts on the violating waypoints alone, so the trust-region step moves
     them while their neighbours stay, and the path gets long segments where it was pushed off an
@@ -223,12 +243,12 @@ def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array) -> jax.A
     T = step.shape[-2]
 
     def smoothed() -> jax.Array:
-        S = smoothing_matrix(T, width)
+        S = smoothing_matrix(T, width) if matrix is None else matrix
         inner = jnp.einsum("jk,...kd->...jd", S, step[..., 1:-1, :], precision=jax.lax.Precision.HIGHEST)
         zero = jnp.zeros_like(step[..., :1, :])
         return clip_step(jnp.concatenate([zero, inner, zero], axis=-2), max_norm)
 
-    return jax.lax.cond(width > 0, smoothed, lambda: step)
+    return branch(width > 0, smoothed, lambda: step)
 
 
 def voxel_radius(voxel_size: float) -> float:
@@ -386,7 +406,7 @@ def _tapered_reach(reach: jax.Array, end_distance, T: int, substeps: int, g: Gui
         cut = jnp.maximum(w_start[:, None] * short[0][None, :], w_goal[:, None] * short[1][None, :])
         return reach[None, :] - cut
 
-    out = jax.lax.cond(g.end_taper > 0, relaxed, lambda: jnp.broadcast_to(reach, (M, reach.shape[0])))
+    out = branch(g.end_taper > 0, relaxed, lambda: jnp.broadcast_to(reach, (M, reach.shape[0])))
     return jax.lax.stop_gradient(out)
 
 
@@ -549,8 +569,8 @@ def self_barrier(robot: Robot, centres: jax.Array, g: GuideParams) -> jax.Array:
 def _self_violation_sum(robot: Robot, c_t: jax.Array, c_prev: jax.Array, g: GuideParams, decay: jax.Array) -> jax.Array:
     """sum over states and self pairs of max(0, decay h^self(c_t) - h^self(c_prev))^2 (c_t a constant)."""
     h_prev = self_barrier(robot, c_prev, g)
-    h_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(h_prev),  # alpha = 1: h_t drops out, not computed
-                       lambda: decay * jax.lax.stop_gradient(self_barrier(robot, c_t, g)))
+    h_t = branch(decay != 0, lambda: decay * jax.lax.stop_gradient(self_barrier(robot, c_t, g)),
+                 lambda: jnp.zeros_like(h_prev))  # alpha = 1: h_t drops out (not computed under a cond)
     r = jax.nn.relu(h_t - h_prev)
     return jnp.sum(r * r)
 

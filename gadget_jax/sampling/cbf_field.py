@@ -39,7 +39,7 @@ from gadget_jax.check.field import VoxelField, field_distance
 from gadget_jax.check.voxels import sphere_voxel_distances
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, fk_spheres
-from gadget_jax.sampling.cbf import GuideParams, _self_violation_sum, _tapered_reach
+from gadget_jax.sampling.cbf import GuideParams, _self_violation_sum, _tapered_reach, branch
 
 # The field loss's m^2 times this is on the scale of the pair loss's m^4 per (state, sphere, voxel) average, so that one
 # lambda_cbf (`cbf.DEFAULT_LAMBDA_CBF`) serves both forms: the median ratio of the two gradients' norms over 720
@@ -78,17 +78,17 @@ def cbf_field_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, field: Voxel
     reach = field_reach(robot, g, sg(jnp.stack([d_prev[0], d_prev[-1]])), x_prev.shape[0], substeps)
     h_prev = d_prev - reach
 
-    def with_t() -> tuple[jax.Array, jax.Array]:  # alpha < 1 only: h_t drops out at alpha = 1 (a cond: not run)
+    def with_t() -> tuple[jax.Array, jax.Array]:  # alpha < 1 only: h_t drops out at alpha = 1 (`branch`)
         c = fk(interpolate_path(sg(x_t), substeps))
         return c, decay * (field_distance(field, c) - reach)
 
-    c_t, h_t = jax.lax.cond(decay == 0, lambda: (jnp.zeros_like(c_prev), jnp.zeros_like(h_prev)), with_t)
+    c_t, h_t = branch(decay != 0, with_t, lambda: (jnp.zeros_like(c_prev), jnp.zeros_like(h_prev)))
     v = jax.nn.relu(sg(h_t) - h_prev)
     n_valid = jnp.sum(voxels.mask)
     pair_w = sg(g.lambda_self) / (M * S * jnp.maximum(n_valid, 1))  # as `cbf_loss`: per self pair and state
-    self_term = jax.lax.cond(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps],
-                                                                              c_prev[::substeps], g, decay),
-                             lambda: jnp.zeros((), c_prev.dtype))
+    self_term = branch(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps], c_prev[::substeps], g,
+                                                                        decay),
+                       lambda: jnp.zeros((), c_prev.dtype))
     return FIELD_CBF_SCALE * jnp.sum(v * v) / (M * S) + self_term
 
 

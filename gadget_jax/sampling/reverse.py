@@ -85,7 +85,16 @@ from gadget_jax.model.normalize import normalize, pin_ends, unnormalize
 from gadget_jax.model.schedule import Schedule, cosine_alphas_cumprod, make_schedule, posterior_mean, predict_x0
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot, validate_configs
-from gadget_jax.sampling.cbf import GuideParams, ReachGrid, cbf_loss, clip_step, max_reach, reach_grid, smooth_step
+from gadget_jax.sampling.cbf import (
+    GuideParams,
+    ReachGrid,
+    cbf_loss,
+    clip_step,
+    max_reach,
+    reach_grid,
+    smooth_step,
+    smoothing_matrix,
+)
 from gadget_jax.sampling.cbf_field import cbf_field_loss
 from gadget_jax.scene.arrays import SceneArrays
 from gadget_jax.scene.primitives import Scene
@@ -255,9 +264,11 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
 
     bs = cfg.cbf_batch_size or (1 if jax.default_backend() == "cpu" else cfg.num_samples)
 
+    smoothing = smoothing_matrix(mu_n.shape[-2], guide.smooth_width)  # once for the iterations (the identity at width 0)
+
     def body(_, mu):
         g = jax.lax.map(grad_one, (x_n, mu), batch_size=min(bs, cfg.num_samples))
-        d = smooth_step(clip_step(guide.lambda_cbf * g, guide.max_step), guide.smooth_width, guide.max_step)
+        d = smooth_step(clip_step(guide.lambda_cbf * g, guide.max_step), guide.smooth_width, guide.max_step, smoothing)
         return pin_ends(mu - d, q_start_n, q_goal_n)
 
     return jax.lax.fori_loop(0, cfg.cbf_iters, body, mu_n)
@@ -320,7 +331,7 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     field = cbf_field_for(obstacles, cfg) if field is None or not cfg.cbf_field else field
     grid = reach_grid(obstacles, max_reach(robot, obstacles, guide)) if prune and n_cbf > 0 and field is None else None
 
-    def step(x: jax.Array, i: jax.Array) -> tuple[jax.Array, None]:
+    def step(x: jax.Array, i: jax.Array, cbf: bool) -> tuple[jax.Array, None]:
         if cfg.cond_only:
             eps = apply(x, jnp.broadcast_to(ts[i], (B,)), ctx_b, method=GadgetNet.eps)
         else:
@@ -329,18 +340,21 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
             eps = (1.0 + guide.lambda_cfg) * e[:B] - guide.lambda_cfg * e[B:]
         x0 = jnp.clip(predict_x0(sched, x, i, eps), -1.0, 1.0)
         mu = pin_ends(posterior_mean(sched, x0, x, i), qs_n, qg_n)
-        if n_cbf == n:
+        if cbf:
             mu = _cbf_update(robot, x, mu, obstacles, guide, qs_n, qg_n, cfg, grid, field)
-        elif n_cbf > 0:
-            mu = jax.lax.cond(i < n_cbf, lambda m: _cbf_update(robot, x, m, obstacles, guide, qs_n, qg_n, cfg, grid, field),
-                              lambda m: m, mu)
         z = jax.random.normal(jax.random.fold_in(k_noise, i), (B, T, D))
         x_prev = mu + jnp.sqrt(sched.posterior_variance[i]) * z
         if hold is not None:
             x_prev = known(x_prev, sched.alphas_cumprod_prev[i], jax.random.fold_in(k_hold, i))
         return pin_ends(x_prev, qs_n, qg_n), None
 
-    x0, _ = jax.lax.scan(step, x_T, jnp.arange(n - 1, -1, -1))
+    # Two scans, the steps without the CBF then the last n_cbf with it, rather than one scan with a `lax.cond` a step:
+    # on a GPU each conditional reads its predicate back to the host.
+    x0 = x_T
+    if n_cbf < n:
+        x0, _ = jax.lax.scan(functools.partial(step, cbf=False), x0, jnp.arange(n - 1, n_cbf - 1, -1))
+    if n_cbf > 0:
+        x0, _ = jax.lax.scan(functools.partial(step, cbf=True), x0, jnp.arange(n_cbf - 1, -1, -1))
     out = unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
     return out if hold is None else jnp.where(hold[..., None], held, out)
 

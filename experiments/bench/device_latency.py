@@ -1,0 +1,165 @@
+"""The latency of `plan`'s device call and the rate of the batched one, under one process's compiler settings: the
+A/B of how the CBF's term switches are compiled (`sampling.cbf.BRANCHES`) and of XLA's flags (`XLA_FLAGS`, read
+when the backend starts), on the validation sets.
+
+    python -m experiments.bench.device_latency --branches select --out results/bench/device_latency/select.json
+    XLA_FLAGS=--xla_gpu_enable_command_buffer=... python -m experiments.bench.device_latency --branches cond ...
+
+Single queries: `device_plan` (what `plan` calls) and `denoise` alone on the first `--num-problems` validation
+problems of each family, each the median of `--repeats` calls after a warm one; the medians over the problems, and
+how many samples were valid (the switches change how a value is computed, not the value: the counts agree up to
+float rounding). Batches (`--batch-samples`): `device_plan_batch` (repair off, as `bench.plan`'s batched phase) on
+`--batch-queries` validation queries for each samples-per-query setting: wall seconds of one call after a warm one,
+certified paths, verified plans a second. With `--chunk Q`, the batched call's pieces on one chunk of Q queries
+(`bench.device_stages.measure_chunk`). The JSON is rewritten after every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import time
+
+import numpy as np
+
+from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
+from experiments.cli import enable_compile_cache, run_main
+from gadget_jax.scene.files import atomic_write_text
+
+
+def _median_call(fn, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> list[dict]:
+    """One row a problem, appended to `rows` (then `emit()`): `device_plan` and `denoise` medians, valid samples and
+    the certificate."""
+    import jax
+    import jax.numpy as jnp
+
+    import gadget_jax as gj
+    from gadget_jax.sampling.device_plan import device_plan
+    from gadget_jax.sampling.reverse import denoise
+
+    res = jnp.float32(0.01)
+    for fam, i, p in probs:
+        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+        qs, qg, key = jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i)
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(device_plan(model.params, robot, sc, qs, qg, key, guide, cfg, res))
+        first = time.perf_counter() - t0
+        rows.append({"family": fam, "index": i, "first_call_s": first,
+                     "valid": int(np.asarray(out.samples.valid).sum()), "certified": bool(out.certified),
+                     "repaired": bool(out.repaired),
+                     "device_plan_s": _median_call(lambda a=(sc, qs, qg, key): device_plan(
+                         model.params, robot, a[0], a[1], a[2], a[3], guide, cfg, res), repeats),
+                     "denoise_s": _median_call(lambda a=(sc, qs, qg, key): denoise(
+                         model.params, robot, a[0].voxels, a[1], a[2], a[3], guide, cfg), repeats)})
+        emit()
+    return rows
+
+
+def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit) -> list[dict]:
+    """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
+    problem of `probs` at once."""
+    import jax
+    import jax.numpy as jnp
+
+    import gadget_jax as gj
+    from gadget_jax.sampling.device_plan import device_plan_batch, stack_scenes
+
+    res = jnp.float32(0.01)
+    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+                       for _, _, p in probs])
+    qs = jnp.asarray(np.stack([p.q_start for *_, p in probs]), jnp.float32)
+    qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
+    keys = jax.random.split(jax.random.key(0), len(probs))
+    for s in samples:
+        c = dataclasses.replace(cfg, num_samples=s)
+        call = lambda c=c: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, c, res, repair=False)  # noqa: E731
+        t0 = time.perf_counter()
+        jax.block_until_ready(call())
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(call())
+        wall = time.perf_counter() - t0
+        cert = int(np.asarray(out.certified).sum())
+        rows.append({"samples": s, "queries": len(probs), "first_call_s": first, "wall_s": wall, "certified": cert,
+                     "verified_plans_per_s": cert / wall, "queries_per_s": len(probs) / wall})
+        emit()
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--branches", choices=("cond", "select", "auto"), default="auto",
+                    help="sampling.cbf.BRANCHES for this process (auto: its per-backend default)")
+    ap.add_argument("--settings", default=PRESET)
+    ap.add_argument("--num-problems", type=int, default=2, help="single queries: validation problems a family")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batch-samples", type=int, nargs="*", default=[], help="samples a query of each batched call")
+    ap.add_argument("--batch-queries", type=int, default=64, help="validation queries of the batched call (cycled)")
+    ap.add_argument("--chunk", type=int, default=0,
+                    help="also the batched call's pieces on one chunk of this many queries "
+                         "(`experiments.bench.device_stages.measure_chunk`)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    enable_compile_cache()
+    import jax
+
+    import gadget_jax as gj
+    from gadget_jax.sampling import cbf
+
+    cbf.BRANCHES = None if args.branches == "auto" else args.branches
+    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    robot, model = gj.load_robot("panda"), gj.load_model()
+    cfg, guide, _ = _settings(model, args.settings)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
+               "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches,
+               "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
+               "settings": args.settings, "single": [], "batched": []}
+
+    def emit():
+        rows = summary["single"]
+        if rows:
+            summary["single_median_s"] = {k: float(np.median([r[k] for r in rows])) for k in ("device_plan_s", "denoise_s")}
+            summary["single_valid"] = sum(r["valid"] for r in rows)
+            summary["single_n"] = len(rows)
+        atomic_write_text(out, json.dumps(summary, indent=1))
+
+    probs = _problems(FAMILIES, args.num_problems, "val")
+    single(robot, model, cfg, guide, probs, args.repeats, summary["single"], emit)
+    emit()
+    print(json.dumps({k: summary.get(k) for k in ("single_median_s", "single_valid", "single_n")}), flush=True)
+    if args.batch_samples:
+        per = [_problems([f], 50, "val") for f in FAMILIES]  # the families in turn
+        pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])] for k in range(args.batch_queries)]
+        batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit)
+        for r in summary["batched"]:
+            print(json.dumps(r), flush=True)
+    if args.chunk:
+        from experiments.bench.device_stages import measure_chunk
+
+        summary["chunk"] = measure_chunk([probs[k % len(probs)] for k in range(args.chunk)], robot, model, cfg, guide,
+                                         args.repeats)
+        print(json.dumps(summary["chunk"]), flush=True)
+    emit()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

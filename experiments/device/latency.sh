@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# One device call: the latency of `plan`'s device call and the rate of the batched one under the CBF's two branch
+# modes (`sampling.cbf.BRANCHES`: cond, select) and with XLA's command buffers extended to conditionals and loops
+# (CB), each variant in its own process (XLA_FLAGS are read when the backend starts): experiments.bench.device_latency
+# on the validation sets. JSON in results/bench/device_latency/<variant>_<device>.json; $OUT/snap.tgz is rewritten
+# every 30 s and at the end. Validation problems only: the choice of the modes is made here.
+#
+#   SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
+#   VARIANTS="select cond" SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
+set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
+# shellcheck source=experiments/device/env.sh
+source "$(dirname "$0")/env.sh"
+L=${LOGDIR_RUN:-results/device/latency_$(date +%F)}
+device_begin "$L" || exit 3
+dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
+R=results/bench/device_latency; mkdir -p "$R"
+snap() { tar czf "$OUT/.s.tmp" "$R" "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
+( while sleep 30; do snap; done ) & sp=$!
+trap 'kill $sp 2>/dev/null' EXIT
+left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
+cap() { local l; l=$(left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }
+CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
+for v in ${VARIANTS:-select cond cond_cb select_cb}; do
+    [ "$(left)" -gt 40 ] || break
+    case $v in *_cb) flags="$CB" ;; *) flags="" ;; esac
+    extra=""; lim=${LIMIT:-95}
+    [ "$v" = select ] && { extra="--batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-240}; }
+    # shellcheck disable=SC2086  # extra is a list
+    XLA_FLAGS="$flags" timeout "$(cap "$lim")" python3 -m experiments.bench.device_latency \
+        --branches "${v%_cb}" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+    echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+    snap
+done
+kill $sp 2>/dev/null; snap
+ls -la "$OUT"
