@@ -13,6 +13,8 @@ import pytest
 from gadget_jax.check.certify import CERT_EPS, certify_path
 from gadget_jax.check.device import check_paths
 from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.planning.query import state_checker
+from gadget_jax.planning.result import path_clearance
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import (
     device_plan,
@@ -162,7 +164,7 @@ def test_plan_on_the_device_returns_only_certified_paths(arm2, tiny_model):
     cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
     scene = ball_scene(0.0, 0.55, 0.06)
     prepared = gj.prepare_scene(arm2, scene, model=tiny_model)
-    successes = 0
+    successes = device_paths = 0
     for seed in range(3):
         res = gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, key=jax.random.key(seed),
                       resolution=RES, device=True, prepared=prepared, time_budget=5.0)
@@ -171,7 +173,11 @@ def test_plan_on_the_device_returns_only_certified_paths(arm2, tiny_model):
             assert res.certified_clearance > CERT_EPS
             assert check_paths(arm2, scene, res.path, resolution=RES / 20).valid
             assert certify_path(arm2, scene, res.path, resolution=RES).certified
-    assert successes >= 1  # else the assertions above checked nothing
+            if res.source in ("diffusion", "inpainted"):  # the device's clearance, at the host checker's states
+                device_paths += 1
+                hc = state_checker(arm2, scene, (), RES)[1]
+                assert res.clearance == pytest.approx(path_clearance(hc, res.path), abs=1e-5)
+    assert successes >= 1 and device_paths >= 1  # else the assertions above checked nothing
     with pytest.raises(gj.ConfigurationError, match="prepared must be a DeviceScene"):
         gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, device=True, prepared=scene)
     with pytest.raises(gj.ConfigurationError, match="device must be"):
@@ -207,6 +213,8 @@ import os, numpy as np, jax, jax.numpy as jnp
 from gadget_jax.model.config import ModelConfig
 from gadget_jax.model.network import init_params
 from gadget_jax.perception.voxels import scene_voxels
+from gadget_jax.planning.query import state_checker
+from gadget_jax.planning.result import path_clearance
 from gadget_jax.robot.arm import load_robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import device_plan_batch, device_scene, shard_queries, stack_scenes

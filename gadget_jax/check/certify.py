@@ -290,12 +290,15 @@ class DeviceCertificate:
         certified: () bool, as `Certificate.certified`, within the fixed refinement budget.
         clearance, scene_clearance: () m, as in `Certificate`.
         num_failing: () int32, base-level intervals that needed refinement (> `MAX_REFINED`: not certified).
+        state_clearance: () m, the smallest obstacle distance at the path's checked states (`ordered_states`, the
+            host checker's `path_states`), float32: the value `planning.result.path_clearance` computes on the host.
     """
 
     certified: jax.Array
     clearance: jax.Array
     scene_clearance: jax.Array
     num_failing: jax.Array
+    state_clearance: jax.Array
 
 
 def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = MAX_SUBSTEPS
@@ -355,5 +358,6 @@ def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: Allow
     lim = robot.q_limits
     inside = jnp.all((path >= lim[:, 0] - 1e-6) & (path <= lim[:, 1] + 1e-6))
     certified = inside & ~over & (num_failing <= MAX_REFINED) & (clearance > CERT_EPS) & (used > 1)
+    state_clearance = jnp.min(jnp.where((jnp.arange(K) < used)[:, None], o, inf))
     return DeviceCertificate(certified=certified, clearance=clearance, scene_clearance=scene_clearance,
-                             num_failing=num_failing)
+                             num_failing=num_failing, state_clearance=state_clearance)

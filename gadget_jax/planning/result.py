@@ -88,14 +88,15 @@ def path_clearance(checker: HostChecker, path: np.ndarray) -> float:
 def outcome(t0: float, timings: dict[str, float], hc: HostChecker, q_start: np.ndarray, certify,
             status: PlanStatus, message: str, goal: np.ndarray | None = None, samples: SampleResult | None = None,
             path: np.ndarray | None = None, source: str | None = None,
-            certificate: float | None = None) -> GadgetPlan:
+            certificate: float | None = None, clearance: float | None = None) -> GadgetPlan:
     """The `GadgetPlan` of a query that ends here; `t0` is the call's start (`time.perf_counter()`).
 
     A success without `path` is the pure planner's answer: the shortest valid sample as sampled, with the
     sampler's length and clearance; a success with `path` gets its length and its clearance under `hc` (the
     query's checker: the Scene's primitives or the voxel cubes). `certificate` is the certified clearance
     of a path the device certified; else `certify` (path -> `Certificate`) computes it: a success whose path
-    it does not certify is a bug upstream, and raises.
+    it does not certify is a bug upstream, and raises. `clearance`: the path's clearance as the device computed it
+    at the same states (`DeviceCertificate.state_clearance`), else `path_clearance` here.
     """
     ok = status is PlanStatus.SUCCESS
     cert = float("nan")
@@ -104,7 +105,7 @@ def outcome(t0: float, timings: dict[str, float], hc: HostChecker, q_start: np.n
         length, clear = float(samples.path_length[samples.best]), float(samples.min_clearance[samples.best])
     elif ok:
         length = path_length(path)
-        clear = path_clearance(hc, path)
+        clear = path_clearance(hc, path) if clearance is None else clearance
     else:
         length = clear = float("nan")
     if ok and certificate is not None:

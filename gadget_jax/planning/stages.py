@@ -161,7 +161,8 @@ def device_success(res: SampleResult, dp: DevicePlan, q_goal: np.ndarray, done: 
     msg = valid_message(res) + (" after inpainting the colliding stretches (none valid at first)" if dp.repaired else "")
     msg += ("; shortcut" if dp.shortcut else "") + "; one device call"
     return done(PlanStatus.SUCCESS, msg, q_goal, res, np.asarray(dp.path, np.float64),
-                "inpainted" if bool(dp.repaired) else "diffusion", certificate=float(dp.clearance))
+                "inpainted" if bool(dp.repaired) else "diffusion", certificate=float(dp.clearance),
+                clearance=float(dp.state_clearance))
 
 
 def valid_message(res: SampleResult) -> str:

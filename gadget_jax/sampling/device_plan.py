@@ -160,6 +160,7 @@ class DevicePlan:
         repaired: () bool, the samples are the repair's (`repair` on, and every first sample collided).
         certified: () bool, `path` is certified free in continuous time (`check.certify.certify_device`).
         clearance, scene_clearance: () m, its certified clearance (all pairs, obstacles only).
+        state_clearance: () m, its smallest obstacle distance at its checked states (`GadgetPlan.clearance`).
         shortcut: () bool, `path` is the shortcut one.
         samples: the `SampleChoice` of the samples the choice was made from.
     """
@@ -172,6 +173,7 @@ class DevicePlan:
     scene_clearance: jax.Array
     shortcut: jax.Array
     samples: SampleChoice
+    state_clearance: jax.Array
 
 
 def _check_and_choose(robot: Robot, scene: DeviceScene, paths: jax.Array, resolution: jax.Array) -> SampleChoice:
@@ -235,7 +237,8 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
     else:
         res = first
     none = DeviceCertificate(certified=jnp.bool_(False), clearance=jnp.float32(-jnp.inf),
-                             scene_clearance=jnp.float32(-jnp.inf), num_failing=jnp.int32(0))
+                             scene_clearance=jnp.float32(-jnp.inf), num_failing=jnp.int32(0),
+                             state_clearance=jnp.float32(-jnp.inf))
     if shortcut:
         chosen = lambda: _finish(robot, scene, res, k_c, resolution)  # noqa: E731
     else:
@@ -245,7 +248,8 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
     path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
     repaired = (first.best < 0) if repair else jnp.bool_(False)
     return DevicePlan(path=path, sample=res.best, repaired=repaired, certified=cert.certified,
-                      clearance=cert.clearance, scene_clearance=cert.scene_clearance, shortcut=short, samples=res)
+                      clearance=cert.clearance, scene_clearance=cert.scene_clearance, shortcut=short, samples=res,
+                      state_clearance=cert.state_clearance)
 
 
 device_plan = jax.jit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))
