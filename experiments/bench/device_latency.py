@@ -8,7 +8,7 @@ when the backend starts), on the validation sets.
 Single queries: `device_plan` (what `plan` calls) and `denoise` alone on the first `--num-problems` validation
 problems of each family, each the median of `--repeats` calls after a warm one; the medians over the problems, and
 how many samples were valid (the switches change how a value is computed, not the value: the counts agree up to
-float rounding). Batches (`--batch-samples`): `device_plan_batch` (repair off, as `bench.plan`'s batched phase) on
+float rounding). With `--pieces`, the call's parts each jitted alone. Batches (`--batch-samples`): `device_plan_batch` (repair off, as `bench.plan`'s batched phase) on
 `--batch-queries` validation queries for each samples-per-query setting: wall seconds of one call after a warm one,
 certified paths, verified plans a second. With `--chunk Q`, the batched call's pieces on one chunk of Q queries
 (`bench.device_stages.measure_chunk`). The JSON is rewritten after every row.
@@ -70,6 +70,45 @@ def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> l
     return rows
 
 
+def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> None:
+    """One row a problem, appended to `rows`: the device call's parts, each jitted alone: the encoder and context
+    (``encode_s``), the CBF's field (``field_s``), the reverse process without the CBF (``denoise_nocbf_s``), the packed
+    check of the samples (``check_s``), the shortcut (``shortcut_s``) and the certificate (``certify_s``) of sample 0."""
+    import jax
+    import jax.numpy as jnp
+
+    import gadget_jax as gj
+    from gadget_jax.check.certify import certify_device
+    from gadget_jax.check.samples import check_samples_packed
+    from gadget_jax.model.network import GadgetNet
+    from gadget_jax.sampling.reverse import cbf_field_for, denoise
+    from gadget_jax.sampling.smooth import no_contacts, shortcut_device
+
+    res = jnp.float32(0.01)
+    net = GadgetNet(cfg.model)
+    encode = jax.jit(lambda v: net.apply({"params": model.params}, v.points, v.mask, method=GadgetNet.encode))
+    field = jax.jit(lambda v: cbf_field_for(v, cfg))
+    nocbf = dataclasses.replace(cfg, cbf_last_steps=0)
+    check = jax.jit(lambda o, a, x: check_samples_packed(robot, o, a, x, res, voxel_check=False))
+    short = jax.jit(lambda o, a, x, k: shortcut_device(robot, o, no_contacts(a), x, k, res))
+    cert = jax.jit(lambda o, a, lv, x: certify_device(robot, o, a, lv, x, res))
+    for fam, i, p in probs:
+        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+        qs, qg, key = jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i)
+        x = denoise(model.params, robot, sc.voxels, qs, qg, key, guide, cfg).at[:, 0].set(qs).at[:, -1].set(qg)
+        a = (sc, x, key)
+        rows.append({"family": fam, "index": i,
+                     "encode_s": _median_call(lambda a=a: encode(a[0].voxels), repeats),
+                     "field_s": _median_call(lambda a=a: field(a[0].voxels), repeats),
+                     "denoise_nocbf_s": _median_call(lambda a=a, q=(qs, qg): denoise(
+                         model.params, robot, a[0].voxels, q[0], q[1], a[2], guide, nocbf), repeats),
+                     "check_s": _median_call(lambda a=a: check(a[0].obstacles, a[0].allow, a[1]), repeats),
+                     "shortcut_s": _median_call(lambda a=a: short(a[0].obstacles, a[0].allow, a[1][0], a[2]), repeats),
+                     "certify_s": _median_call(lambda a=a: cert(a[0].obstacles, a[0].allow, a[0].levers, a[1][0]),
+                                               repeats)})
+        emit()
+
+
 def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit) -> list[dict]:
     """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
     problem of `probs` at once."""
@@ -107,9 +146,11 @@ def main(argv=None) -> int:
                     help="sampling.cbf.BRANCHES for this process (auto: its per-backend default)")
     ap.add_argument("--settings", default=PRESET)
     ap.add_argument("--num-problems", type=int, default=2, help="single queries: validation problems a family")
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch-samples", type=int, nargs="*", default=[], help="samples a query of each batched call")
     ap.add_argument("--batch-queries", type=int, default=64, help="validation queries of the batched call (cycled)")
+    ap.add_argument("--pieces", action="store_true", help="also the device call's parts, each jitted alone")
     ap.add_argument("--chunk", type=int, default=0,
                     help="also the batched call's pieces on one chunk of this many queries "
                          "(`experiments.bench.device_stages.measure_chunk`)")
@@ -131,7 +172,7 @@ def main(argv=None) -> int:
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
-               "settings": args.settings, "single": [], "batched": []}
+               "settings": args.settings, "single": [], "pieces": [], "batched": []}
 
     def emit():
         rows = summary["single"]
@@ -139,14 +180,20 @@ def main(argv=None) -> int:
             summary["single_median_s"] = {k: float(np.median([r[k] for r in rows])) for k in ("device_plan_s", "denoise_s")}
             summary["single_valid"] = sum(r["valid"] for r in rows)
             summary["single_n"] = len(rows)
+        if summary["pieces"]:
+            keys = [k for k in summary["pieces"][0] if k.endswith("_s")]
+            summary["pieces_median_s"] = {k: float(np.median([r[k] for r in summary["pieces"]])) for k in keys}
         atomic_write_text(out, json.dumps(summary, indent=1))
 
-    probs = _problems(FAMILIES, args.num_problems, "val")
+    probs = _problems(args.families, args.num_problems, "val")
     single(robot, model, cfg, guide, probs, args.repeats, summary["single"], emit)
     emit()
     print(json.dumps({k: summary.get(k) for k in ("single_median_s", "single_valid", "single_n")}), flush=True)
+    if args.pieces:
+        pieces(robot, model, cfg, guide, probs, args.repeats, summary["pieces"], emit)
+        print(json.dumps(summary["pieces_median_s"]), flush=True)
     if args.batch_samples:
-        per = [_problems([f], 50, "val") for f in FAMILIES]  # the families in turn
+        per = [_problems([f], 50, "val") for f in args.families]  # the families in turn
         pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])] for k in range(args.batch_queries)]
         batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit)
         for r in summary["batched"]:
