@@ -93,14 +93,16 @@ def test_plan_succeeds_where_every_path_is_valid(arm2, tiny_model, cfg):
     assert rec.timings["repair_s"] == rec.timings["fallback_s"] == 0.0
 
 
-def test_start_or_goal_in_collision_is_a_status(arm2, one_sphere, tiny_model, cfg, colliding_q):
-    res = plan(arm2, one_sphere, colliding_q, Q_GOAL, model=tiny_model, cfg=cfg)
+@pytest.mark.parametrize("device", [False, True])
+def test_start_or_goal_in_collision_is_a_status(arm2, one_sphere, tiny_model, cfg, colliding_q, device):
+    """Also with the device call, which `plan` launches before it checks the ends: their status, no path."""
+    res = plan(arm2, one_sphere, colliding_q, Q_GOAL, model=tiny_model, cfg=cfg, device=device)
     assert res.status is PlanStatus.START_IN_COLLISION and not res.success
     assert res.path is None and res.samples is None and np.isnan(res.path_length)
     with pytest.raises(PlanningError, match="start_in_collision"):
         res.raise_for_status()
-    res = plan(arm2, one_sphere, Q_START, colliding_q, model=tiny_model, cfg=cfg)
-    assert res.status is PlanStatus.GOAL_IN_COLLISION
+    res = plan(arm2, one_sphere, Q_START, colliding_q, model=tiny_model, cfg=cfg, device=device)
+    assert res.status is PlanStatus.GOAL_IN_COLLISION and res.path is None
 
 
 def test_goal_pose_by_ik(arm2, tiny_model, cfg):

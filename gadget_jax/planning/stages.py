@@ -1,7 +1,8 @@
 """The stages of `plan`, each a function of the validated `Query`:
 
 ``ends`` (start and goal validity, IK for a goal pose) -> ``encoder_input`` (voxels) -> ``sample`` (diffusion,
-with the check of every sample) or ``sample_on_device`` (the whole diffusion stage in one device call) ->
+with the check of every sample) or ``launch_on_device`` / ``receive_from_device`` (the whole diffusion stage in one device
+call; with a joint goal `plan` launches it before ``ends`` and checks the ends while the device runs) ->
 ``conclude``: ``finish_diffusion`` (the valid samples, shortest first: shortcut and the continuous-time
 certificate) -> ``recover`` (repair the best samples, then RRTConnect, within the time budget). Each stage adds
 its wall time to the query's ``timings``. The host stages check with one `HostChecker` of the query's obstacles:
@@ -134,16 +135,22 @@ def prepare_device_scene(query: Query, voxels: VoxelSet, prepared: DeviceScene |
     return device_scene(query.robot, query.obstacles, voxels, query.allowed_contacts)
 
 
-def sample_on_device(query: Query, params, scene: DeviceScene, q_goal: np.ndarray, key: jax.Array,
-                     timings: dict[str, float], repair: bool, shortcut: bool) -> tuple[SampleResult, DevicePlan]:
-    """The diffusion stage in one device call (`sampling.device_plan.device_plan`: sample, check, inpainting
-    repair, shortcut, certificate) and one transfer back; `sample_s` is the call's wall time."""
+def launch_on_device(query: Query, params, scene: DeviceScene, q_goal: np.ndarray, key: jax.Array, repair: bool,
+                     shortcut: bool) -> tuple[DevicePlan, float]:
+    """Start the diffusion stage as one device call (`sampling.device_plan.device_plan`: sample, check, inpainting
+    repair, shortcut, certificate) without waiting for it (JAX dispatches asynchronously): the host can check the
+    ends meanwhile. Returns (the call's pending result, its start time); `receive_from_device` waits."""
     t = time.perf_counter()
     out = device_plan(params, query.robot, scene, jnp.asarray(query.q_start, jnp.float32),
                       jnp.asarray(q_goal, jnp.float32), key, query.guide, query.cfg, jnp.float32(query.resolution),
                       repair=repair, shortcut=shortcut)
-    out = jax.device_get(out)
-    timings["sample_s"] = time.perf_counter() - t
+    return out, t
+
+
+def receive_from_device(pending: tuple[DevicePlan, float], timings: dict[str, float]) -> tuple[SampleResult, DevicePlan]:
+    """The launched call's result in one transfer back; `sample_s` is the time from its launch to here."""
+    out = jax.device_get(pending[0])
+    timings["sample_s"] = time.perf_counter() - pending[1]
     return device_samples(out, timings["sample_s"]), out
 
 
