@@ -16,13 +16,8 @@ from gadget_jax.perception.voxels import scene_voxels
 from gadget_jax.planning.query import state_checker
 from gadget_jax.planning.result import path_clearance
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.device_plan import (
-    device_plan,
-    device_plan_batch,
-    device_scene,
-    repair_mask,
-    stack_scenes,
-)
+from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
+from gadget_jax.sampling.device_plan import device_plan, device_scene, repair_mask
 from gadget_jax.sampling.reverse import SamplerConfig, denoise, sample_paths
 from gadget_jax.sampling.smooth import no_contacts, shortcut_device
 from gadget_jax.scene.files import parse_scene
@@ -184,6 +179,30 @@ def test_plan_on_the_device_returns_only_certified_paths(arm2, tiny_model):
         gj.plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, device="yes")
 
 
+@pytest.mark.slow  # slow: compiles the batched call's three parts and the single call (~90 s on the 2-core CPU)
+def test_a_batch_with_the_repair_equals_its_queries_alone(arm2, tiny_model, cfg):
+    """The batch's repair runs only for the queries with no valid sample, `chunk` of them a call (3 here: one
+    padded call of 2): each query gets what `device_plan` gives it, repaired or not, certified or not."""
+    cases = [((0.35, 0.25, 0.08), 0), ((0.0, 0.4, 0.12), 1), ((0.3, -0.3, 0.1), 0), ((-0.4, 0.0, 0.1), 0)]
+    n = tiny_model.cfg.encoder.num_points
+    ds = [device_scene(arm2, ball_scene(*c), scene_voxels(ball_scene(*c), n_max=n)) for c, _ in cases]
+    keys = jnp.stack([jax.random.key(k) for _, k in cases])
+    g = GuideParams.create()
+    batch = jax.tree.map(np.asarray, device_plan_batch(
+        tiny_model.params, arm2, stack_scenes(ds), jnp.stack([Q_START] * 4), jnp.stack([Q_GOAL] * 4), keys, g, cfg,
+        jnp.float32(RES), chunk=2))
+    for i in range(4):
+        one = jax.tree.map(np.asarray, device_plan(tiny_model.params, arm2, ds[i], jnp.asarray(Q_START),
+                                                   jnp.asarray(Q_GOAL), keys[i], g, cfg, jnp.float32(RES)))
+        for f in ("sample", "repaired", "certified", "shortcut"):
+            assert getattr(batch, f)[i] == getattr(one, f), (i, f)
+        np.testing.assert_array_equal(batch.samples.valid[i], one.samples.valid)
+        np.testing.assert_allclose(batch.path[i], one.path, atol=2e-3)
+        if one.certified:
+            assert batch.clearance[i] == pytest.approx(float(one.clearance), abs=1e-5)
+    assert batch.repaired.sum() == 3 and batch.certified[batch.repaired].any()  # repairs that succeed and one that fails
+
+
 @pytest.mark.slow  # slow: compiles the batched call with the repair (~40 s on the 2-core CPU)
 def test_plan_batch_equals_plan_per_query(arm2, tiny_model):
     """plan_batch gives each query plan's status on the same samples; a query whose start collides gets its
@@ -217,7 +236,8 @@ from gadget_jax.planning.query import state_checker
 from gadget_jax.planning.result import path_clearance
 from gadget_jax.robot.arm import load_robot
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.device_plan import device_plan_batch, device_scene, shard_queries, stack_scenes
+from gadget_jax.sampling.device_batch import device_plan_batch, shard_queries, stack_scenes
+from gadget_jax.sampling.device_plan import device_scene
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene.files import parse_scene
 assert len(jax.devices()) == 2, jax.devices()

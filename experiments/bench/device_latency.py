@@ -8,7 +8,7 @@ when the backend starts), on the validation sets.
 Single queries: `device_plan` (what `plan` calls) and `denoise` alone on the first `--num-problems` validation
 problems of each family, each the median of `--repeats` calls after a warm one; the medians over the problems, and
 how many samples were valid (the switches change how a value is computed, not the value: the counts agree up to
-float rounding). With `--pieces`, the call's parts each jitted alone. Batches (`--batch-samples`): `device_plan_batch` (repair off, as `bench.plan`'s batched phase) on
+float rounding). With `--pieces`, the call's parts each jitted alone. Batches (`--batch-samples`): `device_plan_batch` (repair off, then on) on
 `--batch-queries` validation queries for each samples-per-query setting: wall seconds of one call after a warm one,
 certified paths, verified plans a second. With `--chunk Q`, the batched call's pieces on one chunk of Q queries
 (`bench.device_stages.measure_chunk`). The JSON is rewritten after every row.
@@ -116,7 +116,7 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
     import jax.numpy as jnp
 
     import gadget_jax as gj
-    from gadget_jax.sampling.device_plan import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
 
     res = jnp.float32(0.01)
     sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
@@ -125,18 +125,21 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
     qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
     keys = jax.random.split(jax.random.key(0), len(probs))
     for s in samples:
-        c = dataclasses.replace(cfg, num_samples=s)
-        call = lambda c=c: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, c, res, repair=False)  # noqa: E731
-        t0 = time.perf_counter()
-        jax.block_until_ready(call())
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(call())
-        wall = time.perf_counter() - t0
-        cert = int(np.asarray(out.certified).sum())
-        rows.append({"samples": s, "queries": len(probs), "first_call_s": first, "wall_s": wall, "certified": cert,
-                     "verified_plans_per_s": cert / wall, "queries_per_s": len(probs) / wall})
-        emit()
+        for repair in (False, True):
+            c = dataclasses.replace(cfg, num_samples=s)
+            call = lambda c=c, r=repair: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, c, res,  # noqa: E731
+                                                           repair=r)
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            out = jax.device_get(call())
+            wall = time.perf_counter() - t0
+            cert = int(np.asarray(out.certified).sum())
+            rows.append({"samples": s, "repair": repair, "queries": len(probs), "first_call_s": first, "wall_s": wall,
+                         "certified": cert, "repaired": int(np.asarray(out.repaired).sum()),
+                         "verified_plans_per_s": cert / wall, "queries_per_s": len(probs) / wall})
+            emit()
     return rows
 
 

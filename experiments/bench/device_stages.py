@@ -131,7 +131,7 @@ def measure_chunk(probs, robot, model, cfg, guide, repeats: int) -> dict[str, fl
     import gadget_jax as gj
     from gadget_jax.check.certify import certify_device
     from gadget_jax.check.samples import check_samples_packed
-    from gadget_jax.sampling.device_plan import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
     from gadget_jax.sampling.reverse import batch_cbf_config, denoise
     from gadget_jax.sampling.smooth import no_contacts, shortcut_device
 

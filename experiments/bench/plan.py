@@ -11,7 +11,7 @@ the certified clearance; the returned paths go to ``<out>.paths.jsonl``. Then RR
 simplification, `--rrt-time` s, one core per problem, the problems spread over the cores) with, beside it,
 `experiments.audit`'s re-check of every returned path at `AUDIT_RESOLUTION` (MuJoCo C, 10x the planning
 resolution), and the batched
-device call (`device_plan_batch` without the repair, which under vmap would run in every query; no host stages)
+device call (`device_plan_batch` with its device repair, which runs only for the queries that need it; no host stages)
 at each of `--batch-sizes`: verified plans a second, i.e. certified paths over the call's wall time.
 
 Records go to ``<out>.jsonl`` as they are made (a killed run resumes where it stopped); the summary JSON to
@@ -208,7 +208,7 @@ def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
     import jax.numpy as jnp
 
     import gadget_jax as gj
-    from gadget_jax.sampling.device_plan import device_plan_batch, shard_queries, stack_scenes
+    from gadget_jax.sampling.device_batch import device_plan_batch, shard_queries, stack_scenes
     from gadget_jax.scene.arrays import STANDARD_CAPACITY, default_capacity
 
     fit = [(f, i, p) for f, i, p in problems
@@ -228,17 +228,17 @@ def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
         batch, (params, rob, g, res) = shard_queries(batch, None, (model.params, robot, guide, jnp.float32(0.01)))
         try:
             t = time.perf_counter()
-            jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res, repair=False))
+            jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res))
             compile_s = time.perf_counter() - t
             t = time.perf_counter()
-            dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res, repair=False))
+            dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res))
             wall = time.perf_counter() - t
         except jax.errors.JaxRuntimeError as e:  # e.g. out of device memory: recorded, the other sizes still run
             out[str(q)] = {"queries": q, "error": str(e).splitlines()[0][:300]}
             print(f"batch Q={q}: {out[str(q)]['error']}", flush=True)
             continue
         cert = int(np.asarray(dp.certified)[:q].sum())
-        out[str(q)] = {"queries": q, "repair": False, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
+        out[str(q)] = {"queries": q, "repair": True, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
                        "verified_plans_per_s": cert / wall, "queries_per_s": q / wall}
         print(f"batch Q={q} (B = {cfg.num_samples}): {cert}/{q} certified in {wall:.3f} s: {cert / wall:.1f} verified plans/s", flush=True)
     return out

@@ -1,5 +1,5 @@
 """`plan_batch`: Q queries of different scenes with `plan`'s stages, the diffusion stage of all of them in one
-device call (`sampling.device_plan.device_plan_batch`, the queries sharded over the devices present), then the
+device call (`sampling.device_batch.device_plan_batch`, the queries sharded over the devices present), then the
 host stages for the queries that call left without a certified path.
 """
 
@@ -22,7 +22,7 @@ from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.device_plan import device_plan_batch, shard_queries, stack_scenes
+from gadget_jax.sampling.device_batch import device_plan_batch, shard_queries, stack_scenes
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene.primitives import Scene
 
@@ -40,7 +40,7 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
     Every query's start and goal are checked on the host first (a failing one gets its status and takes no
     part in the device call); joint goals only (no goal poses). The scenes must share one layout: Scenes
     within `scene.arrays.STANDARD_CAPACITY`, or voxel sets of one size. Each query's ``sample_s`` is the batch call's wall time.
-    The device call runs the repair under vmap (both branches of its conditional: about twice a query's cost).
+    The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
 
     Raises:
         ConfigurationError, SceneError: ragged or malformed input (as `plan`).

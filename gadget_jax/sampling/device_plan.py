@@ -1,6 +1,6 @@
 """`plan`'s diffusion stage in one jitted call (for accelerators): sample, check every sample, choose, repair,
-shortcut and certify, with no host round trip in between, for one query (`device_plan`) or for Q queries at
-once (`device_plan_batch`, the queries sharded over the devices present with `shard_queries`).
+shortcut and certify, with no host round trip in between, for one query (`device_plan`; Q queries at once:
+`sampling.device_batch`).
 
 A scene is prepared once (`device_scene`: its voxels for the encoder and the CBF, its padded arrays or voxel
 cubes for the checks, its allow mask and the robot's rate bounds, moved to the device in one transfer), so
@@ -11,27 +11,22 @@ compilation serves them all. The first stage equals `sample_paths(..., check="al
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Sequence
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gadget_jax.check.certify import DeviceCertificate, Levers, certify_device, robot_levers
 from gadget_jax.check.device import AllowMask, CheckResult, allow_mask
 from gadget_jax.check.field import VoxelField, voxel_field
 from gadget_jax.check.samples import check_samples_packed
 from gadget_jax.check.voxels import voxel_allow
-from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, cbf_field_for, denoise
+from gadget_jax.sampling.reverse import SamplerConfig, cbf_field_for, denoise
 from gadget_jax.sampling.smooth import no_contacts, shortcut_device
-from gadget_jax.scene.arrays import STANDARD_CAPACITY, SceneArrays, scene_arrays
+from gadget_jax.scene.arrays import SceneArrays, scene_arrays
 from gadget_jax.scene.primitives import Scene
 
 
@@ -76,28 +71,6 @@ def _choose(paths: jax.Array, chk: CheckResult) -> SampleChoice:
                         collision_intensity=jnp.mean(chk.waypoint_collision.astype(jnp.float32), axis=1),
                         segment_collision=chk.segment_collision, min_distance=chk.min_distance,
                         within_limits=chk.within_limits)
-
-
-def shard_queries(tree, devices: Sequence[jax.Device] | None = None, replicated=None):
-    """Place a pytree whose leaves have a leading query axis Q across `devices` (default: all), Q split evenly,
-    and `replicated` (e.g. params, robot, guide) on every one of them.
-
-    Returns:
-        The placed `tree`, or (tree, replicated) when `replicated` is given.
-
-    Raises:
-        ConfigurationError: Q is not a multiple of the number of devices (pad the batch first).
-    """
-    devs = list(jax.devices() if devices is None else devices)
-    mesh = Mesh(np.asarray(devs), ("q",))
-    q = {int(x.shape[0]) for x in jax.tree.leaves(tree)}
-    if len(q) != 1 or next(iter(q)) % len(devs):
-        raise ConfigurationError(f"shard_queries: every leaf needs one leading query axis that divides over "
-                                 f"{len(devs)} devices, got sizes {sorted(q)}")
-    placed = jax.device_put(tree, NamedSharding(mesh, PartitionSpec("q")))
-    if replicated is None:
-        return placed
-    return placed, jax.device_put(replicated, NamedSharding(mesh, PartitionSpec()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,39 +226,3 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
 
 
 device_plan = jax.jit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))
-
-
-DEVICE_BATCH_CHUNK = 16  # queries vmapped together in `device_plan_batch` (lax.map over chunks bounds the memory)
-
-
-@functools.partial(jax.jit, static_argnames=("cfg", "repair", "shortcut", "chunk"))
-def device_plan_batch(params, robot: Robot, scenes: DeviceScene, q_start: jax.Array, q_goal: jax.Array, keys: jax.Array,
-                      guide: GuideParams, cfg: SamplerConfig, resolution: jax.Array, repair: bool = True,
-                      shortcut: bool = True, chunk: int = DEVICE_BATCH_CHUNK) -> DevicePlan:
-    """`plan_scene_on_device` for Q queries (every argument but params, robot, guide, cfg, resolution with a
-    leading query axis; one `STANDARD_CAPACITY` layout), `chunk` queries vmapped at a time. Under vmap both
-    branches of the repair's and the choice's conditionals run (select), so a batch costs about a repair per
-    query. Inputs placed with `shard_queries` keep their sharding (the queries spread over the devices)."""
-    cfg = batch_cbf_config(cfg, chunk)
-    one = lambda a: plan_scene_on_device(params, robot, a[0], a[1], a[2], a[3], guide, cfg, resolution,  # noqa: E731
-                                         repair=repair, shortcut=shortcut)
-    return jax.lax.map(one, (scenes, q_start, q_goal, keys), batch_size=min(chunk, q_start.shape[0]))
-
-
-def stack_scenes(scenes: Sequence[DeviceScene]) -> DeviceScene:
-    """One `DeviceScene` with a leading query axis from Q of one layout (`device_scene` of Scenes within
-    `STANDARD_CAPACITY`, or voxel sets of one size). The voxel sets' distance fields are dropped unless all have
-    one shape (the dense pass then checks the batch: the same verdicts).
-
-    Raises:
-        ConfigurationError: the scenes' layouts differ (a scene over `STANDARD_CAPACITY`, or Scenes mixed with voxels).
-    """
-    if len({None if s.field is None else s.field.values.shape for s in scenes}) > 1:
-        scenes = [s.replace(field=None) for s in scenes]
-    shapes = {tuple((type(x).__name__, getattr(x, "shape", None)) for x in jax.tree.leaves(s)) for s in scenes}
-    kinds = {type(s.obstacles).__name__ for s in scenes}
-    if len(shapes) != 1 or len(kinds) != 1:
-        raise ConfigurationError(f"stack_scenes: the {len(scenes)} scenes have {len(shapes)} array layouts and "
-                                 f"{len(kinds)} obstacle kinds; a batch needs one (Scenes within STANDARD_CAPACITY = "
-                                 f"{STANDARD_CAPACITY} slots, or voxel sets of one size)")
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *scenes)
