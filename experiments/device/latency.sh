@@ -23,8 +23,8 @@ CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CON
 for v in ${VARIANTS:-select cond cond_cb select_cb}; do
     [ "$(left)" -gt 40 ] || break
     case $v in *_cb) flags="$CB" ;; *) flags="" ;; esac
-    extra=""; lim=${LIMIT:-95}
-    [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-240}; }
+    extra=""; lim=${LIMIT:-85}
+    [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
     # shellcheck disable=SC2086  # extra is a list
     XLA_FLAGS="$flags" timeout "$(cap "$lim")" python3 -m experiments.bench.device_latency \
         --branches "${v%_cb}" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
