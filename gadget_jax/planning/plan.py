@@ -146,28 +146,40 @@ def plan(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud | DepthIma
                           guide=guide, key=key, allowed_contacts=allowed_contacts, resolution=resolution,
                           ik_restarts=ik_restarts, voxels=voxels, check=check, recover=recover,
                           time_budget=time_budget, recovery=recovery, t0=t0)
-    on_host = recover  # the stages after sampling (repair, shortcut) run on the host too
-    pending, early = None, {}
-    if use_device and query.pose is None:
-        # the joint goal is known, and `ends` leaves the key as it is: the device call starts now and runs while the
-        # host checks the ends (a colliding end still returns its status; the call's result is then dropped)
+    return _on_device(query, model, prepared, t0) if use_device else _on_host(query, model, prepared, t0)
+
+
+def _on_host(query, model: GadgetModel, prepared: DeviceScene | None, t0: float) -> GadgetPlan:
+    """`plan` with its diffusion stage on the host (`stages.sample`, then `stages.conclude`)."""
+    timings, hc, certify, done, key, qg, failure = stages.begin(query, t0)
+    if failure is not None:
+        return done(*failure, qg)
+    voxels = prepared.voxels if prepared is not None else stages.encoder_input(query, model.cfg.encoder.num_points,
+                                                                                timings)
+    res = stages.sample(query, model.params, voxels, qg, key, timings)
+    return stages.conclude(query, hc, res, qg, key, timings, done, certify)
+
+
+def _on_device(query, model: GadgetModel, prepared: DeviceScene | None, t0: float) -> GadgetPlan:
+    """`plan` with its diffusion stage as one device call; the host stages only without a certified path. With a
+    joint goal (which `ends` leaves as it is, with the key) the call starts first and runs while the host checks the
+    ends: a colliding end still returns its status, and the call's result is dropped."""
+    on_host = query.recover  # the stages after sampling (repair, shortcut) run on the host too
+
+    def launch(qg: np.ndarray, key: jax.Array, timings: dict[str, float]):
         voxels = prepared.voxels if prepared is not None else stages.encoder_input(query, model.cfg.encoder.num_points,
-                                                                                    early)
+                                                                                    timings)
         scene = stages.prepare_device_scene(query, voxels, prepared)
-        pending = stages.launch_on_device(query, model.params, scene, query.q_goal, query.key, on_host, on_host)
+        return stages.launch_on_device(query, model.params, scene, qg, key, on_host, on_host)
+
+    early: dict[str, float] = {}
+    pending = launch(query.q_goal, query.key, early) if query.pose is None else None
     timings, hc, certify, done, key, qg, failure = stages.begin(query, t0)
     timings |= early
     if failure is not None:
         return done(*failure, qg)
-    if pending is None:
-        voxels = prepared.voxels if prepared is not None else stages.encoder_input(query, model.cfg.encoder.num_points,
-                                                                                    timings)
-    if not use_device:
-        res = stages.sample(query, model.params, voxels, qg, key, timings)
-        return stages.conclude(query, hc, res, qg, key, timings, done, certify)
     if pending is None:  # a goal pose: its IK solution is the goal
-        scene = stages.prepare_device_scene(query, voxels, prepared)
-        pending = stages.launch_on_device(query, model.params, scene, qg, key, on_host, on_host)
+        pending = launch(qg, key, timings)
     res, dp = stages.receive_from_device(pending, timings)
     if bool(dp.certified):
         return stages.device_success(res, dp, qg, done)

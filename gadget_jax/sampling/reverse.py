@@ -348,15 +348,21 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
             x_prev = known(x_prev, sched.alphas_cumprod_prev[i], jax.random.fold_in(k_hold, i))
         return pin_ends(x_prev, qs_n, qg_n), None
 
-    # Two scans, the steps without the CBF then the last n_cbf with it, rather than one scan with a `lax.cond` a step:
-    # on a GPU each conditional reads its predicate back to the host.
-    x0 = x_T
-    if n_cbf < n:
-        x0, _ = jax.lax.scan(functools.partial(step, cbf=False), x0, jnp.arange(n - 1, n_cbf - 1, -1))
-    if n_cbf > 0:
-        x0, _ = jax.lax.scan(functools.partial(step, cbf=True), x0, jnp.arange(n_cbf - 1, -1, -1))
+    x0 = _reverse_scans(step, x_T, n, n_cbf)
     out = unnormalize(jnp.clip(x0, -1.0, 1.0)[..., :dof], robot.q_limits)
     return out if hold is None else jnp.where(hold[..., None], held, out)
+
+
+def _reverse_scans(step, x_T: jax.Array, n: int, n_cbf: int) -> jax.Array:
+    """The reverse steps n - 1 .. 0 of `step(x, i, cbf)` as two scans, the steps without the CBF then the last n_cbf
+    with it, rather than one scan with a `lax.cond` a step: on a GPU each conditional reads its predicate back to the
+    host."""
+    x = x_T
+    if n_cbf < n:
+        x, _ = jax.lax.scan(functools.partial(step, cbf=False), x, jnp.arange(n - 1, n_cbf - 1, -1))
+    if n_cbf > 0:
+        x, _ = jax.lax.scan(functools.partial(step, cbf=True), x, jnp.arange(n_cbf - 1, -1, -1))
+    return x
 
 
 def cbf_field_for(obstacles: VoxelSet, cfg: SamplerConfig) -> VoxelField | None:
