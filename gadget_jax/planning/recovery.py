@@ -57,6 +57,9 @@ class RecoveryConfig:
             clearance onto the obstacles; the path's kept parts are only held to the plain check.
         shortcut_iters: random shortcut attempts after the greedy pass.
         shortcut_time: s, cap on the whole shortcutting stage of one path.
+        wide_time: s, the most of the fallback's time RRTConnect plans with the wider checker (`plan_margin`)
+            before the plain one takes the rest; None = half the time left. Where a passage is narrower than the
+            margin, the wider planner cannot succeed and its share is lost.
     """
 
     num_repair: int = 3
@@ -68,12 +71,15 @@ class RecoveryConfig:
     shortcut_margin: float = 0.01
     shortcut_iters: int = 60
     shortcut_time: float = 0.25
+    wide_time: float | None = None
 
     def __post_init__(self):
         if self.num_repair < 0 or self.max_stretches < 1 or self.shortcut_iters < 0 or self.pad < 0:
             raise ConfigurationError(f"RecoveryConfig: num_repair >= 0, max_stretches >= 1, shortcut_iters >= 0 and "
                                      f"pad >= 0 required, got {self.num_repair}, {self.max_stretches}, "
                                      f"{self.shortcut_iters}, {self.pad}")
+        if self.wide_time is not None and not self.wide_time > 0:
+            raise ConfigurationError(f"RecoveryConfig: wide_time must be > 0 s or None, got {self.wide_time}")
         if not (self.stretch_time > 0 and self.shortcut_time >= 0 and 0 <= self.shortcut_margin < 0.1
                 and 0 <= self.plan_margin < 0.1):
             raise ConfigurationError(f"RecoveryConfig: stretch_time > 0 s, shortcut_time >= 0 s, 0 <= shortcut_margin "
@@ -251,9 +257,10 @@ def rank_for_repair(checker: HostChecker, paths: np.ndarray, intensity: np.ndarr
 
 
 def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time_left: float,
-             seed: int, wide: HostChecker | None = None, accept=None) -> np.ndarray | None:
+             seed: int, wide: HostChecker | None = None, accept=None, wide_time: float | None = None) -> np.ndarray | None:
     """RRTConnect from start to goal within `time_left` s (OMPL's simplifier within a tenth of each try): with
-    `wide` (see `repair`) for half the time where the ends allow, then with `checker` for the rest. `accept`
+    `wide` (see `repair`) where the ends allow, for half the time or `wide_time` s if less, then with `checker` for
+    the rest. `accept`
     (path -> the finished path or None, e.g. shortcut and certified) judges each path found; a rejected one
     starts another try with the next seed while time is left. Returns the accepted path or None."""
     from gadget_jax.planning.ompl import plan_ompl
@@ -266,7 +273,7 @@ def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time
         if left <= 1e-3:
             return None
         planner = planners[min(k, len(planners) - 1)]
-        budget = left / 2 if k + 1 < len(planners) else left
+        budget = min(left / 2, wide_time or np.inf) if k + 1 < len(planners) else left
         res = plan_ompl(checker.robot, None, q_start, q_goal, "rrtconnect", time_limit=0.9 * budget, simplify=True,
                         simplify_time=max(0.1 * budget, 1e-3), seed=seed + k, checker=planner)
         k += 1

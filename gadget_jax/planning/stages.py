@@ -288,7 +288,8 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
             tries.append(p)
             return finish(p)
 
-        finished = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide, accept=accept)
+        finished = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide, accept=accept,
+                                            wide_time=rcfg.wide_time)
         timings["fallback_s"] = time.perf_counter() - t - timings.get("shortcut_s", 0.0) + t_short
         if finished is None:
             why = ("RRTConnect found no path" if not tries else
