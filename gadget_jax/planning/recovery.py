@@ -58,8 +58,11 @@ class RecoveryConfig:
         shortcut_iters: random shortcut attempts after the greedy pass.
         shortcut_time: s, cap on the whole shortcutting stage of one path.
         wide_time: s, the most of the fallback's time RRTConnect plans with the wider checker (`plan_margin`)
-            before the plain one takes the rest; None = half the time left. Where a passage is narrower than the
-            margin, the wider planner cannot succeed and its share is lost.
+            before the plain one takes the rest; None = half the time left (the rule before 2026-12-24). Where a
+            passage is narrower than the margin, the wider planner cannot succeed and its share is lost. Chosen
+            on the validation sets by the lowest p95 at no lower SR (`experiments.studies.fallback_slice`, 400
+            problems, every fallback forced: SR 100 % for each rule; p95 0.52 s for half the time, 0.40 s for 1 s,
+            0.44 s for 0.25 s; docs/results.md, "The fallback's wide slice").
     """
 
     num_repair: int = 3
@@ -71,7 +74,7 @@ class RecoveryConfig:
     shortcut_margin: float = 0.01
     shortcut_iters: int = 60
     shortcut_time: float = 0.25
-    wide_time: float | None = None
+    wide_time: float | None = 1.0
 
     def __post_init__(self):
         if self.num_repair < 0 or self.max_stretches < 1 or self.shortcut_iters < 0 or self.pad < 0:
