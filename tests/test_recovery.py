@@ -11,6 +11,7 @@ from gadget_jax.check.device import check_paths
 from gadget_jax.check.host import HostChecker
 from gadget_jax.check.reference import reference_check
 from gadget_jax.errors import ConfigurationError
+from gadget_jax.planning import recovery
 from gadget_jax.planning.ompl import resample_path
 from gadget_jax.planning.plan import PlanStatus, path_clearance, plan
 from gadget_jax.planning.recovery import (
@@ -322,3 +323,25 @@ def test_shortcut_checks_the_pieces_of_the_segments_it_cuts():
     for seed in range(200):
         out = shortcut(hc, path, np.random.default_rng(seed), RecoveryConfig(shortcut_time=600.0, shortcut_iters=5))
         assert hc.path_valid(out), (seed, out)
+
+
+def test_the_fallback_on_a_pool_of_workers_returns_a_valid_path(arm2):
+    """`recovery.fallback` with a `portfolio.FallbackPool`: rounds of tries in two spawned processes, the wider
+    checker for one of them, reach a path the query's checker accepts; no time gives None; one worker is refused."""
+    from gadget_jax.planning.portfolio import FallbackPool
+
+    scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.35, 0.25, 0.1],
+                                        "radius": 0.08}]})
+    hc = HostChecker(arm2, scene, (), 0.05)
+    wide = recovery.margin_checker(arm2, scene, (), 0.05, 0.002)
+    qs, qg = np.array([0.3, -0.5]), np.array([-1.2, 1.0])
+    with FallbackPool(2) as pool:
+        pool.start()
+        path = recovery.fallback(hc, qs, qg, 30.0, seed=3, wide=wide, pool=pool)
+        assert path is not None and hc.path_valid(path)
+        np.testing.assert_allclose(path[[0, -1]], np.stack([qs, qg]), atol=1e-9)
+        assert recovery.fallback(hc, qs, qg, 0.0, seed=3, wide=wide, pool=pool) is None
+    with pytest.raises(ConfigurationError, match="workers must be an int >= 2"):
+        FallbackPool(1)
+    with pytest.raises(ConfigurationError, match="fallback_workers"):
+        recovery.RecoveryConfig(fallback_workers=0)

@@ -4,7 +4,8 @@ before the plain one takes over (`RecoveryConfig.wide_time`), chosen on the vali
     python -m experiments.studies.fallback_slice --num-problems 10 --out results/studies/fallback_slice.json
 
 For each validation problem (the first `--num-problems` of each family) and each rule of `--wide-times` ("half":
-half the time left, the rule before; a number: at most that many seconds), the fallback as `plan`'s recovery runs
+half the time left, the rule before; a number: at most that many seconds; with `--workers N`, the rounds of N
+processes of `planning.portfolio` instead), the fallback as `plan`'s recovery runs
 it (`recovery.fallback` with the query's keep and margin checkers, every path it finds finished by
 `recovery.finish_path` under the query's checker, 20 s), forced: it runs whether or not the diffusion stage would
 have served the problem, so it is a superset of the queries that reach it. Per rule: SR, wall p50 / p95 / max and
@@ -26,7 +27,7 @@ from experiments.cli import run_main
 from gadget_jax.scene.files import atomic_write_text
 
 
-def _one(robot, model, cfg, guide, fam: str, i: int, p, wide_time: float | None, budget: float) -> dict:
+def _one(robot, model, cfg, guide, fam: str, i: int, p, wide_time: float | None, budget: float, pool=None) -> dict:
     import jax
 
     from gadget_jax.planning import recovery, stages
@@ -53,7 +54,7 @@ def _one(robot, model, cfg, guide, fam: str, i: int, p, wide_time: float | None,
         return out
 
     t = time.perf_counter()
-    out = recovery.fallback(keep, q.q_start, qg, budget, seed, wide, accept=accept, wide_time=wide_time)
+    out = recovery.fallback(keep, q.q_start, qg, budget, seed, wide, accept=accept, wide_time=wide_time, pool=pool)
     wall = time.perf_counter() - t
     return {"family": fam, "index": i, "success": out is not None, "wall_s": wall, "tries": len(tries),
             "finish_s": float(sum(tries)), "wide": wide is not None}
@@ -64,6 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--num-problems", type=int, default=10, help="validation problems a family")
     ap.add_argument("--wide-times", nargs="+", default=["half", "1.0", "0.25"])
     ap.add_argument("--budget", type=float, default=20.0, help="s, the fallback's time (plan's time_budget)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="the fallback's processes (`planning.portfolio`); >= 2 labels each rule <rule>_w<workers>")
     ap.add_argument("--out", default="results/studies/fallback_slice.json")
     args = ap.parse_args(argv)
     import gadget_jax as gj
@@ -75,14 +78,18 @@ def main(argv=None) -> int:
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, PRESET)
     out.parent.mkdir(parents=True, exist_ok=True)
+    from gadget_jax.planning.portfolio import pool_for
+
+    pool = pool_for(args.workers)
+    tag = f"_w{args.workers}" if pool is not None else ""
     for fam, i, p in _problems(FAMILIES, args.num_problems, "val"):
         for rule in args.wide_times:
-            rows = summary["rows"].setdefault(rule, [])
+            rows = summary["rows"].setdefault(rule + tag, [])
             if any(r["family"] == fam and r["index"] == i for r in rows):
                 continue
             rows.append(_one(robot, model, cfg, guide, fam, i, p, None if rule == "half" else float(rule),
-                             args.budget))
-            print(rule, json.dumps(rows[-1]), flush=True)
+                             args.budget, pool))
+            print(rule + tag, json.dumps(rows[-1]), flush=True)
         summary["by_rule"] = {rule: _aggregate(rows) for rule, rows in summary["rows"].items()}
         atomic_write_text(out, json.dumps(summary, indent=1))
     print(json.dumps(summary["by_rule"], indent=1))

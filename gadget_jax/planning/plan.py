@@ -44,6 +44,7 @@ from gadget_jax.perception.occupancy import twin_grid
 from gadget_jax.perception.sensed import DepthImages, PointCloud, encoder_voxels, sensed_voxels
 from gadget_jax.perception.voxels import DEFAULT_GRID, TARGET, VoxelSet, check_voxel_set, mark_target_box, scene_voxels
 from gadget_jax.planning import stages
+from gadget_jax.planning.portfolio import pool_for
 from gadget_jax.planning.problems import grasp_contacts
 from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
@@ -224,7 +225,7 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
            grasp: bool = False) -> float:
     """Compile what `plan` runs for this robot, model, setting and input kind by planning once in `WARMUP_SCENE`
     (obstacles out of reach) and running the recovery stages once on a blocked sample (`_warm_recovery`, with
-    `recover`), so that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
+    `recover`; which also starts the fallback's worker processes, `planning.portfolio.pool_for`), so that the first real query costs only the call and its `time_budget` is not spent compiling. `device` as
     `plan`'s (None: the device call on an accelerator, the host stages on a CPU). Returns the seconds it took.
     With the persistent compilation cache on (the CLIs' default) a later process reads the compiled programs.
 
@@ -261,6 +262,7 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     else:
         plan(robot, WARMUP_SCENE, q0, q1, **kw)
     if recover:
+        pool_for(RecoveryConfig().fallback_workers)  # the fallback's worker processes, started (planning.portfolio)
         _warm_recovery(robot, model, cfg, guide, resolution, voxel_size if voxel_input else None)
         if voxel_input and grasp:
             _warm_recovery(robot, model, cfg, guide, resolution, voxel_size, grasp=True)

@@ -63,6 +63,8 @@ class RecoveryConfig:
             on the validation sets by the lowest p95 at no lower SR (`experiments.studies.fallback_slice`, 400
             problems, every fallback forced: SR 100 % for each rule; p95 0.52 s for half the time, 0.40 s for 1 s,
             0.44 s for 0.25 s; docs/results.md, "The fallback's wide slice").
+        fallback_workers: processes that run the fallback's RRTConnect tries at once (`planning.portfolio`); 1 =
+            one try at a time in this process (then `wide_time` applies); None = all cores but one, at most 8.
     """
 
     num_repair: int = 3
@@ -75,12 +77,17 @@ class RecoveryConfig:
     shortcut_iters: int = 60
     shortcut_time: float = 0.25
     wide_time: float | None = 1.0
+    fallback_workers: int | None = None
 
     def __post_init__(self):
         if self.num_repair < 0 or self.max_stretches < 1 or self.shortcut_iters < 0 or self.pad < 0:
             raise ConfigurationError(f"RecoveryConfig: num_repair >= 0, max_stretches >= 1, shortcut_iters >= 0 and "
                                      f"pad >= 0 required, got {self.num_repair}, {self.max_stretches}, "
                                      f"{self.shortcut_iters}, {self.pad}")
+        if self.fallback_workers is not None and not (isinstance(self.fallback_workers, int)
+                                                      and self.fallback_workers >= 1):
+            raise ConfigurationError(f"RecoveryConfig: fallback_workers must be an int >= 1 or None, got "
+                                     f"{self.fallback_workers!r}")
         if self.wide_time is not None and not self.wide_time > 0:
             raise ConfigurationError(f"RecoveryConfig: wide_time must be > 0 s or None, got {self.wide_time}")
         if not (self.stretch_time > 0 and self.shortcut_time >= 0 and 0 <= self.shortcut_margin < 0.1
@@ -260,14 +267,17 @@ def rank_for_repair(checker: HostChecker, paths: np.ndarray, intensity: np.ndarr
 
 
 def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time_left: float,
-             seed: int, wide: HostChecker | None = None, accept=None, wide_time: float | None = None) -> np.ndarray | None:
+             seed: int, wide: HostChecker | None = None, accept=None, wide_time: float | None = None,
+             pool=None) -> np.ndarray | None:
     """RRTConnect from start to goal within `time_left` s (OMPL's simplifier within a tenth of each try): with
     `wide` (see `repair`) where the ends allow, for half the time or `wide_time` s if less, then with `checker` for
-    the rest. `accept`
+    the rest; with a `portfolio.FallbackPool`, in rounds of one try a worker (`_fallback_rounds`). `accept`
     (path -> the finished path or None, e.g. shortcut and certified) judges each path found; a rejected one
     starts another try with the next seed while time is left. Returns the accepted path or None."""
     from gadget_jax.planning.ompl import plan_ompl
 
+    if pool is not None:
+        return _fallback_rounds(checker, q_start, q_goal, time_left, seed, wide, accept, pool)
     t_end = time.perf_counter() + time_left
     planners = [checker] if _planner_for(checker, wide, q_start, q_goal) is checker else [wide, checker]
     k = 0
@@ -286,6 +296,31 @@ def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time
                 return out
         elif k >= len(planners):  # the last planner had all the time left and found nothing
             return None
+
+
+FIRST_ROUND_S = 0.25  # s, the first round of a pooled fallback; each next round doubles it
+
+
+def _fallback_rounds(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time_left: float, seed: int,
+                     wide: HostChecker | None, accept, pool) -> np.ndarray | None:
+    """`fallback` on a `portfolio.FallbackPool`: rounds of one try a worker (half with `wide` where the ends allow),
+    `FIRST_ROUND_S` doubling, until a path passes `checker.path_valid` and `accept` or the time is spent."""
+    from gadget_jax.planning.portfolio import CheckerSpec
+
+    t_end = time.perf_counter() + time_left
+    specs = [CheckerSpec.of(checker)]
+    if _planner_for(checker, wide, q_start, q_goal) is not checker:
+        specs = [CheckerSpec.of(wide)] + specs
+    slice_s, k = FIRST_ROUND_S, 0
+    while (left := t_end - time.perf_counter()) > 1e-3:
+        for p in pool.round(specs, q_start, q_goal, min(slice_s, left), seed + k):
+            if p is not None and checker.path_valid(p):
+                out = p if accept is None else accept(p)
+                if out is not None:
+                    return out
+        k += pool.workers
+        slice_s *= 2
+    return None
 
 
 def margin_checker(robot: Robot, scene: Scene | VoxelSet, allowed_contacts: tuple[tuple[str, str], ...], resolution: float,

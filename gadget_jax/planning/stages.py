@@ -24,6 +24,7 @@ from gadget_jax.check.reference import explain_collision
 from gadget_jax.check.voxels import explain_voxel_collision, voxel_allow
 from gadget_jax.perception.voxels import VoxelSet, scene_voxels
 from gadget_jax.planning import recovery as recovery_stages
+from gadget_jax.planning.portfolio import pool_for
 from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
 from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, device_plan, device_scene
@@ -289,7 +290,7 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
             return finish(p)
 
         finished = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide, accept=accept,
-                                            wide_time=rcfg.wide_time)
+                                            wide_time=rcfg.wide_time, pool=pool_for(rcfg.fallback_workers))
         timings["fallback_s"] = time.perf_counter() - t - timings.get("shortcut_s", 0.0) + t_short
         if finished is None:
             why = ("RRTConnect found no path" if not tries else
