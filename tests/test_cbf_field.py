@@ -154,6 +154,7 @@ def test_select_and_cond_branches_give_one_loss_and_gradient(arm2, case, setting
     assert np.isfinite(out["select"][1]).all()
 
 
+@pytest.mark.slow  # slow: compiles the reverse process twice in each mode
 def test_select_and_cond_branches_give_one_sample(tiny_model, arm2):
     """The reverse process with the smoothed CBF step (smooth_width > 0) and without: the same samples in both modes."""
     from gadget_jax.sampling import cbf
