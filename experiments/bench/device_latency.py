@@ -25,21 +25,10 @@ import time
 
 import numpy as np
 
+from experiments.bench.device_stages import _time
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from gadget_jax.scene.files import atomic_write_text
-
-
-def _median_call(fn, repeats: int) -> float:
-    import jax
-
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> list[dict]:
@@ -62,9 +51,9 @@ def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> l
         rows.append({"family": fam, "index": i, "first_call_s": first,
                      "valid": int(np.asarray(out.samples.valid).sum()), "certified": bool(out.certified),
                      "repaired": bool(out.repaired),
-                     "device_plan_s": _median_call(lambda a=(sc, qs, qg, key): device_plan(
+                     "device_plan_s": _time(lambda a=(sc, qs, qg, key): device_plan(
                          model.params, robot, a[0], a[1], a[2], a[3], guide, cfg, res), repeats),
-                     "denoise_s": _median_call(lambda a=(sc, qs, qg, key): denoise(
+                     "denoise_s": _time(lambda a=(sc, qs, qg, key): denoise(
                          model.params, robot, a[0].voxels, a[1], a[2], a[3], guide, cfg), repeats)})
         emit()
     return rows
@@ -98,13 +87,13 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> N
         x = denoise(model.params, robot, sc.voxels, qs, qg, key, guide, cfg).at[:, 0].set(qs).at[:, -1].set(qg)
         a = (sc, x, key)
         rows.append({"family": fam, "index": i,
-                     "encode_s": _median_call(lambda a=a: encode(a[0].voxels), repeats),
-                     "field_s": _median_call(lambda a=a: field(a[0].voxels), repeats),
-                     "denoise_nocbf_s": _median_call(lambda a=a, q=(qs, qg): denoise(
+                     "encode_s": _time(lambda a=a: encode(a[0].voxels), repeats),
+                     "field_s": _time(lambda a=a: field(a[0].voxels), repeats),
+                     "denoise_nocbf_s": _time(lambda a=a, q=(qs, qg): denoise(
                          model.params, robot, a[0].voxels, q[0], q[1], a[2], guide, nocbf), repeats),
-                     "check_s": _median_call(lambda a=a: check(a[0].obstacles, a[0].allow, a[1]), repeats),
-                     "shortcut_s": _median_call(lambda a=a: short(a[0].obstacles, a[0].allow, a[1][0], a[2]), repeats),
-                     "certify_s": _median_call(lambda a=a: cert(a[0].obstacles, a[0].allow, a[0].levers, a[1][0]),
+                     "check_s": _time(lambda a=a: check(a[0].obstacles, a[0].allow, a[1]), repeats),
+                     "shortcut_s": _time(lambda a=a: short(a[0].obstacles, a[0].allow, a[1][0], a[2]), repeats),
+                     "certify_s": _time(lambda a=a: cert(a[0].obstacles, a[0].allow, a[0].levers, a[1][0]),
                                                repeats)})
         emit()
 
