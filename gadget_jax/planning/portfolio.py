@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gadget_jax.check.host import HostChecker
-from gadget_jax.errors import ConfigurationError
+from gadget_jax.errors import ConfigurationError, PlanningError
 
 
 @dataclass(frozen=True)
@@ -67,8 +67,20 @@ def _try(spec: CheckerSpec, q_start: np.ndarray, q_goal: np.ndarray, time_limit:
     return np.asarray(res.path, np.float64) if res.success else None
 
 
-def _ready(_: int) -> int:
-    return os.getpid()
+def _ready(_: int) -> str:
+    import jax
+
+    return jax.default_backend()
+
+
+def _worker_init() -> None:
+    """A worker runs no JAX computation, but the arm's arrays are JAX arrays: on a GPU machine, JAX in a worker would
+    take the device and preallocate its memory, once per worker. So a worker's JAX is the CPU's (set before its first
+    array; the worker's own process, not the caller's)."""
+    import jax
+
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    jax.config.update("jax_platforms", "cpu")
 
 
 class FallbackPool:
@@ -79,11 +91,17 @@ class FallbackPool:
             raise ConfigurationError(f"FallbackPool: workers must be an int >= 2 (1 runs the fallback in the process), "
                                      f"got {workers!r}")
         self.workers = workers
-        self._ex = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        self._ex = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                          initializer=_worker_init)
 
     def start(self) -> None:
-        """Start every worker now (each imports the package once), not in the first query that needs them."""
-        list(self._ex.map(_ready, range(4 * self.workers)))
+        """Start every worker now (each imports the package once), not in the first query that needs them.
+
+        Raises:
+            PlanningError: a worker's JAX is not the CPU's (`_worker_init` did not take)."""
+        backends = set(self._ex.map(_ready, range(4 * self.workers)))
+        if backends != {"cpu"}:
+            raise PlanningError(f"FallbackPool: the workers' JAX backends are {sorted(backends)}, not only the CPU's")
 
     def round(self, specs: list[CheckerSpec], q_start: np.ndarray, q_goal: np.ndarray, time_limit: float,
               seed: int) -> list[np.ndarray | None]:
