@@ -131,15 +131,16 @@ def test_a_reach_beyond_the_field_is_a_typed_error(tiny_model, arm2):
     assert resolve_guide(G, cfg, arm2) is G
 
 
-@pytest.mark.parametrize("setting", ["default", "alpha", "self", "taper"])
+@pytest.mark.parametrize("setting", ["off", "on"])
 def test_select_and_cond_branches_give_one_loss_and_gradient(arm2, case, setting):
-    """`cbf.BRANCHES`: the accelerators' select and the CPU's cond compute the same loss and gradient, for each term
-    a traced guidance value switches on (alpha < 1, the self barrier, the end relaxation) and with all off."""
+    """`cbf.BRANCHES`: the accelerators' select and the CPU's cond compute the same loss and gradient, with every term
+    that a traced guidance value switches off (the default) and with all of them on (alpha < 1, the self barrier, the
+    end relaxation)."""
     from gadget_jax.sampling import cbf
 
     x_t, x_prev, vox, f = case
-    g = {"default": G, "alpha": G.replace(alpha_cbf=jnp.float32(0.6)), "self": G.replace(lambda_self=jnp.float32(1e3)),
-         "taper": G.replace(end_taper=jnp.float32(2.0))}[setting]
+    g = G if setting == "off" else G.replace(alpha_cbf=jnp.float32(0.6), lambda_self=jnp.float32(1e3),
+                                                 end_taper=jnp.float32(2.0))
     out = {}
     for mode in ("cond", "select"):
         cbf.BRANCHES = mode
