@@ -145,8 +145,9 @@ def test_select_and_cond_branches_give_one_loss_and_gradient(arm2, case, setting
     for mode in ("cond", "select"):
         cbf.BRANCHES = mode
         try:  # traced afresh in each mode (the jitted `loss` / `grad` above would reuse one trace)
-            out[mode] = (float(cbf_field_loss(arm2, x_t, x_prev, f, vox, g)),
-                         np.asarray(jax.grad(cbf_field_loss, argnums=2)(arm2, x_t, x_prev, f, vox, g)))
+            fresh = lambda *a: cbf_field_loss(*a)  # noqa: E731  a new function: a new jit cache
+            out[mode] = (float(jax.jit(fresh)(arm2, x_t, x_prev, f, vox, g)),
+                         np.asarray(jax.jit(jax.grad(fresh, argnums=2))(arm2, x_t, x_prev, f, vox, g)))
         finally:
             cbf.BRANCHES = None
     assert out["cond"][0] > 0.0
