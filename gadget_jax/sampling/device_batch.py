@@ -24,19 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from gadget_jax.check.certify import DeviceCertificate, certify_device
+from gadget_jax.check.certify import DeviceCertificate
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.device_plan import (
-    DevicePlan,
-    DeviceScene,
-    _check_and_choose,
-    _exact_ends,
-    _repair,
-)
-from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, cbf_field_for, denoise
-from gadget_jax.sampling.smooth import no_contacts, shortcut_device
+from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, _certify, _repair, _sample_and_choose, _shortcut
+from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, cbf_field_for
 from gadget_jax.scene.arrays import STANDARD_CAPACITY
 
 DEVICE_BATCH_CHUNK = 16  # queries vmapped together in `device_plan_batch` (lax.map over chunks bounds the memory)
@@ -86,17 +79,15 @@ def stack_scenes(scenes: Sequence[DeviceScene]) -> DeviceScene:
 def _finish_one(robot: Robot, scene: DeviceScene, x: jax.Array, key: jax.Array, resolution: jax.Array,
                 shortcut: bool) -> tuple[jax.Array, DeviceCertificate]:
     """The chosen sample shortcut (`shortcut`) and the certificate of that path."""
-    if shortcut:
-        x = shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution, field=scene.field)
-    return x, certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution, scene.field)
+    x = _shortcut(robot, scene, x, key, resolution) if shortcut else x
+    return x, _certify(robot, scene, x, resolution)
 
 
 def _first_one(params, robot, scene, q_start, q_goal, key, guide, cfg, resolution, shortcut):
     """One query's samples, their choice, and the chosen one finished (`device_plan`'s keys: sample, repair, finish)."""
     k_s, _, k_c = jax.random.split(key, 3)
-    field = cbf_field_for(scene.voxels, cfg)
-    paths = denoise(params, robot, scene.voxels, q_start, q_goal, k_s, guide, cfg, field=field)
-    first = _check_and_choose(robot, scene, _exact_ends(paths, q_start, q_goal), resolution)
+    first = _sample_and_choose(params, robot, scene, q_start, q_goal, k_s, guide, cfg, resolution,
+                               cbf_field_for(scene.voxels, cfg))
     return (first,) + _finish_one(robot, scene, first.path, k_c, resolution, shortcut)
 
 
@@ -124,8 +115,7 @@ def _repair_chunk(params, robot, scenes, first, q_start, q_goal, keys, guide, cf
 
 @jax.jit
 def _certify_chunk(robot, scenes, paths, resolution):
-    return jax.vmap(lambda s, x: certify_device(robot, s.obstacles, s.allow, s.levers, x, resolution, s.field))(
-        scenes, paths)
+    return jax.vmap(lambda s, x: _certify(robot, s, x, resolution))(scenes, paths)
 
 
 def _in_chunks(fn: Callable, idx: np.ndarray, args, chunk: int):

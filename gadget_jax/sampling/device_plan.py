@@ -181,14 +181,30 @@ def _repair(params, robot: Robot, scene: DeviceScene, first: SampleChoice, q_sta
     return _check_and_choose(robot, scene, paths, resolution)
 
 
+def _sample_and_choose(params, robot: Robot, scene: DeviceScene, q_start, q_goal, key, guide, cfg, resolution,
+                       field) -> SampleChoice:
+    """The first stage: the samples (ends exact), each checked, and the choice among them."""
+    paths = denoise(params, robot, scene.voxels, q_start, q_goal, key, guide, cfg, field=field)
+    return _check_and_choose(robot, scene, _exact_ends(paths, q_start, q_goal), resolution)
+
+
+def _shortcut(robot: Robot, scene: DeviceScene, x: jax.Array, key, resolution) -> jax.Array:
+    """`shortcut_device` of a (T, dof) path in the prepared scene (no allowed contacts: a shortcut never cuts through
+    a grasped object)."""
+    return shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution, field=scene.field)
+
+
+def _certify(robot: Robot, scene: DeviceScene, x: jax.Array, resolution) -> DeviceCertificate:
+    """`certify_device` of a (T, dof) path in the prepared scene."""
+    return certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution, scene.field)
+
+
 def _finish(robot: Robot, scene: DeviceScene, res: SampleChoice, key, resolution):
     """Shortcut the chosen sample and certify it; the sample as it is when the shortcut one is not certified."""
     x = res.path
-    xs = shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution, field=scene.field)
-    cs = certify_device(robot, scene.obstacles, scene.allow, scene.levers, xs, resolution, scene.field)
-    c0 = jax.lax.cond(cs.certified, lambda: cs,
-                      lambda: certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution,
-                                             scene.field))
+    xs = _shortcut(robot, scene, x, key, resolution)
+    cs = _certify(robot, scene, xs, resolution)
+    c0 = jax.lax.cond(cs.certified, lambda: cs, lambda: _certify(robot, scene, x, resolution))
     return jnp.where(cs.certified, xs, x), cs.certified, c0
 
 
@@ -201,8 +217,7 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
     shortest valid sample and certify it (the sample as it is where the shortcut path is not certified)."""
     k_s, k_r, k_c = jax.random.split(key, 3)
     field = cbf_field_for(scene.voxels, cfg)  # once for the samples and the repair (under vmap both run)
-    first = _check_and_choose(robot, scene, _exact_ends(denoise(params, robot, scene.voxels, q_start, q_goal, k_s,
-                                                                 guide, cfg, field=field), q_start, q_goal), resolution)
+    first = _sample_and_choose(params, robot, scene, q_start, q_goal, k_s, guide, cfg, resolution, field)
     if repair:
         res = jax.lax.cond(first.best >= 0, lambda: first,
                            lambda: _repair(params, robot, scene, first, q_start, q_goal, k_r, guide, cfg, resolution,
@@ -215,9 +230,7 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
     if shortcut:
         chosen = lambda: _finish(robot, scene, res, k_c, resolution)  # noqa: E731
     else:
-        chosen = lambda: (res.path, jnp.bool_(False),  # noqa: E731
-                          certify_device(robot, scene.obstacles, scene.allow, scene.levers, res.path, resolution,
-                                         scene.field))
+        chosen = lambda: (res.path, jnp.bool_(False), _certify(robot, scene, res.path, resolution))  # noqa: E731
     path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
     repaired = (first.best < 0) if repair else jnp.bool_(False)
     return DevicePlan(path=path, sample=res.best, repaired=repaired, certified=cert.certified,
