@@ -58,13 +58,10 @@ def _checker(spec: CheckerSpec) -> HostChecker:
 
 
 def _try(spec: CheckerSpec, q_start: np.ndarray, q_goal: np.ndarray, time_limit: float, seed: int) -> np.ndarray | None:
-    """One RRTConnect try in a worker (OMPL's simplifier within a tenth of the time): its path, or None."""
-    from gadget_jax.planning.ompl import plan_ompl
+    """One fallback try (`recovery.rrt_try`) in a worker, with the checker of `spec`: its path, or None."""
+    from gadget_jax.planning.recovery import rrt_try
 
-    ck = _checker(spec)
-    res = plan_ompl(ck.robot, None, q_start, q_goal, "rrtconnect", time_limit=0.9 * time_limit, simplify=True,
-                    simplify_time=max(0.1 * time_limit, 1e-3), seed=seed, checker=ck)
-    return np.asarray(res.path, np.float64) if res.success else None
+    return rrt_try(_checker(spec), q_start, q_goal, time_limit, seed)
 
 
 def _ready(_: int) -> str:

@@ -274,8 +274,6 @@ def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time
     the rest; with a `portfolio.FallbackPool`, in rounds of one try a worker (`_fallback_rounds`). `accept`
     (path -> the finished path or None, e.g. shortcut and certified) judges each path found; a rejected one
     starts another try with the next seed while time is left. Returns the accepted path or None."""
-    from gadget_jax.planning.ompl import plan_ompl
-
     if pool is not None:
         return _fallback_rounds(checker, q_start, q_goal, time_left, seed, wide, accept, pool)
     t_end = time.perf_counter() + time_left
@@ -287,15 +285,25 @@ def fallback(checker: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, time
             return None
         planner = planners[min(k, len(planners) - 1)]
         budget = min(left / 2, wide_time or np.inf) if k + 1 < len(planners) else left
-        res = plan_ompl(checker.robot, None, q_start, q_goal, "rrtconnect", time_limit=0.9 * budget, simplify=True,
-                        simplify_time=max(0.1 * budget, 1e-3), seed=seed + k, checker=planner)
+        path = rrt_try(planner, q_start, q_goal, budget, seed + k)
         k += 1
-        if res.success and checker.path_valid(res.path):
-            out = res.path if accept is None else accept(res.path)
+        if path is not None and checker.path_valid(path):
+            out = path if accept is None else accept(path)
             if out is not None:
                 return out
         elif k >= len(planners):  # the last planner had all the time left and found nothing
             return None
+
+
+def rrt_try(planner: HostChecker, q_start: np.ndarray, q_goal: np.ndarray, budget: float, seed: int
+            ) -> np.ndarray | None:
+    """One RRTConnect try of the fallback with `planner`'s checks within `budget` s (OMPL's simplifier within a
+    tenth of it): its path, or None."""
+    from gadget_jax.planning.ompl import plan_ompl
+
+    res = plan_ompl(planner.robot, None, q_start, q_goal, "rrtconnect", time_limit=0.9 * budget, simplify=True,
+                    simplify_time=max(0.1 * budget, 1e-3), seed=seed, checker=planner)
+    return np.asarray(res.path, np.float64) if res.success else None
 
 
 FIRST_ROUND_S = 0.25  # s, the first round of a pooled fallback; each next round doubles it
