@@ -9,15 +9,18 @@ processes of `planning.portfolio` instead), the fallback as `plan`'s recovery ru
 it (`recovery.fallback` with the query's keep and margin checkers, every path it finds finished by
 `recovery.finish_path` under the query's checker, 20 s), forced: it runs whether or not the diffusion stage would
 have served the problem, so it is a superset of the queries that reach it. Per rule: SR, wall p50 / p95 / max and
-the paths tried. The JSON is rewritten after every problem; a rerun
-resumes from it.
+the paths tried. The summary JSON and every problem's row (`<out>_rows.json.gz`) are rewritten after every problem; a
+rerun resumes from them.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
+import os
 import pathlib
+import sys
 import time
 
 import numpy as np
@@ -72,9 +75,12 @@ def main(argv=None) -> int:
     import gadget_jax as gj
 
     out = pathlib.Path(args.out)
-    summary = json.loads(out.read_text()) if out.exists() else {"rows": {}}
-    summary |= {"command": "python -m experiments.studies.fallback_slice " + " ".join(argv or __import__("sys").argv[1:]),
-                "date": time.strftime("%Y-%m-%d"), "split": "val", "budget_s": args.budget}
+    rows_path = out.with_name(out.stem + "_rows.json.gz")  # every problem's row, beside the summary
+    summary = json.loads(out.read_text()) if out.exists() else {}
+    all_rows = json.loads(gzip.decompress(rows_path.read_bytes())) if rows_path.exists() else {}
+    command = "python -m experiments.studies.fallback_slice " + " ".join(argv or sys.argv[1:])
+    summary |= {"commands": sorted(set(summary.get("commands", [])) | {command}), "date": time.strftime("%Y-%m-%d"),
+                "split": "val", "budget_s": args.budget, "rows": str(rows_path)}
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, PRESET)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -84,13 +90,16 @@ def main(argv=None) -> int:
     tag = f"_w{args.workers}" if pool is not None else ""
     for fam, i, p in _problems(FAMILIES, args.num_problems, "val"):
         for rule in args.wide_times:
-            rows = summary["rows"].setdefault(rule + tag, [])
+            rows = all_rows.setdefault(rule + tag, [])
             if any(r["family"] == fam and r["index"] == i for r in rows):
                 continue
             rows.append(_one(robot, model, cfg, guide, fam, i, p, None if rule == "half" else float(rule),
                              args.budget, pool))
             print(rule + tag, json.dumps(rows[-1]), flush=True)
-        summary["by_rule"] = {rule: _aggregate(rows) for rule, rows in summary["rows"].items()}
+        summary["by_rule"] = {rule: _aggregate(rows) for rule, rows in all_rows.items()}
+        tmp = rows_path.with_name(f".{rows_path.name}.tmp")
+        tmp.write_bytes(gzip.compress(json.dumps(all_rows).encode()))
+        os.replace(tmp, rows_path)
         atomic_write_text(out, json.dumps(summary, indent=1))
     print(json.dumps(summary["by_rule"], indent=1))
     return 0
