@@ -172,22 +172,29 @@ def test_a_point_cloud_and_depth_images_carry_the_target():
         DepthImages.from_rig([depth], rig, target=np.ones((1, 24, 31), bool))
 
 
-def _free_of_the_true_scene(robot, prob, vox: VoxelSet, contacts, path) -> None:
-    """Free of the true scene by MuJoCo's C collision at 0.001 rad, the grasp's contacts allowed, and certified on
-    the voxels; ends at the goal."""
+def _free_of_the_true_scene(robot, prob, vox: VoxelSet, contacts, path, certified: bool = True) -> None:
+    """Free of the true scene by MuJoCo's C collision at 0.001 rad, the grasp's contacts allowed; ends at the goal;
+    with `certified`, certified on the voxels (what `plan` promises), else valid on the voxels at the states the
+    planner checks (what `plan_ompl` promises: a discrete check at its resolution, not a certificate)."""
     path = np.asarray(path, np.float64)
     np.testing.assert_allclose(path[-1], prob.q_goal, atol=1e-6)
     states = HostChecker(robot, vox, contacts, resolution=1e-3).path_states(path)
     coll, _, _ = reference_check(robot, prob.scene, states, with_distances=False, allowed_contacts=prob.allowed_contacts)
     assert not coll.any()
-    assert certify_path(robot, vox, path, allowed_contacts=contacts).certified
+    if certified:
+        assert certify_path(robot, vox, path, allowed_contacts=contacts).certified
+    else:
+        assert HostChecker(robot, vox, contacts).path_valid(path)
 
 
 def test_ompl_on_voxels_with_a_grasp_target_touches_only_the_target(panda, grasp):
     prob, vox, contacts = grasp
+    # OMPL's RNG is process-global and takes a seed only before its first use, so the path differs with the tests
+    # that ran before in this worker: a raw RRT path is valid at its checked states, and may miss the certificate
+    # by microns (4.3 um seen), so its certificate is not asserted here
     res = plan_ompl(panda, vox, prob.q_start, prob.q_goal, time_limit=10.0, seed=0, allowed_contacts=contacts)
     assert res.success
-    _free_of_the_true_scene(panda, prob, vox, contacts, res.path)
+    _free_of_the_true_scene(panda, prob, vox, contacts, res.path, certified=False)
 
 
 @pytest.mark.slow  # ~30 s on 2 cores (the tiny network's compilation for the Panda)
