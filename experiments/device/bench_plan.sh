@@ -6,20 +6,15 @@
 #
 #   SITE_TAR=.carry/site312.tar.xz bash experiments/device/bench_plan.sh
 #   N=20 BATCHES="1 16" SITE_TAR=.carry/site312.tar.xz bash experiments/device/bench_plan.sh
-set -u; BUDGET=${BUDGET:-560}
+set -u; BUDGET=${BUDGET:-560}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
-L=${LOGDIR_RUN:-results/device/bench_plan_$(date +%F)}; OUT=${OUT:-/tmp/out}
-mkdir -p "$L" results/bench "$OUT"
-device_env || exit 3
-nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-snap() { tar czf "$OUT/.s.tmp" results/bench "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
-( while sleep 30; do snap; done ) & sp=$!
-trap 'kill $sp 2>/dev/null' EXIT
+L=${LOGDIR_RUN:-results/device/bench_plan_$(date +%F)}
+device_begin "$L" || exit 3
+snapshots results/bench "$L"
 # shellcheck disable=SC2086  # BATCHES and EXTRA are lists
 timeout $((BUDGET - 10)) python3 -m experiments.bench.plan --num-problems "${N:-100}" \
     --batch-sizes ${BATCHES:-1 16 64 256 1024} ${EXTRA:-} >> "$L/bench_plan.log" 2>&1
 echo "exit $?" >> "$L/bench_plan.log"
-snap
+snapshots_stop
 tail -5 "$L/bench_plan.log"

@@ -10,17 +10,15 @@ set -u; T0=$SECONDS; BUDGET=${BUDGET:-570}; OUT=${OUT:-/tmp/out}
 source "$(dirname "$0")/env.sh"
 L=${LOGDIR_RUN:-results/device/bench_stages_$(date +%F)}
 device_begin "$L" || exit 3
-snap() { tar czf "$OUT/.s.tmp" results/bench "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
-( while sleep 30; do snap; done ) & sp=$!
-trap 'kill $sp 2>/dev/null' EXIT
+snapshots results/bench "$L"
 timeout "${STAGES_LIMIT:-200}" python3 -m experiments.bench.device_stages --valsets --num-problems "${STAGES_N:-1}" \
     > "$L/device_stages.log" 2>&1
 echo "device_stages rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
 timeout "${FIELD_LIMIT:-120}" python3 -m experiments.bench.voxel_field --num-problems 2 \
     --out results/bench/voxel_field_gpu.json > "$L/voxel_field.log" 2>&1
 echo "voxel_field rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
-kill $sp 2>/dev/null; snap
+snapshots_stop
 left=$((BUDGET - 10 - (SECONDS - T0)))
 [ $left -gt 60 ] && N=${N:-20} BUDGET=$left EXTRA="--input voxels" LOGDIR_RUN=$L bash "$(dirname "$0")/bench_plan.sh"
 echo "bench_plan voxels at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
-snap
+snapshot

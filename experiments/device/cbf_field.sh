@@ -13,28 +13,24 @@ source "$(dirname "$0")/env.sh"
 L=${LOGDIR_RUN:-results/device/cbf_field_$(date +%F)}
 device_begin "$L" || exit 3
 dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
-snap() { tar czf "$OUT/.s.tmp" results/bench "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
-( while sleep 30; do snap; done ) & sp=$!
-trap 'kill $sp 2>/dev/null' EXIT
-left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
-cap() { local l; l=$(left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }
+snapshots results/bench "$L"
 PRESETS=${PRESETS:-fast10_sub2 fast10_sub2_field_i6 fast10_sub2_field}
 for p in $PRESETS; do
-    [ "$(left)" -gt 40 ] || break
+    [ "$(seconds_left)" -gt 40 ] || break
     # shellcheck disable=SC2086  # BATCHES is a list
-    timeout "$(cap "${PLAN_LIMIT:-130}")" python3 -m experiments.bench.plan --split val --num-problems "${N:-12}" \
+    timeout "$(capped "${PLAN_LIMIT:-130}")" python3 -m experiments.bench.plan --split val --num-problems "${N:-12}" \
         --settings "experiments/presets/$p.json" --no-rrt --batch-sizes ${BATCHES:-64} \
         --out "results/bench/plan_val_${p}_${dev}.json" > "$L/plan_$p.log" 2>&1
     echo "plan $p rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
-    snap
+    snapshot
 done
 for p in $PRESETS; do
-    [ "$(left)" -gt 40 ] || break
-    timeout "$(cap "${STAGES_LIMIT:-60}")" python3 -m experiments.bench.device_stages --valsets --num-problems 1 \
+    [ "$(seconds_left)" -gt 40 ] || break
+    timeout "$(capped "${STAGES_LIMIT:-60}")" python3 -m experiments.bench.device_stages --valsets --num-problems 1 \
         --settings "experiments/presets/$p.json" --out "results/bench/device_stages_val_${p}_${dev}.json" \
         > "$L/stages_$p.log" 2>&1
     echo "stages $p rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
-    snap
+    snapshot
 done
-kill $sp 2>/dev/null; snap
+snapshots_stop
 ls -la "$OUT"

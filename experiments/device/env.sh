@@ -66,3 +66,24 @@ device_begin() {
     nvidia-smi -L > "$1/gpu.txt" 2>&1; nproc > "$1/nproc.txt"
     export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 }
+
+# snapshots PATH...: write $OUT/$SNAP_NAME (default snap.tgz) from the PATHs now and then every 30 s in the
+# background until the script exits, atomically (a temp file renamed), so that a call cut short still brings its
+# records back; `snapshot` writes it once more (after each job), `snapshots_stop` ends the loop and writes the last
+snapshots() {
+    SNAP_PATHS=("$@")
+    snapshot
+    ( while sleep 30; do snapshot; done ) & SNAP_PID=$!
+    trap 'kill $SNAP_PID 2>/dev/null' EXIT
+}
+snapshot() {
+    local f=${SNAP_NAME:-snap.tgz}
+    tar czf "${OUT:-/tmp/out}/.$f.tmp" "${SNAP_PATHS[@]}" 2>/dev/null
+    mv -f "${OUT:-/tmp/out}/.$f.tmp" "${OUT:-/tmp/out}/$f"
+}
+snapshots_stop() { kill "$SNAP_PID" 2>/dev/null; snapshot; }
+
+# seconds_left: what is left of the call's BUDGET s since T0 (both set by the script), less 15 s for the last snapshot;
+# capped S: S, or seconds_left where that is less
+seconds_left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
+capped() { local l; l=$(seconds_left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }

@@ -18,11 +18,10 @@ echo "train rc $? at $((SECONDS - T0)) s" >> "$L/train.log"
 tar czf "$OUT/gadget_mixed.tgz" -C /tmp gadget_mixed
 ln -sfn /tmp/gadget_mixed checkpoints/gadget_mixed  # experiments.studies.model_choice's gadget_mixed
 MC=${MC_OUT:-results/model_choice_gpu}
-snap() { tar czf "$OUT/.v.tmp" "$MC" "$L" 2>/dev/null; mv -f "$OUT/.v.tmp" "$OUT/val.tgz"; }
-( while sleep 30; do snap; done ) & sp=$!
+SNAP_NAME=val.tgz; snapshots "$MC" "$L"
 left=$((BUDGET - 20 - (SECONDS - T0)))  # one process: the sampler compiles once per model (records resume)
 [ $left -gt 10 ] && timeout $left python3 -m experiments.studies.model_choice --models gadget_mixed,gadget_panda,gadget_panda_n2048 \
     --n 50 --out "$MC" > "$L/val_eval.log" 2>&1
 echo "model_choice rc $? at $((SECONDS - T0)) s" >> "$L/val_eval.log"
-kill $sp 2>/dev/null; snap
+snapshots_stop
 ls -la "$OUT"

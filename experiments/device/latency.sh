@@ -14,22 +14,18 @@ L=${LOGDIR_RUN:-results/device/latency_$(date +%F)}
 device_begin "$L" || exit 3
 dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
 R=results/bench/device_latency; mkdir -p "$R"
-snap() { tar czf "$OUT/.s.tmp" "$R" "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
-( while sleep 30; do snap; done ) & sp=$!
-trap 'kill $sp 2>/dev/null' EXIT
-left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
-cap() { local l; l=$(left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }
+snapshots "$R" "$L"
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
 for v in ${VARIANTS:-select cond cond_cb select_cb}; do
-    [ "$(left)" -gt 40 ] || break
+    [ "$(seconds_left)" -gt 40 ] || break
     case $v in *_cb) flags="$CB" ;; *) flags="" ;; esac
     extra=""; lim=${LIMIT:-85}
     [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
     # shellcheck disable=SC2086  # extra is a list
-    XLA_FLAGS="$flags" timeout "$(cap "$lim")" python3 -m experiments.bench.device_latency \
+    XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
         --branches "${v%_cb}" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
-    snap
+    snapshot
 done
-kill $sp 2>/dev/null; snap
+snapshots_stop
 ls -la "$OUT"

@@ -14,32 +14,25 @@ set -u; T0=$SECONDS; BUDGET=${BUDGET:-560}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
 L=${LOGDIR_RUN:-results/device/tables_$(date +%F)}; ABL_OUT=${ABL_OUT:-results/studies/ablate_cbf_gpu}
-mkdir -p "$L" "$OUT" results/device
-device_env || exit 3
-nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-snap() { tar czf "$OUT/.s.tmp" results/eval results/self_barrier/test_gpu "$ABL_OUT" "$L" 2>/dev/null; mv -f "$OUT/.s.tmp" "$OUT/snap.tgz"; }
-( while sleep 30; do snap; done ) & sp=$!
-trap 'kill $sp 2>/dev/null' EXIT
-left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
-cap() { local l; l=$(left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }
+device_begin "$L" || exit 3
+snapshots results/eval results/self_barrier/test_gpu "$ABL_OUT" "$L"
 for job in ${JOBS:-ablate table1}; do
-    [ "$(left)" -gt 30 ] || break
+    [ "$(seconds_left)" -gt 30 ] || break
     case $job in
     ablate)
-        timeout "$(cap "${ABL_LIMIT:-240}")" python3 -m experiments.studies.ablate_cbf --n "${ABL_N:-100}" --round 25 \
+        timeout "$(capped "${ABL_LIMIT:-240}")" python3 -m experiments.studies.ablate_cbf --n "${ABL_N:-100}" --round 25 \
             --query-batch "${ABL_QB:-1}" --timed-first 10 --out "$ABL_OUT" --quiet > "$L/ablate.log" 2>&1
         echo "ablate rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;;
     table1)
-        timeout "$(cap "${TABLE_LIMIT:-400}")" python3 -m experiments.eval --robot panda --env "${TABLE_ENVS:-bin,shelf}" \
+        timeout "$(capped "${TABLE_LIMIT:-400}")" python3 -m experiments.eval --robot panda --env "${TABLE_ENVS:-bin,shelf}" \
             --method gadget,gadget_nocbf,mpd --n 1000 --settings experiments/presets/default.json --query-batch 16 \
             --timed-first 100 --out results/eval --no-plot --quiet > "$L/table1.log" 2>&1
         echo "table1 rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log" ;;
     robots)
         for r in ${ROBOTS:-gen3_7dof gen3_6dof ur5}; do
-            [ "$(left)" -gt 30 ] || break
+            [ "$(seconds_left)" -gt 30 ] || break
             case $r in ur5) arm=self1_smooth ;; *) arm=self1 ;; esac
-            timeout "$(cap "${ROB_LIMIT:-170}")" sh -c "python3 -m experiments.eval --robot $r --env spheres \
+            timeout "$(capped "${ROB_LIMIT:-170}")" sh -c "python3 -m experiments.eval --robot $r --env spheres \
                 --method gadget,mpd --n ${ROB_N:-1000} --settings experiments/presets/default.json --query-batch 16 \
                 --timed-first 100 --out results/eval --no-plot --quiet && python3 -m experiments.eval --robot $r \
                 --env spheres --method gadget --n ${ROB_N:-1000} --settings experiments/presets/$arm.json \
@@ -49,7 +42,7 @@ for job in ${JOBS:-ablate table1}; do
         done ;;
     *) echo "unknown job $job" | tee -a "$L/jobs.log" ;;
     esac
-    snap
+    snapshot
 done
-kill $sp 2>/dev/null; snap
+snapshots_stop
 ls -la "$OUT"
