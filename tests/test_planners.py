@@ -1,8 +1,8 @@
 """Tests of gadget_jax/planners.py: OMPL RRTConnect and BIT* on easy scenes, typed errors, path
 resampling and length.
 
-OMPL's random generator is process-global and can be seeded only before its first use, so the
-planner tests assert properties that hold for any run, never a particular path.
+OMPL's random generator is process-global; `plan_ompl(seed=...)` re-seeds it before each call, which one test
+checks (the same path after other OMPL calls); the others assert properties that hold for any run.
 """
 
 from __future__ import annotations
@@ -37,8 +37,7 @@ def _assert_solution(robot, scene, res, q_start, q_goal) -> None:
     Only those states are guaranteed: OMPL's paths (BIT*'s and the simplifier's shortcuts) run tangent to
     obstacles and may graze them by microns between checked states, so another discretisation of the same
     polyline (e.g. `resample_path` to 64 waypoints, which make_data re-checks and drops if invalid) is
-    not asserted valid. Which path comes out depends on OMPL's process-global RNG, i.e. on the tests run
-    before: these properties hold for any solution.
+    not asserted valid. These properties hold for any solution, whatever the seed.
     """
     assert res.success, res.status
     assert res.path.ndim == 2 and res.path.shape[1] == robot.dof and len(res.path) >= 2
@@ -78,6 +77,22 @@ def test_panda_spheres_scene(panda, planner):
     assert not HostChecker(panda, scene).motion_valid(prob.q_start, prob.q_goal)
     res = plan_ompl(panda, scene, prob.q_start, prob.q_goal, planner=planner, time_limit=1.0)
     _assert_solution(panda, scene, res, prob.q_start, prob.q_goal)
+
+
+def test_a_seed_gives_the_same_path_whatever_ran_before(panda):
+    """`plan_ompl(seed=s)` re-seeds OMPL before each call: the same seed gives the same simplified path after other,
+    unseeded OMPL calls in between, and another seed another path (the problem has many solutions)."""
+    scene = generate_scene("spheres", 3)
+    prob = sample_problem(panda, scene, 3)
+    hc = HostChecker(panda, scene)
+    run = lambda seed: plan_ompl(panda, None, prob.q_start, prob.q_goal, time_limit=5.0, simplify=False,  # noqa: E731
+                                 seed=seed, checker=hc).path
+    first = run(7)
+    for _ in range(2):
+        run(None)
+    np.testing.assert_array_equal(run(7), first)
+    others = [run(s) for s in (8, 9, 10)]
+    assert any(o.shape != first.shape or not np.array_equal(o, first) for o in others)
 
 
 def test_start_and_goal_at_joint_limits_plan(panda):

@@ -189,9 +189,8 @@ def _free_of_the_true_scene(robot, prob, vox: VoxelSet, contacts, path, certifie
 
 def test_ompl_on_voxels_with_a_grasp_target_touches_only_the_target(panda, grasp):
     prob, vox, contacts = grasp
-    # OMPL's RNG is process-global and takes a seed only before its first use, so the path differs with the tests
-    # that ran before in this worker: a raw RRT path is valid at its checked states, and may miss the certificate
-    # by microns (4.3 um seen), so its certificate is not asserted here
+    # a raw RRTConnect path is valid at the states OMPL checks and may miss the continuous-time certificate by
+    # microns (4.3 um seen for another seed), so its certificate is asserted for `plan` only (below)
     res = plan_ompl(panda, vox, prob.q_start, prob.q_goal, time_limit=10.0, seed=0, allowed_contacts=contacts)
     assert res.success
     _free_of_the_true_scene(panda, prob, vox, contacts, res.path, certified=False)

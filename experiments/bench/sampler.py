@@ -210,7 +210,7 @@ def rrtconnect_reference(robot, problems, time_limit: float, seed: int = 0) -> d
     for k, pr in enumerate(problems):
         r = plan_ompl(robot, pr.scene, pr.q_start, pr.q_goal, "rrtconnect", time_limit=time_limit,
                       allowed_contacts=pr.allowed_contacts,
-                      seed=seed if k == 0 else None)  # OMPL's RNG is process-global: seed once
+                      seed=seed if k == 0 else None)  # seeded once: one RNG stream for the run
         o_lat.append(r.solve_time + r.simplify_time)
         o_solve.append(r.solve_time)
         o_ok.append(r.success)

@@ -21,7 +21,7 @@ only if `check_paths` (0.01 rad segment resolution) says it is valid. Every fail
 with its reason in the shard and the card.
 
 Shards are independent tasks run by a pool of worker processes, one fresh process per shard (OMPL's
-random generator is process-global and can be seeded only before first use), each written
+random generator is process-global; each shard's process seeds it once, with the shard's index), each written
 atomically (temp file + rename). A rerun skips shards that exist, so a killed run resumes at the
 next missing shard; the same arguments give identical shard arrays, apart from the measured
 timings (`plan_time`, `simplify_time`, and the seconds quoted in timeout failure messages).

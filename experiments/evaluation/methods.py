@@ -257,8 +257,9 @@ _OMPL_SEEDED: list[bool] = []  # non-empty once this process has seeded OMPL
 def plan_problem(robot: Robot, prob: Problem, index: int, method: str, s: EvalSettings) -> dict[str, Any]:
     """Run one OMPL query (host CPU only: safe in a worker process). Returns the raw outcome."""
     kw = planner_config(method, s)
-    # OMPL's RNG is process-global and takes a seed only before its first draw: seed it once per
-    # process (with the first problem's index, so that worker processes differ)
+    # OMPL's RNG is process-global: seed it once per process (with the first problem's index, so that worker
+    # processes differ), as every committed Bi-RRT and BIT* record was made; `plan_ompl` with a seed per call
+    # would make each query reproducible but draw other streams than those records
     seed = None if _OMPL_SEEDED else s.seed * 1_000_003 + index
     _OMPL_SEEDED.append(True)
     t0 = time.perf_counter()

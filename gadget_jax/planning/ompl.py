@@ -25,9 +25,19 @@ from gadget_jax.scene.primitives import Scene
 
 PLANNERS = ("rrtconnect", "bitstar")
 ou.setLogLevel(ou.LogLevel.LOG_WARN)
-# OMPL's RNG is process-global and takes a seed only before its first draw (later seeds only print an error);
-# this mirrors that state, so that a later `seed` is skipped quietly instead
-_OMPL_RNG_DRAWN: list[bool] = []
+
+
+def seed_ompl(seed: int) -> None:
+    """Re-seed OMPL's process-global seed generator, from which every planner, sampler and simplifier built after
+    this call takes its RNG's seed: the next `plan_ompl` call is reproducible whatever ran before in the process
+    (tests/test_planners.py). OMPL logs an error when the generator was used before ("changing seed now will not
+    lead to deterministic sampling"), which holds only for the RNGs already built; this call silences it."""
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)
+    try:
+        ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
+    finally:
+        ou.setLogLevel(level)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,8 +91,10 @@ def plan_ompl(robot: Robot, scene: Scene | VoxelSet | None, q_start, q_goal, pla
             it stops improving (`simplifyMax`: deterministic for a seed, which a time budget is not).
         allowed_contacts: (robot body, obstacle name) pairs that may touch (a `Scene` only).
         resolution: max joint step between checked states along a motion, rad.
-        seed: seeds OMPL's global RNG for a reproducible run. OMPL's RNG is process-global and can be
-            seeded only before its first use in the process: a seed given after that is ignored.
+        seed: re-seeds OMPL's process-global seed generator before the planner is built (`seed_ompl`), so that
+            the call gives the same path for the same seed and problem whatever ran before it in the process,
+            while the solve ends before `time_limit` (a solve cut by the clock differs with the machine's speed);
+            None continues the process's RNG stream.
         checker: reuse a `HostChecker` built for this robot and scene.
 
     Returns:
@@ -108,10 +120,8 @@ def plan_ompl(robot: Robot, scene: Scene | VoxelSet | None, q_start, q_goal, pla
         raise PlanningError("start configuration is in collision")
     if not checker.is_valid(qg):
         raise PlanningError("goal configuration is in collision")
-    if not _OMPL_RNG_DRAWN:
-        if seed is not None:
-            ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
-        _OMPL_RNG_DRAWN.append(True)
+    if seed is not None:
+        seed_ompl(seed)
     ss = _simple_setup(robot, checker, qs, qg, planner)
     checks0 = checker.num_checks
     t0 = time.perf_counter()
