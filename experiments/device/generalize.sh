@@ -12,6 +12,9 @@
 # Here, once (the shards of every family, ~40 KB each packed; 240 shards ~10 MiB):
 #   python -m experiments.generalize_data pack --data data/train_general --out .carry/gen_pack --shards-per-family 30
 #   mkdir -p .carry/gen_state
+# or, where data/train_general is not here (it is not tracked: a fresh checkout has none, and it took hours of this
+# host's two cores), a first call with an empty .carry/gen_pack builds the pack on the machine's cores (below) and
+# brings it back as gen_pack.tgz: `mkdir -p .carry && tar xzf gen_pack.tgz -C .carry`, then the calls as below.
 # Each call (carry .carry/site312.tar.xz .carry/gen_pack .carry/gen_state):
 #   SITE_TAR=.carry/site312.tar.xz bash experiments/device/generalize.sh
 # After each call, put the returned state.tgz into .carry/gen_state (replacing the one there), and ckpt_all.tgz
@@ -30,6 +33,26 @@ L=$GOUT/logs/call_$(date +%Y%m%d_%H%M%S); mkdir -p "$L"
 device_env || exit 3
 nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+if ! compgen -G "$PACK/*" > /dev/null; then
+    # No pack carried: the first GEN_SHARDS shards of data/train_general's plan (docs/dataset_train_general.json's
+    # command; the same arguments give the same shards, make_data's module doc), built on all cores but one and
+    # resumed on a warm machine (RAW stays in /tmp), then GEN_PER_FAMILY shards of each family packed into $PACK
+    # and brought back as $OUT/gen_pack.tgz. The study starts in the next call, which carries the pack.
+    RAW=${RAW:-/tmp/gen_raw}
+    GEN_ARGS=${GEN_ARGS:---num-scenes 110000 --shard-size 100 --families spheres:0.2,bin:0.1,shelf:0.1,tabletop:0.12,tabletop_under:0.12,crate:0.12,cage:0.12,bookshelf:0.12}
+    # shellcheck disable=SC2086  # GEN_ARGS is a list of arguments
+    JAX_PLATFORMS=cpu timeout "$(capped "${GEN_LIMIT:-480}")" python3 -m experiments.data.make_data --out "$RAW" \
+        $GEN_ARGS --shards "${GEN_SHARDS:-0:240}" --workers "$(( $(nproc) > 1 ? $(nproc) - 1 : 1 ))" > "$L/make_data.log" 2>&1
+    echo "make_data rc $? at $((SECONDS - T0)) s: $(ls "$RAW" | grep -c '^shard_') shards" | tee -a "$L/jobs.log"
+    mkdir -p "$PACK"
+    JAX_PLATFORMS=cpu python3 -m experiments.generalize_data pack --data "$RAW" --out "$PACK" \
+        --shards-per-family "${GEN_PER_FAMILY:-24}" >> "$L/make_data.log" 2>&1 \
+        && tar czf "$OUT/gen_pack.tgz" -C "$(dirname "$PACK")" "$(basename "$PACK")"
+    echo "pack rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+    tar czf "$OUT/state.tgz" -C "$GOUT" logs
+    ls -la "$OUT" | tee -a "$L/jobs.log"
+    exit 0
+fi
 for f in "$STATE"/*.tgz; do [ -e "$f" ] && tar xzf "$f" -C "$GOUT"; done
 echo "state restored at $((SECONDS - T0)) s: $(ls "$STATE" 2>/dev/null | tr '\n' ' ')" | tee -a "$L/jobs.log"
 JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
