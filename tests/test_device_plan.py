@@ -291,6 +291,60 @@ def test_scenes_of_any_count_within_the_standard_capacity_share_one_compilation(
     assert device_plan._cache_size() == before
 
 
+def test_device_capacity_takes_the_first_layout_that_holds_the_scene(monkeypatch):
+    from gadget_jax.scene import arrays
+
+    def boxes(n: int):
+        return parse_scene({"obstacles": [{"type": "box", "position": [-0.5, 0.5 + 0.01 * k, 0.3],
+                                           "quaternion": [1, 0, 0, 0], "half_extents": [0.02] * 3} for k in range(n)]})
+
+    assert arrays.device_capacity(boxes(3)) == arrays.STANDARD_CAPACITY  # the default: one layout
+    monkeypatch.setattr(arrays, "DEVICE_CAPACITIES", arrays.COMPACT_CAPACITIES)
+    assert arrays.device_capacity(boxes(3)) == (16, 16, 16)
+    assert arrays.device_capacity(boxes(20)) == arrays.STANDARD_CAPACITY
+    assert arrays.device_capacity(boxes(40)) == arrays.default_capacity(boxes(40)) == (16, 64, 64)
+
+
+def test_a_compact_slot_layout_gives_the_standard_layouts_result(arm2, tiny_model, cfg):
+    """The same query in a scene padded to (16, 16, 16) slots and to `STANDARD_CAPACITY`: the same samples, verdicts,
+    chosen, shortcut and certified path (padding slots are masked out of every obstacle pass)."""
+    n = tiny_model.cfg.encoder.num_points
+    g = GuideParams.create()
+    seen_certified = 0
+    for seed, scene in enumerate([ball_scene(0.0, 0.55, 0.06), ball_scene(0.35, 0.25)]):
+        vox = scene_voxels(scene, n_max=n)
+        outs = [jax.tree.map(np.asarray, device_plan(tiny_model.params, arm2, device_scene(arm2, scene, vox, (), cap),
+                                                     jnp.asarray(Q_START), jnp.asarray(Q_GOAL), jax.random.key(seed),
+                                                     g, cfg, jnp.float32(RES)))
+                for cap in (None, (16, 16, 16))]
+        std, compact = outs
+        np.testing.assert_array_equal(compact.samples.valid, std.samples.valid)
+        np.testing.assert_allclose(compact.samples.clearance, std.samples.clearance, atol=1e-6)
+        assert bool(compact.certified) == bool(std.certified) and int(compact.sample) == int(std.sample)
+        np.testing.assert_allclose(compact.path, std.path, atol=1e-6)
+        np.testing.assert_allclose(compact.clearance, std.clearance, atol=1e-6)
+        seen_certified += bool(std.certified)
+    assert seen_certified >= 1
+
+
+@pytest.mark.slow  # slow: compiles `plan`'s device call with recovery for two slot layouts (~90 s on the 2-core CPU)
+def test_warmup_compiles_every_slot_layout(arm2, tiny_model, cfg, monkeypatch):
+    """With two layouts (`COMPACT_CAPACITIES`), `warmup(device=True)` compiles the device call for both: a query in a
+    small scene and one in a scene that needs `STANDARD_CAPACITY` compile nothing more."""
+    from gadget_jax.planning.plan import plan, warmup
+    from gadget_jax.scene import arrays
+
+    monkeypatch.setattr(arrays, "DEVICE_CAPACITIES", arrays.COMPACT_CAPACITIES)
+    warmup(arm2, tiny_model, cfg=cfg, resolution=RES, device=True)
+    before = device_plan._cache_size()
+    big = parse_scene({"obstacles": [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
+                                      "half_extents": [0.02] * 3} for k in range(20)]})
+    assert arrays.device_capacity(big) == arrays.STANDARD_CAPACITY
+    for scene in (ball_scene(0.5, 0.3), big):
+        plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=RES, device=True, time_budget=5.0)
+    assert device_plan._cache_size() == before
+
+
 def test_warmup_compiles_what_the_first_host_query_runs(arm2, tiny_model, cfg):
     """`gj.warmup(device=False)` plans once in an empty scene, so the first real query on the host path (a scene
     with obstacles, the same setting) compiles neither the reverse process nor the samples' check again."""

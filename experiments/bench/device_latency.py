@@ -31,9 +31,9 @@ from experiments.cli import enable_compile_cache, run_main
 from gadget_jax.scene.files import atomic_write_text
 
 
-def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> list[dict]:
+def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, compact: bool = False) -> list[dict]:
     """One row a problem, appended to `rows` (then `emit()`): `device_plan` and `denoise` medians, valid samples and
-    the certificate."""
+    the certificate; each scene in `plan`'s slot layout with `compact` (`gj.prepare_scene`)."""
     import jax
     import jax.numpy as jnp
 
@@ -43,7 +43,7 @@ def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> l
 
     res = jnp.float32(0.01)
     for fam, i, p in probs:
-        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts, compact=compact)
         qs, qg, key = jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i)
         t0 = time.perf_counter()
         out = jax.block_until_ready(device_plan(model.params, robot, sc, qs, qg, key, guide, cfg, res))
@@ -59,7 +59,7 @@ def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> l
     return rows
 
 
-def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> None:
+def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, compact: bool = False) -> None:
     """One row a problem, appended to `rows`: the device call's parts, each jitted alone: the encoder and context
     (``encode_s``), the CBF's field (``field_s``), the reverse process without the CBF (``denoise_nocbf_s``), the packed
     check of the samples (``check_s``), the shortcut (``shortcut_s``) and the certificate (``certify_s``) of sample 0."""
@@ -82,7 +82,7 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit) -> N
     short = jax.jit(lambda o, a, x, k: shortcut_device(robot, o, no_contacts(a), x, k, res))
     cert = jax.jit(lambda o, a, lv, x: certify_device(robot, o, a, lv, x, res))
     for fam, i, p in probs:
-        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts, compact=compact)
         qs, qg, key = jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i)
         x = denoise(model.params, robot, sc.voxels, qs, qg, key, guide, cfg).at[:, 0].set(qs).at[:, -1].set(qg)
         a = (sc, x, key)
@@ -146,6 +146,9 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=0,
                     help="also the batched call's pieces on one chunk of this many queries "
                          "(`experiments.bench.device_stages.measure_chunk`)")
+    ap.add_argument("--compact-slots", action="store_true",
+                    help="single queries and parts: each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES "
+                         "that holds it (A/B of scene.arrays.DEVICE_CAPACITIES)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     enable_compile_cache()
@@ -155,6 +158,10 @@ def main(argv=None) -> int:
     from gadget_jax.sampling import cbf
 
     cbf.BRANCHES = None if args.branches == "auto" else args.branches
+    from gadget_jax.scene import arrays
+
+    if args.compact_slots:
+        arrays.DEVICE_CAPACITIES = arrays.COMPACT_CAPACITIES
     dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
@@ -164,7 +171,8 @@ def main(argv=None) -> int:
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
-               "settings": args.settings, "single": [], "pieces": [], "batched": []}
+               "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
+               "single": [], "pieces": [], "batched": []}
 
     def emit():
         rows = summary["single"]
@@ -178,11 +186,11 @@ def main(argv=None) -> int:
         atomic_write_text(out, json.dumps(summary, indent=1))
 
     probs = _problems(args.families, args.num_problems, "val")
-    single(robot, model, cfg, guide, probs, args.repeats, summary["single"], emit)
+    single(robot, model, cfg, guide, probs, args.repeats, summary["single"], emit, args.compact_slots)
     emit()
     print(json.dumps({k: summary.get(k) for k in ("single_median_s", "single_valid", "single_n")}), flush=True)
     if args.pieces:
-        pieces(robot, model, cfg, guide, probs, args.repeats, summary["pieces"], emit)
+        pieces(robot, model, cfg, guide, probs, args.repeats, summary["pieces"], emit, args.compact_slots)
         print(json.dumps(summary["pieces_median_s"]), flush=True)
     if args.batch_samples:
         per = [_problems([f], 50, "val") for f in args.families]  # the families in turn

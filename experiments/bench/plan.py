@@ -303,8 +303,15 @@ def main(argv=None) -> int:
                          f"allowed contacts ({', '.join(VOXEL_FAMILIES)})")
     ap.add_argument("--no-field", action="store_true",
                     help="voxel input: check with the dense pass, no distance field (check.field.USE_FIELD; A/B)")
+    ap.add_argument("--compact-slots", action="store_true",
+                    help="plan's device call with each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES that "
+                         "holds it (A/B of scene.arrays.DEVICE_CAPACITIES; the batched call keeps one layout)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.compact_slots:
+        from gadget_jax.scene import arrays
+
+        arrays.DEVICE_CAPACITIES = arrays.COMPACT_CAPACITIES
     if args.no_field:
         import gadget_jax.check.field
 
@@ -338,7 +345,7 @@ def main(argv=None) -> int:
     sizes = sizes if args.input == "scene" else []  # the batched call is measured on Scenes
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
-               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "device_call": use_device,
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "device_call": use_device,
                "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
                "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
                "queries_planned_by_this_process": planned}

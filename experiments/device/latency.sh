@@ -2,7 +2,7 @@
 # One device call: the latency of `plan`'s device call and the rate of the batched one under the CBF's two branch
 # modes (`sampling.cbf.BRANCHES`: cond, select) and with XLA's command buffers extended to conditionals and loops
 # (CB), each variant in its own process (XLA_FLAGS are read when the backend starts): experiments.bench.device_latency
-# on the validation sets. JSON in results/bench/device_latency/<variant>_<device>.json; $OUT/snap.tgz is rewritten
+# on the validation sets; and `select` with the compact slot layouts (scene.arrays.COMPACT_CAPACITIES). JSON in results/bench/device_latency/<variant>_<device>.json; $OUT/snap.tgz is rewritten
 # every 30 s and at the end. Validation problems only: the choice of the modes is made here.
 #
 #   SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
@@ -16,14 +16,17 @@ dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_
 R=results/bench/device_latency; mkdir -p "$R"
 snapshots "$R" "$L"
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
-for v in ${VARIANTS:-select cond cond_cb select_cb}; do
+# select_compact: select with each Scene in the smallest slot layout that holds it (scene.arrays.COMPACT_CAPACITIES)
+for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     [ "$(seconds_left)" -gt 40 ] || break
     case $v in *_cb) flags="$CB" ;; *) flags="" ;; esac
     extra=""; lim=${LIMIT:-85}
     [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
+    [ "$v" = select_compact ] && { extra="--pieces --compact-slots"; lim=${LIMIT_COMPACT:-110}; }
+    b=${v%_cb}; b=${b%_compact}
     # shellcheck disable=SC2086  # extra is a list
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
-        --branches "${v%_cb}" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+        --branches "$b" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done

@@ -53,6 +53,8 @@ from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import DeviceScene, device_scene
 from gadget_jax.sampling.reverse import SamplerConfig, SampleResult, Timings
+from gadget_jax.scene import arrays
+from gadget_jax.scene.arrays import device_capacity
 from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
 
 __all__ = ["DEFAULT_CHECKPOINT", "GadgetModel", "GadgetPlan", "PlanStatus", "load_model", "path_clearance",
@@ -188,10 +190,14 @@ def _on_device(query, model: GadgetModel, prepared: DeviceScene | None, t0: floa
 
 
 def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud | DepthImages, *, model: GadgetModel,
-                  allowed_contacts: tuple[tuple[str, str], ...] = (), voxels: VoxelSet | None = None) -> DeviceScene:
+                  allowed_contacts: tuple[tuple[str, str], ...] = (), voxels: VoxelSet | None = None,
+                  compact: bool = False) -> DeviceScene:
     """A scene prepared once for repeated device queries (`plan(..., prepared=)`): the encoder's voxels
     (`voxels`, else `scene_voxels` of the scene at the model's point count, as `plan` builds them), the padded
-    arrays with their allow mask (or the voxel cubes) and the robot's rate bounds, as device arrays.
+    arrays with their allow mask (or the voxel cubes) and the robot's rate bounds, as device arrays. A Scene's
+    arrays take `STANDARD_CAPACITY`'s slots (or a larger power of two), the one layout a batch
+    (`sampling.device_batch.stack_scenes`) needs; with `compact`, the layout `plan` gives it
+    (`scene.arrays.device_capacity`).
 
     Raises:
         ConfigurationError, SceneError: a bad scene, voxel set or allowed contact (as `plan`).
@@ -216,7 +222,8 @@ def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud |
     if voxels is not None:
         check_voxel_set(voxels, "voxels")
     enc = scene_voxels(scene_or_voxels, n_max=model.cfg.encoder.num_points) if voxels is None else voxels
-    return device_scene(robot, scene_or_voxels, enc, allowed_contacts)
+    return device_scene(robot, scene_or_voxels, enc, allowed_contacts,
+                        device_capacity(scene_or_voxels) if compact else None)
 
 
 def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
@@ -261,12 +268,23 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
                 plan(robot, _warmup_voxels(int(n), voxel_size, bool(ac)), q0, q1, voxels=enc, allowed_contacts=ac, **kw)
     else:
         plan(robot, WARMUP_SCENE, q0, q1, **kw)
+        if _device_choice(device, None):
+            _warm_layouts(robot, model, q0, q1, kw)
     if recover:
         pool_for(RecoveryConfig().fallback_workers)  # the fallback's worker processes, started (planning.portfolio)
         _warm_recovery(robot, model, cfg, guide, resolution, voxel_size if voxel_input else None)
         if voxel_input and grasp:
             _warm_recovery(robot, model, cfg, guide, resolution, voxel_size, grasp=True)
     return time.perf_counter() - t
+
+
+def _warm_layouts(robot: Robot, model: GadgetModel, q0: np.ndarray, q1: np.ndarray, kw: dict) -> None:
+    """`plan`'s device call compiled for every slot layout of `DEVICE_CAPACITIES` but the one `WARMUP_SCENE` takes
+    (which `warmup` has just planned), by planning it again padded to each."""
+    enc = scene_voxels(WARMUP_SCENE, n_max=model.cfg.encoder.num_points)
+    for cap in arrays.DEVICE_CAPACITIES:  # read at the call (bench.plan --compact-slots sets it)
+        if tuple(cap) != device_capacity(WARMUP_SCENE):
+            plan(robot, WARMUP_SCENE, q0, q1, prepared=device_scene(robot, WARMUP_SCENE, enc, (), tuple(cap)), **kw)
 
 
 WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: out of every arm's reach (snapped to each lattice)

@@ -29,6 +29,7 @@ from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
 from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, device_plan, device_scene
 from gadget_jax.sampling.reverse import SampleResult, Timings, sample_paths
+from gadget_jax.scene.arrays import default_capacity, device_capacity
 
 Outcome = Callable[..., GadgetPlan]  # `result.outcome` with the query's clock, timings, checker and start bound
 
@@ -129,11 +130,17 @@ def sample(query: Query, params, voxels: VoxelSet, q_goal: np.ndarray, key: jax.
     return res
 
 
-def prepare_device_scene(query: Query, voxels: VoxelSet, prepared: DeviceScene | None) -> DeviceScene:
-    """The query's `DeviceScene`: the one given (`gj.prepare_scene`), else built from the query."""
+def prepare_device_scene(query: Query, voxels: VoxelSet, prepared: DeviceScene | None,
+                         one_layout: bool = False) -> DeviceScene:
+    """The query's `DeviceScene`: the one given (`gj.prepare_scene`), else built from the query, a Scene in the
+    first of `scene.arrays.DEVICE_CAPACITIES` that holds it, or with `one_layout` (a batch, whose scenes share one)
+    in `default_capacity`'s."""
     if prepared is not None:
         return prepared
-    return device_scene(query.robot, query.obstacles, voxels, query.allowed_contacts)
+    cap = None
+    if query.is_scene:
+        cap = default_capacity(query.obstacles) if one_layout else device_capacity(query.obstacles)
+    return device_scene(query.robot, query.obstacles, voxels, query.allowed_contacts, cap)
 
 
 def launch_on_device(query: Query, params, scene: DeviceScene, q_goal: np.ndarray, key: jax.Array, repair: bool,

@@ -97,15 +97,16 @@ class DeviceScene:
 
 
 def device_scene(robot: Robot, obstacles: Scene | VoxelSet, voxels: VoxelSet,
-                 allowed_contacts: tuple[tuple[str, str], ...] = ()) -> DeviceScene:
-    """A `DeviceScene` of a `Scene` (exact primitives, `STANDARD_CAPACITY` slots) or of a `VoxelSet` (its cubes),
-    built on the host and moved to the device in one transfer."""
+                 allowed_contacts: tuple[tuple[str, str], ...] = (),
+                 capacity: tuple[int, int, int] | None = None) -> DeviceScene:
+    """A `DeviceScene` of a `Scene` (exact primitives in `capacity` slots; None: `STANDARD_CAPACITY`, or a larger
+    power of two) or of a `VoxelSet` (its cubes), built on the host and moved to the device in one transfer."""
     if isinstance(obstacles, VoxelSet):
         allowed = voxel_allow(robot, obstacles, allowed_contacts)  # None, or the (S,) spheres the target may touch
         field = voxel_field(obstacles)
         voxels, obstacles, field, allowed = jax.device_put((voxels, obstacles, field, allowed))
         return DeviceScene(voxels=voxels, obstacles=obstacles, allow=allowed, levers=_levers(robot), field=field)
-    arrays = scene_arrays(obstacles, host=True)  # STANDARD_CAPACITY slots, or a larger power of two
+    arrays = scene_arrays(obstacles, capacity, host=True)
     allow = allow_mask(robot, obstacles, arrays, allowed_contacts, host=True)
     arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
     voxels, arrays, allow = jax.device_put((voxels, arrays, allow))

@@ -64,12 +64,30 @@ def quat_to_mat_np(q) -> np.ndarray:
 # (`check.device.sphere_scene_distances`), so the padding costs little there.
 STANDARD_CAPACITY = (16, 32, 64)
 
+# The (spheres, boxes, cylinders) layouts of `plan`'s device call, smallest first: a Scene takes the first that
+# holds it (`device_capacity`). Accelerators run the obstacle pass dense over every slot, so the check, the
+# shortcut and the certificate cost in proportion to the slots: (16, 16, 16) holds 89 % of the nine families' test
+# scenes, and with it `device_plan` took 2.76 s against 4.06 s at `STANDARD_CAPACITY` with that dense pass on a
+# 2-core CPU (median of 8 validation problems, the same verdicts; 2026-12-24, docs/results.md), at one more
+# compilation per layout in `warmup`. One layout until a GPU run decides (`bench.plan --compact-slots`).
+DEVICE_CAPACITIES: tuple[tuple[int, int, int], ...] = (STANDARD_CAPACITY,)
+COMPACT_CAPACITIES: tuple[tuple[int, int, int], ...] = ((16, 16, 16), STANDARD_CAPACITY)
+
 
 def default_capacity(scene: Scene) -> tuple[int, int, int]:
     """`scene_arrays`' default (spheres, boxes, cylinders) slots: `STANDARD_CAPACITY`, or for a type with more
     obstacles than that, its count rounded up to a power of two (so larger scenes share buckets too)."""
     counts = [sum(1 for o in scene.obstacles if o.type == k) for k in OBSTACLE_TYPES]
     return tuple(max(std, _bucket(c, std)) for c, std in zip(counts, STANDARD_CAPACITY, strict=True))
+
+
+def device_capacity(scene: Scene) -> tuple[int, int, int]:
+    """The first of `DEVICE_CAPACITIES` that holds the scene's obstacles of each type, else `default_capacity`."""
+    counts = [sum(1 for o in scene.obstacles if o.type == k) for k in OBSTACLE_TYPES]
+    for cap in DEVICE_CAPACITIES:
+        if all(c <= k for c, k in zip(counts, cap, strict=True)):
+            return tuple(cap)
+    return default_capacity(scene)
 
 
 def scene_arrays(scene: Scene, capacity: tuple[int, int, int] | None = None, *, host: bool = False) -> SceneArrays:
