@@ -67,9 +67,9 @@ STANDARD_CAPACITY = (16, 32, 64)
 # The (spheres, boxes, cylinders) layouts of `plan`'s device call, smallest first: a Scene takes the first that
 # holds it (`device_capacity`). Accelerators run the obstacle pass dense over every slot, so the check, the
 # shortcut and the certificate cost in proportion to the slots: (16, 16, 16) holds 89 % of the nine families' test
-# scenes, and with it `device_plan` took 2.76 s against 4.06 s at `STANDARD_CAPACITY` with that dense pass on a
-# 2-core CPU (median of 8 validation problems, the same verdicts; 2026-12-24, docs/results.md), at one more
-# compilation per layout in `warmup`. One layout until a GPU run decides (`bench.plan --compact-slots`).
+# scenes, and with it `device_plan` took 3.28 s against 4.32 s at `STANDARD_CAPACITY` with that dense pass on a
+# 2-core CPU (median of 8 validation problems, the same verdicts; `experiments.bench.slot_layouts --dense`,
+# results/bench/slot_layouts_cpu_dense.json), at one more compilation per layout in `warmup`. One layout until a GPU run decides (`bench.plan --compact-slots`).
 DEVICE_CAPACITIES: tuple[tuple[int, int, int], ...] = (STANDARD_CAPACITY,)
 COMPACT_CAPACITIES: tuple[tuple[int, int, int], ...] = ((16, 16, 16), STANDARD_CAPACITY)
 
