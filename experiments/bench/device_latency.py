@@ -98,17 +98,20 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, comp
         emit()
 
 
-def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit) -> list[dict]:
+def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit,
+            capacity: tuple[int, int, int] | None = None) -> list[dict]:
     """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
-    problem of `probs` at once."""
+    problem of `probs` at once, their Scenes in `capacity` slots (None: `STANDARD_CAPACITY`)."""
     import jax
     import jax.numpy as jnp
 
     import gadget_jax as gj
     from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.device_plan import device_scene
 
     res = jnp.float32(0.01)
-    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+    n_enc = model.cfg.encoder.num_points
+    sc = stack_scenes([device_scene(robot, p.scene, gj.scene_voxels(p.scene, n_max=n_enc), p.allowed_contacts, capacity)
                        for _, _, p in probs])
     qs = jnp.asarray(np.stack([p.q_start for *_, p in probs]), jnp.float32)
     qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
@@ -125,7 +128,8 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
             out = jax.device_get(call())
             wall = time.perf_counter() - t0
             cert = int(np.asarray(out.certified).sum())
-            rows.append({"samples": s, "repair": repair, "queries": len(probs), "first_call_s": first, "wall_s": wall,
+            rows.append({"samples": s, "repair": repair, "queries": len(probs), "layout": capacity or "standard",
+                         "first_call_s": first, "wall_s": wall,
                          "certified": cert, "repaired": int(np.asarray(out.repaired).sum()),
                          "verified_plans_per_s": cert / wall, "queries_per_s": len(probs) / wall})
             emit()
@@ -194,8 +198,13 @@ def main(argv=None) -> int:
         print(json.dumps(summary["pieces_median_s"]), flush=True)
     if args.batch_samples:
         per = [_problems([f], 50, "val") for f in args.families]  # the families in turn
+        if args.compact_slots:  # the same queries in both layouts: those the compact one holds
+            small = arrays.COMPACT_CAPACITIES[0]
+            per = [[x for x in fam if arrays.device_capacity(x[2].scene) == small] for fam in per]
+            per = [fam for fam in per if fam]
         pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])] for k in range(args.batch_queries)]
-        batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit)
+        for cap in ([None, arrays.COMPACT_CAPACITIES[0]] if args.compact_slots else [None]):
+            batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit, cap)
         for r in summary["batched"]:
             print(json.dumps(r), flush=True)
     if args.chunk:

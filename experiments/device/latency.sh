@@ -22,7 +22,7 @@ for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     case $v in *_cb) flags="$CB" ;; *) flags="" ;; esac
     extra=""; lim=${LIMIT:-85}
     [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
-    [ "$v" = select_compact ] && { extra="--pieces --compact-slots"; lim=${LIMIT_COMPACT:-110}; }
+    [ "$v" = select_compact ] && { extra="--pieces --compact-slots --batch-samples 30"; lim=${LIMIT_COMPACT:-200}; }
     b=${v%_cb}; b=${b%_compact}
     # shellcheck disable=SC2086  # extra is a list
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
