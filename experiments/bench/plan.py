@@ -202,21 +202,25 @@ def run_host_jobs(problems, paths: dict[str, np.ndarray], time_limit: float | No
         return list(ex.map(_host_job, jobs, chunksize=4))
 
 
-def run_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
-    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one)."""
+def run_batches(robot, model, cfg, guide, problems, sizes, compact: bool = False) -> dict[str, dict]:
+    """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one), over
+    the problems whose Scenes `STANDARD_CAPACITY` holds, or with `compact` those the first compact layout holds, in
+    that layout (`scene.arrays.COMPACT_CAPACITIES`)."""
     import jax
     import jax.numpy as jnp
 
     import gadget_jax as gj
     from gadget_jax.sampling.device_batch import device_plan_batch, shard_queries, stack_scenes
-    from gadget_jax.scene.arrays import STANDARD_CAPACITY, default_capacity
+    from gadget_jax.scene.arrays import COMPACT_CAPACITIES, STANDARD_CAPACITY, default_capacity, device_capacity
 
-    fit = [(f, i, p) for f, i, p in problems
-           if default_capacity(p.scene) == STANDARD_CAPACITY]
+    if compact:
+        fit = [(f, i, p) for f, i, p in problems if device_capacity(p.scene) == COMPACT_CAPACITIES[0]]
+    else:
+        fit = [(f, i, p) for f, i, p in problems if default_capacity(p.scene) == STANDARD_CAPACITY]
     out = {}
     for q in sizes:
         pick = [fit[k % len(fit)] for k in range(q)]
-        scenes = [gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+        scenes = [gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts, compact=compact)
                   for _, _, p in pick]
         n_dev = len(jax.devices())
         pad = (-q) % n_dev
@@ -305,7 +309,8 @@ def main(argv=None) -> int:
                     help="voxel input: check with the dense pass, no distance field (check.field.USE_FIELD; A/B)")
     ap.add_argument("--compact-slots", action="store_true",
                     help="plan's device call with each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES that "
-                         "holds it (A/B of scene.arrays.DEVICE_CAPACITIES; the batched call keeps one layout)")
+                         "holds it (A/B of scene.arrays.DEVICE_CAPACITIES); the batched call on the problems the first "
+                         "of them holds, in it")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.compact_slots:
@@ -353,9 +358,9 @@ def main(argv=None) -> int:
     if sizes:
         if args.batch_samples:  # each sample count a query in turn (keys "<Q>x<B>": a batch trades samples for queries)
             summary["batched"] = {f"{q}x{b}": dict(r, samples=b) for b in args.batch_samples for q, r in run_batches(
-                robot, model, dataclasses.replace(cfg, num_samples=b), guide, problems, sizes).items()}
+                robot, model, dataclasses.replace(cfg, num_samples=b), guide, problems, sizes, args.compact_slots).items()}
         else:
-            summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes)
+            summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes, args.compact_slots)
         atomic_write_text(out, json.dumps(summary, indent=1))
     p = summary["plan"]
     print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "
