@@ -98,21 +98,21 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, comp
         emit()
 
 
-def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit,
-            capacity: tuple[int, int, int] | None = None) -> list[dict]:
+def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit, compact: bool = False) -> list[dict]:
     """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
-    problem of `probs` at once, their Scenes in `capacity` slots (None: `STANDARD_CAPACITY`)."""
+    problem of `probs` at once, their Scenes in `STANDARD_CAPACITY`'s slots, or with `compact` in the layout `plan`
+    gives them (`gj.prepare_scene`; one layout for all: the caller picks scenes that share it)."""
     import jax
     import jax.numpy as jnp
 
     import gadget_jax as gj
     from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
-    from gadget_jax.sampling.device_plan import device_scene
 
     res = jnp.float32(0.01)
-    n_enc = model.cfg.encoder.num_points
-    sc = stack_scenes([device_scene(robot, p.scene, gj.scene_voxels(p.scene, n_max=n_enc), p.allowed_contacts, capacity)
+    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts, compact=compact)
                        for _, _, p in probs])
+    o = sc.obstacles  # stacked: (Q, slots, ...)
+    layout = [int(o.spheres.shape[1]), int(o.boxes_pos.shape[1]), int(o.cyl_pos.shape[1])]
     qs = jnp.asarray(np.stack([p.q_start for *_, p in probs]), jnp.float32)
     qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
     keys = jax.random.split(jax.random.key(0), len(probs))
@@ -128,7 +128,7 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
             out = jax.device_get(call())
             wall = time.perf_counter() - t0
             cert = int(np.asarray(out.certified).sum())
-            rows.append({"samples": s, "repair": repair, "queries": len(probs), "layout": capacity or "standard",
+            rows.append({"samples": s, "repair": repair, "queries": len(probs), "layout": layout,
                          "first_call_s": first, "wall_s": wall,
                          "certified": cert, "repaired": int(np.asarray(out.repaired).sum()),
                          "verified_plans_per_s": cert / wall, "queries_per_s": len(probs) / wall})
@@ -203,8 +203,8 @@ def main(argv=None) -> int:
             per = [[x for x in fam if arrays.device_capacity(x[2].scene) == small] for fam in per]
             per = [fam for fam in per if fam]
         pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])] for k in range(args.batch_queries)]
-        for cap in ([None, arrays.COMPACT_CAPACITIES[0]] if args.compact_slots else [None]):
-            batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit, cap)
+        for compact in ([False, True] if args.compact_slots else [False]):
+            batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit, compact)
         for r in summary["batched"]:
             print(json.dumps(r), flush=True)
     if args.chunk:

@@ -44,7 +44,6 @@ def main(argv=None) -> int:
     from gadget_jax.errors import SceneError
     from gadget_jax.perception.voxels import scene_voxels
     from gadget_jax.sampling.device_plan import device_plan, device_scene
-    from gadget_jax.scene.arrays import scene_arrays
 
     if args.dense:
         check_device.CHUNKED_PASS = False
@@ -65,10 +64,9 @@ def main(argv=None) -> int:
         row = {"family": fam, "index": i, "obstacles": len(p.scene.obstacles)}
         for cap in layouts:
             try:
-                scene_arrays(p.scene, cap, host=True)
+                sc = device_scene(robot, p.scene, vox, p.allowed_contacts, cap)
             except SceneError:  # the scene does not fit this layout
                 continue
-            sc = device_scene(robot, p.scene, vox, p.allowed_contacts, cap)
             call = lambda sc=sc, a=qs, b=qg, k=key: device_plan(  # noqa: E731
                 model.params, robot, sc, a, b, k, guide, cfg, res)
             r = jax.device_get(call())

@@ -22,7 +22,6 @@ import argparse
 import dataclasses
 import gzip
 import json
-import os
 import pathlib
 import sys
 import time
@@ -32,18 +31,17 @@ import numpy as np
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from gadget_jax.check.metrics import wilson_interval
-from gadget_jax.scene.files import atomic_write_text
+from gadget_jax.scene.files import atomic_write_bytes, atomic_write_text
 
 
-def _one(robot, model, cfg, guide, fam: str, i: int, p, samples: int) -> dict:
-    """One query's device stage at `samples` samples: valid samples, whether the repair ran, the certificate."""
+def _one(robot, model, cfg, guide, fam: str, i: int, p, sc, samples: int) -> dict:
+    """One query's device stage at `samples` samples in its prepared scene `sc`: valid samples, whether the repair
+    ran, the certificate."""
     import jax
     import jax.numpy as jnp
 
-    import gadget_jax as gj
     from gadget_jax.sampling.device_plan import device_plan
 
-    sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
     c = dataclasses.replace(cfg, num_samples=samples)
     t = time.perf_counter()
     out = jax.device_get(device_plan(model.params, robot, sc, jnp.asarray(p.q_start, jnp.float32),
@@ -98,15 +96,14 @@ def main(argv=None) -> int:
     problems = sorted(_problems(FAMILIES, args.num_problems, "val"), key=lambda x: (x[1], FAMILIES.index(x[0])))
     for fam, i, p in problems:  # index by index across the families, so that a partial run covers all of them
         todo = [s for s in args.samples if (fam, i, s) not in done]
+        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts) if todo else None
         for s in todo:
-            rows.append(_one(robot, model, cfg, guide, fam, i, p, s))
+            rows.append(_one(robot, model, cfg, guide, fam, i, p, sc, s))
             print(json.dumps(rows[-1]), flush=True)
         if not todo:
             continue
         summary["by_samples"] = aggregate(rows)
-        tmp = rows_path.with_name(f".{rows_path.name}.tmp")
-        tmp.write_bytes(gzip.compress(json.dumps(rows).encode()))
-        os.replace(tmp, rows_path)
+        atomic_write_bytes(rows_path, gzip.compress(json.dumps(rows).encode()))
         atomic_write_text(out, json.dumps(summary, indent=1))
     print(json.dumps({s: {k: v for k, v in a.items() if k != "per_family"}
                       for s, a in summary.get("by_samples", {}).items()}, indent=1))

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
-import os
 import pathlib
 import sys
 import time
@@ -27,7 +26,7 @@ import numpy as np
 
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import run_main
-from gadget_jax.scene.files import atomic_write_text
+from gadget_jax.scene.files import atomic_write_bytes, atomic_write_text
 
 
 def _one(robot, model, cfg, guide, fam: str, i: int, p, wide_time: float | None, budget: float, pool=None) -> dict:
@@ -97,9 +96,7 @@ def main(argv=None) -> int:
                              args.budget, pool))
             print(rule + tag, json.dumps(rows[-1]), flush=True)
         summary["by_rule"] = {rule: _aggregate(rows) for rule, rows in all_rows.items()}
-        tmp = rows_path.with_name(f".{rows_path.name}.tmp")
-        tmp.write_bytes(gzip.compress(json.dumps(all_rows).encode()))
-        os.replace(tmp, rows_path)
+        atomic_write_bytes(rows_path, gzip.compress(json.dumps(all_rows).encode()))
         atomic_write_text(out, json.dumps(summary, indent=1))
     print(json.dumps(summary["by_rule"], indent=1))
     return 0

@@ -66,7 +66,8 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
             out[i] = done(*failure, qg)
             continue
         voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
-        live.append((i, query, hc, certify, done, key, qg, timings, stages.prepare_device_scene(query, voxels, None, one_layout=True)))
+        scene = stages.prepare_device_scene(query, voxels, None, one_layout=True)
+        live.append((i, query, hc, certify, done, key, qg, timings, scene))
     if live:
         _device_stage(robot, model, live, out, devices)
     return out

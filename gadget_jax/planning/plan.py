@@ -54,7 +54,6 @@ from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import DeviceScene, device_scene
 from gadget_jax.sampling.reverse import SamplerConfig, SampleResult, Timings
 from gadget_jax.scene import arrays
-from gadget_jax.scene.arrays import device_capacity
 from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
 
 __all__ = ["DEFAULT_CHECKPOINT", "GadgetModel", "GadgetPlan", "PlanStatus", "load_model", "path_clearance",
@@ -223,7 +222,7 @@ def prepare_scene(robot: Robot, scene_or_voxels: Scene | VoxelSet | PointCloud |
         check_voxel_set(voxels, "voxels")
     enc = scene_voxels(scene_or_voxels, n_max=model.cfg.encoder.num_points) if voxels is None else voxels
     return device_scene(robot, scene_or_voxels, enc, allowed_contacts,
-                        device_capacity(scene_or_voxels) if compact else None)
+                        arrays.device_capacity(scene_or_voxels) if compact else None)
 
 
 def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
@@ -283,7 +282,7 @@ def _warm_layouts(robot: Robot, model: GadgetModel, q0: np.ndarray, q1: np.ndarr
     (which `warmup` has just planned), by planning it again padded to each."""
     enc = scene_voxels(WARMUP_SCENE, n_max=model.cfg.encoder.num_points)
     for cap in arrays.DEVICE_CAPACITIES:  # read at the call (bench.plan --compact-slots sets it)
-        if tuple(cap) != device_capacity(WARMUP_SCENE):
+        if tuple(cap) != arrays.device_capacity(WARMUP_SCENE):
             plan(robot, WARMUP_SCENE, q0, q1, prepared=device_scene(robot, WARMUP_SCENE, enc, (), tuple(cap)), **kw)
 
 

@@ -29,7 +29,7 @@ from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
 from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, device_plan, device_scene
 from gadget_jax.sampling.reverse import SampleResult, Timings, sample_paths
-from gadget_jax.scene.arrays import default_capacity, device_capacity
+from gadget_jax.scene.arrays import device_capacity
 
 Outcome = Callable[..., GadgetPlan]  # `result.outcome` with the query's clock, timings, checker and start bound
 
@@ -137,9 +137,7 @@ def prepare_device_scene(query: Query, voxels: VoxelSet, prepared: DeviceScene |
     in `default_capacity`'s."""
     if prepared is not None:
         return prepared
-    cap = None
-    if query.is_scene:
-        cap = default_capacity(query.obstacles) if one_layout else device_capacity(query.obstacles)
+    cap = device_capacity(query.obstacles) if query.is_scene and not one_layout else None  # None: default_capacity
     return device_scene(query.robot, query.obstacles, voxels, query.allowed_contacts, cap)
 
 

@@ -69,21 +69,26 @@ STANDARD_CAPACITY = (16, 32, 64)
 # shortcut and the certificate cost in proportion to the slots: (16, 16, 16) holds 89 % of the nine families' test
 # scenes, and with it `device_plan` took 3.28 s against 4.32 s at `STANDARD_CAPACITY` with that dense pass on a
 # 2-core CPU (median of 8 validation problems, the same verdicts; `experiments.bench.slot_layouts --dense`,
-# results/bench/slot_layouts_cpu_dense.json), at one more compilation per layout in `warmup`. One layout until a GPU run decides (`bench.plan --compact-slots`).
+# results/bench/slot_layouts_cpu_dense.json), at one more compilation per layout in `warmup`. One layout until a
+# GPU run decides (`bench.plan --compact-slots`).
 DEVICE_CAPACITIES: tuple[tuple[int, int, int], ...] = (STANDARD_CAPACITY,)
 COMPACT_CAPACITIES: tuple[tuple[int, int, int], ...] = ((16, 16, 16), STANDARD_CAPACITY)
+
+
+def _type_counts(scene: Scene) -> list[int]:
+    """The scene's obstacle count of each type, in `OBSTACLE_TYPES` order."""
+    return [sum(1 for o in scene.obstacles if o.type == k) for k in OBSTACLE_TYPES]
 
 
 def default_capacity(scene: Scene) -> tuple[int, int, int]:
     """`scene_arrays`' default (spheres, boxes, cylinders) slots: `STANDARD_CAPACITY`, or for a type with more
     obstacles than that, its count rounded up to a power of two (so larger scenes share buckets too)."""
-    counts = [sum(1 for o in scene.obstacles if o.type == k) for k in OBSTACLE_TYPES]
-    return tuple(max(std, _bucket(c, std)) for c, std in zip(counts, STANDARD_CAPACITY, strict=True))
+    return tuple(max(std, _bucket(c, std)) for c, std in zip(_type_counts(scene), STANDARD_CAPACITY, strict=True))
 
 
 def device_capacity(scene: Scene) -> tuple[int, int, int]:
     """The first of `DEVICE_CAPACITIES` that holds the scene's obstacles of each type, else `default_capacity`."""
-    counts = [sum(1 for o in scene.obstacles if o.type == k) for k in OBSTACLE_TYPES]
+    counts = _type_counts(scene)
     for cap in DEVICE_CAPACITIES:
         if all(c <= k for c, k in zip(counts, cap, strict=True)):
             return tuple(cap)

@@ -141,14 +141,19 @@ def save_scene(scene: Scene, path: str | os.PathLike) -> None:
     atomic_write_text(pathlib.Path(path), json.dumps(scene.to_dict(), indent=1))
 
 
-def atomic_write_text(path: pathlib.Path, text: str, make_parents: bool = False) -> None:
-    """Write `text` to `path` via a temporary file beside it and a rename: a reader (or a killed run)
+def atomic_write_bytes(path: pathlib.Path, data: bytes, make_parents: bool = False) -> None:
+    """Write `data` to `path` via a temporary file beside it and a rename: a reader (or a killed run)
     never sees half a file. The folder must exist unless `make_parents`."""
     if make_parents:
         path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
+    tmp.write_bytes(data)
     os.replace(tmp, path)
+
+
+def atomic_write_text(path: pathlib.Path, text: str, make_parents: bool = False) -> None:
+    """`atomic_write_bytes` of `text` (UTF-8)."""
+    atomic_write_bytes(path, text.encode("utf-8"), make_parents)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +275,5 @@ def save_problems(problems: list[Problem], path: str | os.PathLike) -> None:
     if p.suffix != ".gz":
         atomic_write_text(p, text)
         return
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_bytes(gzip.compress(text.encode("utf-8"), mtime=0))  # mtime 0: the same problems, the same bytes
-    os.replace(tmp, p)
+    atomic_write_bytes(p, gzip.compress(text.encode("utf-8"), mtime=0))  # mtime 0: the same problems, the same bytes
 
