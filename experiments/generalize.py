@@ -146,18 +146,20 @@ def shard_key(path: pathlib.Path) -> str:
 
 
 def prepare_model(out: pathlib.Path, study: Study, held: tuple[str, ...],
-                  pool: tuple[pathlib.Path, ...] | None = None) -> tuple[pathlib.Path, FamilySplit]:
+                  pool: tuple[pathlib.Path, ...] | None = None, name: str | None = None) -> tuple[pathlib.Path, FamilySplit]:
     """The model's folder with its ``model.json`` and ``split.json`` (written on the first run, checked after).
 
     Args:
         pool: the shards to split (the ``all`` model's training shards, so that a folder that grows between
             runs gives every model the same pool); None: the study's data, cut to ``shards_per_family``.
+        name: the folder's name under ``out/models`` (default `model_name(held)`; the scale study names its
+            candidates).
 
     Raises:
         ConfigurationError: the folder holds a model of another definition.
         DatasetError: a recorded training shard is missing, or its family changed.
     """
-    mdir = out / "models" / model_name(held)
+    mdir = out / "models" / (name or model_name(held))
     mdir.mkdir(parents=True, exist_ok=True)
     rec = model_record(study, held)
     mfile, sfile = mdir / "model.json", mdir / "split.json"
@@ -281,8 +283,9 @@ def train_model(mdir: pathlib.Path, split: FamilySplit, study: Study, clock: Clo
 
 
 def evaluate_model(mdir: pathlib.Path, family: str, problems: list, set_id: str, robot, s: EvalSettings,
-                   clock: Clock, query_batch: int) -> bool:
-    """Run ``gadget`` with the model's checkpoint on `problems`, in chunks while the deadline allows.
+                   clock: Clock, query_batch: int, timed_first: int = 0) -> bool:
+    """Run ``gadget`` with the model's checkpoint on `problems`, in chunks while the deadline allows; the first
+    `timed_first` problems alone and timed, the others `query_batch` at a time (`run_method`).
     Returns whether every problem has a record."""
     env_dir = mdir / "eval" / f"{robot.name}_{family}"
     s = dataclasses.replace(s, checkpoint=str(mdir / "train"))
@@ -297,7 +300,8 @@ def evaluate_model(mdir: pathlib.Path, family: str, problems: list, set_id: str,
         t0 = time.perf_counter()
         # whole query batches per chunk: a short last batch is padded to the full batch (sample_paths_batch)
         run_method(METHOD, robot, problems, env_dir, s, set_id=set_id, progress=False,
-                   stop_after=query_batch * max(1, round(EVAL_CHUNK / query_batch)), query_batch=query_batch, timed_first=0)
+                   stop_after=query_batch * max(1, round(EVAL_CHUNK / query_batch)), query_batch=query_batch,
+                   timed_first=timed_first)
         chunk_s = time.perf_counter() - t0
         have = len(load_method_records(env_dir, METHOD, len(problems)))
         print(f"[generalize] {mdir.name} on {family}: {have}/{len(problems)} ({chunk_s:.0f} s this chunk, "

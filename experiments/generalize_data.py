@@ -2,6 +2,7 @@ r"""Training shards in a form small enough to travel with a device call, and bac
 
     python -m experiments.generalize_data pack --data data/train_general --out .carry/gen_pack --shards-per-family 25
     python -m experiments.generalize_data unpack --pack .carry/gen_pack --out /tmp/gen_data --workers 16
+    python -m experiments.generalize_data unpack --pack .carry/gen_pack --out /tmp/gen_data_n2048 --n-max 2048
 
 A device call carries at most 64 MiB with the tracked tree (~40 MiB) and the Python site (~8 MiB), and the
 shards of ``make_data`` are ~0.5 MB each (stripped of their voxels, `make_data --strip-to`, still ~0.24 MB:
@@ -16,7 +17,7 @@ the paths and the scene JSON). A packed shard keeps only what training and the l
   unpacking regenerates each scene from (family, seed) with `gadget_jax.scene.generate`, checks that its
   JSON has the packed hash (a generator that changed since the data was made stops the unpack with a
   DatasetError naming the scene) and recomputes its voxels (`scene_voxels`, the same numbers as
-  ``make_data``'s) with the packed ``n_max``.
+  ``make_data``'s) with the packed ``n_max``, or with ``--n-max`` (an encoder of another point count).
 
 Unpacked shards hold ``paths``, ``q_start``, ``q_goal``, ``scene_index``, ``voxels``, ``voxel_mask``,
 ``family``, ``scene_seed`` and ``scene_json`` (`gadget_jax.model.data.load_shards` reads them; the timings
@@ -83,8 +84,9 @@ def pack_shard(src: pathlib.Path, dst: pathlib.Path) -> int:
     return dst.stat().st_size
 
 
-def unpack_arrays(packed: pathlib.Path) -> dict[str, np.ndarray]:
-    """The training arrays of a packed shard (scenes regenerated and checked, voxels recomputed).
+def unpack_arrays(packed: pathlib.Path, n_max: int | None = None) -> dict[str, np.ndarray]:
+    """The training arrays of a packed shard (scenes regenerated and checked, voxels recomputed at `n_max`
+    points a scene; None: the packed shard's own, that is ``make_data``'s).
 
     Raises:
         DatasetError: an unknown pack version, or a regenerated scene whose JSON differs from the packed hash.
@@ -99,7 +101,7 @@ def unpack_arrays(packed: pathlib.Path) -> dict[str, np.ndarray]:
     M, T, dof = (int(v) for v in a["path_shape"])
     d = np.frombuffer(lzma.decompress(a["path_deltas_xz"].tobytes()), np.uint32).reshape(M, dof, T).transpose(0, 2, 1)
     paths = np.ascontiguousarray(np.cumsum(np.cumsum(d, axis=1, dtype=np.uint32), axis=1, dtype=np.uint32)).view(np.float32)
-    family, n_max = str(a["family"]), int(a["n_max"])
+    family, n_max = str(a["family"]), int(a["n_max"]) if n_max is None else int(n_max)
     scenes, voxels, masks = [], [], []
     for seed, sha in zip(a["scene_seed"].tolist(), (bytes(h) for h in a["scene_sha256"]), strict=True):
         scene = generate_scene(family, int(seed))
@@ -117,9 +119,9 @@ def unpack_arrays(packed: pathlib.Path) -> dict[str, np.ndarray]:
             "scene_json": np.asarray(scenes)}
 
 
-def _unpack_one(args: tuple[str, str]) -> str:
-    src, dst = map(pathlib.Path, args)
-    arrays = unpack_arrays(src)
+def _unpack_one(args: tuple[str, str, int | None]) -> str:
+    src, dst, n_max = pathlib.Path(args[0]), pathlib.Path(args[1]), args[2]
+    arrays = unpack_arrays(src, n_max)
     tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}.npz")
     np.savez(tmp, **arrays)  # uncompressed: written and read once on the machine that trains
     os.replace(tmp, dst)
@@ -141,9 +143,20 @@ def pack(data: list[str], out: pathlib.Path, shards_per_family: int | None, comm
     return card
 
 
-def unpack(pack_dir: pathlib.Path, out: pathlib.Path, workers: int) -> int:
-    """Unpack every packed shard of `pack_dir` into `out` (skipping those present). Returns how many were written."""
-    todo = [(str(f), str(out / f.name)) for f in sorted(pack_dir.glob("shard_*.npz")) if not (out / f.name).exists()]
+def unpack(pack_dir: pathlib.Path, out: pathlib.Path, workers: int, n_max: int | None = None) -> int:
+    """Unpack every packed shard of `pack_dir` into `out` (skipping those present), with `n_max` voxel points a
+    scene (None: the packed one). Returns how many were written.
+
+    Raises:
+        DatasetError: no packed shard, or `out` holds shards of another point count.
+    """
+    present = sorted(out.glob("shard_*.npz")) if out.is_dir() else []
+    if present and n_max is not None:
+        with np.load(present[0], allow_pickle=False) as z:
+            have = int(z["voxels"].shape[1])
+        if have != n_max:
+            raise DatasetError(f"{out} holds shards of {have} voxel points, not --n-max {n_max}: unpack into another folder")
+    todo = [(str(f), str(out / f.name), n_max) for f in sorted(pack_dir.glob("shard_*.npz")) if not (out / f.name).exists()]
     if not todo and not any(pack_dir.glob("shard_*.npz")):
         raise DatasetError(f"no packed shards in {pack_dir}")
     out.mkdir(parents=True, exist_ok=True)
@@ -171,12 +184,16 @@ def main(argv: list[str] | None = None) -> None:
     u.add_argument("--pack", type=pathlib.Path, required=True)
     u.add_argument("--out", type=pathlib.Path, required=True)
     u.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    u.add_argument("--n-max", type=int, default=None,
+                   help="voxel points a scene (default: the packed data's; the scale study trains encoders of 2,048 and 4,096)")
     a = ap.parse_args(argv)
     if a.cmd == "pack":
         pack([d for d in a.data.split(",") if d], a.out, a.shards_per_family,
              "python -m experiments.generalize_data " + " ".join(sys.argv[1:] if argv is None else argv))
     else:
-        unpack(a.pack, a.out, max(1, a.workers))
+        if a.n_max is not None and a.n_max < 1:
+            ap.error("--n-max must be >= 1")
+        unpack(a.pack, a.out, max(1, a.workers), a.n_max)
 
 
 if __name__ == "__main__":

@@ -73,7 +73,7 @@ from gadget_jax.model.data import Batcher, Dataset, check_dataset, load_shards
 from gadget_jax.model.network import param_count
 from gadget_jax.model.train import init_train_state, step_key, train_step
 
-PRESETS = ("tiny", "small", "full")
+PRESETS = ("tiny", "small", "medium", "full")  # medium: GADGET only (the baselines have no such preset)
 MODELS = ("gadget", "mpnet", "dp3")
 # training presets of the baselines (the model presets are MPNetConfig / DP3Config.<preset>()):
 # small = CPU (2 cores); full = GPU: DP3's published optimisation (batch 128, lr 1e-4, 500 warm-up steps,
@@ -383,6 +383,8 @@ def main(argv: list[str] | None = None) -> dict:
         jax.distributed.initialize()
     if a.model != "gadget" and (a.no_scene or a.p_drop is not None):
         ap.error(f"--no-scene and --p-drop are GADGET options, not for --model {a.model}")
+    if a.model != "gadget" and a.preset == "medium":
+        ap.error(f"--preset medium is a GADGET preset; --model {a.model} has tiny, small and full")
     ds = load_shards([pathlib.Path(d) for d in a.data.split(",") if d])
     overrides = dict(num_steps=a.steps, batch_size=a.batch, learning_rate=a.lr, save_every=a.save_every,
                      log_every=a.log_every, seed=a.seed)

@@ -144,6 +144,25 @@ def test_pack_unpack_gives_the_training_arrays_back_bit_for_bit(mixed, tmp_path)
     assert generalize_data.unpack(tmp_path / "pack", tmp_path / "out", workers=1) == 0  # resumes: nothing left
 
 
+def test_unpack_at_another_point_count_recomputes_the_voxels_and_keeps_the_paths(mixed, tmp_path):
+    """The scale study's encoders of more points train on the same scenes and paths (`unpack --n-max`)."""
+    from experiments import generalize_data
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.scene.files import parse_scene
+
+    generalize_data.pack([str(mixed)], tmp_path / "pack", shards_per_family=1, command="test")
+    assert generalize_data.unpack(tmp_path / "pack", tmp_path / "n48", workers=1, n_max=48) == 3
+    src = leave_out(mixed, (), shards_per_family=1).train[2]
+    with np.load(src) as a, np.load(tmp_path / "n48" / "shard_00002.npz") as b:
+        assert a["voxels"].shape[1] == 32 and b["voxels"].shape == (SCENES, 48, 3)
+        assert np.array_equal(a["paths"], b["paths"]) and np.array_equal(a["scene_json"], b["scene_json"])
+        for i in range(SCENES):
+            vs = scene_voxels(parse_scene(json.loads(bytes(b["scene_json"][i]))), n_max=48)
+            assert np.array_equal(b["voxels"][i], np.asarray(vs.points)) and np.array_equal(b["voxel_mask"][i], vs.mask)
+    with pytest.raises(DatasetError, match="48 voxel points"):  # no folder mixes point counts
+        generalize_data.unpack(tmp_path / "pack", tmp_path / "n48", workers=1, n_max=32)
+
+
 def test_unpack_refuses_a_scene_that_regenerates_differently(mixed, tmp_path):
     from experiments import generalize_data
 

@@ -22,12 +22,23 @@
 # else need travel back. ARGS replaces the study's arguments (default: gadget_panda's recipe, n = 1000); they
 # must stay the same from call to call (model.json is checked), e.g.
 #   ARGS="--mode finetune --init-from checkpoints/gadget_panda --steps 2000 --batch 128 --lr 2e-4 --n 1000" ...
+# STUDY=scale runs experiments.studies.scale instead (the generalist's scale study, on the validation sets) with the
+# same pack, unpacked once per point count of N_MAXES (default 1024 2048 4096) into ${DATA}_n<N>; its state is kept
+# apart (STATE .carry/scale_state, GOUT /tmp/scale) and ARGS default to the study's own recipe.
+# On a warm machine (GOUT already there from the call before) the carried state is not restored: the machine's copy is
+# newer, and holds the optimiser state of a training cut by the deadline, which resumes.
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-570}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"; device_src || exit 2
-PACK=${PACK:-.carry/gen_pack}; STATE=${STATE:-.carry/gen_state}
-DATA=${DATA:-/tmp/gen_data}; GOUT=${GOUT:-/tmp/generalize}
-ARGS=${ARGS:---preset small --batch 512 --lr 7e-4 --steps 12000 --save-every 2000 --log-every 100 --n 1000 --query-batch 16}
+STUDY=${STUDY:-generalize}
+case $STUDY in
+    generalize) STATE=${STATE:-.carry/gen_state}; GOUT=${GOUT:-/tmp/generalize}
+        ARGS=${ARGS:---preset small --batch 512 --lr 7e-4 --steps 12000 --save-every 2000 --log-every 100 --n 1000 --query-batch 16} ;;
+    scale) STATE=${STATE:-.carry/scale_state}; GOUT=${GOUT:-/tmp/scale}; ARGS=${ARGS:-} ;;
+    *) echo "STUDY=$STUDY: generalize or scale" >&2; exit 2 ;;
+esac
+PACK=${PACK:-.carry/gen_pack}; DATA=${DATA:-/tmp/gen_data}
+warm=0; [ -d "$GOUT/models" ] && warm=1
 mkdir -p "$OUT" "$GOUT/logs"
 L=$GOUT/logs/call_$(date +%Y%m%d_%H%M%S); mkdir -p "$L"
 device_env || exit 3
@@ -53,10 +64,21 @@ if ! compgen -G "$PACK/*" > /dev/null; then
     ls -la "$OUT" | tee -a "$L/jobs.log"
     exit 0
 fi
-for f in "$STATE"/*.tgz; do [ -e "$f" ] && tar xzf "$f" -C "$GOUT"; done
-echo "state restored at $((SECONDS - T0)) s: $(ls "$STATE" 2>/dev/null | tr '\n' ' ')" | tee -a "$L/jobs.log"
-JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
-    > "$L/unpack.log" 2>&1 || { echo "unpack failed (see unpack.log)" | tee -a "$L/jobs.log"; }
+if [ $warm = 1 ]; then
+    echo "warm machine: $GOUT kept, the carried state not restored" | tee -a "$L/jobs.log"
+else
+    for f in "$STATE"/*.tgz; do [ -e "$f" ] && tar xzf "$f" -C "$GOUT"; done
+    echo "state restored at $((SECONDS - T0)) s: $(ls "$STATE" 2>/dev/null | tr '\n' ' ')" | tee -a "$L/jobs.log"
+fi
+if [ "$STUDY" = scale ]; then
+    for n in ${N_MAXES:-1024 2048 4096}; do
+        JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "${DATA}_n$n" --n-max "$n" \
+            --workers "$(nproc)" >> "$L/unpack.log" 2>&1 || { echo "unpack at $n failed (see unpack.log)" | tee -a "$L/jobs.log"; }
+    done
+else
+    JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
+        > "$L/unpack.log" 2>&1 || { echo "unpack failed (see unpack.log)" | tee -a "$L/jobs.log"; }
+fi
 echo "unpack done at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
 pack_state() {
     tar czf "$OUT/.state.tmp" -C "$GOUT" --exclude='*/train/checkpoints' . 2>/dev/null && mv -f "$OUT/.state.tmp" "$OUT/state.tgz"
@@ -64,10 +86,16 @@ pack_state() {
 ( while sleep 60; do pack_state; done ) & sp=$!
 trap 'kill $sp 2>/dev/null' EXIT
 left=$((BUDGET - 60 - (SECONDS - T0)))  # the deadline leaves a minute for the last chunk's overrun and the packing
-# shellcheck disable=SC2086  # ARGS is a list of arguments
-timeout $((left + 40)) python3 -m experiments.generalize --data "$DATA" --out "$GOUT" --deadline-s "$left" $ARGS \
-    > "$L/generalize.log" 2>&1
-echo "generalize rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+if [ "$STUDY" = scale ]; then
+    # shellcheck disable=SC2086  # ARGS is a list of arguments
+    timeout $((left + 40)) python3 -m experiments.studies.scale --data "${DATA}_n{n_max}" --out "$GOUT" --deadline-s "$left" \
+        $ARGS > "$L/scale.log" 2>&1
+else
+    # shellcheck disable=SC2086  # ARGS is a list of arguments
+    timeout $((left + 40)) python3 -m experiments.generalize --data "$DATA" --out "$GOUT" --deadline-s "$left" $ARGS \
+        > "$L/generalize.log" 2>&1
+fi
+echo "$STUDY rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
 kill $sp 2>/dev/null
 for run in "$GOUT"/models/*/train; do  # models trained in this call hold train_state; a restored one does not
     step=$(ls "$run/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)

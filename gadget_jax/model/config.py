@@ -7,7 +7,8 @@ compared field by field on load (`gadget_jax.model.checkpoint`). `TrainConfig` h
 and is saved alongside for the record, but never compared.
 
 Presets are functions (`ModelConfig.small()`, `ModelConfig.full()`, `TrainConfig.small()`, ...):
-`small` trains on a 2-core CPU (`make train`), `full` is the GPU configuration.
+`small` trains on a 2-core CPU (`make train`), `full` is the GPU configuration (26M parameters: too large
+to commit or to carry to a device call), `medium` the scale study's 4.5M-parameter candidate.
 """
 
 from __future__ import annotations
@@ -147,6 +148,17 @@ class ModelConfig:
         return ModelConfig(
             encoder=EncoderConfig(hidden=(32, 64, 128), latent_dim=128),
             denoiser=DenoiserConfig(base_channels=32, channel_mults=(1, 2, 4), num_res_blocks=1, context_dim=128,
+                                    time_dim=64),
+        )
+
+    @staticmethod
+    def medium() -> ModelConfig:
+        """The scale study's larger candidate (`experiments.studies.scale`): 4.5M parameters, a U-Net of 48 base
+        channels with two residual blocks per level and the PointNet (64, 128, 256); its EMA weights (18 MB)
+        still fit a committed checkpoint and a device call."""
+        return ModelConfig(
+            encoder=EncoderConfig(hidden=(64, 128, 256), latent_dim=256),
+            denoiser=DenoiserConfig(base_channels=48, channel_mults=(1, 2, 4), num_res_blocks=2, context_dim=256,
                                     time_dim=64),
         )
 
