@@ -227,6 +227,45 @@ def test_plan_batch_equals_plan_per_query(arm2, tiny_model):
     assert out[0].success or out[1].success  # else the certificate assertions checked nothing
 
 
+def test_plan_batch_pads_each_group_to_a_power_of_two_over_the_devices():
+    from gadget_jax.planning.batch import _padded_size
+
+    assert [_padded_size(n, 1) for n in (1, 2, 3, 5, 16, 17, 1000)] == [1, 2, 4, 8, 16, 32, 1024]
+    assert [_padded_size(n, d) for n, d in ((1, 2), (3, 2), (3, 3), (9, 8))] == [2, 4, 6, 16]
+
+
+@pytest.mark.slow  # slow: compiles the batched call for two slot layouts (~80 s on the 2-core CPU)
+def test_plan_batch_groups_scenes_by_layout_and_gives_each_query_its_own_result(arm2, tiny_model, monkeypatch):
+    """With two layouts (`COMPACT_CAPACITIES`), a batch mixing small scenes and one that needs `STANDARD_CAPACITY`
+    runs one call a layout; every query gets what a batch of the standard layout alone gives it."""
+    import gadget_jax as gj
+    from gadget_jax.planning import batch as batch_mod
+    from gadget_jax.scene import arrays
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
+    far = [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
+            "half_extents": [0.02] * 3} for k in range(20)]
+    big = parse_scene({"obstacles": [ball_scene(0.0, 0.55, 0.06).to_dict()["obstacles"][0], *far]})
+    scenes = [ball_scene(0.35, 0.25), big, ball_scene(0.0, 0.55, 0.06)]
+    keys = [jax.random.key(i) for i in range(3)]
+
+    def run(capacities):
+        monkeypatch.setattr(batch_mod, "BATCH_CAPACITIES", capacities)
+        return gj.plan_batch(arm2, scenes, [Q_START] * 3, [Q_GOAL] * 3, model=tiny_model, cfg=cfg, keys=keys,
+                             resolution=RES, time_budget=5.0)
+
+    std, grouped = run((arrays.STANDARD_CAPACITY,)), run(arrays.COMPACT_CAPACITIES)
+    walls = {r.timings["sample_s"] for r in grouped}
+    assert len(walls) == 2  # two calls: the small scenes together, the big one alone
+    assert grouped[0].timings["sample_s"] == grouped[2].timings["sample_s"] != grouped[1].timings["sample_s"]
+    for scene, a, b in zip(scenes, std, grouped, strict=True):
+        np.testing.assert_array_equal(a.samples.valid, b.samples.valid)
+        assert a.status == b.status and a.source == b.source
+        if b.success:
+            assert certify_path(arm2, scene, b.path, resolution=RES).certified
+    assert any(r.success for r in grouped)
+
+
 SHARD_SCRIPT = """
 import os, numpy as np, jax, jax.numpy as jnp
 from gadget_jax.model.config import ModelConfig

@@ -98,6 +98,9 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, comp
         emit()
 
 
+BATCH_REPEATS = 3  # timed calls a batched setting, after the first (compiling) one; wall_s is their median
+
+
 def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit, compact: bool = False) -> list[dict]:
     """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
     problem of `probs` at once, their Scenes in `STANDARD_CAPACITY`'s slots, or with `compact` in the layout `plan`
@@ -124,12 +127,15 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
             t0 = time.perf_counter()
             jax.block_until_ready(call())
             first = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            out = jax.device_get(call())
-            wall = time.perf_counter() - t0
+            walls = []
+            for _ in range(BATCH_REPEATS):  # on the H200 a process's first timed batch ran up to 2x slower
+                t0 = time.perf_counter()
+                out = jax.device_get(call())
+                walls.append(time.perf_counter() - t0)
+            wall = float(np.median(walls))
             cert = int(np.asarray(out.certified).sum())
             rows.append({"samples": s, "repair": repair, "queries": len(probs), "layout": layout,
-                         "first_call_s": first, "wall_s": wall,
+                         "first_call_s": first, "wall_s": wall, "walls_s": walls,
                          "certified": cert, "repaired": int(np.asarray(out.repaired).sum()),
                          "verified_plans_per_s": cert / wall, "queries_per_s": len(probs) / wall})
             emit()

@@ -12,7 +12,11 @@ simplification, `--rrt-time` s, one core per problem, the problems spread over t
 `experiments.audit`'s re-check of every returned path at `AUDIT_RESOLUTION` (MuJoCo C, 10x the planning
 resolution), and the batched
 device call (`device_plan_batch` with its device repair, which runs only for the queries that need it; no host stages)
-at each of `--batch-sizes`: verified plans a second, i.e. certified paths over the call's wall time.
+at each of `--batch-sizes`: verified plans a second, i.e. certified paths over the median wall time of
+`BATCH_REPEATS` calls; and
+`gj.plan_batch` end to end (recovery on: its layout groups' batched calls, then the host stages of the queries
+they leave) at each of `--plan-batch-sizes`, over the problems of every family in turn: its successes over its
+wall time, after one call of the same size with a 0.05 s budget (which compiles the same device calls).
 
 Records go to ``<out>.jsonl`` as they are made (a killed run resumes where it stopped); the summary JSON to
 ``--out`` (default ``results/bench/plan_<device>.json``): p50 / p95 / p99, SR, the share each stage served,
@@ -38,6 +42,7 @@ from experiments.machine import cpu_model
 from gadget_jax.scene.files import atomic_write_text
 
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
+BATCH_REPEATS = 3  # timed calls of the batched device call a size, after the first; wall_s is their median
 AUDIT_RESOLUTION = 0.001  # rad: the re-check of every returned path, 10x the planning resolution
 # the sampler presets, each chosen on the validation sets: on an accelerator the CBF's field form with 6 iterations
 # (docs/results.md, "The CBF's field form": H200, 2026-12-24, p50 59.5 against 60.8 ms and p95 90 against 779 ms of
@@ -234,17 +239,53 @@ def run_batches(robot, model, cfg, guide, problems, sizes, compact: bool = False
             t = time.perf_counter()
             jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res))
             compile_s = time.perf_counter() - t
-            t = time.perf_counter()
-            dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res))
-            wall = time.perf_counter() - t
+            walls = []
+            for _ in range(BATCH_REPEATS):  # on the H200 the first timed batch of a process ran up to 2x slower
+                t = time.perf_counter()
+                dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res))
+                walls.append(time.perf_counter() - t)
+            wall = float(np.median(walls))
         except jax.errors.JaxRuntimeError as e:  # e.g. out of device memory: recorded, the other sizes still run
             out[str(q)] = {"queries": q, "error": str(e).splitlines()[0][:300]}
             print(f"batch Q={q}: {out[str(q)]['error']}", flush=True)
             continue
         cert = int(np.asarray(dp.certified)[:q].sum())
-        out[str(q)] = {"queries": q, "repair": True, "certified": cert, "wall_s": wall, "first_call_s": compile_s,
+        out[str(q)] = {"queries": q, "repair": True, "certified": cert, "wall_s": wall, "walls_s": walls, "first_call_s": compile_s,
                        "verified_plans_per_s": cert / wall, "queries_per_s": q / wall}
         print(f"batch Q={q} (B = {cfg.num_samples}): {cert}/{q} certified in {wall:.3f} s: {cert / wall:.1f} verified plans/s", flush=True)
+    return out
+
+
+def run_plan_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
+    """`gj.plan_batch` end to end at each size (module docstring): successes a second, the stages that served the
+    queries, and the wall time of its batched device calls (each group's ``sample_s``)."""
+    import gadget_jax as gj
+
+    out = {}
+    for q in sizes:
+        pick = [problems[k % len(problems)][2] for k in range(q)]
+
+        def call(budget: float, pick=pick):
+            return gj.plan_batch(robot, [p.scene for p in pick], [p.q_start for p in pick], [p.q_goal for p in pick],
+                                 model=model, cfg=cfg, guide=guide, allowed_contacts=[p.allowed_contacts for p in pick],
+                                 time_budget=budget)
+
+        t = time.perf_counter()
+        call(0.05)
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        res = call(20.0)
+        wall = time.perf_counter() - t
+        ok = sum(r.success for r in res)
+        served = {}
+        for r in res:
+            served[r.source or "none"] = served.get(r.source or "none", 0) + 1
+        device_s = sum({r.timings["sample_s"] for r in res if "sample_s" in r.timings})  # one value a layout group
+        out[str(q)] = {"queries": q, "successes": ok, "wall_s": wall, "first_call_s": first,
+                       "plans_per_s": ok / wall, "device_calls_s": device_s,
+                       "served_by": {k: v / q for k, v in sorted(served.items())}}
+        print(f"plan_batch Q={q}: {ok}/{q} in {wall:.3f} s ({device_s:.3f} s in its device calls): "
+              f"{ok / wall:.1f} plans/s, served {out[str(q)]['served_by']}", flush=True)
     return out
 
 
@@ -298,6 +339,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rrt", action="store_true")
     ap.add_argument("--batch-sizes", type=int, nargs="*", default=None,
                     help="device_plan_batch sizes (default: 1 16 64 256 1024 on an accelerator, none on a CPU)")
+    ap.add_argument("--plan-batch-sizes", type=int, nargs="*", default=None,
+                    help="gj.plan_batch sizes, end to end (default: 16 64 256 on an accelerator, none on a CPU)")
     ap.add_argument("--batch-samples", type=int, nargs="*", default=[],
                     help="samples a query in the batched call, each in turn (default: the preset's only)")
     ap.add_argument("--input", choices=("scene", "voxels", "voxels_all"), default="scene",
@@ -361,6 +404,10 @@ def main(argv=None) -> int:
                 robot, model, dataclasses.replace(cfg, num_samples=b), guide, problems, sizes, args.compact_slots).items()}
         else:
             summary["batched"] = run_batches(robot, model, cfg, guide, problems, sizes, args.compact_slots)
+        atomic_write_text(out, json.dumps(summary, indent=1))
+    plan_sizes = args.plan_batch_sizes if args.plan_batch_sizes is not None else ([16, 64, 256] if dev != "cpu" else [])
+    if plan_sizes and args.input == "scene":
+        summary["plan_batch"] = run_plan_batches(robot, model, cfg, guide, problems, plan_sizes)
         atomic_write_text(out, json.dumps(summary, indent=1))
     p = summary["plan"]
     print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "

@@ -74,11 +74,8 @@ RECIPE = (("num_steps", 12000), ("batch_size", 512), ("learning_rate", 7e-4), ("
 
 
 def data_for(template: str, n_max: int) -> str:
-    """The shard folder of a candidate: `template` with ``{n_max}`` replaced.
-
-    Raises:
-        ConfigurationError: candidates of several point counts share a template without ``{n_max}``.
-    """
+    """The shard folder of a candidate: `template` with ``{n_max}`` replaced (`parse_args` refuses a template
+    without it where the candidates read several point counts)."""
     return template.replace("{n_max}", str(n_max))
 
 

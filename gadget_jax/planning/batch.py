@@ -1,6 +1,14 @@
-"""`plan_batch`: Q queries of different scenes with `plan`'s stages, the diffusion stage of all of them in one
-device call (`sampling.device_batch.device_plan_batch`, the queries sharded over the devices present), then the
-host stages for the queries that call left without a certified path.
+"""`plan_batch`: Q queries of different scenes with `plan`'s stages, the diffusion stage of all of them batched
+(`sampling.device_batch.device_plan_batch`, the queries sharded over the devices present), then the host stages
+for the queries that call left without a certified path.
+
+The queries are grouped by the slot layout of their scene (`batch_capacities`: on an accelerator each Scene in the
+smallest of `scene.arrays.COMPACT_CAPACITIES` that holds it; voxel sets by their size), one batched call a
+group, each padded to a power of two of queries so that batches of any size share few compilations. On an
+NVIDIA H200 the batched call on 64 validation queries that (16, 16, 16) holds took 1.09 s there against 2.82 s at
+`STANDARD_CAPACITY` (30 samples, repair on; 60 and 61 certified), since an accelerator's obstacle pass runs dense
+over every slot (results/bench/device_latency/select_compact_nvidia_h200.json, 2026-12-24). On a CPU, whose pass
+skips empty slot chunks, the layouts are `DEVICE_CAPACITIES` (one by default).
 """
 
 from __future__ import annotations
@@ -24,9 +32,32 @@ from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_batch import device_plan_batch, shard_queries, stack_scenes
 from gadget_jax.sampling.reverse import SamplerConfig
+from gadget_jax.scene import arrays
 from gadget_jax.scene.primitives import Scene
 
 __all__ = ["plan_batch"]
+
+# plan_batch's slot layouts, smallest first; None: per backend (`batch_capacities`)
+BATCH_CAPACITIES: tuple[tuple[int, int, int], ...] | None = None
+
+
+def batch_capacities() -> tuple[tuple[int, int, int], ...]:
+    """The layouts `plan_batch` puts Scenes in: `BATCH_CAPACITIES`, else `scene.arrays.COMPACT_CAPACITIES` on an
+    accelerator and `DEVICE_CAPACITIES` on a CPU (module docstring)."""
+    if BATCH_CAPACITIES is not None:
+        return BATCH_CAPACITIES
+    return arrays.DEVICE_CAPACITIES if jax.default_backend() == "cpu" else arrays.COMPACT_CAPACITIES
+
+
+def _layout(scene) -> tuple:
+    """What a batched call compiles for: the shapes of a `DeviceScene`'s arrays."""
+    return tuple(tuple(x.shape) for x in jax.tree.leaves(scene))
+
+
+def _padded_size(n: int, n_dev: int) -> int:
+    """`n` queries padded to a power of two, then to a multiple of the devices."""
+    size = 1 << max(0, n - 1).bit_length()
+    return -(-size // n_dev) * n_dev
 
 
 def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequence, q_goal: Sequence, *,
@@ -38,9 +69,9 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
     """Plan Q queries: what `plan` returns for each, with its diffusion stage batched (module docstring).
 
     Every query's start and goal are checked on the host first (a failing one gets its status and takes no
-    part in the device call); joint goals only (no goal poses). The scenes must share one layout: Scenes
-    within `scene.arrays.STANDARD_CAPACITY`, or voxel sets of one size. Each query's ``sample_s`` is the batch call's wall time.
-    The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
+    part in the device call); joint goals only (no goal poses). Scenes and voxel sets may mix: each group of one
+    slot layout gets its own batched call (module docstring), and each query's ``sample_s`` is its group's call's
+    wall time. The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
 
     Raises:
         ConfigurationError, SceneError: ragged or malformed input (as `plan`).
@@ -55,7 +86,8 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
     if not isinstance(model, GadgetModel):
         raise ConfigurationError(f"plan_batch: model must be a GadgetModel, got {type(model).__name__}")
     out: list[GadgetPlan | None] = [None] * n
-    live = []
+    groups: dict[tuple, list] = {}
+    capacities = batch_capacities()
     for i in range(n):
         query = prepare_query(robot, scenes[i], q_start[i], q_goal[i], None, model_cfg=model.cfg, cfg=cfg, guide=guide,
                               key=keys[i], allowed_contacts=contacts[i], resolution=resolution, ik_restarts=8,
@@ -66,18 +98,19 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
             out[i] = done(*failure, qg)
             continue
         voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
-        scene = stages.prepare_device_scene(query, voxels, None, one_layout=True)
-        live.append((i, query, hc, certify, done, key, qg, timings, scene))
-    if live:
+        scene = stages.prepare_device_scene(query, voxels, None, capacities)
+        groups.setdefault(_layout(scene), []).append((i, query, hc, certify, done, key, qg, timings, scene))
+    for live in groups.values():
         _device_stage(robot, model, live, out, devices)
     return out
 
 
 def _device_stage(robot, model, live, out, devices) -> None:
-    """One batched device call for the live queries, then each one's certified path or its host stages."""
+    """One batched device call for the live queries (of one layout), then each one's certified path or its host
+    stages."""
     q0 = live[0][1]
     n_dev = len(jax.devices() if devices is None else devices)
-    rows = live + [live[-1]] * ((-len(live)) % n_dev)
+    rows = live + [live[-1]] * (_padded_size(len(live), n_dev) - len(live))
     batch = (stack_scenes([r[8] for r in rows]), jnp.asarray(np.stack([r[1].q_start for r in rows]), jnp.float32),
              jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), jnp.stack([r[5] for r in rows]))
     batch, (params, rob, guide, res) = shard_queries(batch, devices, (model.params, robot, q0.guide,

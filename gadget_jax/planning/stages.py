@@ -131,13 +131,12 @@ def sample(query: Query, params, voxels: VoxelSet, q_goal: np.ndarray, key: jax.
 
 
 def prepare_device_scene(query: Query, voxels: VoxelSet, prepared: DeviceScene | None,
-                         one_layout: bool = False) -> DeviceScene:
+                         capacities: tuple[tuple[int, int, int], ...] | None = None) -> DeviceScene:
     """The query's `DeviceScene`: the one given (`gj.prepare_scene`), else built from the query, a Scene in the
-    first of `scene.arrays.DEVICE_CAPACITIES` that holds it, or with `one_layout` (a batch, whose scenes share one)
-    in `default_capacity`'s."""
+    first of `capacities` (default `scene.arrays.DEVICE_CAPACITIES`; `plan_batch` passes its own) that holds it."""
     if prepared is not None:
         return prepared
-    cap = device_capacity(query.obstacles) if query.is_scene and not one_layout else None  # None: default_capacity
+    cap = device_capacity(query.obstacles, capacities) if query.is_scene else None  # None: default_capacity
     return device_scene(query.robot, query.obstacles, voxels, query.allowed_contacts, cap)
 
 

@@ -86,10 +86,11 @@ def default_capacity(scene: Scene) -> tuple[int, int, int]:
     return tuple(max(std, _bucket(c, std)) for c, std in zip(_type_counts(scene), STANDARD_CAPACITY, strict=True))
 
 
-def device_capacity(scene: Scene) -> tuple[int, int, int]:
-    """The first of `DEVICE_CAPACITIES` that holds the scene's obstacles of each type, else `default_capacity`."""
+def device_capacity(scene: Scene, capacities: tuple[tuple[int, int, int], ...] | None = None) -> tuple[int, int, int]:
+    """The first of `capacities` (default `DEVICE_CAPACITIES`) that holds the scene's obstacles of each type, else
+    `default_capacity`."""
     counts = _type_counts(scene)
-    for cap in DEVICE_CAPACITIES:
+    for cap in DEVICE_CAPACITIES if capacities is None else capacities:
         if all(c <= k for c, k in zip(counts, cap, strict=True)):
             return tuple(cap)
     return default_capacity(scene)
