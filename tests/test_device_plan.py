@@ -266,6 +266,32 @@ def test_plan_batch_groups_scenes_by_layout_and_gives_each_query_its_own_result(
     assert any(r.success for r in grouped)
 
 
+@pytest.mark.slow  # slow: compiles the batched call at two sample counts (~90 s on the 2-core CPU)
+def test_plan_batch_first_call_of_fewer_samples_sends_on_only_what_it_leaves(arm2, tiny_model):
+    """With `first_samples`, the queries the first call certifies keep its samples; the others get what a one-call
+    batch gives them for their key folded with 1; every success is certified."""
+    import gadget_jax as gj
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
+    scenes = [ball_scene(0.35, 0.25), ball_scene(0.0, 0.55, 0.06), ball_scene(0.3, 0.45, 0.07), ball_scene(-0.3, 0.4)]
+    keys = [jax.random.key(i) for i in range(4)]
+    kw = dict(model=tiny_model, cfg=cfg, resolution=RES, time_budget=5.0)
+    two = gj.plan_batch(arm2, scenes, [Q_START] * 4, [Q_GOAL] * 4, keys=keys, first_samples=2, **kw)
+    counts = [len(r.samples.valid) for r in two]
+    assert set(counts) <= {2, 6} and 2 in counts and 6 in counts  # both calls served some (else nothing is tested)
+    rest = [k for k, c in enumerate(counts) if c == 6]
+    one = gj.plan_batch(arm2, [scenes[k] for k in rest], [Q_START] * len(rest), [Q_GOAL] * len(rest),
+                        keys=[jax.random.fold_in(keys[k], 1) for k in rest], first_samples=0, **kw)
+    for k, r in zip(rest, one, strict=True):
+        np.testing.assert_array_equal(two[k].samples.valid, r.samples.valid)
+        assert two[k].status == r.status and two[k].source == r.source
+    for scene, r in zip(scenes, two, strict=True):
+        if r.success:
+            assert certify_path(arm2, scene, r.path, resolution=RES).certified
+    with pytest.raises(gj.ConfigurationError, match="first_samples"):
+        gj.plan_batch(arm2, scenes[:1], [Q_START], [Q_GOAL], first_samples=-1, **kw)
+
+
 SHARD_SCRIPT = """
 import os, numpy as np, jax, jax.numpy as jnp
 from gadget_jax.model.config import ModelConfig

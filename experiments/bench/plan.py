@@ -256,23 +256,23 @@ def run_batches(robot, model, cfg, guide, problems, sizes, compact: bool = False
     return out
 
 
-def run_plan_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dict]:
-    """`gj.plan_batch` end to end at each size (module docstring): successes a second, the stages that served the
-    queries, and the wall time of its batched device calls (each group's ``sample_s``)."""
+def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> dict[str, dict]:
+    """`gj.plan_batch` end to end at each size and first call's samples a query (module docstring; keys ``<Q>``, or
+    ``<Q>f<first>`` for a first call of fewer samples): successes a second and the stages that served the queries."""
     import gadget_jax as gj
 
     out = {}
-    for q in sizes:
+    for q, first in ((q, f) for f in firsts for q in sizes):
         pick = [problems[k % len(problems)][2] for k in range(q)]
 
-        def call(budget: float, pick=pick):
+        def call(budget: float, pick=pick, first=first):
             return gj.plan_batch(robot, [p.scene for p in pick], [p.q_start for p in pick], [p.q_goal for p in pick],
                                  model=model, cfg=cfg, guide=guide, allowed_contacts=[p.allowed_contacts for p in pick],
-                                 time_budget=budget)
+                                 time_budget=budget, first_samples=first)
 
         t = time.perf_counter()
         call(0.05)
-        first = time.perf_counter() - t
+        warm_s = time.perf_counter() - t
         t = time.perf_counter()
         res = call(20.0)
         wall = time.perf_counter() - t
@@ -280,12 +280,12 @@ def run_plan_batches(robot, model, cfg, guide, problems, sizes) -> dict[str, dic
         served = {}
         for r in res:
             served[r.source or "none"] = served.get(r.source or "none", 0) + 1
-        device_s = sum({r.timings["sample_s"] for r in res if "sample_s" in r.timings})  # one value a layout group
-        out[str(q)] = {"queries": q, "successes": ok, "wall_s": wall, "first_call_s": first,
-                       "plans_per_s": ok / wall, "device_calls_s": device_s,
-                       "served_by": {k: v / q for k, v in sorted(served.items())}}
-        print(f"plan_batch Q={q}: {ok}/{q} in {wall:.3f} s ({device_s:.3f} s in its device calls): "
-              f"{ok / wall:.1f} plans/s, served {out[str(q)]['served_by']}", flush=True)
+        key = str(q) if not first else f"{q}f{first}"
+        out[key] = {"queries": q, "first_samples": first, "successes": ok, "wall_s": wall, "first_call_s": warm_s,
+                    "plans_per_s": ok / wall,
+                    "served_by": {k: v / q for k, v in sorted(served.items())}}
+        print(f"plan_batch Q={q}{f' (first call {first} samples)' if first else ''}: {ok}/{q} in {wall:.3f} s "
+              f": {ok / wall:.1f} plans/s, served {out[key]['served_by']}", flush=True)
     return out
 
 
@@ -341,6 +341,8 @@ def main(argv=None) -> int:
                     help="device_plan_batch sizes (default: 1 16 64 256 1024 on an accelerator, none on a CPU)")
     ap.add_argument("--plan-batch-sizes", type=int, nargs="*", default=None,
                     help="gj.plan_batch sizes, end to end (default: 16 64 256 on an accelerator, none on a CPU)")
+    ap.add_argument("--plan-batch-first-samples", type=int, nargs="+", default=[0],
+                    help="plan_batch's first call's samples a query, each in turn (0: one call; A/B on --split val)")
     ap.add_argument("--batch-samples", type=int, nargs="*", default=[],
                     help="samples a query in the batched call, each in turn (default: the preset's only)")
     ap.add_argument("--input", choices=("scene", "voxels", "voxels_all"), default="scene",
@@ -407,7 +409,8 @@ def main(argv=None) -> int:
         atomic_write_text(out, json.dumps(summary, indent=1))
     plan_sizes = args.plan_batch_sizes if args.plan_batch_sizes is not None else ([16, 64, 256] if dev != "cpu" else [])
     if plan_sizes and args.input == "scene":
-        summary["plan_batch"] = run_plan_batches(robot, model, cfg, guide, problems, plan_sizes)
+        summary["plan_batch"] = run_plan_batches(robot, model, cfg, guide, problems, plan_sizes,
+                                                 args.plan_batch_first_samples)
         atomic_write_text(out, json.dumps(summary, indent=1))
     p = summary["plan"]
     print(f"{dev}: plan p50 {p['p50_s'] * 1000:.0f} ms, p95 {p['p95_s'] * 1000:.0f} ms, SR {p['sr'] * 100:.1f} %, "

@@ -9,10 +9,14 @@ NVIDIA H200 the batched call on 64 validation queries that (16, 16, 16) holds to
 `STANDARD_CAPACITY` (30 samples, repair on; 60 and 61 certified), since an accelerator's obstacle pass runs dense
 over every slot (results/bench/device_latency/select_compact_nvidia_h200.json, 2026-12-24). On a CPU, whose pass
 skips empty slot chunks, the layouts are `DEVICE_CAPACITIES` (one by default).
+
+With ``first_samples`` (or `BATCH_FIRST_SAMPLES`), a group's first call gives every query that many samples, and a
+second call the setting's samples and the repair to the queries the first left without a certified path.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -39,6 +43,11 @@ __all__ = ["plan_batch"]
 
 # plan_batch's slot layouts, smallest first; None: per backend (`batch_capacities`)
 BATCH_CAPACITIES: tuple[tuple[int, int, int], ...] | None = None
+# plan_batch's first call's samples a query (0: one call at the setting's samples). The batch_samples study (docs/
+# results.md, "Samples a query in the batched call") found 8 samples serve 91.0 % of the validation queries against
+# 95.5 % at 30; whether a first call at 8 raises the batch's rate is for a GPU A/B on the validation sets
+# (`bench.plan --split val --plan-batch-first-samples 0 8`) to decide.
+BATCH_FIRST_SAMPLES = 0
 
 
 def batch_capacities() -> tuple[tuple[int, int, int], ...]:
@@ -65,13 +74,19 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
                keys: Sequence[jax.Array] | None = None,
                allowed_contacts: Sequence[tuple[tuple[str, str], ...]] | None = None,
                resolution: float = DEFAULT_RESOLUTION, recover: bool = True, time_budget: float = 20.0,
-               recovery: RecoveryConfig | None = None, devices: Sequence[jax.Device] | None = None) -> list[GadgetPlan]:
+               recovery: RecoveryConfig | None = None, devices: Sequence[jax.Device] | None = None,
+               first_samples: int | None = None) -> list[GadgetPlan]:
     """Plan Q queries: what `plan` returns for each, with its diffusion stage batched (module docstring).
 
     Every query's start and goal are checked on the host first (a failing one gets its status and takes no
     part in the device call); joint goals only (no goal poses). Scenes and voxel sets may mix: each group of one
     slot layout gets its own batched call (module docstring), and each query's ``sample_s`` is its group's call's
     wall time. The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
+
+    Args:
+        first_samples: samples a query in a first batched call, before the setting's own for the queries it leaves
+            without a certified path (`_device_stage`); 0: one call at the setting's samples; None:
+            `BATCH_FIRST_SAMPLES`. Each query's ``sample_s`` is then the sum of the calls it waited for.
 
     Raises:
         ConfigurationError, SceneError: ragged or malformed input (as `plan`).
@@ -85,6 +100,8 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
                                  f"query (>= 1), got {n}, {len(q_start)}, {len(q_goal)}, {len(keys)}, {len(contacts)}")
     if not isinstance(model, GadgetModel):
         raise ConfigurationError(f"plan_batch: model must be a GadgetModel, got {type(model).__name__}")
+    if first_samples is not None and (not isinstance(first_samples, int) or first_samples < 0):
+        raise ConfigurationError(f"plan_batch: first_samples must be an int >= 0 (0: one call), got {first_samples!r}")
     out: list[GadgetPlan | None] = [None] * n
     groups: dict[tuple, list] = {}
     capacities = batch_capacities()
@@ -100,30 +117,61 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
         voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
         scene = stages.prepare_device_scene(query, voxels, None, capacities)
         groups.setdefault(_layout(scene), []).append((i, query, hc, certify, done, key, qg, timings, scene))
+    first = BATCH_FIRST_SAMPLES if first_samples is None else first_samples
     for live in groups.values():
-        _device_stage(robot, model, live, out, devices)
+        _device_stage(robot, model, live, out, devices, first or None)
     return out
 
 
-def _device_stage(robot, model, live, out, devices) -> None:
-    """One batched device call for the live queries (of one layout), then each one's certified path or its host
-    stages."""
+def _device_stage(robot, model, live, out, devices, first_samples: int | None) -> None:
+    """The batched device calls for the live queries (of one layout), then each one's certified path or its host
+    stages. With `first_samples` below the setting's samples, every query first gets that many samples (no
+    repair); only those left without a certified path get a second call with the setting's samples (and the
+    repair), from their key folded with 1."""
+    cfg = live[0][1].cfg
+    passes = []
+    if first_samples is not None and first_samples < cfg.num_samples:
+        dp, wall = _batched_call(robot, model, live, devices, dataclasses.replace(cfg, num_samples=first_samples),
+                                 fold=None, repair=False)
+        passes.append(wall)
+        rest = []
+        for k, row in enumerate(live):
+            one = jax.tree.map(lambda a, k=k: a[k], dp)
+            if bool(one.certified):
+                _receive(row, one, passes, out)
+            else:
+                rest.append(row)
+        live = rest
+        if not live:
+            return
+    dp, wall = _batched_call(robot, model, live, devices, cfg, fold=1 if passes else None, repair=live[0][1].recover)
+    passes.append(wall)
+    for k, row in enumerate(live):
+        _receive(row, jax.tree.map(lambda a, k=k: a[k], dp), passes, out)
+
+
+def _batched_call(robot, model, live, devices, cfg: SamplerConfig, fold: int | None, repair: bool):
+    """One `device_plan_batch` call for the rows `live`, padded (`_padded_size`); returns (its result, wall time)."""
     q0 = live[0][1]
     n_dev = len(jax.devices() if devices is None else devices)
     rows = live + [live[-1]] * (_padded_size(len(live), n_dev) - len(live))
+    keys = jnp.stack([r[5] if fold is None else jax.random.fold_in(r[5], fold) for r in rows])
     batch = (stack_scenes([r[8] for r in rows]), jnp.asarray(np.stack([r[1].q_start for r in rows]), jnp.float32),
-             jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), jnp.stack([r[5] for r in rows]))
+             jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), keys)
     batch, (params, rob, guide, res) = shard_queries(batch, devices, (model.params, robot, q0.guide,
                                                                       jnp.float32(q0.resolution)))
-    on_host = q0.recover
     t = time.perf_counter()
-    dp = jax.device_get(device_plan_batch(params, rob, *batch, guide, q0.cfg, res, repair=on_host, shortcut=on_host))
-    wall = time.perf_counter() - t
-    for k, (i, query, hc, certify, done, key, qg, timings, _) in enumerate(live):
-        one = jax.tree.map(lambda a, k=k: a[k], dp)
-        timings["sample_s"] = wall
-        samples = stages.device_samples(one, wall)
-        if bool(one.certified):
-            out[i] = stages.device_success(samples, one, qg, done)
-        else:
-            out[i] = stages.conclude(query, hc, samples, qg, key, timings, done, certify)
+    dp = jax.device_get(device_plan_batch(params, rob, *batch, guide, cfg, res, repair=repair and q0.recover,
+                                          shortcut=q0.recover))
+    return dp, time.perf_counter() - t
+
+
+def _receive(row, one, passes: list[float], out) -> None:
+    """A query's share of the batched calls: its certified path, else its host stages (`stages.conclude`)."""
+    i, query, hc, certify, done, key, qg, timings, _ = row
+    timings["sample_s"] = sum(passes)
+    samples = stages.device_samples(one, timings["sample_s"])
+    if bool(one.certified):
+        out[i] = stages.device_success(samples, one, qg, done)
+    else:
+        out[i] = stages.conclude(query, hc, samples, qg, key, timings, done, certify)
