@@ -284,7 +284,7 @@ def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> 
         out[key] = {"queries": q, "first_samples": first, "successes": ok, "wall_s": wall, "first_call_s": warm_s,
                     "plans_per_s": ok / wall,
                     "served_by": {k: v / q for k, v in sorted(served.items())}}
-        print(f"plan_batch Q={q}{f' (first call {first} samples)' if first else ''}: {ok}/{q} in {wall:.3f} s "
+        print(f"plan_batch Q={q}{f' (first call {first} samples)' if first else ''}: {ok}/{q} in {wall:.3f} s"
               f": {ok / wall:.1f} plans/s, served {out[key]['served_by']}", flush=True)
     return out
 
