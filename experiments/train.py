@@ -73,7 +73,7 @@ from gadget_jax.model.data import Batcher, Dataset, check_dataset, load_shards
 from gadget_jax.model.network import param_count
 from gadget_jax.model.train import init_train_state, step_key, train_step
 
-PRESETS = ("tiny", "small", "medium", "full")  # medium: GADGET only (the baselines have no such preset)
+PRESETS = ("tiny", "small", "medium", "full")  # medium: GADGET's scale-study candidate, DP3's GPU preset (no MPNet)
 MODELS = ("gadget", "mpnet", "dp3")
 # training presets of the baselines (the model presets are MPNetConfig / DP3Config.<preset>()):
 # small = CPU (2 cores); full = GPU: DP3's published optimisation (batch 128, lr 1e-4, 500 warm-up steps,
@@ -89,6 +89,11 @@ BASELINE_TRAIN = {
     # 2400 steps: at 600 (the preset of 2026-12-18) the loss was still falling and samples jumped off their ends
     ("dp3", "small"): TrainConfig(batch_size=32, num_steps=2400, learning_rate=1e-3, warmup_steps=100,
                                   save_every=100, log_every=10),
+    # medium (the GPU preset that fits device calls): DP3's published batch, lr, warm-up and weight decay for 30k steps
+    # (~390 epochs of the 9,873 trajectories against the published 3,000; a call stops at its budget and keeps its
+    # last checkpoint), EMA 0.9995 (the published 0.9999 would average over a third of so short a run)
+    ("dp3", "medium"): TrainConfig(batch_size=128, num_steps=30_000, learning_rate=1e-4, warmup_steps=500,
+                                   weight_decay=1e-6, ema_decay=0.9995, save_every=2000, log_every=100),
     ("dp3", "full"): TrainConfig(batch_size=128, num_steps=231_000, learning_rate=1e-4, warmup_steps=500,
                                  weight_decay=1e-6, ema_decay=0.9999, save_every=5000, log_every=100),
 }
@@ -383,8 +388,9 @@ def main(argv: list[str] | None = None) -> dict:
         jax.distributed.initialize()
     if a.model != "gadget" and (a.no_scene or a.p_drop is not None):
         ap.error(f"--no-scene and --p-drop are GADGET options, not for --model {a.model}")
-    if a.model != "gadget" and a.preset == "medium":
-        ap.error(f"--preset medium is a GADGET preset; --model {a.model} has tiny, small and full")
+    if a.model != "gadget" and (a.model, a.preset) not in BASELINE_TRAIN:
+        ap.error(f"--model {a.model} has no --preset {a.preset}; it has "
+                 f"{', '.join(p for m, p in BASELINE_TRAIN if m == a.model)}")
     ds = load_shards([pathlib.Path(d) for d in a.data.split(",") if d])
     overrides = dict(num_steps=a.steps, batch_size=a.batch, learning_rate=a.lr, save_every=a.save_every,
                      log_every=a.log_every, seed=a.seed)

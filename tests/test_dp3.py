@@ -122,3 +122,27 @@ def test_bad_queries_raise_typed_errors(arm2, panda, setup):
         sample_dp3(params, cfg, panda, vox, np.zeros(7), np.zeros(7), key, 2)
     with pytest.raises(SceneError, match="the DP3 model expects points"):
         sample_dp3(params, cfg, arm2, scene_voxels(scene, n_max=32), START, GOAL, key, 2)
+
+
+def test_gpu_preset_fits_a_returned_file_and_a_commit_and_keeps_the_published_rest():
+    """DP3Config.medium: under 16 MiB of float32 EMA weights (a device call's returned file) and 25 MB (a committed
+    checkpoint); only the U-Net widths differ from the published configuration."""
+    import dataclasses
+
+    import jax
+
+    from gadget_jax.baselines.dp3 import DP3Config, init_params
+
+    medium, full = DP3Config.medium(), DP3Config.full()
+    n = sum(int(x.size) for x in jax.tree.leaves(jax.eval_shape(lambda: init_params(medium, jax.random.key(0)))))
+    assert 2.5e6 < n and 4 * n < 16 * 2**20 and 4 * n < 25e6
+    assert dataclasses.replace(medium, down_dims=full.down_dims) == full
+
+
+def test_train_cli_refuses_a_preset_a_baseline_lacks():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "experiments.train", "--model", "mpnet", "--preset", "medium",
+                          "--data", "data/demo"], capture_output=True, text=True)
+    assert out.returncode == 2 and "has no --preset medium" in out.stderr and "small" in out.stderr

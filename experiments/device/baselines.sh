@@ -2,15 +2,16 @@
 # One device call for the learned baselines on the full training set (no such set travels: the tree limit is 64 MiB):
 #   1. the expert set, `make_data` with 10,000 sphere scenes (NUM_SCENES) on DW CPU workers, into DATA (/tmp/train;
 #      resumable shards, so a second call on the same warm machine continues it);
-#   2. each model of MODELS (default mpnet; dp3 also takes a name) trained on it with PRESET (full) for
+#   2. each model of MODELS (default mpnet; dp3 also takes a name) trained on it with PRESET_<model> (or PRESET;
+#      default: mpnet full, dp3 medium, DP3Config.medium's 3.0M parameters that fit a returned file) for
 #      STEPS_<model> steps (default: the preset's), all at once on the one GPU, each capped at what is left of BUDGET and saving every SAVE_EVERY
 #      steps (LOG_EVERY must divide it), so a cut leaves its last checkpoint;
 #   3. $OUT/<model>.tgz: the run folder with the last checkpoint's EMA weights and configs only (no optimiser
 #      state: a full MPNet's Adam moments alone are ~30 MB), metrics.csv, config.json; $OUT/data_card.tgz: the
 #      dataset's card. Unpack <model>.tgz into checkpoints/<model>_panda_full/ and write its CARD.md.
 # Logs: LOGDIR_RUN (results/device/baselines_<date>), in $OUT/logs.tgz. DP3's full preset (the published widths,
-# 251M parameters, ~1 GB of EMA weights; 231k steps) fits neither a call's time nor a returned file (16 MiB): it
-# needs a smaller GPU preset first, or training and evaluation within one call on a longer-lived machine.
+# 251M parameters, ~1 GB of EMA weights; 231k steps) fits neither a call's time nor a returned file (16 MiB), hence
+# its medium preset here.
 #
 #   SITE_TAR=.carry/site312.tar.xz BUDGET=540 bash experiments/device/baselines.sh
 #   DW=1 NUM_SCENES=4 SHARD=2 PRESET=tiny STEPS_mpnet=4 STEPS_dp3=4 SAVE_EVERY=2 LOG_EVERY=1 OUT=/tmp/o \
@@ -47,7 +48,8 @@ pids=()
 for m in ${MODELS:-mpnet}; do
     left=$((BUDGET - 30 - (SECONDS - T0))); [ $left -gt 20 ] || break
     steps_var=STEPS_$m; steps=${!steps_var:-}
-    timeout $left python3 -m experiments.train --model "$m" --data "$DATA" --out "$RUNS/$m" --preset "${PRESET:-full}" \
+    preset_var=PRESET_$m; case $m in dp3) dflt=medium ;; *) dflt=full ;; esac; preset=${!preset_var:-${PRESET:-$dflt}}
+    timeout $left python3 -m experiments.train --model "$m" --data "$DATA" --out "$RUNS/$m" --preset "$preset" \
         ${steps:+--steps "$steps"} --save-every "${SAVE_EVERY:-2000}" --log-every "${LOG_EVERY:-100}" --no-progress > "$L/train_$m.log" 2>&1 &
     pids+=("$m:$!")
 done

@@ -117,6 +117,13 @@ class DP3Config:
         return DP3Config()
 
     @staticmethod
+    def medium() -> DP3Config:
+        """GPU preset that fits the device calls: the published encoder, state MLP and schedule, U-Net down_dims
+        48-96-192 (3.0M parameters, 1.2 % of the published 251M). Its EMA weights (12 MB) come back from a device
+        call (at most 16 MiB a file) and can be committed; the published widths' ~1 GB can do neither."""
+        return DP3Config(down_dims=(48, 96, 192))
+
+    @staticmethod
     def small() -> DP3Config:
         """CPU preset: the published encoder, state MLP and schedule, U-Net down_dims 32-64-128 (1.6M parameters)."""
         return DP3Config(down_dims=(32, 64, 128))
