@@ -227,11 +227,37 @@ def test_plan_batch_equals_plan_per_query(arm2, tiny_model):
     assert out[0].success or out[1].success  # else the certificate assertions checked nothing
 
 
-def test_plan_batch_pads_each_group_to_a_power_of_two_over_the_devices():
-    from gadget_jax.planning.batch import _padded_size
+def test_plan_batch_calls_take_a_few_sizes_whatever_the_batch():
+    """`call_size`: a group pads to a power of two over the devices, and larger ones run in calls of
+    `DEVICE_BATCH_CHUNK` a device: at most five compiled sizes a device count."""
+    from gadget_jax.planning.batch import DEVICE_BATCH_CHUNK, call_size
 
-    assert [_padded_size(n, 1) for n in (1, 2, 3, 5, 16, 17, 1000)] == [1, 2, 4, 8, 16, 32, 1024]
-    assert [_padded_size(n, d) for n, d in ((1, 2), (3, 2), (3, 3), (9, 8))] == [2, 4, 6, 16]
+    assert DEVICE_BATCH_CHUNK == 16
+    assert [call_size(n, 1) for n in (1, 2, 3, 5, 16, 17, 1000)] == [1, 2, 4, 8, 16, 16, 16]
+    assert [call_size(n, d) for n, d in ((1, 2), (3, 2), (3, 3), (9, 8), (1000, 8))] == [2, 4, 6, 16, 128]
+    assert len({call_size(n, 1) for n in range(1, 5000)}) == 5
+
+
+@pytest.mark.slow  # slow: compiles the batched call at two sizes (~40 s on the 2-core CPU)
+def test_plan_batch_in_several_calls_gives_what_one_call_gives(arm2, tiny_model, monkeypatch):
+    """A batch larger than `call_size` runs as several calls; each query gets what the one-call batch gives it."""
+    import gadget_jax as gj
+    from gadget_jax.planning import batch as batch_mod
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
+    scenes = [ball_scene(0.35, 0.25), ball_scene(0.0, 0.55, 0.06), ball_scene(0.3, 0.45, 0.07)]
+    keys = [jax.random.key(i) for i in range(3)]
+    kw = dict(model=tiny_model, cfg=cfg, keys=keys, resolution=RES, time_budget=5.0)
+    one = gj.plan_batch(arm2, scenes, [Q_START] * 3, [Q_GOAL] * 3, **kw)
+    monkeypatch.setattr(batch_mod, "DEVICE_BATCH_CHUNK", 1)  # calls of one query
+    assert batch_mod.call_size(3, 1) == 1
+    several = gj.plan_batch(arm2, scenes, [Q_START] * 3, [Q_GOAL] * 3, **kw)
+    for a, b in zip(one, several, strict=True):
+        np.testing.assert_array_equal(a.samples.valid, b.samples.valid)
+        assert a.status == b.status and a.source == b.source
+        if a.success:
+            np.testing.assert_allclose(a.path, b.path, atol=2e-3)
+    assert any(r.success for r in several)
 
 
 @pytest.mark.slow  # slow: compiles the batched call for two slot layouts (~80 s on the 2-core CPU)

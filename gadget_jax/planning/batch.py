@@ -3,8 +3,9 @@
 for the queries that call left without a certified path.
 
 The queries are grouped by the slot layout of their scene (`batch_capacities`: on an accelerator each Scene in the
-smallest of `scene.arrays.COMPACT_CAPACITIES` that holds it; voxel sets by their size), one batched call a
-group, each padded to a power of two of queries so that batches of any size share few compilations. On an
+smallest of `scene.arrays.COMPACT_CAPACITIES` that holds it; voxel sets by their size), a group's queries in
+batched calls of one compiled size (`call_size`: at most `DEVICE_BATCH_CHUNK` a device, a smaller group padded to a
+power of two), so that batches of any size share a few compilations. On an
 NVIDIA H200 the batched call on 64 validation queries that (16, 16, 16) holds took 1.09 s there against 2.82 s at
 `STANDARD_CAPACITY` (30 samples, repair on; 60 and 61 certified), since an accelerator's obstacle pass runs dense
 over every slot (results/bench/device_latency/select_compact_nvidia_h200.json, 2026-12-24). On a CPU, whose pass
@@ -34,7 +35,7 @@ from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan
 from gadget_jax.robot.arm import Robot
 from gadget_jax.sampling.cbf import GuideParams
-from gadget_jax.sampling.device_batch import device_plan_batch, shard_queries, stack_scenes
+from gadget_jax.sampling.device_batch import DEVICE_BATCH_CHUNK, device_plan_batch, shard_queries, stack_scenes
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene import arrays
 from gadget_jax.scene.primitives import Scene
@@ -131,12 +132,11 @@ def _device_stage(robot, model, live, out, devices, first_samples: int | None) -
     cfg = live[0][1].cfg
     passes = []
     if first_samples is not None and first_samples < cfg.num_samples:
-        dp, wall = _batched_call(robot, model, live, devices, dataclasses.replace(cfg, num_samples=first_samples),
-                                 fold=None, repair=False)
+        ones, wall = _batched_calls(robot, model, live, devices, dataclasses.replace(cfg, num_samples=first_samples),
+                                    fold=None, repair=False)
         passes.append(wall)
         rest = []
-        for k, row in enumerate(live):
-            one = jax.tree.map(lambda a, k=k: a[k], dp)
+        for row, one in zip(live, ones, strict=True):
             if bool(one.certified):
                 _receive(row, one, passes, out)
             else:
@@ -144,26 +144,40 @@ def _device_stage(robot, model, live, out, devices, first_samples: int | None) -
         live = rest
         if not live:
             return
-    dp, wall = _batched_call(robot, model, live, devices, cfg, fold=1 if passes else None, repair=live[0][1].recover)
+    ones, wall = _batched_calls(robot, model, live, devices, cfg, fold=1 if passes else None, repair=live[0][1].recover)
     passes.append(wall)
-    for k, row in enumerate(live):
-        _receive(row, jax.tree.map(lambda a, k=k: a[k], dp), passes, out)
+    for row, one in zip(live, ones, strict=True):
+        _receive(row, one, passes, out)
 
 
-def _batched_call(robot, model, live, devices, cfg: SamplerConfig, fold: int | None, repair: bool):
-    """One `device_plan_batch` call for the rows `live`, padded (`_padded_size`); returns (its result, wall time)."""
+def _batched_calls(robot, model, live, devices, cfg: SamplerConfig, fold: int | None, repair: bool):
+    """`device_plan_batch` for the rows `live` in calls of `call_size` queries (the last padded); returns (each row's
+    `DevicePlan` on the host, the calls' wall time)."""
     q0 = live[0][1]
     n_dev = len(jax.devices() if devices is None else devices)
-    rows = live + [live[-1]] * (_padded_size(len(live), n_dev) - len(live))
-    keys = jnp.stack([r[5] if fold is None else jax.random.fold_in(r[5], fold) for r in rows])
-    batch = (stack_scenes([r[8] for r in rows]), jnp.asarray(np.stack([r[1].q_start for r in rows]), jnp.float32),
-             jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), keys)
-    batch, (params, rob, guide, res) = shard_queries(batch, devices, (model.params, robot, q0.guide,
-                                                                      jnp.float32(q0.resolution)))
-    t = time.perf_counter()
-    dp = jax.device_get(device_plan_batch(params, rob, *batch, guide, cfg, res, repair=repair and q0.recover,
-                                          shortcut=q0.recover))
-    return dp, time.perf_counter() - t
+    size = call_size(len(live), n_dev)
+    ones, wall = [], 0.0
+    for lo in range(0, len(live), size):
+        part = live[lo:lo + size]
+        rows = part + [part[-1]] * (size - len(part))
+        keys = jnp.stack([r[5] if fold is None else jax.random.fold_in(r[5], fold) for r in rows])
+        batch = (stack_scenes([r[8] for r in rows]), jnp.asarray(np.stack([r[1].q_start for r in rows]), jnp.float32),
+                 jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), keys)
+        batch, (params, rob, guide, res) = shard_queries(batch, devices, (model.params, robot, q0.guide,
+                                                                          jnp.float32(q0.resolution)))
+        t = time.perf_counter()
+        dp = jax.device_get(device_plan_batch(params, rob, *batch, guide, cfg, res, repair=repair and q0.recover,
+                                              shortcut=q0.recover))
+        wall += time.perf_counter() - t
+        ones += [jax.tree.map(lambda a, k=k: a[k], dp) for k in range(len(part))]
+    return ones, wall
+
+
+def call_size(n: int, n_dev: int) -> int:
+    """Queries a batched call: `n` padded to a power of two (`_padded_size`), at most `DEVICE_BATCH_CHUNK` a device.
+    The call vmaps that many queries at a time anyway (`device_plan_batch`), so larger batches run as several calls
+    of one compiled size: at most five sizes (1, 2, 4, 8, 16 a device) compile for any batch."""
+    return min(DEVICE_BATCH_CHUNK * n_dev, _padded_size(n, n_dev))
 
 
 def _receive(row, one, passes: list[float], out) -> None:
