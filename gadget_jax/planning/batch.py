@@ -81,8 +81,8 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
 
     Every query's start and goal are checked on the host first (a failing one gets its status and takes no
     part in the device call); joint goals only (no goal poses). Scenes and voxel sets may mix: each group of one
-    slot layout gets its own batched call (module docstring), and each query's ``sample_s`` is its group's call's
-    wall time. The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
+    slot layout gets its own batched calls (module docstring), and each query's ``sample_s`` is the wall time of
+    its group's calls. The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
 
     Args:
         first_samples: samples a query in a first batched call, before the setting's own for the queries it leaves
