@@ -50,7 +50,7 @@ _EXPORTS = {
     "check.certify": ("Certificate", "certify_path", "CERT_EPS"),
     "planning.plan": ("plan", "GadgetModel", "load_model", "DEFAULT_CHECKPOINT", "prepare_scene", "warmup"),
     "planning.result": ("PlanStatus", "GadgetPlan"),
-    "planning.batch": ("plan_batch",),
+    "planning.batch": ("plan_batch", "warmup_batch"),
     "planning.recovery": ("RecoveryConfig",),
     "planning.ompl": ("PlanResult", "plan_ompl", "resample_path", "path_length"),
     "planning.problems": ("sample_problem", "grasp_contacts"),

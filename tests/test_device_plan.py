@@ -238,6 +238,30 @@ def test_plan_batch_calls_take_a_few_sizes_whatever_the_batch():
     assert len({call_size(n, 1) for n in range(1, 5000)}) == 5
 
 
+@pytest.mark.slow  # slow: compiles the batched call for two slot layouts (~60 s on the 2-core CPU)
+def test_warmup_batch_compiles_the_batched_call_of_every_layout(arm2, tiny_model, monkeypatch):
+    """After `warmup_batch` with two layouts, a batch mixing a small scene and one that needs `STANDARD_CAPACITY`
+    compiles no first-stage call; bad input is refused."""
+    import gadget_jax as gj
+    from gadget_jax.planning import batch as batch_mod
+    from gadget_jax.sampling import device_batch
+    from gadget_jax.scene import arrays
+
+    monkeypatch.setattr(batch_mod, "BATCH_CAPACITIES", arrays.COMPACT_CAPACITIES)
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
+    assert gj.warmup_batch(arm2, tiny_model, cfg=cfg, resolution=RES, max_queries=1) > 0
+    before = device_batch._first_batch._cache_size()
+    far = [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
+            "half_extents": [0.02] * 3} for k in range(20)]
+    big = parse_scene({"obstacles": far})
+    out = gj.plan_batch(arm2, [ball_scene(0.35, 0.25), big], [Q_START] * 2, [Q_GOAL] * 2, model=tiny_model, cfg=cfg,
+                        resolution=RES, time_budget=5.0)
+    assert len({r.timings["sample_s"] for r in out}) == 2  # one call a layout
+    assert device_batch._first_batch._cache_size() == before
+    with pytest.raises(gj.ConfigurationError, match="max_queries"):
+        gj.warmup_batch(arm2, tiny_model, cfg=cfg, max_queries=0)
+
+
 @pytest.mark.slow  # slow: compiles the batched call at two sizes (~40 s on the 2-core CPU)
 def test_plan_batch_in_several_calls_gives_what_one_call_gives(arm2, tiny_model, monkeypatch):
     """A batch larger than `call_size` runs as several calls; each query gets what the one-call batch gives it."""

@@ -29,7 +29,7 @@ from gadget_jax.check.device import DEFAULT_RESOLUTION
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.planning import stages
-from gadget_jax.planning.plan import GadgetModel
+from gadget_jax.planning.plan import WARMUP_SCENE, WARMUP_VOXELS, GadgetModel
 from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan
@@ -38,9 +38,9 @@ from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_batch import DEVICE_BATCH_CHUNK, device_plan_batch, shard_queries, stack_scenes
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene import arrays
-from gadget_jax.scene.primitives import Scene
+from gadget_jax.scene.primitives import Box, Scene
 
-__all__ = ["plan_batch"]
+__all__ = ["plan_batch", "warmup_batch"]
 
 # plan_batch's slot layouts, smallest first; None: per backend (`batch_capacities`)
 BATCH_CAPACITIES: tuple[tuple[int, int, int], ...] | None = None
@@ -189,3 +189,47 @@ def _receive(row, one, passes: list[float], out) -> None:
         out[i] = stages.device_success(samples, one, qg, done)
     else:
         out[i] = stages.conclude(query, hc, samples, qg, key, timings, done, certify)
+
+
+def warmup_batch(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None, guide: GuideParams | None = None,
+                 recover: bool = True, resolution: float = DEFAULT_RESOLUTION, max_queries: int = DEVICE_BATCH_CHUNK,
+                 first_samples: int | None = None, devices: Sequence[jax.Device] | None = None) -> float:
+    """Compile what `plan_batch` runs on the device for batches of up to `max_queries` queries of this robot, model
+    and setting: every call size they use (`call_size`) in every layout of `batch_capacities`, by planning batches of
+    `plan.WARMUP_SCENE` (obstacles out of reach; padded with far boxes for the larger layouts). A batch of more
+    queries runs as calls of the largest size, so `max_queries` = `DEVICE_BATCH_CHUNK` covers every batch. With a
+    first call of fewer samples (`first_samples`), the second call compiles on the first batch that needs it. The
+    host stages compile in `plan.warmup`. Returns the seconds it took.
+
+    Raises:
+        ConfigurationError: `max_queries` below 1.
+    """
+    if not (isinstance(max_queries, int) and max_queries >= 1):
+        raise ConfigurationError(f"warmup_batch: max_queries must be an int >= 1, got {max_queries!r}")
+    t = time.perf_counter()
+    n_dev = len(jax.devices() if devices is None else devices)
+    q0 = np.asarray(robot.q_home, np.float64)
+    lim = np.asarray(robot.q_limits, np.float64)
+    q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
+    sizes = sorted({call_size(n, n_dev) for n in range(1, max_queries + 1)})
+    for scene in _layout_scenes(batch_capacities()):
+        for size in sizes:
+            plan_batch(robot, [scene] * size, [q0] * size, [q1] * size, model=model, cfg=cfg, guide=guide,
+                       resolution=resolution, recover=recover, time_budget=600.0, devices=devices,
+                       first_samples=first_samples)
+    return time.perf_counter() - t
+
+
+def _layout_scenes(capacities: tuple[tuple[int, int, int], ...]) -> list[Scene]:
+    """`WARMUP_SCENE` for the first layout; for each next one, with as many more far boxes as take it past the one
+    before (the layouts grow in boxes: `COMPACT_CAPACITIES`), so that `device_capacity` gives each layout."""
+    scenes = [WARMUP_SCENE]
+    x, y, z = WARMUP_VOXELS[1]
+    for prev, cap in zip(capacities, capacities[1:]):
+        boxes = sum(1 for o in WARMUP_SCENE.obstacles if o.type == "box")
+        extra = prev[1] + 1 - boxes
+        if cap[1] <= prev[1] or extra + boxes > cap[1]:
+            continue  # a layout that does not grow in boxes is not reached this way
+        far = tuple(Box((x, y + 0.07 * (k + 1), z), (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03)) for k in range(extra))
+        scenes.append(Scene(WARMUP_SCENE.obstacles + far))
+    return scenes
