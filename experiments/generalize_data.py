@@ -143,6 +143,15 @@ def pack(data: list[str], out: pathlib.Path, shards_per_family: int | None, comm
     return card
 
 
+def point_count(folder: pathlib.Path) -> int | None:
+    """The voxel points a scene of the shards in `folder` (its first shard's), or None where it holds none."""
+    shards = sorted(folder.glob("shard_*.npz")) if folder.is_dir() else []
+    if not shards:
+        return None
+    with np.load(shards[0], allow_pickle=False) as z:
+        return int(z["voxels"].shape[1])
+
+
 def unpack(pack_dir: pathlib.Path, out: pathlib.Path, workers: int, n_max: int | None = None) -> int:
     """Unpack every packed shard of `pack_dir` into `out` (skipping those present), with `n_max` voxel points a
     scene (None: the packed one). Returns how many were written.
@@ -150,12 +159,9 @@ def unpack(pack_dir: pathlib.Path, out: pathlib.Path, workers: int, n_max: int |
     Raises:
         DatasetError: no packed shard, or `out` holds shards of another point count.
     """
-    present = sorted(out.glob("shard_*.npz")) if out.is_dir() else []
-    if present and n_max is not None:
-        with np.load(present[0], allow_pickle=False) as z:
-            have = int(z["voxels"].shape[1])
-        if have != n_max:
-            raise DatasetError(f"{out} holds shards of {have} voxel points, not --n-max {n_max}: unpack into another folder")
+    have = point_count(out)
+    if have is not None and n_max is not None and have != n_max:
+        raise DatasetError(f"{out} holds shards of {have} voxel points, not --n-max {n_max}: unpack into another folder")
     todo = [(str(f), str(out / f.name), n_max) for f in sorted(pack_dir.glob("shard_*.npz")) if not (out / f.name).exists()]
     if not todo and not any(pack_dir.glob("shard_*.npz")):
         raise DatasetError(f"no packed shards in {pack_dir}")

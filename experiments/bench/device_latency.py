@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from experiments.bench.device_stages import _time
-from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
+from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings, timed_calls
 from experiments.cli import enable_compile_cache, run_main
 from gadget_jax.scene.files import atomic_write_text
 
@@ -98,9 +98,6 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, comp
         emit()
 
 
-BATCH_REPEATS = 3  # timed calls a batched setting, after the first (compiling) one; wall_s is their median
-
-
 def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit, compact: bool = False) -> list[dict]:
     """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
     problem of `probs` at once, their Scenes in `STANDARD_CAPACITY`'s slots, or with `compact` in the layout `plan`
@@ -124,14 +121,7 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
             c = dataclasses.replace(cfg, num_samples=s)
             call = lambda c=c, r=repair: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, c, res,  # noqa: E731
                                                            repair=r)
-            t0 = time.perf_counter()
-            jax.block_until_ready(call())
-            first = time.perf_counter() - t0
-            walls = []
-            for _ in range(BATCH_REPEATS):  # on the H200 a process's first timed batch ran up to 2x slower
-                t0 = time.perf_counter()
-                out = jax.device_get(call())
-                walls.append(time.perf_counter() - t0)
+            first, walls, out = timed_calls(call)
             wall = float(np.median(walls))
             cert = int(np.asarray(out.certified).sum())
             rows.append({"samples": s, "repair": repair, "queries": len(probs), "layout": layout,

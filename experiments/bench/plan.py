@@ -42,7 +42,7 @@ from experiments.machine import cpu_model
 from gadget_jax.scene.files import atomic_write_text
 
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
-BATCH_REPEATS = 3  # timed calls of the batched device call a size, after the first; wall_s is their median
+BATCH_REPEATS = 3  # timed calls of a batched setting, after the first (compiling) one; wall_s is their median
 AUDIT_RESOLUTION = 0.001  # rad: the re-check of every returned path, 10x the planning resolution
 # the sampler presets, each chosen on the validation sets: on an accelerator the CBF's field form with 6 iterations
 # (docs/results.md, "The CBF's field form": H200, 2026-12-24, p50 59.5 against 60.8 ms and p95 90 against 779 ms of
@@ -207,6 +207,28 @@ def run_host_jobs(problems, paths: dict[str, np.ndarray], time_limit: float | No
         return list(ex.map(_host_job, jobs, chunksize=4))
 
 
+def timed_calls(fn, repeats: int = BATCH_REPEATS) -> tuple[float, list[float], object]:
+    """A compiling call of `fn`, then `repeats` timed ones, each brought to the host (on the H200 the first timed
+    batch of a process ran up to 2x slower than the next). Returns (the first call's s, the timed calls' s, the
+    last output)."""
+    import jax
+
+    t = time.perf_counter()
+    out = jax.device_get(fn())
+    first, walls = time.perf_counter() - t, []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.device_get(fn())
+        walls.append(time.perf_counter() - t)
+    return first, walls, out
+
+
+def served_shares(sources) -> dict[str, float]:
+    """The share of the queries each stage served, from their ``source`` (None: not served)."""
+    sources = [s or "none" for s in sources]
+    return {k: sources.count(k) / len(sources) for k in sorted(set(sources))}
+
+
 def run_batches(robot, model, cfg, guide, problems, sizes, compact: bool = False) -> dict[str, dict]:
     """Verified plans a second of `device_plan_batch` at each batch size (warm call first, then a timed one), over
     the problems whose Scenes `STANDARD_CAPACITY` holds, or with `compact` those the first compact layout holds, in
@@ -236,14 +258,7 @@ def run_batches(robot, model, cfg, guide, problems, sizes, compact: bool = False
                  jax.random.split(jax.random.key(q), q + pad))
         batch, (params, rob, g, res) = shard_queries(batch, None, (model.params, robot, guide, jnp.float32(0.01)))
         try:
-            t = time.perf_counter()
-            jax.block_until_ready(device_plan_batch(params, rob, *batch, g, cfg, res))
-            compile_s = time.perf_counter() - t
-            walls = []
-            for _ in range(BATCH_REPEATS):  # on the H200 the first timed batch of a process ran up to 2x slower
-                t = time.perf_counter()
-                dp = jax.device_get(device_plan_batch(params, rob, *batch, g, cfg, res))
-                walls.append(time.perf_counter() - t)
+            compile_s, walls, dp = timed_calls(functools.partial(device_plan_batch, params, rob, *batch, g, cfg, res))
             wall = float(np.median(walls))
         except jax.errors.JaxRuntimeError as e:  # e.g. out of device memory: recorded, the other sizes still run
             out[str(q)] = {"queries": q, "error": str(e).splitlines()[0][:300]}
@@ -277,13 +292,9 @@ def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> 
         res = call(20.0)
         wall = time.perf_counter() - t
         ok = sum(r.success for r in res)
-        served = {}
-        for r in res:
-            served[r.source or "none"] = served.get(r.source or "none", 0) + 1
         key = str(q) if not first else f"{q}f{first}"
         out[key] = {"queries": q, "first_samples": first, "successes": ok, "wall_s": wall, "first_call_s": warm_s,
-                    "plans_per_s": ok / wall,
-                    "served_by": {k: v / q for k, v in sorted(served.items())}}
+                    "plans_per_s": ok / wall, "served_by": served_shares(r.source for r in res)}
         print(f"plan_batch Q={q}{f' (first call {first} samples)' if first else ''}: {ok}/{q} in {wall:.3f} s"
               f": {ok / wall:.1f} plans/s, served {out[key]['served_by']}", flush=True)
     return out
@@ -292,10 +303,6 @@ def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> 
 def summarise(records: list[dict], rrt: list[dict] | None, audits: list[dict] | None = None) -> dict:
     ok = [r for r in records if r["success"]]
     walls = [r["wall_s"] for r in records]
-    sources = {}
-    for r in records:
-        k = r["source"] or "none"
-        sources[k] = sources.get(k, 0) + 1
     stages = sorted({k for r in records for k in r["timings"]})
     per_family = {}
     for fam in sorted({r["family"] for r in records}):
@@ -305,7 +312,7 @@ def summarise(records: list[dict], rrt: list[dict] | None, audits: list[dict] | 
                            "diffusion_share": sum(r["source"] in ("diffusion", "inpainted") for r in rs) / len(rs)}
     out = {"n": len(records), "sr": len(ok) / max(len(records), 1),
            "p50_s": _pct(walls, 50), "p95_s": _pct(walls, 95), "p99_s": _pct(walls, 99),
-           "served_by": {k: v / len(records) for k, v in sorted(sources.items())},
+           "served_by": served_shares(r["source"] for r in records),
            "stage_median_s": {k: _pct([r["timings"][k] for r in records if r["timings"].get(k, 0) > 0], 50)
                               for k in stages},
            "audit": None if audits is None else {

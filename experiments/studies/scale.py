@@ -55,6 +55,7 @@ from experiments.cli import enable_compile_cache, run_main
 from experiments.evaluation.records import load_method_records
 from experiments.evaluation.run import file_id
 from experiments.evaluation.settings import ENVS, TASK_ENVS, EvalSettings, apply_settings_file
+from experiments.generalize_data import point_count
 from experiments.machine import cpu_description
 from gadget_jax.check import metrics
 from gadget_jax.errors import ConfigurationError
@@ -81,11 +82,9 @@ def data_for(template: str, n_max: int) -> str:
 
 def check_points(data: str, n_max: int) -> None:
     """Raise a DatasetError unless the folder's shards hold `n_max` voxel points a scene."""
-    shards = sorted(pathlib.Path(data).glob("shard_*.npz"))
-    if not shards:
+    have = point_count(pathlib.Path(data))
+    if have is None:
         raise DatasetError(f"no shards in {data} (unpack the pack there: experiments.generalize_data unpack --n-max {n_max})")
-    with np.load(shards[0], allow_pickle=False) as z:
-        have = int(z["voxels"].shape[1])
     if have != n_max:
         raise DatasetError(f"{data}: shards of {have} voxel points a scene, the candidate reads {n_max}")
 

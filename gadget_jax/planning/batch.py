@@ -29,7 +29,7 @@ from gadget_jax.check.device import DEFAULT_RESOLUTION
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.planning import stages
-from gadget_jax.planning.plan import WARMUP_SCENE, WARMUP_VOXELS, GadgetModel
+from gadget_jax.planning.plan import WARMUP_SCENE, WARMUP_VOXELS, GadgetModel, warmup_ends
 from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan
@@ -156,15 +156,18 @@ def _batched_calls(robot, model, live, devices, cfg: SamplerConfig, fold: int | 
     q0 = live[0][1]
     n_dev = len(jax.devices() if devices is None else devices)
     size = call_size(len(live), n_dev)
-    ones, wall = [], 0.0
+    ones, wall, shared = [], 0.0, None
     for lo in range(0, len(live), size):
         part = live[lo:lo + size]
         rows = part + [part[-1]] * (size - len(part))
         keys = jnp.stack([r[5] if fold is None else jax.random.fold_in(r[5], fold) for r in rows])
         batch = (stack_scenes([r[8] for r in rows]), jnp.asarray(np.stack([r[1].q_start for r in rows]), jnp.float32),
                  jnp.asarray(np.stack([r[6] for r in rows]), jnp.float32), keys)
-        batch, (params, rob, guide, res) = shard_queries(batch, devices, (model.params, robot, q0.guide,
-                                                                          jnp.float32(q0.resolution)))
+        if shared is None:  # the arrays every call shares go to the devices once
+            batch, shared = shard_queries(batch, devices, (model.params, robot, q0.guide, jnp.float32(q0.resolution)))
+        else:
+            batch = shard_queries(batch, devices)
+        params, rob, guide, res = shared
         t = time.perf_counter()
         dp = jax.device_get(device_plan_batch(params, rob, *batch, guide, cfg, res, repair=repair and q0.recover,
                                               shortcut=q0.recover))
@@ -208,9 +211,7 @@ def warmup_batch(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None 
         raise ConfigurationError(f"warmup_batch: max_queries must be an int >= 1, got {max_queries!r}")
     t = time.perf_counter()
     n_dev = len(jax.devices() if devices is None else devices)
-    q0 = np.asarray(robot.q_home, np.float64)
-    lim = np.asarray(robot.q_limits, np.float64)
-    q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
+    q0, q1 = warmup_ends(robot)
     sizes = sorted({call_size(n, n_dev) for n in range(1, max_queries + 1)})
     for scene in _layout_scenes(batch_capacities()):
         for size in sizes:
@@ -221,15 +222,17 @@ def warmup_batch(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None 
 
 
 def _layout_scenes(capacities: tuple[tuple[int, int, int], ...]) -> list[Scene]:
-    """`WARMUP_SCENE` for the first layout; for each next one, with as many more far boxes as take it past the one
-    before (the layouts grow in boxes: `COMPACT_CAPACITIES`), so that `device_capacity` gives each layout."""
-    scenes = [WARMUP_SCENE]
+    """A scene out of every arm's reach in each of `capacities` (`scene.arrays.device_capacity`): `WARMUP_SCENE`, with
+    far boxes added until it takes the next layout (the layouts grow in boxes: `COMPACT_CAPACITIES`); a layout that
+    boxes cannot reach is left out."""
     x, y, z = WARMUP_VOXELS[1]
-    for prev, cap in zip(capacities, capacities[1:]):
-        boxes = sum(1 for o in WARMUP_SCENE.obstacles if o.type == "box")
-        extra = prev[1] + 1 - boxes
-        if cap[1] <= prev[1] or extra + boxes > cap[1]:
-            continue  # a layout that does not grow in boxes is not reached this way
-        far = tuple(Box((x, y + 0.07 * (k + 1), z), (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03)) for k in range(extra))
-        scenes.append(Scene(WARMUP_SCENE.obstacles + far))
+    far: list[Box] = []
+    scenes = []
+    for cap in map(tuple, capacities):
+        scene = Scene(WARMUP_SCENE.obstacles + tuple(far))
+        while arrays.device_capacity(scene, capacities) != cap and len(far) <= cap[1]:
+            far.append(Box((x, y + 0.07 * (len(far) + 1), z), (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03)))
+            scene = Scene(WARMUP_SCENE.obstacles + tuple(far))
+        if arrays.device_capacity(scene, capacities) == cap:
+            scenes.append(scene)
     return scenes

@@ -254,9 +254,7 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
     if bad or not caps:
         raise ConfigurationError(f"warmup: capacities must be row counts >= {len(WARMUP_VOXELS)}, got {capacities!r}")
     t = time.perf_counter()
-    q0 = np.asarray(robot.q_home, np.float64)
-    lim = np.asarray(robot.q_limits, np.float64)
-    q1 = np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
+    q0, q1 = warmup_ends(robot)
     kw = dict(model=model, cfg=cfg, guide=guide, recover=recover, resolution=resolution, device=device,
               time_budget=600.0)  # a slow first compilation must not cut the stages it is there to compile
     if voxel_input:
@@ -275,6 +273,13 @@ def warmup(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None = None
         if voxel_input and grasp:
             _warm_recovery(robot, model, cfg, guide, resolution, voxel_size, grasp=True)
     return time.perf_counter() - t
+
+
+def warmup_ends(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """The start and goal of the warm-up queries: the arm's home pose and 0.2 rad from it (within the limits)."""
+    q0 = np.asarray(robot.q_home, np.float64)
+    lim = np.asarray(robot.q_limits, np.float64)
+    return q0, np.clip(q0 + 0.2, lim[:, 0], lim[:, 1])
 
 
 def _warm_layouts(robot: Robot, model: GadgetModel, q0: np.ndarray, q1: np.ndarray, kw: dict) -> None:
