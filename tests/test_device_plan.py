@@ -31,6 +31,12 @@ def ball_scene(x: float, y: float, r: float = 0.08):
     return parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [x, y, 0.1], "radius": r}]})
 
 
+def far_boxes(n: int) -> list[dict]:
+    """`n` small boxes out of the arm's way: 20 of them take a scene past (16, 16, 16) slots."""
+    return [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
+             "half_extents": [0.02] * 3} for k in range(n)]
+
+
 @pytest.fixture(scope="module")
 def cfg(tiny_model) -> SamplerConfig:
     return SamplerConfig(model=tiny_model.cfg, num_samples=6)
@@ -251,9 +257,7 @@ def test_warmup_batch_compiles_the_batched_call_of_every_layout(arm2, tiny_model
     cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
     assert gj.warmup_batch(arm2, tiny_model, cfg=cfg, resolution=RES, max_queries=1) > 0
     before = device_batch._first_batch._cache_size()
-    far = [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
-            "half_extents": [0.02] * 3} for k in range(20)]
-    big = parse_scene({"obstacles": far})
+    big = parse_scene({"obstacles": far_boxes(20)})
     out = gj.plan_batch(arm2, [ball_scene(0.35, 0.25), big], [Q_START] * 2, [Q_GOAL] * 2, model=tiny_model, cfg=cfg,
                         resolution=RES, time_budget=5.0)
     assert len({r.timings["sample_s"] for r in out}) == 2  # one call a layout
@@ -293,9 +297,7 @@ def test_plan_batch_groups_scenes_by_layout_and_gives_each_query_its_own_result(
     from gadget_jax.scene import arrays
 
     cfg = SamplerConfig(model=tiny_model.cfg, num_samples=6)
-    far = [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
-            "half_extents": [0.02] * 3} for k in range(20)]
-    big = parse_scene({"obstacles": [ball_scene(0.0, 0.55, 0.06).to_dict()["obstacles"][0], *far]})
+    big = parse_scene({"obstacles": [ball_scene(0.0, 0.55, 0.06).to_dict()["obstacles"][0], *far_boxes(20)]})
     scenes = [ball_scene(0.35, 0.25), big, ball_scene(0.0, 0.55, 0.06)]
     keys = [jax.random.key(i) for i in range(3)]
 
@@ -452,8 +454,7 @@ def test_warmup_compiles_every_slot_layout(arm2, tiny_model, cfg, monkeypatch):
     monkeypatch.setattr(arrays, "DEVICE_CAPACITIES", arrays.COMPACT_CAPACITIES)
     warmup(arm2, tiny_model, cfg=cfg, resolution=RES, device=True)
     before = device_plan._cache_size()
-    big = parse_scene({"obstacles": [{"type": "box", "position": [-0.5, 0.9, 0.3 + 0.05 * k], "quaternion": [1, 0, 0, 0],
-                                      "half_extents": [0.02] * 3} for k in range(20)]})
+    big = parse_scene({"obstacles": far_boxes(20)})
     assert arrays.device_capacity(big) == arrays.STANDARD_CAPACITY
     for scene in (ball_scene(0.5, 0.3), big):
         plan(arm2, scene, Q_START, Q_GOAL, model=tiny_model, cfg=cfg, resolution=RES, device=True, time_budget=5.0)

@@ -32,12 +32,16 @@ set -u; T0=$SECONDS; BUDGET=${BUDGET:-570}; OUT=${OUT:-/tmp/out}
 source "$(dirname "$0")/env.sh"; device_src || exit 2
 STUDY=${STUDY:-generalize}
 case $STUDY in
-    generalize) STATE=${STATE:-.carry/gen_state}; GOUT=${GOUT:-/tmp/generalize}
+    generalize) STATE=${STATE:-.carry/gen_state}; GOUT=${GOUT:-/tmp/generalize}; MODULE=experiments.generalize
         ARGS=${ARGS:---preset small --batch 512 --lr 7e-4 --steps 12000 --save-every 2000 --log-every 100 --n 1000 --query-batch 16} ;;
-    scale) STATE=${STATE:-.carry/scale_state}; GOUT=${GOUT:-/tmp/scale}; ARGS=${ARGS:-} ;;
+    scale) STATE=${STATE:-.carry/scale_state}; GOUT=${GOUT:-/tmp/scale}; MODULE=experiments.studies.scale; ARGS=${ARGS:-} ;;
     *) echo "STUDY=$STUDY: generalize or scale" >&2; exit 2 ;;
 esac
 PACK=${PACK:-.carry/gen_pack}; DATA=${DATA:-/tmp/gen_data}
+unpack_to() {  # unpack_to FOLDER [--n-max N]
+    JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$1" --workers "$(nproc)" \
+        "${@:2}" >> "$L/unpack.log" 2>&1 || echo "unpack into $1 failed (see unpack.log)" | tee -a "$L/jobs.log"
+}
 warm=0; [ -d "$GOUT/models" ] && warm=1
 mkdir -p "$OUT" "$GOUT/logs"
 L=$GOUT/logs/call_$(date +%Y%m%d_%H%M%S); mkdir -p "$L"
@@ -71,13 +75,10 @@ else
     echo "state restored at $((SECONDS - T0)) s: $(ls "$STATE" 2>/dev/null | tr '\n' ' ')" | tee -a "$L/jobs.log"
 fi
 if [ "$STUDY" = scale ]; then
-    for n in ${N_MAXES:-1024 2048 4096}; do
-        JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "${DATA}_n$n" --n-max "$n" \
-            --workers "$(nproc)" >> "$L/unpack.log" 2>&1 || { echo "unpack at $n failed (see unpack.log)" | tee -a "$L/jobs.log"; }
-    done
+    for n in ${N_MAXES:-1024 2048 4096}; do unpack_to "${DATA}_n$n" --n-max "$n"; done
+    DATA="${DATA}_n{n_max}"  # the study's --data: one folder a point count
 else
-    JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
-        > "$L/unpack.log" 2>&1 || { echo "unpack failed (see unpack.log)" | tee -a "$L/jobs.log"; }
+    unpack_to "$DATA"
 fi
 echo "unpack done at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
 pack_state() {
@@ -86,15 +87,8 @@ pack_state() {
 ( while sleep 60; do pack_state; done ) & sp=$!
 trap 'kill $sp 2>/dev/null' EXIT
 left=$((BUDGET - 60 - (SECONDS - T0)))  # the deadline leaves a minute for the last chunk's overrun and the packing
-if [ "$STUDY" = scale ]; then
-    # shellcheck disable=SC2086  # ARGS is a list of arguments
-    timeout $((left + 40)) python3 -m experiments.studies.scale --data "${DATA}_n{n_max}" --out "$GOUT" --deadline-s "$left" \
-        $ARGS > "$L/scale.log" 2>&1
-else
-    # shellcheck disable=SC2086  # ARGS is a list of arguments
-    timeout $((left + 40)) python3 -m experiments.generalize --data "$DATA" --out "$GOUT" --deadline-s "$left" $ARGS \
-        > "$L/generalize.log" 2>&1
-fi
+# shellcheck disable=SC2086  # ARGS is a list of arguments
+timeout $((left + 40)) python3 -m "$MODULE" --data "$DATA" --out "$GOUT" --deadline-s "$left" $ARGS > "$L/$STUDY.log" 2>&1
 echo "$STUDY rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
 kill $sp 2>/dev/null
 for run in "$GOUT"/models/*/train; do  # models trained in this call hold train_state; a restored one does not
