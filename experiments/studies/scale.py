@@ -101,25 +101,27 @@ def param_count_of(preset: str, n_max: int) -> int:
 
 
 def candidate_row(mdir: pathlib.Path, families: tuple[str, ...], n: int, timed: int) -> dict[str, Any]:
-    """SR per family, the mean, and the latency of the timed records, from the records on disk."""
-    fams, times, devices = {}, [], set()
+    """SR per family (`generalize.sr_entry`), the mean, the latency of the timed records and the training curve's
+    last row, from the files on disk."""
+    from experiments.train import read_metrics
+
+    fams = {fam: gen.sr_entry(mdir, "panda", fam, n) for fam in families}
+    times, devices = [], set()
     for fam in families:
         env = mdir / "eval" / f"panda_{fam}"
         recs = load_method_records(env, gen.METHOD, n) if env.exists() else []
-        agg = metrics.aggregate(recs) if recs else None
-        fams[fam] = {"n": len(recs), "num_success": agg["num_success"] if agg else 0, "sr": agg["sr"] if agg else None,
-                     "sr_ci95": agg["sr_ci95"] if agg else None}
         times += [r["time_s"] for r in recs if r.get("timed", True) and r.get("time_s") is not None and r["index"] < timed]
         devices |= {r["device"] for r in recs if r.get("device")}
-    complete = all(f["n"] == n for f in fams.values())
+    complete = all(f["complete"] for f in fams.values())
     curve = mdir / "train" / "metrics.csv"
-    last = curve.read_text().strip().splitlines()[-1].split(",") if curve.exists() else None
+    m = read_metrics(curve) if curve.exists() else {}
+    trained = len(m.get("step", ())) > 0
     return {"families": fams, "complete": complete,
             "mean_sr": float(np.mean([f["sr"] for f in fams.values()])) if complete else None,
             "latency_p50_s": float(np.median(times)) if times else None, "num_timed": len(times),
             "latency_p95_s": float(np.percentile(times, 95)) if times else None, "devices": sorted(devices),
-            "final_loss": float(last[1]) if last and last[0] != "step" else None,
-            "train_s": float(last[4]) if last and last[0] != "step" else None}
+            "final_loss": float(m["loss"][-1]) if trained else None,
+            "train_s": float(m["time_s"][-1]) if trained else None}
 
 
 def choose(rows: dict[str, dict[str, Any]]) -> str | None:
