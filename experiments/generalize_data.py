@@ -13,11 +13,15 @@ the paths and the scene JSON). A packed shard keeps only what training and the l
   modulo 2^32), xz-compressed: ~1/6 of the float bytes, since a resampled polyline's second differences are
   zero but for float rounding and its vertices; two cumulative sums modulo 2^32 give back the same bits;
   ``q_start`` / ``q_goal`` are the paths' ends (checked when packing);
-* ``scene_index``, ``family``, ``scene_seed`` and the SHA-256 of each scene's JSON, no scene itself:
-  unpacking regenerates each scene from (family, seed) with `gadget_jax.scene.generate`, checks that its
-  JSON has the packed hash (a generator that changed since the data was made stops the unpack with a
-  DatasetError naming the scene) and recomputes its voxels (`scene_voxels`, the same numbers as
-  ``make_data``'s) with the packed ``n_max``, or with ``--n-max`` (an encoder of another point count).
+* ``scene_index``, ``family``, ``scene_seed`` and each scene's fingerprint (`scene_fingerprint`: the SHA-256
+  of its JSON with every number rounded to 1e-6), no scene itself: unpacking regenerates each scene from
+  (family, seed) with `gadget_jax.scene.generate`, checks its fingerprint (a generator that changed since the
+  data was made stops the unpack with a DatasetError naming the scene) and recomputes its voxels
+  (`scene_voxels`, the same numbers as ``make_data``'s) with the packed ``n_max``, or with ``--n-max`` (an
+  encoder of another point count). The rounding is there because the same generator gives scenes that differ
+  in the last bits on another CPU: a pack of version 1 hashed the exact JSON, made on this project's AMD EPYC
+  host on 2026-12-24, and its first shelf scene failed that hash on an H100 machine's Xeon on 2026-12-25
+  (numpy's transcendental functions are dispatched by the CPU's SIMD extensions).
 
 Unpacked shards hold ``paths``, ``q_start``, ``q_goal``, ``scene_index``, ``voxels``, ``voxel_mask``,
 ``family``, ``scene_seed`` and ``scene_json`` (`gadget_jax.model.data.load_shards` reads them; the timings
@@ -43,12 +47,25 @@ from experiments.cli import run_main
 from gadget_jax.model.data import DatasetError, leave_out
 from gadget_jax.scene.files import atomic_write_text
 
-PACK_VERSION = 1
+PACK_VERSION = 2
+FINGERPRINT_DECIMALS = 6  # m and rad: far above float64 rounding (1e-16), far below any generator's step
 
 
-def scene_hash(scene_json: bytes) -> bytes:
-    """SHA-256 (32 bytes) of a scene's compact JSON."""
-    return hashlib.sha256(scene_json).digest()
+def _rounded(value):
+    if isinstance(value, float):
+        return round(value, FINGERPRINT_DECIMALS) + 0.0  # + 0.0: -0.0 and 0.0 are one number here
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_rounded(v) for v in value]
+    return value
+
+
+def scene_fingerprint(scene_json: bytes) -> bytes:
+    """SHA-256 (32 bytes) of a scene's JSON with every number rounded to `FINGERPRINT_DECIMALS` decimals: equal for
+    the same generator's scene on any CPU, different for any other scene."""
+    text = json.dumps(_rounded(json.loads(scene_json)), separators=(",", ":"), sort_keys=True)
+    return hashlib.sha256(text.encode()).digest()
 
 
 def pack_shard(src: pathlib.Path, dst: pathlib.Path) -> int:
@@ -76,7 +93,7 @@ def pack_shard(src: pathlib.Path, dst: pathlib.Path) -> int:
            "path_deltas_xz": np.frombuffer(lzma.compress(raw, preset=9 | lzma.PRESET_EXTREME), np.uint8),
            "scene_index": a["scene_index"].astype(np.int32), "family": a["family"], "scene_seed": a["scene_seed"],
            # (K, 32) uint8, not S32: numpy strips a fixed-width bytes value's trailing NULs (a digest ending in 0)
-           "scene_sha256": np.asarray([np.frombuffer(scene_hash(bytes(s)), np.uint8) for s in a["scene_json"]]),
+           "scene_sha256": np.asarray([np.frombuffer(scene_fingerprint(bytes(s)), np.uint8) for s in a["scene_json"]]),
            "n_max": np.asarray(n_max)}
     tmp = dst.with_name(f".{dst.name}.tmp{os.getpid()}.npz")
     np.savez(tmp, **out)  # the paths are compressed already; the rest is small
@@ -89,7 +106,7 @@ def unpack_arrays(packed: pathlib.Path, n_max: int | None = None) -> dict[str, n
     points a scene; None: the packed shard's own, that is ``make_data``'s).
 
     Raises:
-        DatasetError: an unknown pack version, or a regenerated scene whose JSON differs from the packed hash.
+        DatasetError: an unknown pack version, or a regenerated scene whose fingerprint differs from the packed one.
     """
     from gadget_jax.perception.voxels import scene_voxels
     from gadget_jax.scene.generate import generate_scene
@@ -97,7 +114,8 @@ def unpack_arrays(packed: pathlib.Path, n_max: int | None = None) -> dict[str, n
     with np.load(packed, allow_pickle=False) as z:
         a = {k: z[k] for k in z.files}
     if int(a["version"]) != PACK_VERSION:
-        raise DatasetError(f"{packed}: pack version {int(a['version'])}, this code reads {PACK_VERSION}")
+        raise DatasetError(f"{packed}: pack version {int(a['version'])}, this code reads {PACK_VERSION}; pack the "
+                           f"data again (python -m experiments.generalize_data pack)")
     M, T, dof = (int(v) for v in a["path_shape"])
     d = np.frombuffer(lzma.decompress(a["path_deltas_xz"].tobytes()), np.uint32).reshape(M, dof, T).transpose(0, 2, 1)
     paths = np.ascontiguousarray(np.cumsum(np.cumsum(d, axis=1, dtype=np.uint32), axis=1, dtype=np.uint32)).view(np.float32)
@@ -106,9 +124,10 @@ def unpack_arrays(packed: pathlib.Path, n_max: int | None = None) -> dict[str, n
     for seed, sha in zip(a["scene_seed"].tolist(), (bytes(h) for h in a["scene_sha256"]), strict=True):
         scene = generate_scene(family, int(seed))
         text = json.dumps(scene.to_dict(), separators=(",", ":")).encode()
-        if scene_hash(text) != sha:
-            raise DatasetError(f"{packed}: scene {family} seed {seed} regenerates differently from the packed data "
-                               f"(the generator changed since the data was made); unpack with the code that made it")
+        if scene_fingerprint(text) != sha:
+            raise DatasetError(f"{packed}: scene {family} seed {seed} regenerates differently from the packed data, "
+                               f"beyond {FINGERPRINT_DECIMALS} decimals (the generator changed since the data was "
+                               f"made); unpack with the code that made it")
         vs = scene_voxels(scene, n_max=n_max)
         scenes.append(text)
         voxels.append(np.asarray(vs.points, np.float32))

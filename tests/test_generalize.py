@@ -132,7 +132,7 @@ def test_pack_unpack_gives_the_training_arrays_back_bit_for_bit(mixed, tmp_path)
     generalize_data.pack([str(mixed)], tmp_path / "pack", shards_per_family=1, command="test")
     with np.load(tmp_path / "pack" / "shard_00000.npz") as z:  # whole digests, also one that ends in a NUL byte
         assert z["scene_sha256"].shape == (SCENES, 32)
-        assert bytes(z["scene_sha256"][0]) == generalize_data.scene_hash(_scene_json("bin", 0).encode())
+        assert bytes(z["scene_sha256"][0]) == generalize_data.scene_fingerprint(_scene_json("bin", 0).encode())
     assert generalize_data.unpack(tmp_path / "pack", tmp_path / "out", workers=1) == 3
     for k, src in enumerate(leave_out(mixed, (), shards_per_family=1).train):
         with np.load(src) as a, np.load(tmp_path / "out" / f"shard_{k:05d}.npz") as b:
@@ -209,3 +209,19 @@ def test_study_end_to_end_stops_at_the_deadline_and_resumes(tmp_path):
     assert "| cage |" in (tmp_path / "out" / "table.md").read_text()
     with pytest.raises(ConfigurationError, match="defined otherwise"):
         generalize.main([*argv[:argv.index("--steps")], "--steps", "6", *argv[argv.index("--steps") + 2:]])
+
+
+def test_scene_fingerprint_ignores_float_rounding_and_sees_a_moved_obstacle():
+    """Another CPU's numpy gives the same generator's scene within a few ulps; the fingerprint must not see that,
+    and must see any change a generator's parameter could make."""
+    from experiments import generalize_data
+
+    scene = json.loads(_scene_json("bin", 0))
+    base = generalize_data.scene_fingerprint(json.dumps(scene).encode())
+    box = scene["obstacles"][0]
+    ulps = json.loads(json.dumps(scene))
+    ulps["obstacles"][0]["position"] = [float(np.nextafter(np.nextafter(x, 1.0), 1.0)) for x in box["position"]]
+    assert ulps != scene and generalize_data.scene_fingerprint(json.dumps(ulps).encode()) == base
+    moved = json.loads(json.dumps(scene))
+    moved["obstacles"][0]["position"][0] += 1e-5
+    assert generalize_data.scene_fingerprint(json.dumps(moved).encode()) != base

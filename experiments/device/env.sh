@@ -44,6 +44,9 @@ device_env() {
              "WHEELS=\"<folders of offline wheels>\" (experiments/device/env.sh)" >&2
         return 3
     }
+    # the versions that make numbers differ between machines (a generator's scene in its last bits, see
+    # experiments/generalize_data.py), printed into the call's log
+    python3 -c "import sys, numpy, jax; print('python', sys.version.split()[0], 'numpy', numpy.__version__, 'jax', jax.__version__)"
 }
 
 # device_src: with SRC_TAR=<a .tar.gz of `git archive HEAD experiments gadget_jax robots pyproject.toml`>, unpack
