@@ -21,7 +21,8 @@ the paths and the scene JSON). A packed shard keeps only what training and the l
   encoder of another point count). The rounding is there because the same generator gives scenes that differ
   in the last bits on another CPU: a pack of version 1 hashed the exact JSON, made on this project's AMD EPYC
   host on 2026-12-24, and its first shelf scene failed that hash on an H100 machine's Xeon on 2026-12-25
-  (numpy's transcendental functions are dispatched by the CPU's SIMD extensions).
+  (not yet shown why; numpy dispatches its float64 sin, cos and exp by the CPU's SIMD extensions, which can
+  change last bits, and the machine's numpy version is its own: device_env prints it into the call's log).
 
 Unpacked shards hold ``paths``, ``q_start``, ``q_goal``, ``scene_index``, ``voxels``, ``voxel_mask``,
 ``family``, ``scene_seed`` and ``scene_json`` (`gadget_jax.model.data.load_shards` reads them; the timings
