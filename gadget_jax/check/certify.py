@@ -226,18 +226,30 @@ def certify_path(robot: Robot, obstacles: Scene | SceneArrays | VoxelSet, path, 
         raise ConfigurationError(f"path: expected shape (T, {robot.dof}) with T >= 1, got {p.shape}")
     if not (np.isfinite(resolution) and resolution > 0):
         raise ConfigurationError(f"resolution must be a positive number of rad, got {resolution}")
-    if isinstance(obstacles, VoxelSet):
-        arrays, allow, field = obstacles, voxel_allow(robot, obstacles, allowed_contacts), cached_field(obstacles)
-    else:
-        field = None
-        arrays, allow = scene_check_inputs(robot, obstacles, allowed_contacts)
-        arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
+    arrays, allow, field = _inputs(robot, obstacles, allowed_contacts)
     lev = jax.tree.map(np.asarray, robot_levers(robot) if levers is None else levers)
     lim = np.asarray(robot.q_limits)
     inside = bool(np.all((p >= lim[:, 0] - 1e-6) & (p <= lim[:, 1] + 1e-6)))
     qs = path_states(p, resolution)
     o, pp = _vectors(robot, arrays, allow, qs, field)
     return _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth, field)
+
+
+def _inputs(robot: Robot, obstacles: Scene | SceneArrays | VoxelSet, allowed_contacts: tuple[tuple[str, str], ...]):
+    """(obstacle arrays, allow mask, voxel field or None) of the state vectors for `obstacles`."""
+    if isinstance(obstacles, VoxelSet):
+        return obstacles, voxel_allow(robot, obstacles, allowed_contacts), cached_field(obstacles)
+    arrays, allow = scene_check_inputs(robot, obstacles, allowed_contacts)
+    return arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=()), allow, None
+
+
+def state_distances(robot: Robot, obstacles: Scene | SceneArrays | VoxelSet, states, *,
+                    allowed_contacts: tuple[tuple[str, str], ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """The certificate's state vectors of (K, dof) states, numpy: ((K, S) each sphere's obstacle distance with the
+    allowed contacts left out, (K, P) each checked self pair's distance), m."""
+    arrays, allow, field = _inputs(robot, obstacles, allowed_contacts)
+    qs = np.asarray(states, np.float32).reshape(-1, robot.dof)
+    return _vectors(robot, arrays, allow, qs, field)
 
 
 def _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth, field=None) -> Certificate:

@@ -24,6 +24,7 @@ from gadget_jax.check.reference import explain_collision
 from gadget_jax.check.voxels import explain_voxel_collision, voxel_allow
 from gadget_jax.perception.voxels import VoxelSet, scene_voxels
 from gadget_jax.planning import recovery as recovery_stages
+from gadget_jax.planning import retreat
 from gadget_jax.planning.portfolio import pool_for
 from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
@@ -288,12 +289,16 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
         t = time.perf_counter()
         left = recovery_stages.remaining(deadline)
         tries = []
+        a, b, lead, tail, f_keep, f_wide = fallback_ends(query, hc, q_goal, keep, wide)
+        if len(lead) + len(tail) > 2:
+            notes.append(f"ends within {rcfg.plan_margin * 1e3:g} mm of an obstacle: certified retreats of "
+                         f"{len(lead) - 1} and {len(tail) - 1} step(s)")
 
         def accept(p: np.ndarray) -> np.ndarray | None:
             tries.append(p)
-            return finish(p)
+            return finish(retreat.join(lead, p, tail))
 
-        finished = recovery_stages.fallback(keep, query.q_start, q_goal, left, seed, wide, accept=accept,
+        finished = recovery_stages.fallback(f_keep, a, b, left, seed, f_wide, accept=accept,
                                             wide_time=rcfg.wide_time, pool=pool_for(rcfg.fallback_workers))
         timings["fallback_s"] = time.perf_counter() - t - timings.get("shortcut_s", 0.0) + t_short
         if finished is None:
@@ -304,6 +309,26 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
         source = "fallback"
         notes.append("RRTConnect fallback")
     return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), q_goal, res, finished, source)
+
+
+def fallback_ends(query: Query, hc: HostChecker, q_goal: np.ndarray, keep: HostChecker, wide: HostChecker | None):
+    """(a, b, lead, tail, keep, wide): the ends the fallback's RRTConnect joins and its two checkers. Where an end
+    lies within the planner's margin of an obstacle (`plan_margin`), a certified retreat (`planning.retreat`) leads
+    from it to a state clear by the margin (or at least by `KEEP_MARGIN`), and RRTConnect plans between the
+    retreats' inner ends with the checkers judged at those; the returned path is lead + RRTConnect's + tail
+    reversed. Elsewhere (or where no retreat is found) a, b are the ends themselves with `keep` and `wide`."""
+    rcfg = query.recovery
+    ends = retreat.clear_ends(hc, query.q_start, q_goal, rcfg.plan_margin + retreat.RETREAT_EXTRA,
+                              recovery_stages.KEEP_MARGIN + retreat.RETREAT_EXTRA)
+    if ends is None or len(ends[0]) + len(ends[1]) == 2:
+        return query.q_start, q_goal, [query.q_start], [q_goal], keep, wide
+    lead, tail = ends
+    a, b = lead[-1], tail[-1]
+    f_keep = recovery_stages.margin_checker(query.robot, query.obstacles, query.allowed_contacts, query.resolution,
+                                            recovery_stages.KEEP_MARGIN)
+    if not (f_keep.is_valid(a) and f_keep.is_valid(b)):
+        f_keep = hc
+    return a, b, lead, tail, f_keep, wide
 
 
 def conclude(query: Query, hc: HostChecker, res: SampleResult, qg: np.ndarray, key: jax.Array,
