@@ -102,3 +102,35 @@ def test_certified_panda_paths_have_no_contact_at_half_a_milliradian(panda):
         assert not coll.any(), f"problem {k}: {coll.sum()} of {len(dense)} states in contact"
         assert min(dscene.min(), dself.min()) >= cert.clearance - 1e-6  # the certified clearance is a lower bound
     assert certified >= 2
+
+
+def test_the_device_certifies_a_path_into_a_goal_a_hair_from_an_obstacle(panda):
+    """Crate 8 and shelf 54 of the Panda test sets end 123 um and 16 um from an obstacle: the last interval needs
+    7-10 halvings, more than one 64-way split gives, so the device certifies them only with its second split.
+    Such a path passes MuJoCo at 0.0005 rad, with the device's clearance below MuJoCo's smallest distance; plain
+    RRTConnect into shelf 54's goal grazes the board and neither certificate accepts it."""
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.planning import retreat
+    from gadget_jax.planning.ompl import plan_ompl, resample_path
+    from gadget_jax.planning.recovery import KEEP_MARGIN, margin_checker, rrt_try
+    from gadget_jax.scene.files import load_problems
+
+    run = jax.jit(certify_device)
+    for fam, idx in (("crate", 8), ("shelf", 54)):
+        p = load_problems(f"data/testsets/panda_{fam}.json.gz", panda)[idx]
+        hc = HostChecker(panda, p.scene, p.allowed_contacts, 0.01)
+        arrays, allow = scene_check_inputs(panda, p.scene, p.allowed_contacts)
+        arrays = arrays.replace(sphere_ids=(), box_ids=(), cyl_ids=())
+        lead, tail = retreat.clear_ends(hc, p.q_start, p.q_goal, 0.0025, KEEP_MARGIN + retreat.RETREAT_EXTRA)
+        middle = rrt_try(margin_checker(panda, p.scene, p.allowed_contacts, 0.01, 0.002), lead[-1], tail[-1], 5.0, 1)
+        path = resample_path(retreat.join(lead, middle, tail), 64).astype(np.float32)
+        dev = run(panda, arrays, allow, robot_levers(panda), jnp.asarray(path), jnp.float32(0.01))
+        assert bool(dev.certified) and certify_path(panda, p.scene, path, allowed_contacts=p.allowed_contacts).certified
+        dense = path_states(path, 0.0005)
+        coll, dscene, dself = reference_check(panda, p.scene, dense, allowed_contacts=p.allowed_contacts)
+        assert not coll.any() and min(dscene.min(), dself.min()) >= float(dev.clearance) - 1e-6
+    for seed in (1, 2):  # OMPL's paths as found (laid out on other waypoints, one of them happens to clear the board)
+        graze = np.asarray(plan_ompl(panda, p.scene, p.q_start, p.q_goal, "rrtconnect", time_limit=5.0, simplify=True,
+                                     seed=seed).path, np.float32)
+        assert not certify_path(panda, p.scene, graze, allowed_contacts=p.allowed_contacts).certified
+        assert not bool(run(panda, arrays, allow, robot_levers(panda), jnp.asarray(graze), jnp.float32(0.01)).certified)

@@ -292,6 +292,11 @@ def _refine(robot, arrays, allow, lev, qs, o, pp, inside, max_depth, field=None)
 CERT_CHUNK = 1024  # states per lax.map slice of the device certificate (bounds the memory under vmap)
 REFINE = 64  # the device splits a failing interval into this many (its bound shrinks 64x: 6 host halvings)
 MAX_REFINED = 256  # failing intervals the device refines per path; more, and the path goes to the host
+# sub-intervals still failing after the first split that the device splits again into `REFINE` (4,096x in all: 12
+# host halvings). A path into a goal 16-130 um from an obstacle needs 7-10 halvings there (crate 8, crate 30,
+# tabletop_under 71, shelf 54, cage 85 of the Panda test sets, 2026-12-25). One split refused all five; the first
+# three were among the 7 device-sampled queries whose path the host finished in the H100 run (191-366 ms)
+MAX_REFINED2 = 8
 
 
 @struct.dataclass
@@ -339,8 +344,9 @@ def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = M
 def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | jax.Array | None, levers: Levers,
                    path: jax.Array, resolution: jax.Array, field: VoxelField | None = None) -> DeviceCertificate:
     """The certificate of one (T, dof) path on the device (traced): the base-level bounds of its ordered
-    states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts, `CERT_CHUNK`
-    states at a time (`states_vectors`: voxels with their `field` read it)."""
+    states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts, and the parts that
+    still fail (up to `MAX_REFINED2`) split again, `CERT_CHUNK` states at a time (`states_vectors`: voxels with
+    their `field` read it)."""
     states, used, over = ordered_states(path, resolution)
     K, dof = states.shape
     vec = lambda qs: map_state_chunks(lambda x: states_vectors(robot, obstacles, allow, x, field),  # noqa: E731
@@ -363,13 +369,34 @@ def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: Allow
     lo, hi = slice(0, REFINE), slice(1, REFINE + 1)
     lbs, lbs_o = interval_bounds(levers, flat(qc, lo), flat(qc, hi), flat(oc, lo), flat(oc, hi), flat(pc, lo),
                                  flat(pc, hi))
-    sub_min, sub_min_o = lbs.reshape(M, REFINE).min(axis=1), lbs_o.reshape(M, REFINE).min(axis=1)
+    # the second split: the first split's sub-intervals that still fail (up to MAX_REFINED2), REFINE parts each
+    sel1 = jnp.repeat(sel, REFINE)
+    fail1 = sel1 & (lbs <= CERT_EPS)
+    num_failing2 = jnp.sum(fail1)
+    M2 = MAX_REFINED2
+    idx2 = jnp.nonzero(fail1, size=M2, fill_value=0)[0]
+    sel2 = jnp.arange(M2) < num_failing2
+    ends2 = [flat(x, s)[idx2] for x in (qc, oc, pc) for s in (lo, hi)]  # a, b, oa, ob, pa, pb of each
+    a2, b2 = ends2[0], ends2[1]
+    sub2 = a2[:, None] + u[None, :, None] * (b2 - a2)[:, None]  # (M2, REFINE - 1, dof)
+    os2, ps2 = vec(sub2.reshape(-1, dof))
+    chain2 = lambda e0, mid, e1: jnp.concatenate([e0[:, None], mid.reshape(M2, REFINE - 1, -1), e1[:, None]], 1)  # noqa: E731
+    qc2, oc2, pc2 = chain2(a2, sub2, b2), chain2(ends2[2], os2, ends2[3]), chain2(ends2[4], ps2, ends2[5])
+    flat2 = lambda x, s: x[:, s].reshape(M2 * REFINE, -1)  # noqa: E731
+    lbs2, lbs2_o = interval_bounds(levers, flat2(qc2, lo), flat2(qc2, hi), flat2(oc2, lo), flat2(oc2, hi),
+                                   flat2(pc2, lo), flat2(pc2, hi))
+    sub2_min, sub2_min_o = lbs2.reshape(M2, REFINE).min(axis=1), lbs2_o.reshape(M2, REFINE).min(axis=1)
     inf = jnp.inf
-    clearance = jnp.minimum(jnp.min(jnp.where(live & ~fail, lb, inf)), jnp.min(jnp.where(sel, sub_min, inf)))
-    scene_clearance = jnp.minimum(jnp.min(jnp.where(live & ~fail, lb_o, inf)), jnp.min(jnp.where(sel, sub_min_o, inf)))
+    ok1 = sel1 & ~fail1
+    clearance = jnp.minimum(jnp.minimum(jnp.min(jnp.where(live & ~fail, lb, inf)), jnp.min(jnp.where(ok1, lbs, inf))),
+                            jnp.min(jnp.where(sel2, sub2_min, inf)))
+    scene_clearance = jnp.minimum(jnp.minimum(jnp.min(jnp.where(live & ~fail, lb_o, inf)),
+                                              jnp.min(jnp.where(ok1, lbs_o, inf))),
+                                  jnp.min(jnp.where(sel2, sub2_min_o, inf)))
     lim = robot.q_limits
     inside = jnp.all((path >= lim[:, 0] - 1e-6) & (path <= lim[:, 1] + 1e-6))
-    certified = inside & ~over & (num_failing <= MAX_REFINED) & (clearance > CERT_EPS) & (used > 1)
+    certified = (inside & ~over & (num_failing <= MAX_REFINED) & (num_failing2 <= M2) & (clearance > CERT_EPS)
+                 & (used > 1))
     state_clearance = jnp.min(jnp.where((jnp.arange(K) < used)[:, None], o, inf))
     return DeviceCertificate(certified=certified, clearance=clearance, scene_clearance=scene_clearance,
                              num_failing=num_failing, state_clearance=state_clearance)
