@@ -94,3 +94,23 @@ def test_the_fallback_plans_between_the_retreats_only_where_an_end_is_close(pand
     far = retreat.retreat(hc, goal, 0.01)[-1]
     a, b, lead, tail, f_keep, f_wide = stages.fallback_ends(q, hc, far, keep, wide)
     assert np.array_equal(b, far) and len(lead) == len(tail) == 1 and f_keep is keep and f_wide is wide
+
+
+def test_a_repaired_stretch_that_ends_at_the_goal_arrives_by_its_retreat(panda):
+    """Bin 78's goal is 5 um from the bin: the repair plans the colliding stretch that ends there to the retreat's
+    inner end, and the retreat joins it to the goal."""
+    import time
+
+    from gadget_jax.planning.recovery import RecoveryConfig, colliding_stretches, repair
+
+    prob = load_problems("data/testsets/panda_bin.json.gz", panda)[78]
+    hc = HostChecker(panda, prob.scene, prob.allowed_contacts, 0.01)
+    path = np.linspace(prob.q_start, prob.q_goal, 64)
+    stretches = colliding_stretches(hc, path)
+    assert stretches and stretches[-1][1] == len(path) - 1  # the last stretch ends at the goal
+    lead, tail = retreat.clear_ends(hc, prob.q_start, prob.q_goal, TARGET, KEEP_MARGIN + retreat.RETREAT_EXTRA)
+    assert len(lead) == 1 and len(tail) >= 2
+    wide = margin_checker(panda, prob.scene, prob.allowed_contacts, 0.01, 0.002)
+    out = repair(hc, path, stretches, time.perf_counter() + 10.0, RecoveryConfig(), 0, wide, None, tail)
+    assert out is not None and np.array_equal(out[-len(tail):], np.stack(tail[::-1]))
+    assert np.array_equal(out[0], path[0]) and hc.path_certified(out)

@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# One device call for the learned baselines on the full training set (no such set travels: the tree limit is 64 MiB):
-#   1. the expert set, `make_data` with 10,000 sphere scenes (NUM_SCENES) on DW CPU workers, into DATA (/tmp/train;
-#      resumable shards, so a second call on the same warm machine continues it);
+# One device call for the learned baselines on the full training set:
+#   1. the expert set into DATA (/tmp/train): unpacked from PACK (default .carry/base_pack, carried: `python -m
+#      experiments.generalize_data pack --data data/train --out .carry/base_pack`, ~3 MiB), or where none is carried
+#      (or its unpack fails) `make_data` with 10,000 sphere scenes (NUM_SCENES) on DW CPU workers (resumable
+#      shards, so a second call on the same warm machine continues it; on 2026-12-25 it took 301 s of an H100 call,
+#      180 s of them its CPU re-check);
 #   2. each model of MODELS (default mpnet; dp3 also takes a name) trained on it with PRESET_<model> (or PRESET;
 #      default: mpnet full, dp3 medium, DP3Config.medium's 3.0M parameters that fit a returned file) for
 #      STEPS_<model> steps (default: the preset's), all at once on the one GPU, each capped at what is left of BUDGET and saving every SAVE_EVERY
@@ -13,7 +16,9 @@
 # 251M parameters, ~1 GB of EMA weights; 231k steps) fits neither a call's time nor a returned file (16 MiB), hence
 # its medium preset here.
 #
-#   SITE_TAR=.carry/site312.tar.xz BUDGET=540 bash experiments/device/baselines.sh
+#   SITE_TAR=.carry/site312.tar.xz BUDGET=540 MODELS=mpnet bash experiments/device/baselines.sh   # carry .carry/base_pack
+# MPNet and DP3 at once share the GPU: on 2026-12-25 (H100) they ran at 87 and 37 steps/s, so neither recipe
+# (100,000 and 30,000 steps) fit one call; train one model a call.
 #   DW=1 NUM_SCENES=4 SHARD=2 PRESET=tiny STEPS_mpnet=4 STEPS_dp3=4 SAVE_EVERY=2 LOG_EVERY=1 OUT=/tmp/o \
 #       bash experiments/device/baselines.sh                          # a dry run on a CPU (~2 min)
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
@@ -26,7 +31,8 @@ nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 pack() {
     tar czf "$OUT/.l.tmp" "$L" 2>/dev/null && mv -f "$OUT/.l.tmp" "$OUT/logs.tgz"
-    [ -f "$DATA/dataset.json" ] && tar czf "$OUT/data_card.tgz" -C "$DATA" dataset.json
+    if [ -f "$DATA/dataset.json" ]; then tar czf "$OUT/data_card.tgz" -C "$DATA" dataset.json
+    elif [ -f "${PACK:-.carry/base_pack}/pack.json" ]; then tar czf "$OUT/data_card.tgz" -C "${PACK:-.carry/base_pack}" pack.json; fi
     for m in ${MODELS:-mpnet}; do
         local run=$RUNS/$m last
         last=$(ls -1 "$run/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
@@ -41,9 +47,19 @@ pack() {
     done
 }
 trap pack EXIT
-JAX_PLATFORMS=cpu timeout $((BUDGET - 60)) python3 -m experiments.data.make_data --out "$DATA" --num-scenes "${NUM_SCENES:-10000}" \
-    --shard-size "${SHARD:-100}" --workers "${DW:-13}" > "$L/make_data.log" 2>&1
-echo "make_data rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+PACK=${PACK:-.carry/base_pack}
+unpacked=0
+if compgen -G "$PACK/shard_*.npz" > /dev/null; then
+    # the expert set carried as a generalize_data pack (~3 MiB; scenes regenerated and checked by their fingerprint)
+    JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
+        > "$L/unpack.log" 2>&1 && unpacked=1
+    echo "unpack of $PACK rc $((1 - unpacked)) at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+fi
+if [ $unpacked = 0 ]; then
+    JAX_PLATFORMS=cpu timeout $((BUDGET - 60)) python3 -m experiments.data.make_data --out "$DATA" --num-scenes "${NUM_SCENES:-10000}" \
+        --shard-size "${SHARD:-100}" --workers "${DW:-13}" > "$L/make_data.log" 2>&1
+    echo "make_data rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+fi
 pids=()
 for m in ${MODELS:-mpnet}; do
     left=$((BUDGET - 30 - (SECONDS - T0))); [ $left -gt 20 ] || break

@@ -163,7 +163,8 @@ def _planner_for(checker: HostChecker, wide: HostChecker | None, q0: np.ndarray,
 
 
 def repair(checker: HostChecker, path: np.ndarray, stretches: list[tuple[int, int]], deadline: float,
-           cfg: RecoveryConfig, seed: int, wide: HostChecker | None = None) -> np.ndarray | None:
+           cfg: RecoveryConfig, seed: int, wide: HostChecker | None = None, lead: list[np.ndarray] | None = None,
+           tail: list[np.ndarray] | None = None) -> np.ndarray | None:
     """Replace every colliding stretch of `path` by an RRTConnect plan between its free ends.
 
     Args:
@@ -174,6 +175,9 @@ def repair(checker: HostChecker, path: np.ndarray, stretches: list[tuple[int, in
         cfg: recovery knobs (`stretch_time` caps each stretch).
         seed: seeds OMPL for the first stretch (the k-th uses seed + k).
         wide: the checker RRTConnect plans with where a stretch's ends allow (`cfg.plan_margin`); None = `checker`.
+        lead, tail: certified retreats from the start and the goal (`planning.retreat`, from the end outward): a
+            stretch that begins at the start (ends at the goal) is planned from (to) the retreat's inner end, and
+            the retreat joins it to the end.
 
     Returns:
         (K, dof) spliced path, valid at the checker's resolution, or None when a stretch could not be
@@ -188,15 +192,22 @@ def repair(checker: HostChecker, path: np.ndarray, stretches: list[tuple[int, in
         if left <= 0:
             return None
         kw = {"simplify": True, "simplify_time": min(0.05, max(left, 1e-3)), "seed": seed + k}
-        planner = _planner_for(checker, wide, p[a], p[b])
-        res = plan_ompl(checker.robot, None, p[a], p[b], "rrtconnect", time_limit=min(cfg.stretch_time, left),
+        from_lead, to_tail = a == 0 and lead is not None, b == len(p) - 1 and tail is not None
+        qa, qb = lead[-1] if from_lead else p[a], tail[-1] if to_tail else p[b]
+        planner = _planner_for(checker, wide, qa, qb)
+        res = plan_ompl(checker.robot, None, qa, qb, "rrtconnect", time_limit=min(cfg.stretch_time, left),
                         checker=planner, **kw)
         if not res.success and planner is not checker and deadline - time.perf_counter() > 0:
-            res = plan_ompl(checker.robot, None, p[a], p[b], "rrtconnect",
+            res = plan_ompl(checker.robot, None, qa, qb, "rrtconnect",
                             time_limit=min(cfg.stretch_time, deadline - time.perf_counter()), checker=checker, **kw)
         if not res.success:
             return None
-        pieces += [p[last:a], res.path[:-1]]
+        piece = np.asarray(res.path[:-1], np.float64)
+        if from_lead:
+            piece = np.concatenate([np.asarray(lead[:-1], np.float64), piece])
+        if to_tail:
+            piece = np.concatenate([piece, np.asarray(tail[::-1][:-1], np.float64)])
+        pieces += [p[last:a], piece]
         last = b
     pieces.append(p[last:])
     out = np.concatenate(pieces, axis=0)

@@ -267,11 +267,17 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
         return out
 
     t = time.perf_counter()
+    a, b, lead, tail, f_keep, f_wide = fallback_ends(query, hc, q_goal, keep, wide)
+    retreats = len(lead) + len(tail) > 2
+    if retreats:
+        notes.append(f"ends within {rcfg.plan_margin * 1e3:g} mm of an obstacle: certified retreats of "
+                     f"{len(lead) - 1} and {len(tail) - 1} step(s)")
     ranked = recovery_stages.rank_for_repair(keep, res.paths, res.collision_intensity, rcfg)
     for n, (i, stretches) in enumerate(ranked):
         if recovery_stages.remaining(deadline) <= 0:
             break
-        path = recovery_stages.repair(keep, res.paths[i], stretches, deadline, rcfg, seed + 101 * n, wide)
+        path = recovery_stages.repair(keep, res.paths[i], stretches, deadline, rcfg, seed + 101 * n, wide,
+                                      lead if retreats else None, tail if retreats else None)
         if path is not None:
             source = "repaired"
             notes.append(f"sample {i} repaired ({len(stretches)} colliding stretch{'es' if len(stretches) > 1 else ''})")
@@ -289,10 +295,6 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
         t = time.perf_counter()
         left = recovery_stages.remaining(deadline)
         tries = []
-        a, b, lead, tail, f_keep, f_wide = fallback_ends(query, hc, q_goal, keep, wide)
-        if len(lead) + len(tail) > 2:
-            notes.append(f"ends within {rcfg.plan_margin * 1e3:g} mm of an obstacle: certified retreats of "
-                         f"{len(lead) - 1} and {len(tail) - 1} step(s)")
 
         def accept(p: np.ndarray) -> np.ndarray | None:
             tries.append(p)
