@@ -84,7 +84,7 @@ BASELINE_TRAIN = {
     ("mpnet", "small"): TrainConfig(batch_size=32, num_steps=1500, learning_rate=1e-3, warmup_steps=100,
                                     save_every=100, log_every=10),
     # full: 40,000 steps, so that the training fits one device call (a partial training cannot travel: its Adam state
-    # is ~30 MB). On 2026-12-25 an H100 ran 87 steps/s with DP3 training beside it, a lower bound for MPNet
+    # is ~30 MB). On 2026-12-25 an H100 ran 87 steps/s with DP3 training beside it, likely a lower bound for MPNet
     # alone: 40,000 steps <= 460 s. The preset of 2026-12-18 had 100,000 steps (~1,150 s at that rate).
     ("mpnet", "full"): TrainConfig(batch_size=256, num_steps=40_000, learning_rate=5e-4, warmup_steps=1000,
                                    save_every=5000, log_every=100),
@@ -95,7 +95,7 @@ BASELINE_TRAIN = {
     # medium (the GPU preset that fits one device call): DP3's published batch, lr, warm-up and weight decay for 16k
     # steps (~210 epochs of the 9,873 trajectories against the published 3,000), EMA 0.999 (the published 0.9999
     # would average over most of so short a run). 16,000 steps <= 430 s at the 37 steps/s an H100 ran with MPNet
-    # beside it on 2026-12-25 (the preset of 2026-12-24 had 30,000, ~810 s at that rate)
+    # beside it on 2026-12-25, likely a lower bound for DP3 alone (the preset of 2026-12-24 had 30,000, ~810 s at that rate)
     ("dp3", "medium"): TrainConfig(batch_size=128, num_steps=16_000, learning_rate=1e-4, warmup_steps=500,
                                    weight_decay=1e-6, ema_decay=0.999, save_every=2000, log_every=100),
     ("dp3", "full"): TrainConfig(batch_size=128, num_steps=231_000, learning_rate=1e-4, warmup_steps=500,
