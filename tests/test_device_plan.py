@@ -511,3 +511,35 @@ def test_warmup_refuses_bad_voxel_settings(arm2, tiny_model, cfg):
         warmup(arm2, tiny_model, cfg=cfg, voxel_input=True, voxel_size=0.0)
     with pytest.raises(ConfigurationError, match="capacities"):
         warmup(arm2, tiny_model, cfg=cfg, voxel_input=True, capacities=(1,))
+
+
+def test_plan_batch_prepares_its_queries_on_threads_as_on_one(arm2, tiny_model, cfg):
+    """`planning.batch._prepare` on a pool of threads (as `plan_batch` runs it) gives every query the checks, voxels
+    and device scene it gets alone, and the same status for a start in collision."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from gadget_jax.planning import batch
+
+    scenes = [ball_scene(0.35, 0.25), ball_scene(0.0, 0.55, 0.06), ball_scene(0.0, 0.0, 0.2),
+              parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.2, 0.5, 0.1],
+                                          "radius": 0.05}] + far_boxes(20)})] * 3
+
+    def prep(i):
+        return batch._prepare(arm2, tiny_model, scenes[i], Q_START, Q_GOAL, jax.random.key(i), (), cfg=cfg, guide=None,
+                              resolution=RES, recover=True, time_budget=5.0, recovery=None, t0=0.0,
+                              capacities=((16, 16, 16), (16, 32, 64)))
+
+    alone = [prep(i) for i in range(len(scenes))]
+    with ThreadPoolExecutor(4) as pool:
+        threaded = list(pool.map(prep, range(len(scenes))))
+    for (row_a, fail_a), (row_t, fail_t) in zip(alone, threaded, strict=True):
+        assert (fail_a is None) == (fail_t is None)
+        if fail_a is not None:
+            assert fail_a.status is fail_t.status and fail_a.message == fail_t.message
+            continue
+        leaves_a, leaves_t = jax.tree.leaves(row_a[-1]), jax.tree.leaves(row_t[-1])
+        assert len(leaves_a) == len(leaves_t)
+        assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(leaves_a, leaves_t, strict=True))
+        np.testing.assert_array_equal(row_a[5], row_t[5])  # the goal
+    assert sum(f is not None for _, f in alone) == 3  # the 0.2 m ball holds the base in each copy
+    assert len({tuple(x.shape for x in jax.tree.leaves(r[-1])) for r, _ in alone if r is not None}) == 2  # two layouts

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -193,6 +194,7 @@ def field_bounds(field: VoxelField, p: jax.Array) -> tuple[jax.Array, jax.Array]
 
 
 _FIELDS: dict[tuple, VoxelField | None] = {}
+_FIELDS_LOCK = threading.Lock()
 FIELD_CACHE = 8  # fields kept by `cached_field` (the most recent scenes)
 
 
@@ -205,11 +207,15 @@ def cached_field(voxels: VoxelSet) -> VoxelField | None:
     pts, mask = np.asarray(voxels.points), np.asarray(voxels.mask)
     key = (hashlib.blake2b(pts.tobytes() + mask.tobytes(), digest_size=16).digest(), pts.shape,
            float(voxels.voxel_size), USE_FIELD)
-    if key not in _FIELDS:
-        if len(_FIELDS) >= FIELD_CACHE:
+    with _FIELDS_LOCK:  # `plan_batch` prepares its queries on several threads
+        if key in _FIELDS:
+            return _FIELDS[key]
+    field = voxel_field(voxels)
+    with _FIELDS_LOCK:
+        if key not in _FIELDS and len(_FIELDS) >= FIELD_CACHE:
             _FIELDS.pop(next(iter(_FIELDS)))
-        _FIELDS[key] = voxel_field(voxels)
-    return _FIELDS[key]
+        _FIELDS[key] = field
+    return field
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,8 +18,10 @@ second call the setting's samples and the repair to the queries the first left w
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +51,10 @@ BATCH_CAPACITIES: tuple[tuple[int, int, int], ...] | None = None
 # 95.5 % at 30; whether a first call at 8 raises the batch's rate is for a GPU A/B on the validation sets
 # (`bench.plan --split val --plan-batch-first-samples 0 8`) to decide.
 BATCH_FIRST_SAMPLES = 0
+# threads that prepare the queries on the host before the batched call (checks of the ends, voxels, device scenes;
+# 1: one after another). On the 2-core CPU, 32 test queries took 309 ms on one thread and 183 ms on two
+# (2026-12-25, with a data build beside them)
+PREPARE_THREADS = min(8, os.cpu_count() or 1)
 
 
 def batch_capacities() -> tuple[tuple[int, int, int], ...]:
@@ -106,22 +112,44 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
     out: list[GadgetPlan | None] = [None] * n
     groups: dict[tuple, list] = {}
     capacities = batch_capacities()
-    for i in range(n):
-        query = prepare_query(robot, scenes[i], q_start[i], q_goal[i], None, model_cfg=model.cfg, cfg=cfg, guide=guide,
-                              key=keys[i], allowed_contacts=contacts[i], resolution=resolution, ik_restarts=8,
-                              voxels=None, check="all", recover=recover, time_budget=time_budget, recovery=recovery,
-                              t0=t0)
-        timings, hc, certify, done, key, qg, failure = stages.begin(query, t0)
+
+    def prepare(i: int):
+        """Query i's host stages before the device: its checks, ends, voxels and device scene (`_prepare`)."""
+        return _prepare(robot, model, scenes[i], q_start[i], q_goal[i], keys[i], contacts[i], cfg=cfg, guide=guide,
+                        resolution=resolution, recover=recover, time_budget=time_budget, recovery=recovery, t0=t0,
+                        capacities=capacities)
+
+    workers = min(n, PREPARE_THREADS or 1)
+    if workers == 1:
+        rows = [prepare(i) for i in range(n)]
+    else:  # in query order; the first malformed query's error is raised, as on one thread
+        with ThreadPoolExecutor(workers) as pool:
+            rows = list(pool.map(prepare, range(n)))
+    for i, (row, failure) in enumerate(rows):
         if failure is not None:
-            out[i] = done(*failure, qg)
-            continue
-        voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
-        scene = stages.prepare_device_scene(query, voxels, None, capacities)
-        groups.setdefault(_layout(scene), []).append((i, query, hc, certify, done, key, qg, timings, scene))
+            out[i] = failure
+        else:
+            groups.setdefault(_layout(row[-1]), []).append((i, *row))
     first = BATCH_FIRST_SAMPLES if first_samples is None else first_samples
     for live in groups.values():
         _device_stage(robot, model, live, out, devices, first or None)
     return out
+
+
+def _prepare(robot, model, scene, q_start, q_goal, key, contacts, *, cfg, guide, resolution, recover, time_budget,
+             recovery, t0, capacities):
+    """One query's host stages before the batched call: (its row for `_device_stage`, None), or (None, the
+    `GadgetPlan` of a query whose start or goal fails). Thread-safe: the checker, voxels and device scene are the
+    query's own (numba's kernels and numpy release the GIL for most of the ~10 ms this takes)."""
+    query = prepare_query(robot, scene, q_start, q_goal, None, model_cfg=model.cfg, cfg=cfg, guide=guide, key=key,
+                          allowed_contacts=contacts, resolution=resolution, ik_restarts=8, voxels=None, check="all",
+                          recover=recover, time_budget=time_budget, recovery=recovery, t0=t0)
+    timings, hc, certify, done, key, qg, failure = stages.begin(query, t0)
+    if failure is not None:
+        return None, done(*failure, qg)
+    voxels = stages.encoder_input(query, model.cfg.encoder.num_points, timings)
+    scene = stages.prepare_device_scene(query, voxels, None, capacities)
+    return (query, hc, certify, done, key, qg, timings, scene), None
 
 
 def _device_stage(robot, model, live, out, devices, first_samples: int | None) -> None:
