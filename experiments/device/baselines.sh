@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for the learned baselines on the full training set:
 #   1. the expert set into DATA (/tmp/train): unpacked from PACK (default .carry/base_pack, carried: `python -m
-#      experiments.generalize_data pack --data data/train --out .carry/base_pack`, ~3 MiB), or where none is carried
+#      experiments.generalize_data pack --data data/train --out .carry/base_pack`, 4.7 MiB), or where none is carried
 #      (or its unpack fails) `make_data` with 10,000 sphere scenes (NUM_SCENES) on DW CPU workers (resumable
 #      shards, so a second call on the same warm machine continues it; on 2026-12-25 it took 301 s of an H100 call,
 #      180 s of them its CPU re-check);
