@@ -50,7 +50,7 @@ trap pack EXIT
 PACK=${PACK:-.carry/base_pack}
 unpacked=0
 if compgen -G "$PACK/shard_*.npz" > /dev/null; then
-    # the expert set carried as a generalize_data pack (~3 MiB; scenes regenerated and checked by their fingerprint)
+    # the expert set carried as a generalize_data pack (4.7 MiB; scenes regenerated and checked by their fingerprint)
     JAX_PLATFORMS=cpu python3 -m experiments.generalize_data unpack --pack "$PACK" --out "$DATA" --workers "$(nproc)" \
         > "$L/unpack.log" 2>&1 && unpacked=1
     echo "unpack of $PACK rc $((1 - unpacked)) at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
