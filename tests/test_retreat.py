@@ -114,3 +114,17 @@ def test_a_repaired_stretch_that_ends_at_the_goal_arrives_by_its_retreat(panda):
     out = repair(hc, path, stretches, time.perf_counter() + 10.0, RecoveryConfig(), 0, wide, None, tail)
     assert out is not None and np.array_equal(out[-len(tail):], np.stack(tail[::-1]))
     assert np.array_equal(out[0], path[0]) and hc.path_certified(out)
+
+
+def test_an_end_near_sensed_voxels_retreats_from_the_cubes(panda):
+    """From a `VoxelSet` (perception output) the retreat reads the cubes' distances: shelf 1's goal is 0.23 mm from
+    the cubes of every surface voxel."""
+    from gadget_jax.perception.voxels import scene_voxels
+
+    prob = load_problems("data/testsets/panda_shelf.json.gz", panda)[1]
+    vox = scene_voxels(prob.scene, n_max=8192)
+    hc = HostChecker(panda, vox, prob.allowed_contacts, 0.01)
+    assert 0 < hc.scene_distances(np.asarray(prob.q_goal)[None])[0] < 1e-3
+    tail = retreat.retreat(hc, prob.q_goal, TARGET)
+    assert tail is not None and len(tail) >= 2 and hc.path_certified(np.stack(tail))
+    assert hc.scene_distances(tail[-1][None])[0] >= TARGET
