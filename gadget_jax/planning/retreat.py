@@ -10,10 +10,10 @@ the obstacle between them. The continuous-time certificate (`gadget_jax.check.ce
 `retreat` walks from the end, in steps of at most `STEP` rad a joint, until every collision sphere clears the scene
 by the target (allowed contacts left out, as the checker has them). A step is the joint motion that raises the
 smallest distance of the spheres near an obstacle the most to first order (a small linear program): one sphere's
-gradient is not enough, since a grasp inside a cage has several spheres within a millimetre of its bars. Each step must raise the smallest distance and be
-certified free in continuous time under the checker. Along such a step the distance grows away from
-the end, so the certificate's halvings settle near the end within its depth. `clear_ends` gives both ends' retreats
-and the inner ends that the planner joins with its margins. `join` puts the three pieces together.
+gradient is not enough, since a grasp inside a cage has several spheres within a millimetre of its bars. Each step
+must raise the smallest distance and be certified free in continuous time under the checker. Along such a step the
+distance grows away from the end, so the certificate's halvings settle near the end within its depth. `clear_ends`
+gives both ends' retreats, whose inner ends the planner joins with its margins; `join` puts the pieces together.
 """
 
 from __future__ import annotations
