@@ -171,7 +171,9 @@ def test_after_the_warm_up_a_repaired_query_compiles_nothing(panda, device):
         if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
             lowered.append(kw.get("fun_name", "?"))
 
-    prob = load_problems("data/valsets/panda_tabletop_under.json")[1]  # boxes and cylinders; repaired at this setting
+    # boxes and cylinders; repaired at this setting on the host and with the device call (problem 1 was, until the
+    # device certificate's second split let the device's inpainting serve it)
+    prob = load_problems("data/valsets/panda_tabletop_under.json")[4]
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         res = plan(panda, prob.scene, prob.q_start, prob.q_goal, model=model, cfg=cfg, time_budget=30.0,
