@@ -337,9 +337,10 @@ def eval_states(fn, states: np.ndarray, sizes: tuple[int, int] = STATE_CALLS) ->
         a, b = fn(jnp.asarray(pad))
         outs.append((np.asarray(a)[: len(part)], np.asarray(b)[: len(part)]))
         k += size
-    if not outs:  # no states: empty arrays of the outputs' trailing shapes
-        shapes = jax.eval_shape(fn, jax.ShapeDtypeStruct((1,) + states.shape[1:], states.dtype))
-        return tuple(np.zeros((0,) + x.shape[1:], x.dtype) for x in shapes)
+    if not outs:  # no states: empty arrays of the outputs' trailing shapes, from one call of the small size (already
+        # compiled after the first; `jax.eval_shape` would trace `fn` anew at every call)
+        a, b = fn(jnp.zeros((sizes[1],) + states.shape[1:], states.dtype))
+        return np.zeros((0,) + a.shape[1:], a.dtype), np.zeros((0,) + b.shape[1:], b.dtype)
     return np.concatenate([o[0] for o in outs]), np.concatenate([o[1] for o in outs])
 
 
