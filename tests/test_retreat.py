@@ -87,13 +87,13 @@ def test_the_fallback_plans_between_the_retreats_only_where_an_end_is_close(pand
                       recover=True, time_budget=5.0, recovery=None, t0=0.0)
     goal = np.asarray(prob.q_goal, np.float64)
     keep, wide = stages.keep_checker(q, hc, goal), stages.plan_checker(q)
-    a, b, lead, tail, _, f_wide = stages.fallback_ends(q, hc, goal, keep, wide)
+    a, b, lead, tail, _ = stages.fallback_ends(q, hc, goal, keep)
     assert np.array_equal(a, q.q_start) and not np.array_equal(b, goal) and len(tail) >= 2
-    assert f_wide.is_valid(a) and f_wide.is_valid(b)
+    assert wide.is_valid(a) and wide.is_valid(b)  # the fallback can plan between them with grown spheres
     # the same query to a goal 1 cm back along the retreat: no retreat, the ends and checkers unchanged
     far = retreat.retreat(hc, goal, 0.01)[-1]
-    a, b, lead, tail, f_keep, f_wide = stages.fallback_ends(q, hc, far, keep, wide)
-    assert np.array_equal(b, far) and len(lead) == len(tail) == 1 and f_keep is keep and f_wide is wide
+    a, b, lead, tail, f_keep = stages.fallback_ends(q, hc, far, keep)
+    assert np.array_equal(b, far) and len(lead) == len(tail) == 1 and f_keep is keep
 
 
 def test_a_repaired_stretch_that_ends_at_the_goal_arrives_by_its_retreat(panda):

@@ -341,6 +341,19 @@ def ordered_states(path: jax.Array, resolution: jax.Array, max_substeps: int = M
     return states, ends[-1] + 1, over
 
 
+def _split(levers: Levers, vec, a, b, oa, ob, pa, pb):
+    """Each of the m intervals a -> b (m, dof), with their ends' state vectors, split into `REFINE` equal parts:
+    (the m * REFINE parts' (a, b, oa, ob, pa, pb) in order, their `interval_bounds`). `vec` evaluates the new states."""
+    m, dof = a.shape
+    u = (jnp.arange(1, REFINE) / REFINE).astype(a.dtype)
+    sub = a[:, None] + u[None, :, None] * (b - a)[:, None]  # (m, REFINE - 1, dof)
+    os_, ps_ = vec(sub.reshape(-1, dof))
+    chain = lambda e0, mid, e1: jnp.concatenate([e0[:, None], mid.reshape(m, REFINE - 1, -1), e1[:, None]], 1)  # noqa: E731
+    parts = tuple(x[:, s].reshape(m * REFINE, -1) for x in (chain(a, sub, b), chain(oa, os_, ob), chain(pa, ps_, pb))
+                  for s in (slice(0, REFINE), slice(1, REFINE + 1)))
+    return parts, interval_bounds(levers, *parts)
+
+
 def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | jax.Array | None, levers: Levers,
                    path: jax.Array, resolution: jax.Array, field: VoxelField | None = None) -> DeviceCertificate:
     """The certificate of one (T, dof) path on the device (traced): the base-level bounds of its ordered
@@ -357,46 +370,23 @@ def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: Allow
     fail = live & (lb <= CERT_EPS)
     num_failing = jnp.sum(fail).astype(jnp.int32)
     idx = jnp.nonzero(fail, size=MAX_REFINED, fill_value=0)[0]
-    sel = jnp.arange(MAX_REFINED) < num_failing
-    a, b = states[idx], states[idx + 1]
-    u = (jnp.arange(1, REFINE) / REFINE).astype(path.dtype)
-    sub = a[:, None] + u[None, :, None] * (b - a)[:, None]  # (M, REFINE - 1, dof)
-    os_, ps_ = vec(sub.reshape(-1, dof))
-    M = MAX_REFINED
-    chain = lambda e0, mid, e1: jnp.concatenate([e0[:, None], mid.reshape(M, REFINE - 1, -1), e1[:, None]], 1)  # noqa: E731
-    qc, oc, pc = chain(a, sub, b), chain(o[idx], os_, o[idx + 1]), chain(p[idx], ps_, p[idx + 1])
-    flat = lambda x, s: x[:, s].reshape(M * REFINE, -1)  # noqa: E731
-    lo, hi = slice(0, REFINE), slice(1, REFINE + 1)
-    lbs, lbs_o = interval_bounds(levers, flat(qc, lo), flat(qc, hi), flat(oc, lo), flat(oc, hi), flat(pc, lo),
-                                 flat(pc, hi))
-    # the second split: the first split's sub-intervals that still fail (up to MAX_REFINED2), REFINE parts each
-    sel1 = jnp.repeat(sel, REFINE)
-    fail1 = sel1 & (lbs <= CERT_EPS)
+    sel = jnp.repeat(jnp.arange(MAX_REFINED) < num_failing, REFINE)
+    parts, (lbs, lbs_o) = _split(levers, vec, states[idx], states[idx + 1], o[idx], o[idx + 1], p[idx], p[idx + 1])
+    # the second split: the first split's parts that still fail (up to MAX_REFINED2), REFINE parts each
+    fail1 = sel & (lbs <= CERT_EPS)
     num_failing2 = jnp.sum(fail1)
-    M2 = MAX_REFINED2
-    idx2 = jnp.nonzero(fail1, size=M2, fill_value=0)[0]
-    sel2 = jnp.arange(M2) < num_failing2
-    ends2 = [flat(x, s)[idx2] for x in (qc, oc, pc) for s in (lo, hi)]  # a, b, oa, ob, pa, pb of each
-    a2, b2 = ends2[0], ends2[1]
-    sub2 = a2[:, None] + u[None, :, None] * (b2 - a2)[:, None]  # (M2, REFINE - 1, dof)
-    os2, ps2 = vec(sub2.reshape(-1, dof))
-    chain2 = lambda e0, mid, e1: jnp.concatenate([e0[:, None], mid.reshape(M2, REFINE - 1, -1), e1[:, None]], 1)  # noqa: E731
-    qc2, oc2, pc2 = chain2(a2, sub2, b2), chain2(ends2[2], os2, ends2[3]), chain2(ends2[4], ps2, ends2[5])
-    flat2 = lambda x, s: x[:, s].reshape(M2 * REFINE, -1)  # noqa: E731
-    lbs2, lbs2_o = interval_bounds(levers, flat2(qc2, lo), flat2(qc2, hi), flat2(oc2, lo), flat2(oc2, hi),
-                                   flat2(pc2, lo), flat2(pc2, hi))
-    sub2_min, sub2_min_o = lbs2.reshape(M2, REFINE).min(axis=1), lbs2_o.reshape(M2, REFINE).min(axis=1)
+    idx2 = jnp.nonzero(fail1, size=MAX_REFINED2, fill_value=0)[0]
+    sel2 = jnp.repeat(jnp.arange(MAX_REFINED2) < num_failing2, REFINE)
+    _, (lbs2, lbs2_o) = _split(levers, vec, *(x[idx2] for x in parts))
     inf = jnp.inf
-    ok1 = sel1 & ~fail1
-    clearance = jnp.minimum(jnp.minimum(jnp.min(jnp.where(live & ~fail, lb, inf)), jnp.min(jnp.where(ok1, lbs, inf))),
-                            jnp.min(jnp.where(sel2, sub2_min, inf)))
-    scene_clearance = jnp.minimum(jnp.minimum(jnp.min(jnp.where(live & ~fail, lb_o, inf)),
-                                              jnp.min(jnp.where(ok1, lbs_o, inf))),
-                                  jnp.min(jnp.where(sel2, sub2_min_o, inf)))
+    pick = lambda base, one, two: jnp.min(jnp.array([jnp.min(jnp.where(live & ~fail, base, inf)),  # noqa: E731
+                                                     jnp.min(jnp.where(sel & ~fail1, one, inf)),
+                                                     jnp.min(jnp.where(sel2, two, inf))]))
+    clearance, scene_clearance = pick(lb, lbs, lbs2), pick(lb_o, lbs_o, lbs2_o)
     lim = robot.q_limits
     inside = jnp.all((path >= lim[:, 0] - 1e-6) & (path <= lim[:, 1] + 1e-6))
-    certified = (inside & ~over & (num_failing <= MAX_REFINED) & (num_failing2 <= M2) & (clearance > CERT_EPS)
-                 & (used > 1))
+    certified = (inside & ~over & (num_failing <= MAX_REFINED) & (num_failing2 <= MAX_REFINED2)
+                 & (clearance > CERT_EPS) & (used > 1))
     state_clearance = jnp.min(jnp.where((jnp.arange(K) < used)[:, None], o, inf))
     return DeviceCertificate(certified=certified, clearance=clearance, scene_clearance=scene_clearance,
                              num_failing=num_failing, state_clearance=state_clearance)

@@ -204,12 +204,13 @@ def shortcut_checker(query: Query) -> HostChecker | None:
     return recovery_stages.margin_checker(query.robot, query.obstacles, (), query.resolution, rc.shortcut_margin)
 
 
-def keep_checker(query: Query, hc: HostChecker, q_goal: np.ndarray) -> HostChecker:
+def keep_checker(query: Query, hc: HostChecker, q_goal: np.ndarray, q_start: np.ndarray | None = None) -> HostChecker:
     """The checker of the repair and fallback stages: the robot's spheres grown by `recovery.KEEP_MARGIN`
-    (allowed contacts kept), where the start and goal are valid under it; else `hc`."""
+    (allowed contacts kept), where the start (`query.q_start` unless given) and goal are valid under it; else `hc`."""
     keep = recovery_stages.margin_checker(query.robot, query.obstacles, query.allowed_contacts, query.resolution,
                                           recovery_stages.KEEP_MARGIN)
-    return keep if keep.is_valid(query.q_start) and keep.is_valid(q_goal) else hc
+    q_start = query.q_start if q_start is None else q_start
+    return keep if keep.is_valid(q_start) and keep.is_valid(q_goal) else hc
 
 
 def plan_checker(query: Query) -> HostChecker | None:
@@ -267,7 +268,7 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
         return out
 
     t = time.perf_counter()
-    a, b, lead, tail, f_keep, f_wide = fallback_ends(query, hc, q_goal, keep, wide)
+    a, b, lead, tail, f_keep = fallback_ends(query, hc, q_goal, keep)
     retreats = len(lead) + len(tail) > 2
     if retreats:
         notes.append(f"ends within {rcfg.plan_margin * 1e3:g} mm of an obstacle: certified retreats of "
@@ -300,7 +301,7 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
             tries.append(p)
             return finish(retreat.join(lead, p, tail))
 
-        finished = recovery_stages.fallback(f_keep, a, b, left, seed, f_wide, accept=accept,
+        finished = recovery_stages.fallback(f_keep, a, b, left, seed, wide, accept=accept,
                                             wide_time=rcfg.wide_time, pool=pool_for(rcfg.fallback_workers))
         timings["fallback_s"] = time.perf_counter() - t - timings.get("shortcut_s", 0.0) + t_short
         if finished is None:
@@ -313,24 +314,20 @@ def recover(query: Query, hc: HostChecker, res: SampleResult, q_goal: np.ndarray
     return done(PlanStatus.SUCCESS, f"{none_valid}; " + "; ".join(notes), q_goal, res, finished, source)
 
 
-def fallback_ends(query: Query, hc: HostChecker, q_goal: np.ndarray, keep: HostChecker, wide: HostChecker | None):
-    """(a, b, lead, tail, keep, wide): the ends the fallback's RRTConnect joins and its two checkers. Where an end
-    lies within the planner's margin of an obstacle (`plan_margin`), a certified retreat (`planning.retreat`) leads
-    from it to a state clear by the margin (or at least by `KEEP_MARGIN`), and RRTConnect plans between the
-    retreats' inner ends with the checkers judged at those; the returned path is lead + RRTConnect's + tail
-    reversed. Elsewhere (or where no retreat is found) a, b are the ends themselves with `keep` and `wide`."""
+def fallback_ends(query: Query, hc: HostChecker, q_goal: np.ndarray, keep: HostChecker):
+    """(a, b, lead, tail, keep): the ends the fallback's RRTConnect joins and the checker that judges its paths.
+    Where an end lies within the planner's margin of an obstacle (`plan_margin`), a certified retreat
+    (`planning.retreat`) leads from it to a state clear by the margin (or at least by `KEEP_MARGIN`), and RRTConnect
+    plans between the retreats' inner ends, with `keep_checker` judged at those (the wide checker too, in
+    `recovery.fallback`); the returned path is lead + RRTConnect's + tail reversed. Elsewhere (or where no retreat
+    is found) a, b are the ends themselves with `keep`."""
     rcfg = query.recovery
     ends = retreat.clear_ends(hc, query.q_start, q_goal, rcfg.plan_margin + retreat.RETREAT_EXTRA,
                               recovery_stages.KEEP_MARGIN + retreat.RETREAT_EXTRA)
     if ends is None or len(ends[0]) + len(ends[1]) == 2:
-        return query.q_start, q_goal, [query.q_start], [q_goal], keep, wide
+        return query.q_start, q_goal, [query.q_start], [q_goal], keep
     lead, tail = ends
-    a, b = lead[-1], tail[-1]
-    f_keep = recovery_stages.margin_checker(query.robot, query.obstacles, query.allowed_contacts, query.resolution,
-                                            recovery_stages.KEEP_MARGIN)
-    if not (f_keep.is_valid(a) and f_keep.is_valid(b)):
-        f_keep = hc
-    return a, b, lead, tail, f_keep, wide
+    return lead[-1], tail[-1], lead, tail, keep_checker(query, hc, tail[-1], lead[-1])
 
 
 def conclude(query: Query, hc: HostChecker, res: SampleResult, qg: np.ndarray, key: jax.Array,
