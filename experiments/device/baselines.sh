@@ -25,6 +25,7 @@ set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
 L=${LOGDIR_RUN:-results/device/baselines_$(date +%F)}; DATA=${DATA:-/tmp/train}; RUNS=${RUNS:-/tmp/runs}
+PACK=${PACK:-.carry/base_pack}
 mkdir -p "$L" "$OUT" "$RUNS"
 device_env || exit 3
 nvidia-smi -L > "$L/gpu.txt" 2>&1; nproc > "$L/nproc.txt"
@@ -32,7 +33,7 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 pack() {
     tar czf "$OUT/.l.tmp" "$L" 2>/dev/null && mv -f "$OUT/.l.tmp" "$OUT/logs.tgz"
     if [ -f "$DATA/dataset.json" ]; then tar czf "$OUT/data_card.tgz" -C "$DATA" dataset.json
-    elif [ -f "${PACK:-.carry/base_pack}/pack.json" ]; then tar czf "$OUT/data_card.tgz" -C "${PACK:-.carry/base_pack}" pack.json; fi
+    elif [ -f "$PACK/pack.json" ]; then tar czf "$OUT/data_card.tgz" -C "$PACK" pack.json; fi
     for m in ${MODELS:-mpnet}; do
         local run=$RUNS/$m last
         last=$(ls -1 "$run/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
@@ -47,7 +48,6 @@ pack() {
     done
 }
 trap pack EXIT
-PACK=${PACK:-.carry/base_pack}
 unpacked=0
 if compgen -G "$PACK/shard_*.npz" > /dev/null; then
     # the expert set carried as a generalize_data pack (4.7 MiB; scenes regenerated and checked by their fingerprint)
