@@ -17,9 +17,11 @@
 # brings it back as gen_pack.tgz: `mkdir -p .carry && tar xzf gen_pack.tgz -C .carry`, then the calls as below.
 # Each call (carry .carry/site312.tar.xz .carry/gen_pack .carry/gen_state):
 #   SITE_TAR=.carry/site312.tar.xz bash experiments/device/generalize.sh
-# After each call, put the returned state.tgz into .carry/gen_state (replacing the one there), and ckpt_all.tgz
-# while the 'all' model's records are incomplete (a held-out model's checkpoint only while its own are); nothing
-# else need travel back. ARGS replaces the study's arguments (default: gadget_panda's recipe, n = 1000); they
+# After each call, keep the returned state.tgz with `python -m experiments.carry_state keep <returned state.tgz>`
+# (its records into .carry/gen_state/state.tgz, its path sidecars merged into .carry/gen_paths, which stays here: a
+# study's sidecars, ~1.7 MB a family, cannot travel), and put ckpt_all.tgz into .carry/gen_state while the 'all'
+# model's records are incomplete (a held-out model's checkpoint only while its own are); nothing else need travel
+# back. `python -m experiments.carry_state assemble --out DIR` puts records and sidecars together for the audit. ARGS replaces the study's arguments (default: gadget_panda's recipe, n = 1000); they
 # must stay the same from call to call (model.json is checked), e.g.
 #   ARGS="--mode finetune --init-from checkpoints/gadget_panda --steps 2000 --batch 128 --lr 2e-4 --n 1000" ...
 # STUDY=scale runs experiments.studies.scale instead (the generalist's scale study, on the validation sets) with the
