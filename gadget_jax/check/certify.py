@@ -161,8 +161,14 @@ def interval_bounds(levers: Levers, qa, qb, oa, ob, pa, pb):
     their ends (oa, ob (I, S); pa, pb (I, P)); traced or numpy."""
     xp = np if isinstance(qa, np.ndarray) else jnp
     dq = xp.abs(qb - qa)
-    lo = interval_bound(oa, ob, dq @ xp.asarray(levers.spheres).T).min(axis=1, initial=xp.inf)
-    lp = interval_bound(pa, pb, dq @ xp.asarray(levers.pairs).T).min(axis=1, initial=xp.inf)
+    if xp is np:
+        motion_o, motion_p = dq @ np.asarray(levers.spheres).T, dq @ np.asarray(levers.pairs).T
+    else:  # at full float32 on accelerators (no TF32 rounding of the bound)
+        hi = jax.lax.Precision.HIGHEST
+        motion_o = jnp.matmul(dq, jnp.asarray(levers.spheres).T, precision=hi)
+        motion_p = jnp.matmul(dq, jnp.asarray(levers.pairs).T, precision=hi)
+    lo = interval_bound(oa, ob, motion_o).min(axis=1, initial=xp.inf)
+    lp = interval_bound(pa, pb, motion_p).min(axis=1, initial=xp.inf)
     return xp.minimum(lo, lp), lo
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+_HI = jax.lax.Precision.HIGHEST  # no TF32 rounding of float32 products on accelerators (tests/test_precision.py)
+
 
 def safe_sqrt(sq: jax.Array) -> jax.Array:
     """sqrt of a non-negative array with a zero (not NaN) gradient at 0."""
@@ -31,7 +33,7 @@ def point_sphere_sdf(p: jax.Array, centre: jax.Array, radius: jax.Array) -> jax.
 def point_box_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, half: jax.Array) -> jax.Array:
     """Signed distance from points p (..., 3) to boxes (pos (..., 3), world-from-box rot (..., 3, 3),
     half extents (..., 3)). Inside: minus the distance to the nearest face."""
-    local = jnp.einsum("...ji,...j->...i", rot, p - pos)  # rot^T (p - pos)
+    local = jnp.einsum("...ji,...j->...i", rot, p - pos, precision=_HI)  # rot^T (p - pos)
     q = jnp.abs(local) - half
     outside = safe_norm(jnp.maximum(q, 0.0))
     inside = jnp.minimum(jnp.max(q, axis=-1), 0.0)
@@ -40,7 +42,7 @@ def point_box_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, half: jax.Array)
 
 def point_cylinder_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, radius: jax.Array, half_length: jax.Array) -> jax.Array:
     """Signed distance from points p (..., 3) to capped cylinders whose axis is the local z axis."""
-    local = jnp.einsum("...ji,...j->...i", rot, p - pos)
+    local = jnp.einsum("...ji,...j->...i", rot, p - pos, precision=_HI)
     d = jnp.stack([safe_norm(local[..., :2]) - radius, jnp.abs(local[..., 2]) - half_length], axis=-1)
     return jnp.minimum(jnp.max(d, axis=-1), 0.0) + safe_norm(jnp.maximum(d, 0.0))
 
@@ -54,9 +56,8 @@ def _local_coords(p: jax.Array, pos: jax.Array, rot: jax.Array) -> jax.Array:
     """
     k = pos.shape[0]
     r = jnp.transpose(rot, (1, 2, 0)).reshape(3, 3 * k)  # r[j, i K + b] = rot[b, j, i]
-    off = jnp.einsum("bj,bji->ib", pos, rot)  # (3, K) rot^T pos
-    hi = jax.lax.Precision.HIGHEST  # no TF32 rounding on GPUs
-    return jnp.matmul(p, r, precision=hi).reshape(p.shape[:-1] + (3, k)) - off
+    off = jnp.einsum("bj,bji->ib", pos, rot, precision=_HI)  # (3, K) rot^T pos
+    return jnp.matmul(p, r, precision=_HI).reshape(p.shape[:-1] + (3, k)) - off
 
 
 def boxes_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, half: jax.Array) -> jax.Array:

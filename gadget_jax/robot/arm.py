@@ -169,10 +169,20 @@ def _quat_to_mat(q: jax.Array) -> jax.Array:
     ], -2)
 
 
+# Every product of the kinematics at full float32: an accelerator's default precision may round float32 products to
+# TF32's 10-bit mantissa (a relative error of ~5e-4: ~0.3 mm at the Panda's reach), far above the micrometres the
+# certificate and the retreats read (tests/test_precision.py)
+_HI = jax.lax.Precision.HIGHEST
+
+
+def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    return jnp.matmul(a, b, precision=_HI)
+
+
 def _axis_angle_to_mat(axis: jax.Array, angle: jax.Array) -> jax.Array:
     """Rodrigues' formula for a unit axis (3,) and a scalar angle."""
     k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * _mm(k, k)
 
 
 def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -193,14 +203,14 @@ def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     xmat = [jnp.eye(3, dtype=q.dtype)]
     for b in range(1, len(robot.body_parent)):
         p = robot.body_parent[b]
-        pos = xpos[p] + xmat[p] @ mx.body_pos[b]
-        rot = xmat[p] @ local_rot[b]
+        pos = xpos[p] + _mm(xmat[p], mx.body_pos[b])
+        rot = _mm(xmat[p], local_rot[b])
         j = robot.body_joint[b]
         if j >= 0:
             # hinge about jnt_axis (child frame) through the anchor jnt_pos (child frame)
-            anchor = pos + rot @ mx.jnt_pos[j]
-            rot = rot @ _axis_angle_to_mat(mx.jnt_axis[j], q[mx.jnt_qposadr[j]])
-            pos = anchor - rot @ mx.jnt_pos[j]
+            anchor = pos + _mm(rot, mx.jnt_pos[j])
+            rot = _mm(rot, _axis_angle_to_mat(mx.jnt_axis[j], q[mx.jnt_qposadr[j]]))
+            pos = anchor - _mm(rot, mx.jnt_pos[j])
         xpos.append(pos)
         xmat.append(rot)
     return jnp.stack(xpos), jnp.stack(xmat)
@@ -211,7 +221,7 @@ def fk_spheres(robot: Robot, q: jax.Array) -> jax.Array:
     xpos, xmat = fk_bodies(robot, q)
     ids = np.asarray(robot.sphere_body)
     local = robot.mx.geom_pos[np.asarray(robot.sphere_geom_ids)]  # (S, 3)
-    return xpos[ids] + jnp.einsum("sij,sj->si", xmat[ids], local)
+    return xpos[ids] + jnp.einsum("sij,sj->si", xmat[ids], local, precision=_HI)
 
 
 def fk_tcp(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -220,7 +230,7 @@ def fk_tcp(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     b = int(robot.mj_model.site_bodyid[robot.tcp_site_id])
     local_pos = robot.mx.site_pos[robot.tcp_site_id]
     local_rot = _quat_to_mat(robot.mx.site_quat[robot.tcp_site_id])
-    return xpos[b] + xmat[b] @ local_pos, xmat[b] @ local_rot
+    return xpos[b] + _mm(xmat[b], local_pos), _mm(xmat[b], local_rot)
 
 
 def fk_spheres_mjx(robot: Robot, q: jax.Array) -> jax.Array:

@@ -1,0 +1,92 @@
+"""The safety-critical numbers are computed at full float32 on every backend.
+
+An accelerator's default precision may round the operands of a float32 matrix product to TF32 (10-bit mantissa: a
+relative error of ~5e-4, ~0.3 mm at the Panda's reach). The certificate, the retreats and the checks read distances
+to micrometres, so every product of the kinematics, the primitive distances, the certificate's state vectors and
+interval bounds, and the device check must ask for `Precision.HIGHEST`. On a CPU the setting changes nothing, so the
+property is asserted on the traced programs: every ``dot_general`` they hold."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gadget_jax.check import certify, device, geometry
+from gadget_jax.robot.arm import fk_spheres, fk_tcp, load_robot
+from gadget_jax.scene.files import load_problems
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _dot_precisions(closed) -> list:
+    """The precision of every dot_general in a ClosedJaxpr, its sub-programs (scan, cond, pjit, ...) included."""
+    out = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                out.append(eqn.params["precision"])
+            for v in eqn.params.values():
+                for sub in v if isinstance(v, tuple | list) else (v,):
+                    if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                        walk(sub.jaxpr)
+                    elif isinstance(sub, jax.extend.core.Jaxpr):
+                        walk(sub)
+
+    walk(closed.jaxpr)
+    return out
+
+
+def _assert_highest(fn, *args):
+    precisions = _dot_precisions(jax.make_jaxpr(fn)(*args))
+    assert precisions, "no matrix product traced: the test no longer covers this function"
+    low = [p for p in precisions if p is None or any(x != HIGHEST for x in (p if isinstance(p, tuple) else (p,)))]
+    assert not low, f"{len(low)} of {len(precisions)} products at a lower precision: {low[:3]}"
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return load_robot("panda")
+
+
+@pytest.fixture(scope="module")
+def shelf(panda):
+    return load_problems("data/testsets/panda_shelf.json.gz", panda)[54]
+
+
+def test_the_kinematics_ask_for_full_precision(panda):
+    q = jnp.zeros(panda.dof, jnp.float32)
+    _assert_highest(lambda q: fk_spheres(panda, q), q)
+    _assert_highest(lambda q: fk_tcp(panda, q), q)
+
+
+def test_the_primitive_distances_ask_for_full_precision():
+    p = jnp.zeros((5, 3))
+    pos, rot, half = jnp.zeros((4, 3)), jnp.tile(jnp.eye(3), (4, 1, 1)), jnp.ones((4, 3))
+    _assert_highest(lambda p: geometry.point_box_sdf(p[:, None], pos, rot, half), p)
+    _assert_highest(lambda p: geometry.point_cylinder_sdf(p[:, None], pos, rot, half[:, 0], half[:, 1]), p)
+    _assert_highest(lambda p: geometry._local_coords(p, pos, rot), p)
+
+
+def test_the_certificate_and_the_check_ask_for_full_precision(panda, shelf):
+    arrays, allow, field = certify._inputs(panda, shelf.scene, shelf.allowed_contacts)
+    assert field is None
+    qs = jnp.asarray(np.stack([shelf.q_start, shelf.q_goal]), jnp.float32)
+    _assert_highest(lambda qs: certify.states_vectors(panda, arrays, allow, qs), qs)
+    lev = certify.robot_levers(panda)
+    o = jnp.ones((2, lev.spheres.shape[0]))
+    pp = jnp.ones((2, lev.pairs.shape[0]))
+    _assert_highest(lambda qs: certify.interval_bounds(lev, qs[:1], qs[1:], o[:1], o[1:], pp[:1], pp[1:]), qs)
+    full, allow_d = device.scene_check_inputs(panda, shelf.scene, shelf.allowed_contacts)
+    _assert_highest(lambda qs: device.check_states_arrays(panda, full, allow_d, qs), qs)
+
+
+def test_the_voxel_field_path_asks_for_full_precision(panda, shelf):
+    from gadget_jax.perception.voxels import scene_voxels
+
+    arrays, allow, field = certify._inputs(panda, scene_voxels(shelf.scene, n_max=1024), shelf.allowed_contacts)
+    assert field is not None
+    qs = jnp.asarray(np.stack([shelf.q_start, shelf.q_goal]), jnp.float32)
+    _assert_highest(lambda qs: certify.states_vectors(panda, arrays, allow, qs, field), qs)
