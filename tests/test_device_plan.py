@@ -543,3 +543,38 @@ def test_plan_batch_prepares_its_queries_on_threads_as_on_one(arm2, tiny_model, 
         np.testing.assert_array_equal(row_a[5], row_t[5])  # the goal
     assert sum(f is not None for _, f in alone) == 3  # the 0.2 m ball holds the base in each copy
     assert len({tuple(x.shape for x in jax.tree.leaves(r[-1])) for r, _ in alone if r is not None}) == 2  # two layouts
+
+
+@pytest.mark.slow  # slow: compiles the batched call with the repair (~40 s on the 2-core CPU)
+def test_plan_batch_runs_its_host_stages_on_threads_as_on_one(arm2, tiny_model, monkeypatch):
+    """The queries the batched call leaves go through their host stages (the host's shortcut of the valid samples,
+    repair, fallback) at once on `HOST_THREADS` threads, and each gets what it gets with one thread: its status,
+    source and path, certified. Every query is sent to the host here: its device result is marked uncertified."""
+    import gadget_jax as gj
+    from gadget_jax.planning import batch as batch_mod
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2)
+    # balls the device's own samples get around (marked uncertified below, so the host must do it again)
+    scenes = [ball_scene(*c) for c in ((-0.4, 0.3, 0.1), (-0.4, 0.5, 0.1), (-0.2, 0.3, 0.1), (-0.2, 0.5, 0.06),
+                                       (0.0, 0.3, 0.1), (0.4, 0.5, 0.1))]
+    keys = [jax.random.key(i) for i in range(len(scenes))]
+    kw = dict(model=tiny_model, cfg=cfg, keys=keys, resolution=RES, time_budget=120.0)  # a budget no query spends: the same stages run in both
+    gj.warmup_batch(arm2, tiny_model, cfg=cfg, resolution=RES, max_queries=len(scenes))  # the deadline counts from the start
+    calls = batch_mod._batched_calls
+
+    def uncertified(*a, **k):
+        ones, wall = calls(*a, **k)
+        return [o.replace(certified=np.False_) for o in ones], wall
+
+    monkeypatch.setattr(batch_mod, "_batched_calls", uncertified)
+    monkeypatch.setattr(batch_mod, "HOST_THREADS", 1)
+    alone = gj.plan_batch(arm2, scenes, [Q_START] * len(scenes), [Q_GOAL] * len(scenes), **kw)
+    monkeypatch.setattr(batch_mod, "HOST_THREADS", 4)
+    threaded = gj.plan_batch(arm2, scenes, [Q_START] * len(scenes), [Q_GOAL] * len(scenes), **kw)
+    for a, b, scene in zip(alone, threaded, scenes, strict=True):
+        assert a.status == b.status and a.source == b.source, (a.message, b.message)
+        if a.success:
+            np.testing.assert_array_equal(a.path, b.path)
+            assert certify_path(arm2, scene, b.path, resolution=RES).certified
+    sources = {r.source for r in threaded if r.success}
+    assert len([r for r in threaded if r.success]) >= 4 and sources - {"diffusion"}, sources  # host stages' paths

@@ -55,6 +55,12 @@ BATCH_FIRST_SAMPLES = 0
 # 1: one after another). On the 2-core CPU, 32 test queries took 309 ms on one thread and 183 ms on two
 # (2026-12-25, with a data build beside them)
 PREPARE_THREADS = min(8, os.cpu_count() or 1)
+# threads that run the host stages (`stages.conclude`: repair, fallback, shortcut) of the queries the batched call
+# left without a certified path, at once against their shared deadline (1: one after another, as before 2026-12-25,
+# when a batch's wall was the sum of its slowest queries: three unsolvable ones of 20 s each made a 256-query batch
+# take 60 s). The fallback's tries run on the process's `portfolio.FallbackPool`; OMPL in the process takes
+# `ompl.OMPL_LOCK`, since its seed is process-global
+HOST_THREADS = min(8, os.cpu_count() or 1)
 
 
 def batch_capacities() -> tuple[tuple[int, int, int], ...]:
@@ -174,8 +180,19 @@ def _device_stage(robot, model, live, out, devices, first_samples: int | None) -
             return
     ones, wall = _batched_calls(robot, model, live, devices, cfg, fold=1 if passes else None, repair=live[0][1].recover)
     passes.append(wall)
+    host = []
     for row, one in zip(live, ones, strict=True):
-        _receive(row, one, passes, out)
+        if bool(one.certified):
+            _receive(row, one, passes, out)
+        else:
+            host.append((row, one))
+    workers = min(len(host), HOST_THREADS or 1)
+    if workers <= 1:
+        for row, one in host:
+            _receive(row, one, passes, out)
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(lambda item: _receive(*item, passes, out), host))  # list(): a query's error is raised
 
 
 def _batched_calls(robot, model, live, devices, cfg: SamplerConfig, fold: int | None, repair: bool):

@@ -9,6 +9,7 @@ are checked so that no joint moves more than `resolution` rad between checked st
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 
 import numpy as np
@@ -24,6 +25,9 @@ from gadget_jax.robot.arm import Robot, validate_configs
 from gadget_jax.scene.primitives import Scene
 
 PLANNERS = ("rrtconnect", "bitstar")
+# held by `plan_ompl` from its seed to its solution: threads that plan at once (`planning.batch.HOST_THREADS`) keep
+# each call reproducible for its seed, since OMPL seeds every planner from one process-global generator
+OMPL_LOCK = threading.Lock()
 ou.setLogLevel(ou.LogLevel.LOG_WARN)
 
 
@@ -120,15 +124,16 @@ def plan_ompl(robot: Robot, scene: Scene | VoxelSet | None, q_start, q_goal, pla
         raise PlanningError("start configuration is in collision")
     if not checker.is_valid(qg):
         raise PlanningError("goal configuration is in collision")
-    if seed is not None:
-        seed_ompl(seed)
-    ss = _simple_setup(robot, checker, qs, qg, planner)
-    checks0 = checker.num_checks
-    t0 = time.perf_counter()
-    status = ss.solve(float(time_limit))
-    solve_time = time.perf_counter() - t0
-    exact = ss.haveExactSolutionPath()
-    path, simplify_s = _solution(ss, robot.dof, qs, qg, simplify, simplify_time) if exact else (None, 0.0)
+    with OMPL_LOCK:  # the seed is process-global: a planner built in another thread after seed_ompl would take it
+        if seed is not None:
+            seed_ompl(seed)
+        ss = _simple_setup(robot, checker, qs, qg, planner)
+        checks0 = checker.num_checks
+        t0 = time.perf_counter()
+        status = ss.solve(float(time_limit))
+        solve_time = time.perf_counter() - t0
+        exact = ss.haveExactSolutionPath()
+        path, simplify_s = _solution(ss, robot.dof, qs, qg, simplify, simplify_time) if exact else (None, 0.0)
     return PlanResult(success=bool(exact), path=path, status=str(status), planner=planner, solve_time=solve_time,
                       simplify_time=simplify_s, num_checks=checker.num_checks - checks0,
                       path_length=path_length(path) if path is not None else float("nan"))

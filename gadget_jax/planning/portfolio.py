@@ -19,6 +19,7 @@ import atexit
 import concurrent.futures
 import multiprocessing
 import os
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,6 +120,7 @@ class FallbackPool:
 
 
 _POOLS: dict[int, FallbackPool] = {}
+_POOLS_LOCK = threading.Lock()
 
 
 def default_workers() -> int:
@@ -131,10 +133,12 @@ def pool_for(workers: int | None) -> FallbackPool | None:
     n = default_workers() if workers is None else workers
     if n < 2:
         return None
-    if n not in _POOLS:
-        _POOLS[n] = FallbackPool(n)
-        _POOLS[n].start()
-    return _POOLS[n]
+    with _POOLS_LOCK:  # threads that recover at once (`planning.batch.HOST_THREADS`) share one pool
+        if n not in _POOLS:
+            pool = FallbackPool(n)
+            pool.start()
+            _POOLS[n] = pool
+        return _POOLS[n]
 
 
 @atexit.register
