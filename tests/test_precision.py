@@ -90,3 +90,38 @@ def test_the_voxel_field_path_asks_for_full_precision(panda, shelf):
     assert field is not None
     qs = jnp.asarray(np.stack([shelf.q_start, shelf.q_goal]), jnp.float32)
     _assert_highest(lambda qs: certify.states_vectors(panda, arrays, allow, qs, field), qs)
+
+
+def _tf32(x):
+    """float32 rounded to TF32's 10-bit mantissa (round to nearest), as an accelerator's default precision does to
+    the operands of a float32 product."""
+    b = jax.lax.bitcast_convert_type(jnp.asarray(x, jnp.float32), jnp.uint32)
+    return jax.lax.bitcast_convert_type((b + jnp.uint32(0x1000)) & jnp.uint32(0xFFFFE000), jnp.float32)
+
+
+def test_tf32_products_in_the_kinematics_would_misread_a_grasp_goal(panda, shelf, monkeypatch):
+    """Why it matters, on test problem shelf 54 (its goal 16 um from a board): at full precision the JAX distance
+    equals the compiled host checker's; with every kinematic product rounded to TF32 the goal reads 0.1 mm inside
+    the board, and no retreat from it is found, as happened to shelf 54 and cage 85 (not cage 8, 0.54 mm away) on an
+    H100 on 2026-12-25 (docs/results.md, "The device planner"). Every product of the kinematics goes through
+    `arm._mm`, so the rounding reaches them all."""
+    from gadget_jax.check.host import HostChecker
+    from gadget_jax.planning import retreat
+    from gadget_jax.robot import arm
+
+    hc = HostChecker(panda, shelf.scene, shelf.allowed_contacts, 0.01)
+    goal = np.asarray(shelf.q_goal)[None]
+    host = float(hc.scene_distances(goal)[0])
+    full = float(certify.state_distances(panda, shelf.scene, goal, allowed_contacts=shelf.allowed_contacts)[0].min())
+    assert 0 < host < 3e-5 and abs(full - host) < 2e-6
+    assert retreat.clear_ends(hc, shelf.q_start, shelf.q_goal, 0.0025, 0.0006) is not None
+    monkeypatch.setattr(arm, "_mm", lambda a, b: jnp.matmul(_tf32(a), _tf32(b), precision=HIGHEST))
+    jax.clear_caches()  # the programs compiled above hold the full-precision products
+    try:
+        rounded = float(certify.state_distances(panda, shelf.scene, goal, allowed_contacts=shelf.allowed_contacts)[0].min())
+        assert rounded < -5e-5  # the valid goal misread as 50+ um inside the board
+        fresh = HostChecker(panda, shelf.scene, shelf.allowed_contacts, 0.01)  # hc keeps its last certificates
+        assert retreat.clear_ends(fresh, shelf.q_start, shelf.q_goal, 0.0025, 0.0006) is None
+    finally:  # no rounded program may outlive the test
+        monkeypatch.undo()
+        jax.clear_caches()
