@@ -125,3 +125,42 @@ def test_tf32_products_in_the_kinematics_would_misread_a_grasp_goal(panda, shelf
     finally:  # no rounded program may outlive the test
         monkeypatch.undo()
         jax.clear_caches()
+
+
+def test_the_whole_device_call_multiplies_at_full_precision_outside_the_network(arm2, tiny_model):
+    """`device_plan` (sampling, CBF, check, repair, shortcut, certificate in one program): every matrix product that
+    is not the network's own (`gadget_jax/model/`, where TF32 is welcome) asks for `Precision.HIGHEST`."""
+    from gadget_jax.perception.voxels import scene_voxels
+    from gadget_jax.sampling.cbf import GuideParams
+    from gadget_jax.sampling.device_plan import device_plan, device_scene
+    from gadget_jax.sampling.reverse import SamplerConfig
+    from gadget_jax.scene.files import parse_scene
+
+    scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.35, 0.25, 0.1], "radius": 0.08}]})
+    ds = device_scene(arm2, scene, scene_voxels(scene, n_max=tiny_model.cfg.encoder.num_points))
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2)
+    closed = jax.make_jaxpr(lambda qs, qg, key: device_plan(tiny_model.params, arm2, ds, qs, qg, key, GuideParams.create(),
+                                                           cfg, jnp.float32(0.2)))(
+        jnp.array([0.3, -0.5]), jnp.array([-1.2, 1.0]), jax.random.key(0))
+    outside, low = 0, []
+
+    def walk(jaxpr):
+        nonlocal outside
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                tb = eqn.source_info.traceback
+                files = [f.file_name for f in tb.frames] if tb is not None else []
+                if not any("gadget_jax/model/" in f for f in files):
+                    outside += 1
+                    if eqn.params["precision"] is None or any(x != HIGHEST for x in eqn.params["precision"]):
+                        low.append(next((f"{f.file_name}:{f.line_num}" for f in tb.frames if "gadget_jax" in f.file_name), "?"))
+            for v in eqn.params.values():
+                for sub in v if isinstance(v, tuple | list) else (v,):
+                    if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                        walk(sub.jaxpr)
+                    elif isinstance(sub, jax.extend.core.Jaxpr):
+                        walk(sub)
+
+    walk(closed.jaxpr)
+    assert outside > 50, outside  # the kinematics, checks and certificate were traced
+    assert not low, f"products at a lower precision outside the network: {sorted(set(low))[:5]}"
