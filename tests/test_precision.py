@@ -20,23 +20,24 @@ from gadget_jax.scene.files import load_problems
 HIGHEST = jax.lax.Precision.HIGHEST
 
 
-def _dot_precisions(closed) -> list:
-    """The precision of every dot_general in a ClosedJaxpr, its sub-programs (scan, cond, pjit, ...) included."""
+def _dots(jaxpr) -> list:
+    """Every dot_general equation of a Jaxpr, its sub-programs (scan, cond, pjit, ...) included."""
     out = []
-
-    def walk(jaxpr):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "dot_general":
-                out.append(eqn.params["precision"])
-            for v in eqn.params.values():
-                for sub in v if isinstance(v, tuple | list) else (v,):
-                    if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                        walk(sub.jaxpr)
-                    elif isinstance(sub, jax.extend.core.Jaxpr):
-                        walk(sub)
-
-    walk(closed.jaxpr)
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append(eqn)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, tuple | list) else (v,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    out += _dots(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    out += _dots(sub)
     return out
+
+
+def _dot_precisions(closed) -> list:
+    """The precision of every dot_general in a ClosedJaxpr (`_dots`)."""
+    return [eqn.params["precision"] for eqn in _dots(closed.jaxpr)]
 
 
 def _assert_highest(fn, *args):
@@ -143,24 +144,13 @@ def test_the_whole_device_call_multiplies_at_full_precision_outside_the_network(
                                                            cfg, jnp.float32(0.2)))(
         jnp.array([0.3, -0.5]), jnp.array([-1.2, 1.0]), jax.random.key(0))
     outside, low = 0, []
-
-    def walk(jaxpr):
-        nonlocal outside
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "dot_general":
-                tb = eqn.source_info.traceback
-                files = [f.file_name for f in tb.frames] if tb is not None else []
-                if not any("gadget_jax/model/" in f for f in files):
-                    outside += 1
-                    if eqn.params["precision"] is None or any(x != HIGHEST for x in eqn.params["precision"]):
-                        low.append(next((f"{f.file_name}:{f.line_num}" for f in tb.frames if "gadget_jax" in f.file_name), "?"))
-            for v in eqn.params.values():
-                for sub in v if isinstance(v, tuple | list) else (v,):
-                    if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                        walk(sub.jaxpr)
-                    elif isinstance(sub, jax.extend.core.Jaxpr):
-                        walk(sub)
-
-    walk(closed.jaxpr)
+    for eqn in _dots(closed.jaxpr):
+        tb = eqn.source_info.traceback
+        frames = list(tb.frames) if tb is not None else []
+        if any("gadget_jax/model/" in f.file_name for f in frames):
+            continue
+        outside += 1
+        if eqn.params["precision"] is None or any(x != HIGHEST for x in eqn.params["precision"]):
+            low.append(next((f"{f.file_name}:{f.line_num}" for f in frames if "gadget_jax" in f.file_name), "?"))
     assert outside > 50, outside  # the kinematics, checks and certificate were traced
     assert not low, f"products at a lower precision outside the network: {sorted(set(low))[:5]}"
