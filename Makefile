@@ -40,6 +40,7 @@ demo: $(STAMP)
 # (results/bench/plan_<device>.json; resumes)
 BENCH_N ?= 100
 bench: $(STAMP)
+	$(PY) -m experiments.bench.precision --num-configs 64
 	$(PY) -m experiments.bench
 	$(PY) -m experiments.bench.plan --num-problems $(BENCH_N)
 

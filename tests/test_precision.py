@@ -154,3 +154,15 @@ def test_the_whole_device_call_multiplies_at_full_precision_outside_the_network(
             low.append(next((f"{f.file_name}:{f.line_num}" for f in frames if "gadget_jax" in f.file_name), "?"))
     assert outside > 50, outside  # the kinematics, checks and certificate were traced
     assert not low, f"products at a lower precision outside the network: {sorted(set(low))[:5]}"
+
+
+def test_the_precision_bench_reads_the_near_contact_goals_as_the_host_checker_does(panda):
+    """`experiments.bench.precision` (run first by `make bench`): on this backend the three goals within a millimetre
+    of an obstacle read as the compiled host checker reads them, and each has a certified retreat."""
+    from experiments.bench.precision import fk_error, goal_rows
+
+    rows = goal_rows(panda)
+    assert [r["problem"] for r in rows] == ["shelf 54", "cage 8", "cage 85"]
+    for r in rows:
+        assert 0 < r["host_m"] < 1e-3 and abs(r["backend_m"] - r["host_m"]) < 1e-6 and r["retreat_found"], r
+    assert fk_error(panda, 8) < 1e-5
