@@ -29,6 +29,7 @@ Output, under ``--out``:
     models/<model>/split.json          the training shards, their families and trajectory counts
     models/<model>/train/              `experiments.train.run`'s run dir (orbax checkpoints, metrics.csv, curve)
     models/<model>/eval/panda_<family>/gadget.jsonl   one record per test problem (+ .paths.npz)
+    models/<model>/eval/summary_panda.json            the test sets of those records (`experiments.audit <out>`)
     summary.json, table.md             per held-out family: SR of the model that never saw it and of ``all``
 
 Rerunning the same command resumes: training from the latest checkpoint (every ``--save-every`` steps),
@@ -282,12 +283,26 @@ def train_model(mdir: pathlib.Path, split: FamilySplit, study: Study, clock: Clo
     return True
 
 
+def index_for_audit(mdir: pathlib.Path, robot_name: str, family: str, set_id: str) -> None:
+    """Name a family's test set in ``<mdir>/eval/summary_<robot>.json`` (its file and id), the index by which
+    `experiments.audit` finds the problems of the record files beside it (``python -m experiments.audit <out>``)."""
+    f = mdir / "eval" / f"summary_{robot_name}.json"
+    info = json.loads(f.read_text()) if f.exists() else {
+        "about": "the test sets of this model's records, for experiments.audit (experiments.generalize)", "envs": {}}
+    entry = {"problems": str(testset_file(robot_name, family)), "problem_set_id": set_id}
+    if info["envs"].get(family) != entry:
+        info["envs"][family] = entry
+        f.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(f, json.dumps(info, indent=1) + "\n")
+
+
 def evaluate_model(mdir: pathlib.Path, family: str, problems: list, set_id: str, robot, s: EvalSettings,
                    clock: Clock, query_batch: int, timed_first: int = 0) -> bool:
     """Run ``gadget`` with the model's checkpoint on `problems`, in chunks while the deadline allows; the first
     `timed_first` problems alone and timed, the others `query_batch` at a time (`run_method`).
     Returns whether every problem has a record."""
     env_dir = mdir / "eval" / f"{robot.name}_{family}"
+    index_for_audit(mdir, robot.name, family, set_id)
     s = dataclasses.replace(s, checkpoint=str(mdir / "train"))
     chunk_s = None
     while True:

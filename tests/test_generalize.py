@@ -207,6 +207,12 @@ def test_study_end_to_end_stops_at_the_deadline_and_resumes(tmp_path):
     split = json.loads((models / "without_cage" / "split.json").read_text())
     assert set(split["families"]) == {"bin", "tabletop"}
     assert "| cage |" in (tmp_path / "out" / "table.md").read_text()
+    from experiments.audit import audit_folder
+
+    audited = audit_folder(tmp_path / "out", progress=False)  # both models' records are indexed for the audit
+    assert sorted((pathlib.Path(r["summary"]).parent.parent.name, r["env"], r["records"]) for r in audited) == [
+        ("all", "cage", 2), ("without_cage", "cage", 2)]
+    assert all(r["unauditable"] == 0 for r in audited)
     with pytest.raises(ConfigurationError, match="defined otherwise"):
         generalize.main([*argv[:argv.index("--steps")], "--steps", "6", *argv[argv.index("--steps") + 2:]])
 
@@ -225,3 +231,34 @@ def test_scene_fingerprint_ignores_float_rounding_and_sees_a_moved_obstacle():
     moved = json.loads(json.dumps(scene))
     moved["obstacles"][0]["position"][0] += 1e-5
     assert generalize_data.scene_fingerprint(json.dumps(moved).encode()) != base
+
+
+def test_a_models_records_are_indexed_for_the_audit(tmp_path):
+    """`index_for_audit` names the test set beside a model's records, so `experiments.audit` re-checks the study's
+    claimed successes with MuJoCo: a Bi-RRT path on Panda bin problem 0 is audited, an unstored one is not."""
+    from experiments.audit import audit_folder
+    from experiments.evaluation.records import append_record, write_paths
+    from experiments.evaluation.run import file_id, testset_file
+    from gadget_jax.planning.ompl import plan_ompl
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene.files import load_problems
+
+    panda = load_robot("panda")
+    problems = load_problems(testset_file("panda", "bin"), panda)[:2]
+    mdir = tmp_path / "out" / "models" / "all"
+    sid = file_id(testset_file("panda", "bin"))
+    generalize.index_for_audit(mdir, "panda", "bin", sid)
+    generalize.index_for_audit(mdir, "panda", "bin", sid)  # idempotent
+    env_dir = mdir / "eval" / "panda_bin"
+    env_dir.mkdir(parents=True)
+    res = plan_ompl(panda, problems[0].scene, problems[0].q_start, problems[0].q_goal, "rrtconnect", time_limit=5.0,
+                    seed=0, allowed_contacts=problems[0].allowed_contacts)
+    assert res.success
+    for i in range(2):
+        append_record(env_dir / "gadget.jsonl", {"index": i, "name": problems[i].name, "method": "gadget", "success": True})
+    write_paths(env_dir / "gadget.paths.npz", {0: np.asarray(res.path, np.float32)})
+    rows = audit_folder(tmp_path / "out", progress=False)
+    assert [(r["env"], r["method"], r["records"], r["claimed"], r["audited"], r["unauditable"]) for r in rows] == [
+        ("bin", "gadget", 2, 2, 1, 1)]
+    info = json.loads((mdir / "eval" / "summary_panda.json").read_text())
+    assert info["envs"] == {"bin": {"problems": str(testset_file("panda", "bin")), "problem_set_id": sid}}
