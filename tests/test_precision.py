@@ -128,9 +128,11 @@ def test_tf32_products_in_the_kinematics_would_misread_a_grasp_goal(panda, shelf
         jax.clear_caches()
 
 
-def test_the_whole_device_call_multiplies_at_full_precision_outside_the_network(arm2, tiny_model):
-    """`device_plan` (sampling, CBF, check, repair, shortcut, certificate in one program): every matrix product that
-    is not the network's own (`gadget_jax/model/`, where TF32 is welcome) asks for `Precision.HIGHEST`."""
+@pytest.mark.parametrize("cbf_field", [False, True])
+def test_the_whole_device_call_multiplies_at_full_precision_outside_the_network(arm2, tiny_model, cbf_field):
+    """`device_plan` (sampling, CBF in its pair or field form, check, repair, shortcut, certificate in one program):
+    every matrix product that is not the network's own (`gadget_jax/model/`, where TF32 is welcome) asks for
+    `Precision.HIGHEST`."""
     from gadget_jax.perception.voxels import scene_voxels
     from gadget_jax.sampling.cbf import GuideParams
     from gadget_jax.sampling.device_plan import device_plan, device_scene
@@ -139,7 +141,7 @@ def test_the_whole_device_call_multiplies_at_full_precision_outside_the_network(
 
     scene = parse_scene({"obstacles": [{"type": "sphere", "name": "ball", "position": [0.35, 0.25, 0.1], "radius": 0.08}]})
     ds = device_scene(arm2, scene, scene_voxels(scene, n_max=tiny_model.cfg.encoder.num_points))
-    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2)
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2, cbf_field=cbf_field)
     closed = jax.make_jaxpr(lambda qs, qg, key: device_plan(tiny_model.params, arm2, ds, qs, qg, key, GuideParams.create(),
                                                            cfg, jnp.float32(0.2)))(
         jnp.array([0.3, -0.5]), jnp.array([-1.2, 1.0]), jax.random.key(0))
