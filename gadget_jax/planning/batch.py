@@ -95,7 +95,7 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
     part in the device call); joint goals only (no goal poses). Scenes and voxel sets may mix: each group of one
     slot layout gets its own batched calls (module docstring), and each query's ``sample_s`` is the wall time of
     its group's calls. The device's repair runs only for the queries whose samples all collide (`device_plan_batch`).
-    `time_budget` is the whole call's, as for one `plan`: every query's host stages end by the call's start plus
+    `time_budget` is the whole call's, as for one `plan`: every query's host stages stop at the call's start plus
     it. Those of the queries the device leaves run at once on `HOST_THREADS` threads; beyond that many, a query
     waits for a free thread and has what is left of the budget.
 
