@@ -106,6 +106,7 @@ def test_tf32_products_in_the_kinematics_would_misread_a_grasp_goal(panda, shelf
     the board, and no retreat from it is found, as happened to shelf 54 and cage 85 (not cage 8, 0.54 mm away) on an
     H100 on 2026-12-25 (docs/results.md, "The device planner"). Every product of the kinematics goes through
     `arm._mm`, so the rounding reaches them all."""
+    from experiments.bench.precision import MINIMUM, TARGET
     from gadget_jax.check.host import HostChecker
     from gadget_jax.planning import retreat
     from gadget_jax.robot import arm
@@ -115,14 +116,14 @@ def test_tf32_products_in_the_kinematics_would_misread_a_grasp_goal(panda, shelf
     host = float(hc.scene_distances(goal)[0])
     full = float(certify.state_distances(panda, shelf.scene, goal, allowed_contacts=shelf.allowed_contacts)[0].min())
     assert 0 < host < 3e-5 and abs(full - host) < 2e-6
-    assert retreat.clear_ends(hc, shelf.q_start, shelf.q_goal, 0.0025, 0.0006) is not None
+    assert retreat.clear_ends(hc, shelf.q_start, shelf.q_goal, TARGET, MINIMUM) is not None
     monkeypatch.setattr(arm, "_mm", lambda a, b: jnp.matmul(_tf32(a), _tf32(b), precision=HIGHEST))
     jax.clear_caches()  # the programs compiled above hold the full-precision products
     try:
         rounded = float(certify.state_distances(panda, shelf.scene, goal, allowed_contacts=shelf.allowed_contacts)[0].min())
         assert rounded < -5e-5  # the valid goal misread as 50+ um inside the board
         fresh = HostChecker(panda, shelf.scene, shelf.allowed_contacts, 0.01)  # hc keeps its last certificates
-        assert retreat.clear_ends(fresh, shelf.q_start, shelf.q_goal, 0.0025, 0.0006) is None
+        assert retreat.clear_ends(fresh, shelf.q_start, shelf.q_goal, TARGET, MINIMUM) is None
     finally:  # no rounded program may outlive the test
         monkeypatch.undo()
         jax.clear_caches()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from conftest import ARMS_DEFAULT_SUITE
 
+from gadget_jax.check.reference import reference_sphere_centres
 from gadget_jax.errors import ConfigurationError, RobotError
 from gadget_jax.robot.arm import (
     ROBOT_NAMES,
@@ -26,23 +27,12 @@ from gadget_jax.robot.arm import (
 PANDA_READY_TCP = np.array([0.3069, 0.0, 0.4867])
 
 
-def _mj_sphere_positions(robot, qs):
-    m = robot.mj_model
-    d = mujoco.MjData(m)
-    out = []
-    for q in qs:
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        out.append(d.geom_xpos[list(robot.sphere_geom_ids)].copy())
-    return np.asarray(out)
-
-
 @pytest.mark.parametrize("name", ROBOT_NAMES)
 def test_fk_spheres_equals_mujoco(robots, name):
     robot = robots[name]
     qs = random_configs(robot, jax.random.key(0), 100)
     got = np.asarray(jax.jit(jax.vmap(lambda q: fk_spheres(robot, q)))(qs))
-    want = _mj_sphere_positions(robot, np.asarray(qs, np.float64))
+    want = reference_sphere_centres(robot, qs)
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 

@@ -20,31 +20,28 @@ import json
 import pathlib
 
 import jax
-import mujoco
 import numpy as np
 
 from experiments.machine import cpu_description
 from gadget_jax.check.certify import state_distances
 from gadget_jax.check.host import HostChecker
+from gadget_jax.check.reference import reference_sphere_centres
 from gadget_jax.planning import retreat
+from gadget_jax.planning.recovery import KEEP_MARGIN, RecoveryConfig
 from gadget_jax.robot.arm import ROBOT_NAMES, fk_spheres, load_robot, random_configs
 from gadget_jax.scene.files import load_problems
 
 GOALS = (("shelf", 54), ("cage", 8), ("cage", 85))
-TARGET, MINIMUM = 0.0025, 0.0006  # m: `plan`'s margin with `RETREAT_EXTRA`, and `KEEP_MARGIN` with it
+# m, the retreat's target and minimum as `planning.stages.fallback_ends` sets them with the default recovery
+TARGET = RecoveryConfig().plan_margin + retreat.RETREAT_EXTRA
+MINIMUM = KEEP_MARGIN + retreat.RETREAT_EXTRA
 
 
 def fk_error(robot, num_configs: int) -> float:
     """The largest sphere-centre distance between `fk_spheres` on the default backend and MuJoCo, m."""
     qs = random_configs(robot, jax.random.key(0), num_configs)
     got = np.asarray(jax.jit(jax.vmap(lambda q: fk_spheres(robot, q)))(qs), np.float64)
-    m, d = robot.mj_model, mujoco.MjData(robot.mj_model)
-    want = []
-    for q in np.asarray(qs, np.float64):
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        want.append(d.geom_xpos[list(robot.sphere_geom_ids)].copy())
-    return float(np.linalg.norm(got - np.asarray(want), axis=-1).max())
+    return float(np.linalg.norm(got - reference_sphere_centres(robot, qs), axis=-1).max())
 
 
 def goal_rows(panda) -> list[dict]:

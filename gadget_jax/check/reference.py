@@ -1,5 +1,6 @@
 """The independent references that the project's checkers are tested against: MJX's collision
-(`check_states_mjx`) and MuJoCo's C collision (`reference_check`) on the combined robot + scene model.
+(`check_states_mjx`) and MuJoCo's C collision (`reference_check`) on the combined robot + scene model, and MuJoCo's
+C kinematics for the sphere centres (`reference_sphere_centres`).
 
 Both use MuJoCo's collision rules, so spheres of world-welded bodies (the base) are not checked
 against obstacles; the scene generators keep obstacles clear of the base, so the verdicts agree with
@@ -88,6 +89,18 @@ def reference_check(robot: Robot, scene: Scene, qs, allowed_contacts: tuple[tupl
             dscene[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_scene), default=np.inf)
             dself[n] = min((mujoco.mj_geomDistance(m, d, a, b, 10.0, fromto) for a, b in pairs_self), default=np.inf)
     return coll, dscene, dself
+
+
+def reference_sphere_centres(robot: Robot, qs) -> np.ndarray:
+    """(K, S, 3) the collision-sphere centres of (K, dof) configurations by MuJoCo's C `mj_kinematics` (float64), m:
+    the reference of `robot.arm.fk_spheres`."""
+    m, d = robot.mj_model, mujoco.MjData(robot.mj_model)
+    out = []
+    for q in np.asarray(qs, np.float64).reshape(-1, robot.dof):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        out.append(d.geom_xpos[list(robot.sphere_geom_ids)].copy())
+    return np.asarray(out)
 
 
 def _penetrating_contacts(m: mujoco.MjModel, d: mujoco.MjData, q: np.ndarray) -> list:
