@@ -21,8 +21,9 @@
 # (its records into .carry/gen_state/state.tgz, its path sidecars merged into .carry/gen_paths, which stays here: a
 # study's sidecars, ~1.7 MB a family, cannot travel), and put ckpt_all.tgz into .carry/gen_state while the 'all'
 # model's records are incomplete (a held-out model's checkpoint only while its own are); nothing else need travel
-# back. `python -m experiments.carry_state assemble --out DIR` puts records and sidecars together for the audit. ARGS replaces the study's arguments (default: gadget_panda's recipe, n = 1000); they
-# must stay the same from call to call (model.json is checked), e.g.
+# back. `python -m experiments.carry_state assemble --out DIR` puts records and sidecars together for the audit.
+# ARGS replaces the study's arguments (default: gadget_panda's recipe, n = 1000); they must stay the same from call to
+# call (model.json is checked), e.g.
 #   ARGS="--mode finetune --init-from checkpoints/gadget_panda --steps 2000 --batch 128 --lr 2e-4 --n 1000" ...
 # STUDY=scale runs experiments.studies.scale instead (the generalist's scale study, on the validation sets) with the
 # same pack, unpacked once per point count of N_MAXES (default 1024 2048 4096) into ${DATA}_n<N>; its state is kept

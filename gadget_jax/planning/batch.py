@@ -128,12 +128,7 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
                         resolution=resolution, recover=recover, time_budget=time_budget, recovery=recovery, t0=t0,
                         capacities=capacities)
 
-    workers = min(n, PREPARE_THREADS or 1)
-    if workers == 1:
-        rows = [prepare(i) for i in range(n)]
-    else:  # in query order; the first malformed query's error is raised, as on one thread
-        with ThreadPoolExecutor(workers) as pool:
-            rows = list(pool.map(prepare, range(n)))
+    rows = _on_threads(prepare, range(n), PREPARE_THREADS)
     for i, (row, failure) in enumerate(rows):
         if failure is not None:
             out[i] = failure
@@ -143,6 +138,17 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
     for live in groups.values():
         _device_stage(robot, model, live, out, devices, first or None)
     return out
+
+
+def _on_threads(fn, items, threads: int) -> list:
+    """``[fn(x) for x in items]`` on up to `threads` threads (1: in this one), in order; the first failing item's error is
+    raised, as on one thread."""
+    items = list(items)
+    workers = min(len(items), threads or 1)
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
 
 
 def _prepare(robot, model, scene, q_start, q_goal, key, contacts, *, cfg, guide, resolution, recover, time_budget,
@@ -189,13 +195,7 @@ def _device_stage(robot, model, live, out, devices, first_samples: int | None) -
             _receive(row, one, passes, out)
         else:
             host.append((row, one))
-    workers = min(len(host), HOST_THREADS or 1)
-    if workers <= 1:
-        for row, one in host:
-            _receive(row, one, passes, out)
-    else:
-        with ThreadPoolExecutor(workers) as pool:
-            list(pool.map(lambda item: _receive(*item, passes, out), host))  # list(): a query's error is raised
+    _on_threads(lambda item: _receive(*item, passes, out), host, HOST_THREADS)
 
 
 def _batched_calls(robot, model, live, devices, cfg: SamplerConfig, fold: int | None, repair: bool):
