@@ -169,3 +169,31 @@ def test_the_precision_bench_reads_the_near_contact_goals_as_the_host_checker_do
     for r in rows:
         assert 0 < r["host_m"] < 1e-3 and abs(r["backend_m"] - r["host_m"]) < 1e-6 and r["retreat_found"], r
     assert fk_error(panda, 8) < 1e-5
+
+
+def test_the_latency_bench_s_elementwise_products_keep_the_kinematics_exact(panda, monkeypatch):
+    """`experiments.bench.device_latency --products elementwise` (the A/B of the products' form on a GPU) times the same
+    kinematics: FK within 1e-6 m of MuJoCo's, no dot op left in it, and the library's form back after the test."""
+    from experiments.bench import device_latency
+    from experiments.bench.precision import fk_error
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.robot import arm
+
+    a = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3)), jnp.float32)
+    for b in (a[0], a.T):
+        np.testing.assert_allclose(device_latency.elementwise_mm(a, b), np.asarray(a, np.float64) @ np.asarray(b),
+                                   atol=1e-6)
+    with pytest.raises(ConfigurationError, match="allowed"):
+        device_latency.use_products("tf32")
+    monkeypatch.setattr(arm, "_mm", arm._mm)  # restored at the end
+    monkeypatch.setattr(geometry, "_HI", geometry._HI)
+    try:
+        device_latency.use_products("elementwise")
+        assert arm._mm is device_latency.elementwise_mm
+        q = jnp.zeros(panda.dof, jnp.float32)
+        kin = _dots(jax.make_jaxpr(lambda q: arm.fk_bodies(panda, q))(q).jaxpr)
+        assert not kin, f"{len(kin)} dot ops left in the elementwise kinematics"
+        assert fk_error(panda, 8) < 1e-6
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()

@@ -11,7 +11,9 @@ how many samples were valid (the switches change how a value is computed, not th
 float rounding). With `--pieces`, the call's parts each jitted alone. Batches (`--batch-samples`): `device_plan_batch` (repair off, then on) on
 `--batch-queries` validation queries for each samples-per-query setting: wall seconds of one call after a warm one,
 certified paths, verified plans a second. With `--chunk Q`, the batched call's pieces on one chunk of Q queries
-(`bench.device_stages.measure_chunk`). The JSON is rewritten after every row.
+(`bench.device_stages.measure_chunk`). With `--products`, the kinematics' 3x3 products in another form for the
+whole process (`use_products`): what full float32 costs, and whether a form without dot ops wins it back. The JSON is
+rewritten after every row.
 """
 
 from __future__ import annotations
@@ -29,6 +31,40 @@ from experiments.bench.device_stages import _time
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings, timed_calls
 from experiments.cli import enable_compile_cache, run_main
 from gadget_jax.scene.files import atomic_write_text
+
+PRODUCTS = ("highest", "default", "elementwise")
+
+
+def elementwise_mm(a, b):
+    """`robot.arm._mm` (a (3, 3) matrix times a (3,) vector or a (3, 3) matrix) as products and sums of elements: no
+    dot op, so exact float32 on every backend, and fused with the ops around it."""
+    if b.ndim == 1:
+        return a[:, 0] * b[0] + a[:, 1] * b[1] + a[:, 2] * b[2]
+    return a[:, 0:1] * b[0:1] + a[:, 1:2] * b[1:2] + a[:, 2:3] * b[2:3]
+
+
+def use_products(form: str) -> None:
+    """The kinematics' products (`robot.arm._mm`, read when a program is traced) for this process:
+    - ``highest``: the library's, dots at `Precision.HIGHEST`;
+    - ``default``: dots at the backend's default precision, TF32 on NVIDIA GPUs, as before 01cc3d1; the primitive
+      distances' too (`check.geometry._HI`). A timing reference only: its distances are 0.1-0.2 mm off near contact
+      (tests/test_precision.py);
+    - ``elementwise``: `elementwise_mm`; the primitive distances keep their dots at `Precision.HIGHEST`."""
+    import jax
+    import jax.numpy as jnp
+
+    from gadget_jax.check import geometry
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.robot import arm
+
+    if form not in PRODUCTS:
+        raise ConfigurationError(f"products {form!r}; allowed: {', '.join(PRODUCTS)}")
+    if form == "default":
+        arm._mm = lambda a, b: jnp.matmul(a, b)
+        geometry._HI = jax.lax.Precision.DEFAULT
+    elif form == "elementwise":
+        arm._mm = elementwise_mm
+    jax.clear_caches()
 
 
 def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, compact: bool = False) -> list[dict]:
@@ -149,10 +185,14 @@ def main(argv=None) -> int:
     ap.add_argument("--compact-slots", action="store_true",
                     help="single queries and parts: each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES "
                          "that holds it (A/B of scene.arrays.DEVICE_CAPACITIES)")
+    ap.add_argument("--products", choices=PRODUCTS, default="highest",
+                    help="the kinematics' 3x3 products for this process (`use_products`): %(default)s")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     enable_compile_cache()
     import jax
+
+    use_products(args.products)
 
     import gadget_jax as gj
     from gadget_jax.sampling import cbf
@@ -169,7 +209,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
-               "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches,
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}

@@ -2,11 +2,13 @@
 # One device call: the latency of `plan`'s device call and the rate of the batched one under the CBF's two branch
 # modes (`sampling.cbf.BRANCHES`: cond, select) and with XLA's command buffers extended to conditionals and loops
 # (CB), each variant in its own process (XLA_FLAGS are read when the backend starts): experiments.bench.device_latency
-# on the validation sets; and `select` with the compact slot layouts (scene.arrays.COMPACT_CAPACITIES). JSON in results/bench/device_latency/<variant>_<device>.json; $OUT/snap.tgz is rewritten
-# every 30 s and at the end. Validation problems only: the choice of the modes is made here.
+# on the validation sets; and `select` with the compact slot layouts (scene.arrays.COMPACT_CAPACITIES). JSON in
+# results/bench/device_latency/<variant>_<device>.json; $OUT/snap.tgz is rewritten every 30 s and at the end.
+# Validation problems only: the choice of the modes is made here.
 #
 #   SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
 #   VARIANTS="select cond" SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
+#   VARIANTS="products_highest products_default products_elementwise" SITE_TAR=... bash experiments/device/latency.sh
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
@@ -23,10 +25,12 @@ for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     extra=""; lim=${LIMIT:-85}
     [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
     [ "$v" = select_compact ] && { extra="--pieces --compact-slots --batch-samples 30"; lim=${LIMIT_COMPACT:-200}; }
-    b=${v%_cb}; b=${b%_compact}
+    b=${v%_cb}; b=${b%_compact}; prod=highest
+    # products_<form>: the kinematics' products in another form (experiments.bench.device_latency.use_products)
+    case $v in products_*) prod=${v#products_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
     # shellcheck disable=SC2086  # extra is a list
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
-        --branches "$b" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+        --branches "$b" --products "$prod" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# One device call: where `plan`'s device call spends its time (experiments.bench.device_profile: a profiler trace of
+# `device_plan` on one validation problem a family, summarised by kernel), for each form of the kinematics' products
+# in PRODUCTS (experiments.bench.device_latency.use_products), each in its own process. JSON in
+# results/bench/device_profile/<products>_<device>.json; $OUT/snap.tgz is rewritten every 30 s and at the end.
+#
+#   SITE_TAR=.carry/site312.tar.xz BUDGET=300 bash experiments/device/profile.sh
+#   PRODUCTS="highest elementwise default" SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
+set -u; T0=$SECONDS; BUDGET=${BUDGET:-300}; OUT=${OUT:-/tmp/out}
+# shellcheck source=experiments/device/env.sh
+source "$(dirname "$0")/env.sh"
+L=${LOGDIR_RUN:-results/device/profile_$(date +%F)}
+device_begin "$L" || exit 3
+dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
+R=results/bench/device_profile; mkdir -p "$R"
+snapshots "$R" "$L"
+for pr in ${PRODUCTS:-highest elementwise}; do
+    [ "$(seconds_left)" -gt 40 ] || break
+    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --products "$pr" \
+        --out "$R/${pr}_${dev}.json" > "$L/$pr.log" 2>&1
+    echo "$pr rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+    snapshot
+done
+snapshots_stop
+ls -la "$OUT"

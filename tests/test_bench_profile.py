@@ -1,0 +1,44 @@
+"""experiments.bench.device_profile: the trace summary counts what ran, and a real trace of this backend parses."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from experiments.bench.device_profile import _busy_us, profile_calls, summarise_trace
+
+
+def test_busy_time_is_the_union_of_the_intervals():
+    assert _busy_us([]) == 0.0
+    assert _busy_us([(0, 2), (1, 3), (5, 6), (5.5, 5.7)]) == pytest.approx(4.0)
+    assert _busy_us([(5, 6), (0, 10)]) == pytest.approx(10.0)
+
+
+def test_a_device_trace_is_summarised_per_call_with_its_matrix_products():
+    meta = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+            {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}}]
+    host = [{"ph": "X", "pid": 1, "ts": 0, "dur": 100, "name": "PjitFunction(device_plan)"}]
+    dev = [{"ph": "X", "pid": 2, "ts": 10, "dur": 4, "name": "loop_add_fusion", "args": {"hlo_op": "add_fusion"}},
+           {"ph": "X", "pid": 2, "ts": 12, "dur": 4, "name": "sm90_xmma_gemm_f32f32", "args": {}},
+           {"ph": "X", "pid": 2, "ts": 30, "dur": 2, "name": "loop_add_fusion", "args": {"hlo_op": "add_fusion"}}]
+    s = summarise_trace(meta + host + dev, calls=2, wall_s=0.001)
+    assert s["source"] == "device: /device:GPU:0"
+    assert s["kernels_per_call"] == 1.5 and s["distinct_kernels"] == 2
+    assert s["busy_ms_per_call"] == pytest.approx(8e-3 / 2)  # [10, 16] and [30, 32]
+    assert s["kernel_ms_per_call"] == pytest.approx(10e-3 / 2)
+    assert s["gemm_kernels_per_call"] == 0.5 and s["gemm_ms_per_call"] == pytest.approx(2e-3)
+    assert s["wall_ms_per_call"] == pytest.approx(0.5)
+    assert [r["name"] for r in s["top"]] == ["loop_add_fusion", "sm90_xmma_gemm_f32f32"]
+    assert s["top"][0]["count"] == 2 and s["top"][0]["hlo_op"] == "add_fusion"
+
+
+def test_a_trace_of_this_backend_names_the_ops_of_the_traced_calls(tmp_path):
+    f = jax.jit(lambda x: jnp.sin(x) @ x + 1.0)
+    x = jnp.ones((64, 64))
+    events, n, wall = profile_calls([lambda: f(x)], 2, str(tmp_path))
+    s = summarise_trace(events, n, wall)
+    assert n == 2 and wall > 0
+    assert s["kernels_per_call"] >= 1 and s["busy_ms_per_call"] > 0
+    assert s["busy_ms_per_call"] <= s["wall_ms_per_call"] * 1.5  # the kernels ran within the calls
+    assert any("sin" in (r["hlo_op"] or r["name"]) for r in s["top"]), s["top"]
