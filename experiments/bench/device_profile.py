@@ -3,6 +3,7 @@ by kernel.
 
     python -m experiments.bench.device_profile --out results/bench/device_profile/<device>.json
     python -m experiments.bench.device_profile --products elementwise --out ...   # the products' A/B
+    python -m experiments.bench.device_profile --batch-queries 64 --out ...       # the batched call
 
 Each problem's call runs once to compile and warm, then `--repeats` times inside `jax.profiler.trace` (Perfetto's
 JSON export, which needs no viewer). The summary, per call: the wall time, how many kernels (device events) ran and
@@ -104,6 +105,25 @@ def profile_calls(calls: list, repeats: int, log_dir: str) -> tuple[list[dict], 
     return read_trace(log_dir), n, wall
 
 
+def _batch_call(robot, model, cfg, guide, families, queries: int):
+    """A zero-argument call of `device_plan_batch` (repair on, as `plan_batch` calls it) over `queries` validation
+    queries, the families in turn, their Scenes in the standard slots."""
+    import jax
+    import jax.numpy as jnp
+
+    import gadget_jax as gj
+    from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
+
+    per = [_problems([f], 50, "val") for f in families]
+    pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])][2] for k in range(queries)]
+    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+                       for p in pick])
+    qs = jnp.asarray(np.stack([p.q_start for p in pick]), jnp.float32)
+    qg = jnp.asarray(np.stack([p.q_goal for p in pick]), jnp.float32)
+    keys = jax.random.split(jax.random.key(0), queries)
+    return lambda: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, cfg, jnp.float32(0.01), repair=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--settings", default=PRESET)
@@ -112,6 +132,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--products", choices=PRODUCTS, default="highest",
                     help="the kinematics' products (`experiments.bench.device_latency.use_products`): %(default)s")
+    ap.add_argument("--batch-queries", type=int, default=0,
+                    help="profile `device_plan_batch` over this many validation queries (the families in turn) "
+                         "instead of single calls")
     ap.add_argument("--keep-trace", action="store_true", help="copy the raw trace beside the summary")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -126,11 +149,14 @@ def main(argv=None) -> int:
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
     res = jnp.float32(0.01)
-    calls = []
-    for _, i, p in _problems(args.families, args.num_problems, "val"):
-        sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
-        a = (sc, jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i))
-        calls.append(lambda a=a: device_plan(model.params, robot, a[0], a[1], a[2], a[3], guide, cfg, res))
+    if args.batch_queries:
+        calls = [_batch_call(robot, model, cfg, guide, args.families, args.batch_queries)]
+    else:
+        calls = []
+        for _, i, p in _problems(args.families, args.num_problems, "val"):
+            sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+            a = (sc, jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i))
+            calls.append(lambda a=a: device_plan(model.params, robot, a[0], a[1], a[2], a[3], guide, cfg, res))
     log_dir = tempfile.mkdtemp(prefix="device_profile_")
     events, n, wall = profile_calls(calls, args.repeats, log_dir)
     dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
@@ -138,7 +164,8 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings,
-               "products": args.products, "problems": len(calls), **summarise_trace(events, n, wall)}
+               "products": args.products, "batch_queries": args.batch_queries,
+               "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall)}
     if args.keep_trace:
         found = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
         shutil.copy(found[-1], out.with_suffix(".trace.json.gz"))

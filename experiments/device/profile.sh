@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # One device call: where `plan`'s device call spends its time (experiments.bench.device_profile: a profiler trace of
 # `device_plan` on one validation problem a family, summarised by kernel), for each form of the kinematics' products
-# in PRODUCTS (experiments.bench.device_latency.use_products), each in its own process. JSON in
+# in PRODUCTS (experiments.bench.device_latency.use_products), each in its own process, then the batched call over
+# BATCH validation queries (default 64; 0: none). JSON in
 # results/bench/device_profile/<products>_<device>.json; $OUT/snap.tgz is rewritten every 30 s and at the end.
 #
-#   SITE_TAR=.carry/site312.tar.xz BUDGET=300 bash experiments/device/profile.sh
+#   SITE_TAR=.carry/site312.tar.xz BUDGET=450 bash experiments/device/profile.sh
 #   PRODUCTS="highest elementwise default" SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
-set -u; T0=$SECONDS; BUDGET=${BUDGET:-300}; OUT=${OUT:-/tmp/out}
+set -u; T0=$SECONDS; BUDGET=${BUDGET:-450}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
 L=${LOGDIR_RUN:-results/device/profile_$(date +%F)}
@@ -21,5 +22,10 @@ for pr in ${PRODUCTS:-highest elementwise}; do
     echo "$pr rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done
+if [ "${BATCH:-64}" -gt 0 ] && [ "$(seconds_left)" -gt 40 ]; then  # the batched call, the library's products
+    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --batch-queries "${BATCH:-64}" \
+        --out "$R/batch${BATCH:-64}_${dev}.json" > "$L/batch.log" 2>&1
+    echo "batch ${BATCH:-64} rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+fi
 snapshots_stop
 ls -la "$OUT"
