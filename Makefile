@@ -64,6 +64,7 @@ BASELINE_PRESET ?= small
 baseline-checkpoints:
 	git archive f881af6 checkpoints/mpnet_panda/checkpoints checkpoints/dp3_panda/checkpoints | tar x
 	git archive 0f8e5ca2cd1ae300b9383c1a70f93613cab7a9f9 checkpoints/mpnet_panda_full/checkpoints | tar x
+	git archive ef7401384a186a0363c16bcce08a8f02db78d8f7 checkpoints/dp3_panda_full/checkpoints | tar x
 
 train-baselines: $(STAMP)
 	$(PY) -m experiments.train --model mpnet --data $(DATA) --out runs/mpnet_$(BASELINE_PRESET) --preset $(BASELINE_PRESET)
