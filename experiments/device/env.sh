@@ -70,6 +70,16 @@ device_begin() {
     export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 }
 
+# bench_call NAME RDIR: how a bench script opens: L (LOGDIR_RUN, or results/device/NAME_<date>), `device_begin`, dev
+# (the GPU's kind in lower case, spaces as underscores), R=RDIR made, and `snapshots` of R and L
+bench_call() {
+    L=${LOGDIR_RUN:-results/device/$1_$(date +%F)}; R=$2
+    device_begin "$L" || return 3
+    dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
+    mkdir -p "$R"
+    snapshots "$R" "$L"
+}
+
 # snapshots PATH...: write $OUT/$SNAP_NAME (default snap.tgz) from the PATHs now and then every 30 s in the
 # background until the script exits, atomically (a temp file renamed), so that a call cut short still brings its
 # records back; `snapshot` writes it once more (after each job), `snapshots_stop` ends the loop and writes the last

@@ -12,11 +12,7 @@
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
-L=${LOGDIR_RUN:-results/device/latency_$(date +%F)}
-device_begin "$L" || exit 3
-dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
-R=results/bench/device_latency; mkdir -p "$R"
-snapshots "$R" "$L"
+bench_call latency results/bench/device_latency || exit 3
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
 # select_compact: select with each Scene in the smallest slot layout that holds it (scene.arrays.COMPACT_CAPACITIES)
 for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do

@@ -10,11 +10,7 @@
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-450}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
-L=${LOGDIR_RUN:-results/device/profile_$(date +%F)}
-device_begin "$L" || exit 3
-dev=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_').lower())")
-R=results/bench/device_profile; mkdir -p "$R"
-snapshots "$R" "$L"
+bench_call profile results/bench/device_profile || exit 3
 for pr in ${PRODUCTS:-highest elementwise}; do
     [ "$(seconds_left)" -gt 40 ] || break
     timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --products "$pr" \
