@@ -42,3 +42,30 @@ def test_a_trace_of_this_backend_names_the_ops_of_the_traced_calls(tmp_path):
     assert s["kernels_per_call"] >= 1 and s["busy_ms_per_call"] > 0
     assert s["busy_ms_per_call"] <= s["wall_ms_per_call"] * 1.5  # the kernels ran within the calls
     assert any("sin" in (r["hlo_op"] or r["name"]) for r in s["top"]), s["top"]
+
+
+def test_kernels_are_traced_back_to_the_stage_and_line_that_made_them():
+    """`hlo_sites` reads a compiled module's stack frames. For `certify.states_vectors` (a vmap of `state_vectors`)
+    the stages are the named functions below it, its own lambda skipped, and every site is a real line of this
+    package, in the function it names."""
+    import pathlib
+
+    from experiments.bench.device_profile import hlo_sites
+    from gadget_jax.check import certify
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene.files import load_problems
+
+    panda = load_robot("panda")
+    p = load_problems("data/testsets/panda_shelf.json.gz", panda)[0]
+    arrays, allow, _ = certify._inputs(panda, p.scene, p.allowed_contacts)
+    qs = jnp.zeros((4, panda.dof), jnp.float32)
+    sites = hlo_sites(jax.jit(lambda x: certify.states_vectors(panda, arrays, allow, x)).lower(qs).compile().as_text())
+    stages = {st for st, _ in sites.values()}
+    assert any(st.startswith("state_vectors") for st in stages), stages
+    assert not any("<lambda>" in st.split(" > ")[0] for st in stages), stages
+    root = pathlib.Path("gadget_jax")
+    for _, site in {v for v in sites.values() if v[1] != "other"}:
+        file, func, line = site.rsplit(":", 2)
+        lines = (root / file).read_text().splitlines()
+        assert 1 <= int(line) <= len(lines), site
+        assert f"def {func.split('.')[-1]}" in (root / file).read_text() or "<lambda>" in func, site

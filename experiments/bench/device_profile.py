@@ -4,12 +4,15 @@ by kernel.
     python -m experiments.bench.device_profile --out results/bench/device_profile/<device>.json
     python -m experiments.bench.device_profile --products elementwise --out ...   # the products' A/B
     python -m experiments.bench.device_profile --batch-queries 64 --out ...       # the batched call
+    python -m experiments.bench.device_profile --accelerator-shape --out ...      # a GPU's program, on a CPU
 
 Each problem's call runs once to compile and warm, then `--repeats` times inside `jax.profiler.trace` (Perfetto's
 JSON export, which needs no viewer). The summary, per call: the wall time, how many kernels (device events) ran and
 for how long in all (the union of their intervals: the device's busy time; the rest of the wall is launch latency,
 host work and transfers), the time in matrix-product kernels (cuBLAS / CUTLASS gemms, by name), and the kernels that
-took the most time, each with XLA's op name where the trace gives it. On a CPU the XLA thunks stand in for kernels.
+took the most time, each with XLA's op name where the trace gives it; and the kernels by stage (the `gadget_jax`
+functions below the entry: `_sample_and_choose > denoise`, `_finish > _shortcut`, ...) and by innermost source line, from
+the compiled module's stack frames (`hlo_sites`). On a CPU the XLA thunks stand in for kernels.
 The raw trace stays in the run folder unless `--keep-trace` copies it beside the summary.
 """
 
@@ -21,6 +24,7 @@ import gzip
 import json
 import os
 import pathlib
+import re
 import shutil
 import tempfile
 import time
@@ -34,6 +38,63 @@ from gadget_jax.scene.files import atomic_write_text
 
 GEMM_MARKERS = ("gemm", "xmma", "cublas", "cutlass", "dot")  # kernel names of matrix products
 TOP_KERNELS = 40
+STAGE_DEPTH = 2  # functions below the entry that name a stage ("_finish > _shortcut")
+
+
+_TABLE = re.compile(r"^(\d+) (.*)$")
+_FIELDS = re.compile(r"(\w+)=(\d+)")
+_META = re.compile(r'^\s*(?:ROOT )?%([\w.\-]+) = .*?metadata=\{[^}]*?stack_frame_id=(\d+)')
+
+
+def hlo_sites(text: str) -> dict[str, tuple[str, str]]:
+    """Where each instruction of a compiled module's text (`Compiled.as_text()`) comes from: {instruction name:
+    (stage, site)}, read from the module's stack-frame tables. The stage is the first `STAGE_DEPTH` named
+    `gadget_jax` functions below the entry function (`_sample_and_choose > denoise`), the site the innermost
+    `gadget_jax` frame (`robot/arm.py:fk_bodies:206`). A printed parent frame id p means frame p - 1 (0: none)."""
+    tables: dict[str, dict[int, str]] = {}
+    name, body = None, text.splitlines()
+    for line in body:
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            name = line
+            tables[name] = {}
+        elif name and (m := _TABLE.match(line)):
+            tables[name][int(m.group(1))] = m.group(2)
+        elif name and line.strip():
+            name = None
+    files = {k: v.strip('"') for k, v in tables.get("FileNames", {}).items()}
+    funcs = {k: v.strip('"') for k, v in tables.get("FunctionNames", {}).items()}
+    locs = {k: dict((a, int(b)) for a, b in _FIELDS.findall(v)) for k, v in tables.get("FileLocations", {}).items()}
+    frames = {k: dict((a, int(b)) for a, b in _FIELDS.findall(v)) for k, v in tables.get("StackFrames", {}).items()}
+
+    def where(frame: int) -> tuple[str, str]:
+        chain, seen = [], set()
+        while frame in frames and frame not in seen:  # innermost first
+            seen.add(frame)
+            loc = locs.get(frames[frame].get("file_location_id", 0), {})
+            path = files.get(loc.get("file_name_id", 0), "?")
+            if "gadget_jax/" in path:
+                short = path.split("gadget_jax/", 1)[1]
+                chain.append((short, funcs.get(loc.get("function_name_id", 0), "?"), loc.get("line", 0)))
+            frame = frames[frame].get("parent_frame_id", 0) - 1
+        if not chain:
+            return "other", "other"
+        entry = chain[-1][1]
+        names: list[str] = []
+        for c in reversed(chain):  # the named functions below the entry, outermost first (its lambdas skipped)
+            if c[1] == entry or c[1].startswith(entry + ".<locals>"):
+                continue
+            f = c[1].split(".<locals>")[0]
+            if not names or names[-1] != f:
+                names.append(f)
+        return " > ".join(names[:STAGE_DEPTH]) or entry, f"{chain[0][0]}:{chain[0][1]}:{chain[0][2]}"
+
+    cache: dict[int, tuple[str, str]] = {}
+    out = {}
+    for line in body:
+        if (m := _META.match(line)):
+            fid = int(m.group(2))
+            out[m.group(1)] = cache.get(fid) or cache.setdefault(fid, where(fid))
+    return out
 
 
 def _busy_us(intervals: list[tuple[float, float]]) -> float:
@@ -47,9 +108,11 @@ def _busy_us(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
-def summarise_trace(events: list[dict], calls: int, wall_s: float) -> dict:
+def summarise_trace(events: list[dict], calls: int, wall_s: float,
+                    sites: dict[str, tuple[str, str]] | None = None) -> dict:
     """Per-call figures of a Perfetto trace's complete events ('X'): those of the device processes (names with
-    'GPU' or 'device'), or where there are none (a CPU), XLA's thunks (the events that name an HLO op)."""
+    'GPU' or 'device'), or where there are none (a CPU), XLA's thunks (the events that name an HLO op). With
+    `sites` (`hlo_sites`), also the kernels and their time by stage and by innermost source line."""
     names = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
     xs = [e for e in events if e.get("ph") == "X" and "dur" in e]
     dev_pids = {p for p, n in names.items() if "gpu" in n.lower() or "device" in n.lower()}
@@ -70,7 +133,19 @@ def summarise_trace(events: list[dict], calls: int, wall_s: float) -> dict:
     busy = _busy_us([(float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in kern])
     top = sorted(by.values(), key=lambda r: -r["total_us"])[:TOP_KERNELS]
     per = max(calls, 1)
-    return {"source": source, "calls": calls, "wall_ms_per_call": 1e3 * wall_s / per,
+    grouped = {}
+    if sites is not None:
+        for key, pos in (("by_stage", 0), ("by_site", 1)):
+            g: dict[str, list[float]] = {}
+            for e in kern:
+                op = (e.get("args") or {}).get("hlo_op") or e["name"]
+                w = sites.get(op, ("unmapped", "unmapped"))[pos]
+                g.setdefault(w, [0, 0.0])
+                g[w][0] += 1
+                g[w][1] += float(e["dur"])
+            rows = sorted(g.items(), key=lambda kv: -kv[1][0])[:TOP_KERNELS]
+            grouped[key] = [{"where": w, "kernels_per_call": c / per, "ms_per_call": t / 1e3 / per} for w, (c, t) in rows]
+    return {**grouped, "source": source, "calls": calls, "wall_ms_per_call": 1e3 * wall_s / per,
             "kernels_per_call": len(kern) / per, "busy_ms_per_call": busy / 1e3 / per,
             "kernel_ms_per_call": sum(float(e["dur"]) for e in kern) / 1e3 / per,
             "gemm_kernels_per_call": gemm_n / per, "gemm_ms_per_call": gemm / 1e3 / per,
@@ -105,9 +180,26 @@ def profile_calls(calls: list, repeats: int, log_dir: str) -> tuple[list[dict], 
     return read_trace(log_dir), n, wall
 
 
+def accelerator_shape(cfg):
+    """The per-backend choices of the device call set as an accelerator makes them, for this process (a CPU then
+    runs the accelerator's program: the same ops and loops, not its speed): the dense obstacle pass
+    (`check.device.CHUNKED_PASS`), the CBF's selects (`sampling.cbf.BRANCHES`), 16 states a step in the voxel
+    passes (`check.voxels.voxel_state_batch`) and every sample in one CBF gradient (`cbf_batch_size`). Returns the
+    sampler setting."""
+    import dataclasses
+
+    from gadget_jax.check import device, voxels
+    from gadget_jax.sampling import cbf
+
+    device.CHUNKED_PASS = False
+    cbf.BRANCHES = "select"
+    voxels.voxel_state_batch = lambda: 16
+    return dataclasses.replace(cfg, cbf_batch_size=cfg.cbf_batch_size or cfg.num_samples)
+
+
 def _batch_call(robot, model, cfg, guide, families, queries: int):
-    """A zero-argument call of `device_plan_batch` (repair on, as `plan_batch` calls it) over `queries` validation
-    queries, the families in turn, their Scenes in the standard slots."""
+    """`device_plan_batch` and its arguments (repair on, its default, as `plan_batch` calls it) for `queries`
+    validation queries, the families in turn, their Scenes in the standard slots."""
     import jax
     import jax.numpy as jnp
 
@@ -121,7 +213,7 @@ def _batch_call(robot, model, cfg, guide, families, queries: int):
     qs = jnp.asarray(np.stack([p.q_start for p in pick]), jnp.float32)
     qg = jnp.asarray(np.stack([p.q_goal for p in pick]), jnp.float32)
     keys = jax.random.split(jax.random.key(0), queries)
-    return lambda: device_plan_batch(model.params, robot, sc, qs, qg, keys, guide, cfg, jnp.float32(0.01), repair=True)
+    return device_plan_batch, (model.params, robot, sc, qs, qg, keys, guide, cfg, jnp.float32(0.01))
 
 
 def main(argv=None) -> int:
@@ -135,6 +227,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-queries", type=int, default=0,
                     help="profile `device_plan_batch` over this many validation queries (the families in turn) "
                          "instead of single calls")
+    ap.add_argument("--accelerator-shape", action="store_true",
+                    help="on a CPU, trace the program an accelerator runs (`accelerator_shape`): its kernel counts "
+                         "and loops, not its timings")
     ap.add_argument("--keep-trace", action="store_true", help="copy the raw trace beside the summary")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -148,29 +243,36 @@ def main(argv=None) -> int:
     use_products(args.products)
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
+    if args.accelerator_shape:
+        cfg = accelerator_shape(cfg)
     res = jnp.float32(0.01)
     if args.batch_queries:
-        calls = [_batch_call(robot, model, cfg, guide, args.families, args.batch_queries)]
+        jobs = [_batch_call(robot, model, cfg, guide, args.families, args.batch_queries)]
     else:
-        calls = []
+        jobs = []
         for _, i, p in _problems(args.families, args.num_problems, "val"):
             sc = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
-            a = (sc, jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i))
-            calls.append(lambda a=a: device_plan(model.params, robot, a[0], a[1], a[2], a[3], guide, cfg, res))
+            jobs.append((device_plan, (model.params, robot, sc, jnp.asarray(p.q_start, jnp.float32),
+                                       jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i), guide, cfg, res)))
+    calls = [lambda j=j: j[0](*j[1]) for j in jobs]
     log_dir = tempfile.mkdtemp(prefix="device_profile_")
     events, n, wall = profile_calls(calls, args.repeats, log_dir)
+    fn, a0 = jobs[0]  # the compiled module of the calls (one layout: one program), for the kernels' sources; the
+    # batched call is several jitted programs with host steps between them, so its kernels stay unmapped
+    sites = hlo_sites(fn.lower(*a0).compile().as_text()) if hasattr(fn, "lower") else None
     dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings,
                "products": args.products, "batch_queries": args.batch_queries,
-               "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall)}
+               "accelerator_shape": args.accelerator_shape,
+               "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}
     if args.keep_trace:
         found = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
         shutil.copy(found[-1], out.with_suffix(".trace.json.gz"))
     atomic_write_text(out, json.dumps(summary, indent=1))
-    print(json.dumps({k: v for k, v in summary.items() if k != "top"}), flush=True)
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("top", "by_site")}), flush=True)
     return 0
 
 
