@@ -179,10 +179,29 @@ def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.matmul(a, b, precision=_HI)
 
 
-def _axis_angle_to_mat(axis: jax.Array, angle: jax.Array) -> jax.Array:
-    """Rodrigues' formula for a unit axis (3,) and a scalar angle."""
-    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * _mm(k, k)
+def _chain_constants(robot: Robot) -> list[tuple]:
+    """Per body b >= 1, what its pose needs besides its parent's and its joint angle, from the MuJoCo model in
+    float64, rounded once to float32: (parent, joint qpos address or -1, body offset, L, L K, L K^2, joint anchor),
+    with L the body's fixed rotation and K the cross-product matrix of its hinge's unit axis. By Rodrigues' formula
+    the body's rotation relative to its parent is L + sin(q) L K + (1 - cos(q)) L K^2, so a joint costs one
+    product with the parent's rotation; the body offset already holds L times the anchor."""
+    m = robot.mj_model
+    out = []
+    for b in range(1, len(robot.body_parent)):
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, m.body_quat[b])
+        L = rot.reshape(3, 3)
+        j = robot.body_joint[b]
+        if j < 0:
+            out.append((robot.body_parent[b], -1, m.body_pos[b], L, None, None, None))
+            continue
+        a = m.jnt_axis[j]
+        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        anchor = m.jnt_pos[j]
+        out.append((robot.body_parent[b], int(m.jnt_qposadr[j]), m.body_pos[b] + L @ anchor, L, L @ K, L @ K @ K,
+                    anchor if np.any(anchor) else None))
+    f32 = lambda x: None if x is None else np.asarray(x, np.float32)  # noqa: E731
+    return [(p, adr, *map(f32, arrays)) for p, adr, *arrays in out]
 
 
 def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -197,20 +216,16 @@ def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         `mj_kinematics` (body 0 is the world).
     """
     _check_q_shape(robot, q)
-    mx = robot.mx
-    local_rot = _quat_to_mat(mx.body_quat)  # (nb, 3, 3)
     xpos = [jnp.zeros(3, q.dtype)]
     xmat = [jnp.eye(3, dtype=q.dtype)]
-    for b in range(1, len(robot.body_parent)):
-        p = robot.body_parent[b]
-        pos = xpos[p] + _mm(xmat[p], mx.body_pos[b])
-        rot = _mm(xmat[p], local_rot[b])
-        j = robot.body_joint[b]
-        if j >= 0:
-            # hinge about jnt_axis (child frame) through the anchor jnt_pos (child frame)
-            anchor = pos + _mm(rot, mx.jnt_pos[j])
-            rot = _mm(rot, _axis_angle_to_mat(mx.jnt_axis[j], q[mx.jnt_qposadr[j]]))
-            pos = anchor - _mm(rot, mx.jnt_pos[j])
+    for p, adr, offset, L, LK, LK2, anchor in _chain_constants(robot):
+        local = L if adr < 0 else L + jnp.sin(q[adr]) * LK + (1.0 - jnp.cos(q[adr])) * LK2
+        if p == 0:  # the world's rotation is the identity
+            pos, rot = jnp.asarray(offset, q.dtype), jnp.asarray(local, q.dtype)
+        else:
+            pos, rot = xpos[p] + _mm(xmat[p], offset), _mm(xmat[p], local)
+        if anchor is not None:  # a hinge away from the body origin: rotate about the anchor
+            pos = pos - _mm(rot, anchor)
         xpos.append(pos)
         xmat.append(rot)
     return jnp.stack(xpos), jnp.stack(xmat)
