@@ -168,14 +168,22 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
     return rows
 
 
+def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int) -> None:
+    """The arguments the device-call benches share: the sampler's preset, which validation problems, the repeats of
+    each call, and the kinematics' products (`use_products`)."""
+    ap.add_argument("--settings", default=PRESET)
+    ap.add_argument("--num-problems", type=int, default=num_problems, help="validation problems a family")
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
+    ap.add_argument("--repeats", type=int, default=repeats)
+    ap.add_argument("--products", choices=PRODUCTS, default="highest",
+                    help="the kinematics' 3x3 products for this process (`use_products`): %(default)s")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--branches", choices=("cond", "select", "auto"), default="auto",
                     help="sampling.cbf.BRANCHES for this process (auto: its per-backend default)")
-    ap.add_argument("--settings", default=PRESET)
-    ap.add_argument("--num-problems", type=int, default=2, help="single queries: validation problems a family")
-    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
-    ap.add_argument("--repeats", type=int, default=5)
+    add_query_args(ap, num_problems=2, repeats=5)
     ap.add_argument("--batch-samples", type=int, nargs="*", default=[], help="samples a query of each batched call")
     ap.add_argument("--batch-queries", type=int, default=64, help="validation queries of the batched call (cycled)")
     ap.add_argument("--pieces", action="store_true", help="also the device call's parts, each jitted alone")
@@ -185,8 +193,6 @@ def main(argv=None) -> int:
     ap.add_argument("--compact-slots", action="store_true",
                     help="single queries and parts: each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES "
                          "that holds it (A/B of scene.arrays.DEVICE_CAPACITIES)")
-    ap.add_argument("--products", choices=PRODUCTS, default="highest",
-                    help="the kinematics' 3x3 products for this process (`use_products`): %(default)s")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     enable_compile_cache()

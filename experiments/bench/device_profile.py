@@ -31,8 +31,8 @@ import time
 
 import numpy as np
 
-from experiments.bench.device_latency import PRODUCTS, use_products
-from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
+from experiments.bench.device_latency import add_query_args, use_products
+from experiments.bench.plan import _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from gadget_jax.scene.files import atomic_write_text
 
@@ -218,12 +218,7 @@ def _batch_call(robot, model, cfg, guide, families, queries: int):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--settings", default=PRESET)
-    ap.add_argument("--num-problems", type=int, default=1, help="validation problems a family")
-    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--products", choices=PRODUCTS, default="highest",
-                    help="the kinematics' products (`experiments.bench.device_latency.use_products`): %(default)s")
+    add_query_args(ap, num_problems=1, repeats=3)
     ap.add_argument("--batch-queries", type=int, default=0,
                     help="profile `device_plan_batch` over this many validation queries (the families in turn) "
                          "instead of single calls")
