@@ -21,3 +21,11 @@ def cpu_model() -> str:
 def cpu_description() -> str:
     """E.g. ``Intel(R) Xeon(R) Processor, 2 logical cores``."""
     return f"{cpu_model()}, {os.cpu_count()} logical cores"
+
+
+def device_kind() -> str:
+    """The JAX default device's kind (e.g. ``NVIDIA H200``), or ``cpu`` on the CPU backend: the name the benches
+    record and file their results under. Imports JAX, so call it after `experiments.cli.enable_compile_cache`."""
+    import jax
+
+    return str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"

@@ -20,6 +20,7 @@ import numpy as np
 
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
+from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 
@@ -60,7 +61,7 @@ def main(argv=None) -> int:
     qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
     keys = jax.random.split(jax.random.key(0), len(probs))
     res = jnp.float32(0.01)
-    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    dev = device_kind()
     rows = {}
     for repair in (False, True):
         for name, fn in (("one_call", old.device_plan_batch), ("stages", device_plan_batch)):

@@ -30,6 +30,7 @@ import numpy as np
 from experiments.bench.device_stages import _time
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings, timed_calls
 from experiments.cli import enable_compile_cache, run_main
+from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 PRODUCTS = ("highest", "default", "elementwise")
@@ -208,7 +209,7 @@ def main(argv=None) -> int:
 
     if args.compact_slots:
         arrays.DEVICE_CAPACITIES = arrays.COMPACT_CAPACITIES
-    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    dev = device_kind()
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
     out = pathlib.Path(args.out)

@@ -34,6 +34,7 @@ import numpy as np
 from experiments.bench.device_latency import add_query_args, use_products
 from experiments.bench.plan import _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
+from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 GEMM_MARKERS = ("gemm", "xmma", "cublas", "cutlass", "dot")  # kernel names of matrix products
@@ -255,7 +256,7 @@ def main(argv=None) -> int:
     fn, a0 = jobs[0]  # the compiled module of the calls (one layout: one program), for the kernels' sources; the
     # batched call is several jitted programs with host steps between them, so its kernels stay unmapped
     sites = hlo_sites(fn.lower(*a0).compile().as_text()) if hasattr(fn, "lower") else None
-    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    dev = device_kind()
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),

@@ -27,6 +27,7 @@ import numpy as np
 
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
+from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 
@@ -173,11 +174,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     enable_compile_cache()
-    import jax
 
     import gadget_jax as gj
 
-    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    dev = device_kind()
     robot = gj.load_robot("panda")
     model = gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)

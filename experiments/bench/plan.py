@@ -38,7 +38,7 @@ import time
 import numpy as np
 
 from experiments.cli import enable_compile_cache, run_main
-from experiments.machine import cpu_model
+from experiments.machine import cpu_model, device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 FAMILIES = ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf")
@@ -380,7 +380,7 @@ def main(argv=None) -> int:
 
     import gadget_jax as gj
 
-    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    dev = device_kind()
     tag = ("" if args.input == "scene" else "_" + args.input) + ("" if args.split == "test" else "_val")
     out = pathlib.Path(args.out or f"results/bench/plan_{dev.replace(' ', '_').lower()}{tag}.json")
     out.parent.mkdir(parents=True, exist_ok=True)

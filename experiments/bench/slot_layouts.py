@@ -22,6 +22,7 @@ import numpy as np
 from experiments.bench.device_stages import _time
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
+from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, PRESET)
     res = jnp.float32(0.01)
-    dev = str(jax.devices()[0].device_kind) if jax.default_backend() != "cpu" else "cpu"
+    dev = device_kind()
     summary = {"command": "python -m experiments.bench.slot_layouts " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": PRESET, "dense_pass": args.dense,
                "layouts": [list(c) for c in layouts], "rows": []}
