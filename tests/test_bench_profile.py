@@ -69,3 +69,10 @@ def test_kernels_are_traced_back_to_the_stage_and_line_that_made_them():
         lines = (root / file).read_text().splitlines()
         assert 1 <= int(line) <= len(lines), site
         assert f"def {func.split('.')[-1]}" in (root / file).read_text() or "<lambda>" in func, site
+
+
+def test_batched_benches_take_the_families_queries_in_turn_and_cycle_a_short_family():
+    from experiments.bench.device_latency import in_turn
+
+    assert in_turn([["a0", "a1", "a2"], ["b0"]], 6) == ["a0", "b0", "a1", "b0", "a2", "b0"]
+    assert in_turn([["a0", "a1"], ["b0", "b1"]], 5) == ["a0", "b0", "a1", "b1", "a0"]

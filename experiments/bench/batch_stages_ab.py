@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from experiments.bench.device_latency import batch_inputs, in_turn
 from experiments.bench.plan import FAMILIES, PRESET, _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from experiments.machine import device_kind
@@ -41,11 +42,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     enable_compile_cache()
-    import jax
     import jax.numpy as jnp
 
     import gadget_jax as gj
-    from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.device_batch import device_plan_batch
 
     spec = importlib.util.spec_from_file_location("old_device_plan", args.old)
     old = importlib.util.module_from_spec(spec)
@@ -53,13 +53,8 @@ def main(argv=None) -> int:
     spec.loader.exec_module(old)
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
-    per = [_problems([f], 50, "val") for f in FAMILIES]
-    probs = [per[k % len(per)][k // len(per)] for k in range(args.queries)]
-    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
-                       for *_, p in probs])
-    qs = jnp.asarray(np.stack([p.q_start for *_, p in probs]), jnp.float32)
-    qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
-    keys = jax.random.split(jax.random.key(0), len(probs))
+    probs = in_turn([_problems([f], 50, "val") for f in FAMILIES], args.queries)
+    sc, qs, qg, keys = batch_inputs(robot, model, probs)
     res = jnp.float32(0.01)
     dev = device_kind()
     rows = {}

@@ -135,24 +135,41 @@ def pieces(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, comp
         emit()
 
 
-def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit, compact: bool = False) -> list[dict]:
-    """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
-    problem of `probs` at once, their Scenes in `STANDARD_CAPACITY`'s slots, or with `compact` in the layout `plan`
-    gives them (`gj.prepare_scene`; one layout for all: the caller picks scenes that share it)."""
+def in_turn(per: list[list], count: int) -> list:
+    """`count` items of the lists `per` taken in turn (the first of each, then the second of each, ...), each list
+    cycled when it runs out: the families' validation queries of a batched call."""
+    return [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])] for k in range(count)]
+
+
+def batch_inputs(robot, model, probs, compact: bool = False):
+    """`device_plan_batch`'s per-query inputs for `probs` ((family, index, problem) rows): their prepared Scenes
+    stacked (`STANDARD_CAPACITY`'s slots, or with `compact` the layout `plan` gives them: one for all), starts, goals
+    and keys split from key 0."""
     import jax
     import jax.numpy as jnp
 
     import gadget_jax as gj
-    from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.device_batch import stack_scenes
 
-    res = jnp.float32(0.01)
     sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts, compact=compact)
-                       for _, _, p in probs])
-    o = sc.obstacles  # stacked: (Q, slots, ...)
-    layout = [int(o.spheres.shape[1]), int(o.boxes_pos.shape[1]), int(o.cyl_pos.shape[1])]
+                       for *_, p in probs])
     qs = jnp.asarray(np.stack([p.q_start for *_, p in probs]), jnp.float32)
     qg = jnp.asarray(np.stack([p.q_goal for *_, p in probs]), jnp.float32)
-    keys = jax.random.split(jax.random.key(0), len(probs))
+    return sc, qs, qg, jax.random.split(jax.random.key(0), len(probs))
+
+
+def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emit, compact: bool = False) -> list[dict]:
+    """One row per samples-per-query setting, appended to `rows` (then `emit()`): `device_plan_batch` over every
+    problem of `probs` at once, their Scenes in `STANDARD_CAPACITY`'s slots, or with `compact` in the layout `plan`
+    gives them (`gj.prepare_scene`; one layout for all: the caller picks scenes that share it)."""
+    import jax.numpy as jnp
+
+    from gadget_jax.sampling.device_batch import device_plan_batch
+
+    res = jnp.float32(0.01)
+    sc, qs, qg, keys = batch_inputs(robot, model, probs, compact)
+    o = sc.obstacles  # stacked: (Q, slots, ...)
+    layout = [int(o.spheres.shape[1]), int(o.boxes_pos.shape[1]), int(o.cyl_pos.shape[1])]
     for s in samples:
         for repair in (False, True):
             c = dataclasses.replace(cfg, num_samples=s)
@@ -245,7 +262,7 @@ def main(argv=None) -> int:
             small = arrays.COMPACT_CAPACITIES[0]
             per = [[x for x in fam if arrays.device_capacity(x[2].scene) == small] for fam in per]
             per = [fam for fam in per if fam]
-        pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])] for k in range(args.batch_queries)]
+        pick = in_turn(per, args.batch_queries)
         for compact in ([False, True] if args.compact_slots else [False]):
             batched(robot, model, cfg, guide, pick, args.batch_samples, summary["batched"], emit, compact)
         for r in summary["batched"]:

@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from experiments.bench.device_latency import add_query_args, use_products
+from experiments.bench.device_latency import add_query_args, batch_inputs, in_turn, use_products
 from experiments.bench.plan import _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from experiments.machine import device_kind
@@ -154,12 +154,17 @@ def summarise_trace(events: list[dict], calls: int, wall_s: float,
             "top": [dict(r, ms_per_call=r["total_us"] / 1e3 / per) for r in top]}
 
 
-def read_trace(log_dir: str) -> list[dict]:
-    """The complete and metadata events of the newest Perfetto export under `log_dir`."""
+def trace_file(log_dir: str) -> str:
+    """The newest Perfetto export under `log_dir` (`jax.profiler.trace`'s run folders)."""
     found = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
     if not found:
         raise FileNotFoundError(f"no perfetto_trace.json.gz under {log_dir}: the profiler wrote no trace")
-    with gzip.open(found[-1], "rt") as f:
+    return found[-1]
+
+
+def read_trace(log_dir: str) -> list[dict]:
+    """The complete and metadata events of `trace_file(log_dir)`."""
+    with gzip.open(trace_file(log_dir), "rt") as f:
         d = json.load(f)
     return d["traceEvents"] if isinstance(d, dict) else d
 
@@ -201,19 +206,12 @@ def accelerator_shape(cfg):
 def _batch_call(robot, model, cfg, guide, families, queries: int):
     """`device_plan_batch` and its arguments (repair on, its default, as `plan_batch` calls it) for `queries`
     validation queries, the families in turn, their Scenes in the standard slots."""
-    import jax
     import jax.numpy as jnp
 
-    import gadget_jax as gj
-    from gadget_jax.sampling.device_batch import device_plan_batch, stack_scenes
+    from gadget_jax.sampling.device_batch import device_plan_batch
 
-    per = [_problems([f], 50, "val") for f in families]
-    pick = [per[k % len(per)][(k // len(per)) % len(per[k % len(per)])][2] for k in range(queries)]
-    sc = stack_scenes([gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
-                       for p in pick])
-    qs = jnp.asarray(np.stack([p.q_start for p in pick]), jnp.float32)
-    qg = jnp.asarray(np.stack([p.q_goal for p in pick]), jnp.float32)
-    keys = jax.random.split(jax.random.key(0), queries)
+    probs = in_turn([_problems([f], 50, "val") for f in families], queries)
+    sc, qs, qg, keys = batch_inputs(robot, model, probs)
     return device_plan_batch, (model.params, robot, sc, qs, qg, keys, guide, cfg, jnp.float32(0.01))
 
 
@@ -265,8 +263,7 @@ def main(argv=None) -> int:
                "accelerator_shape": args.accelerator_shape,
                "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}
     if args.keep_trace:
-        found = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
-        shutil.copy(found[-1], out.with_suffix(".trace.json.gz"))
+        shutil.copy(trace_file(log_dir), out.with_suffix(".trace.json.gz"))
     atomic_write_text(out, json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k not in ("top", "by_site")}), flush=True)
     return 0
