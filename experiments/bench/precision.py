@@ -29,7 +29,7 @@ from gadget_jax.check.reference import reference_sphere_centres
 from gadget_jax.planning import retreat
 from gadget_jax.planning.recovery import KEEP_MARGIN, RecoveryConfig
 from gadget_jax.robot.arm import ROBOT_NAMES, fk_spheres, load_robot, random_configs
-from gadget_jax.scene.files import load_problems
+from gadget_jax.scene.files import atomic_write_text, load_problems
 
 GOALS = (("shelf", 54), ("cage", 8), ("cage", 85))
 # m, the retreat's target and minimum as `planning.stages.fallback_ends` sets them with the default recovery
@@ -75,7 +75,7 @@ def main(argv=None) -> None:
     out = precision(a.num_configs)
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(out, indent=1) + "\n")
+        atomic_write_text(a.out, json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":
