@@ -244,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.fresh:
         for f in (plan_file, rec_file):
             f.unlink(missing_ok=True)
+    if not plan_file.exists() and read_records(rec_file):  # the executions would be summarised against another plan
+        raise GadgetError(f"{plan_file} is missing, but {rec_file} holds executions of it: restore it (a committed "
+                          f"study's plan.npz is held by a commit: results/README.md) or use --fresh")
     try:
         data = dict(np.load(plan_file, allow_pickle=False)) if plan_file.exists() else None
         if data is not None and str(data["config_id"]) != cid:
