@@ -578,3 +578,37 @@ def test_plan_batch_runs_its_host_stages_on_threads_as_on_one(arm2, tiny_model, 
             assert certify_path(arm2, scene, b.path, resolution=RES).certified
     sources = {r.source for r in threaded if r.success}
     assert len([r for r in threaded if r.success]) >= 4 and sources - {"diffusion"}, sources  # host stages' paths
+
+
+def test_the_stages_loop_chunks_change_no_value_of_the_device_call(arm2, tiny_model, cfg, monkeypatch):
+    """`experiments.bench.device_latency --chunks wide` (the A/B of the stages' loop chunks on a GPU) times the same
+    call: with chunks small enough that every stage loops several times, and with the wide ones, the device call's
+    paths, samples and verdicts are bit for bit the same and its distances within float32 rounding (the states'
+    FK runs in batches of another shape); an unknown form is refused, and the library's chunks are back after it."""
+    from experiments.bench import device_latency
+    from gadget_jax.check import certify, samples
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling import smooth
+
+    with pytest.raises(ConfigurationError, match="allowed"):
+        device_latency.use_chunks("huge")
+    scene = ball_scene(0.0, 0.55, 0.06)
+    for mod, name, small in ((smooth, "SHORTCUT_CHUNK", 5), (certify, "CERT_CHUNK", 96), (samples, "DEVICE_CHECK_CHUNK", 80)):
+        monkeypatch.setattr(mod, name, small)  # restored at the end, as the originals
+    try:
+        jax.clear_caches()
+        looped, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0))
+        assert device_latency.use_chunks("wide") == device_latency.CHUNKS["wide"]
+        wide, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0))
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    assert bool(looped.certified)
+    distances = ("clearance", "min_distance", "scene_clearance", "state_clearance")
+    for (where, a), b in zip(jax.tree_util.tree_flatten_with_path(looped)[0], jax.tree.leaves(wide), strict=True):
+        name = jax.tree_util.keystr(where)
+        if name.split(".")[-1] in distances:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+    assert smooth.SHORTCUT_CHUNK == 4 and certify.CERT_CHUNK == 1024 and samples.DEVICE_CHECK_CHUNK == 4096

@@ -12,8 +12,9 @@ float rounding). With `--pieces`, the call's parts each jitted alone. Batches (`
 `--batch-queries` validation queries for each samples-per-query setting: wall seconds of one call after a warm one,
 certified paths, verified plans a second. With `--chunk Q`, the batched call's pieces on one chunk of Q queries
 (`bench.device_stages.measure_chunk`). With `--products`, the kinematics' 3x3 products in another form for the
-whole process (`use_products`): what full float32 costs, and whether a form without dot ops wins it back. The JSON is
-rewritten after every row.
+whole process (`use_products`): what full float32 costs, and whether a form without dot ops wins it back. With
+`--chunks wide`, each stage's loop over states in fewer, larger iterations (`use_chunks`): whether the call is bound
+by its loops' iterations. The JSON is rewritten after every row.
 """
 
 from __future__ import annotations
@@ -34,6 +35,10 @@ from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 PRODUCTS = ("highest", "default", "elementwise")
+# states (or chords) per loop iteration of the device call's stages under each form (`use_chunks`); "standard" is the
+# library's (bounded for the batched call, which vmaps 16 queries), "wide" takes each stage of one query in 1-6 rounds
+CHUNKS = {"standard": None, "wide": {"smooth.SHORTCUT_CHUNK": 24, "certify.CERT_CHUNK": 4096,
+                                     "samples.DEVICE_CHECK_CHUNK": 16384}}
 
 
 def elementwise_mm(a, b):
@@ -66,6 +71,27 @@ def use_products(form: str) -> None:
     elif form == "elementwise":
         arm._mm = elementwise_mm
     jax.clear_caches()
+
+
+def use_chunks(form: str) -> dict[str, int]:
+    """The loop chunks of the device call's stages for this process (`CHUNKS`; read when a program is traced): the
+    shortcut's chords a slice (`sampling.smooth.SHORTCUT_CHUNK`), the certificate's states a slice
+    (`check.certify.CERT_CHUNK`) and the sample check's (`check.samples.DEVICE_CHECK_CHUNK`). Each changes how many
+    states one loop iteration evaluates, not which states or their values. Returns the values in effect."""
+    import jax
+
+    from gadget_jax.check import certify, samples
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling import smooth
+
+    if form not in CHUNKS:
+        raise ConfigurationError(f"chunks {form!r}; allowed: {', '.join(CHUNKS)}")
+    mods = {"smooth": smooth, "certify": certify, "samples": samples}
+    for name, value in (CHUNKS[form] or {}).items():
+        mod, attr = name.split(".")
+        setattr(mods[mod], attr, value)
+    jax.clear_caches()
+    return {n: getattr(mods[n.split(".")[0]], n.split(".")[1]) for n in CHUNKS["wide"]}
 
 
 def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, compact: bool = False) -> list[dict]:
@@ -195,6 +221,8 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
     ap.add_argument("--repeats", type=int, default=repeats)
     ap.add_argument("--products", choices=PRODUCTS, default="highest",
                     help="the kinematics' 3x3 products for this process (`use_products`): %(default)s")
+    ap.add_argument("--chunks", choices=tuple(CHUNKS), default="standard",
+                    help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
 
 
 def main(argv=None) -> int:
@@ -217,6 +245,7 @@ def main(argv=None) -> int:
     import jax
 
     use_products(args.products)
+    chunks = use_chunks(args.chunks)
 
     import gadget_jax as gj
     from gadget_jax.sampling import cbf
@@ -234,6 +263,7 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
+               "chunks": args.chunks, "chunks_in_effect": chunks,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}
