@@ -29,6 +29,7 @@ def test_a_device_trace_is_summarised_per_call_with_its_matrix_products():
     assert s["kernel_ms_per_call"] == pytest.approx(10e-3 / 2)
     assert s["gemm_kernels_per_call"] == 0.5 and s["gemm_ms_per_call"] == pytest.approx(2e-3)
     assert s["wall_ms_per_call"] == pytest.approx(0.5)
+    assert s["dispatch_ms_per_call"] == pytest.approx(0.05)  # the host's PjitFunction event, 100 us over 2 calls
     assert [r["name"] for r in s["top"]] == ["loop_add_fusion", "sm90_xmma_gemm_f32f32"]
     assert s["top"][0]["count"] == 2 and s["top"][0]["hlo_op"] == "add_fusion"
 
@@ -42,6 +43,7 @@ def test_a_trace_of_this_backend_names_the_ops_of_the_traced_calls(tmp_path):
     assert s["kernels_per_call"] >= 1 and s["busy_ms_per_call"] > 0
     assert s["busy_ms_per_call"] <= s["wall_ms_per_call"] * 1.5  # the kernels ran within the calls
     assert any("sin" in (r["hlo_op"] or r["name"]) for r in s["top"]), s["top"]
+    assert 0 < s["dispatch_ms_per_call"] <= s["wall_ms_per_call"]  # the host's dispatch, within the call
 
 
 def test_kernels_are_traced_back_to_the_stage_and_line_that_made_them():

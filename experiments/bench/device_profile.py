@@ -129,6 +129,8 @@ def summarise_trace(events: list[dict], calls: int, wall_s: float,
                                       "hlo_op": (e.get("args") or {}).get("hlo_op")})
         r["count"] += 1
         r["total_us"] += float(e["dur"])
+    # the host's side of each call: jit's dispatch (argument checks, the buffers' handover, the launch)
+    dispatch = sum(float(e["dur"]) for e in xs if e["pid"] not in dev_pids and e["name"].startswith("PjitFunction"))
     gemm = sum(r["total_us"] for r in by.values() if any(m in r["name"].lower() for m in GEMM_MARKERS))
     gemm_n = sum(r["count"] for r in by.values() if any(m in r["name"].lower() for m in GEMM_MARKERS))
     busy = _busy_us([(float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in kern])
@@ -148,6 +150,7 @@ def summarise_trace(events: list[dict], calls: int, wall_s: float,
             grouped[key] = [{"where": w, "kernels_per_call": c / per, "ms_per_call": t / 1e3 / per} for w, (c, t) in rows]
     return {**grouped, "source": source, "calls": calls, "wall_ms_per_call": 1e3 * wall_s / per,
             "kernels_per_call": len(kern) / per, "busy_ms_per_call": busy / 1e3 / per,
+            "dispatch_ms_per_call": dispatch / 1e3 / per,
             "kernel_ms_per_call": sum(float(e["dur"]) for e in kern) / 1e3 / per,
             "gemm_kernels_per_call": gemm_n / per, "gemm_ms_per_call": gemm / 1e3 / per,
             "distinct_kernels": len(by),
