@@ -138,7 +138,7 @@ def sampler_from_args(args: argparse.Namespace, model: GadgetModel) -> tuple[Sam
 def settings_dict(cfg: SamplerConfig, guide: GuideParams) -> dict:
     d = dataclasses.asdict(cfg)
     d.pop("model")
-    return {"sampler": d, "guide": {k: float(v) for k, v in dataclasses.asdict(guide).items()}}
+    return {"sampler": d, "guide": guide.values()}
 
 
 def plan_to_dict(res: GadgetPlan) -> dict:

@@ -142,23 +142,74 @@ def test_select_and_cond_branches_give_one_loss_and_gradient(arm2, case, setting
     g = G if setting == "off" else G.replace(alpha_cbf=jnp.float32(0.6), lambda_self=jnp.float32(1e3),
                                                  end_taper=jnp.float32(2.0))
     out = {}
-    for mode in ("cond", "select"):
-        cbf.BRANCHES = mode
+    for mode in ("cond", "select", "known"):
+        cbf.BRANCHES = None if mode == "known" else mode
+        gm = cbf.static_switches(g) if mode == "known" else g  # known: each term traced in or left out
+        assert (gm.switches is None) == (mode != "known")
         try:  # traced afresh in each mode (the jitted `loss` / `grad` above would reuse one trace)
             fresh = lambda *a: cbf_field_loss(*a)  # noqa: E731  a new function: a new jit cache
-            out[mode] = (float(jax.jit(fresh)(arm2, x_t, x_prev, f, vox, g)),
-                         np.asarray(jax.jit(jax.grad(fresh, argnums=2))(arm2, x_t, x_prev, f, vox, g)))
+            out[mode] = (float(jax.jit(fresh)(arm2, x_t, x_prev, f, vox, gm)),
+                         np.asarray(jax.jit(jax.grad(fresh, argnums=2))(arm2, x_t, x_prev, f, vox, gm)))
         finally:
             cbf.BRANCHES = None
     assert out["cond"][0] > 0.0
-    assert out["select"][0] == pytest.approx(out["cond"][0], rel=1e-6)
-    np.testing.assert_allclose(out["select"][1], out["cond"][1], rtol=1e-5, atol=1e-12)
-    assert np.isfinite(out["select"][1]).all()
+    for mode in ("select", "known"):
+        assert out[mode][0] == pytest.approx(out["cond"][0], rel=1e-6)
+        np.testing.assert_allclose(out[mode][1], out["cond"][1], rtol=1e-5, atol=1e-12)
+        assert np.isfinite(out[mode][1]).all()
+
+
+def test_the_switches_are_read_from_the_values_at_each_entry():
+    """`static_switches` reads which terms the values turn on (a value replaced after `create` is read again, so a
+    switch cannot go stale), and under a trace keeps what the entry point outside it read."""
+    from gadget_jax.sampling import cbf
+
+    g = cbf.static_switches(G)
+    assert G.switches is None and g.switches == (False, False, False, False) and g.switch("self") is False
+    on = cbf.static_switches(g.replace(alpha_cbf=jnp.float32(0.6), smooth_width=jnp.float32(2.0)))
+    assert on.switches == (True, False, False, True) and on.switch("h_t") and on.switch("smooth")
+    assert cbf.static_switches(G.replace(alpha_cbf=jnp.float32(1.0 - 1e-7))).switch("h_t")  # 1 - alpha != 0 in float32
+    seen = []
+    jax.jit(lambda gg: seen.append(cbf.static_switches(gg).switches) or gg.eps)(on)
+    assert seen == [on.switches]  # a static field: it crosses the jit boundary, and the traced values are not read
+
+
+def test_a_guided_entry_traces_only_the_terms_that_are_on(tiny_model, arm2, monkeypatch):
+    """`denoise` (a `guided_jit` entry) with every term off is a smaller program than the same function traced with
+    the switches unknown (the select mode's both sides of every term, the smoothing matrix's inverse): the
+    terms that are off are not in it. `device_latency --switches traced` (the GPU A/B) gives the unknown one."""
+    from experiments.bench import device_latency
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling import cbf
+
+    vox = VoxelSet(points=jnp.zeros((64, 3)), mask=jnp.arange(64) < 4, voxel_size=0.03)
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2, cbf_iters=1, cbf_field=True, num_steps=2, cbf_last_steps=1)
+    args = (tiny_model.params, arm2, vox, jnp.asarray([0.3, -0.5]), jnp.asarray([-1.2, 1.0]), jax.random.key(0), G)
+    cbf.BRANCHES = "select"
+    try:
+        known = denoise.lower(*args, cfg).as_text()
+        unknown = jax.jit(denoise.__wrapped__, static_argnames=("cfg",)).lower(*args, cfg).as_text()
+    finally:
+        cbf.BRANCHES = None
+    count = lambda text: sum(" = " in line for line in text.splitlines())  # noqa: E731  ops of the module
+    assert count(known) < 0.9 * count(unknown), (count(known), count(unknown))
+    with pytest.raises(ConfigurationError, match="allowed"):
+        device_latency.use_switches("static")
+    monkeypatch.setattr(cbf, "static_switches", cbf.static_switches)  # restored at the end
+    cbf.BRANCHES = "select"
+    try:
+        device_latency.use_switches("traced")
+        assert count(denoise.lower(*args, cfg).as_text()) == count(unknown)
+    finally:
+        cbf.BRANCHES = None
+        monkeypatch.undo()
+        jax.clear_caches()
 
 
 @pytest.mark.slow  # slow: compiles the reverse process twice in each mode
 def test_select_and_cond_branches_give_one_sample(tiny_model, arm2):
-    """The reverse process with the smoothed CBF step (smooth_width > 0) and without: the same samples in both modes."""
+    """The reverse process with the smoothed CBF step (smooth_width > 0) and without: the same samples in both modes,
+    and with the switches read at the entry (`denoise`, a `guided_jit`)."""
     from gadget_jax.sampling import cbf
 
     g = np.linspace(-0.06, 0.06, 5)
@@ -178,4 +229,6 @@ def test_select_and_cond_branches_give_one_sample(tiny_model, arm2):
                 out[mode] = np.asarray(fresh(tiny_model.params, arm2, vox, qs, qg, key, g0, cfg))
             finally:
                 cbf.BRANCHES = None
+        out["known"] = np.asarray(denoise(tiny_model.params, arm2, vox, qs, qg, key, g0, cfg))  # the switches read
         np.testing.assert_allclose(out["select"], out["cond"], atol=1e-5)
+        np.testing.assert_allclose(out["known"], out["cond"], atol=1e-5)

@@ -14,7 +14,8 @@ certified paths, verified plans a second. With `--chunk Q`, the batched call's p
 (`bench.device_stages.measure_chunk`). With `--products`, the kinematics' 3x3 products in another form for the
 whole process (`use_products`): what full float32 costs, and whether a form without dot ops wins it back. With
 `--chunks wide`, each stage's loop over states in fewer, larger iterations (`use_chunks`): whether the call is bound
-by its loops' iterations. The JSON is rewritten after every row.
+by its loops' iterations. With `--switches traced`, the CBF's terms switched by their traced values as before
+`sampling.cbf.static_switches` (`use_switches`). The JSON is rewritten after every row.
 """
 
 from __future__ import annotations
@@ -73,6 +74,9 @@ def use_products(form: str) -> None:
     jax.clear_caches()
 
 
+SWITCH_FORMS = ("known", "traced")
+
+
 def use_chunks(form: str) -> dict[str, int]:
     """The loop chunks of the device call's stages for this process (`CHUNKS`; read when a program is traced): the
     shortcut's chords a slice (`sampling.smooth.SHORTCUT_CHUNK`), the certificate's states a slice
@@ -92,6 +96,22 @@ def use_chunks(form: str) -> dict[str, int]:
         setattr(mods[mod], attr, value)
     jax.clear_caches()
     return {n: getattr(mods[n.split(".")[0]], n.split(".")[1]) for n in CHUNKS["wide"]}
+
+
+def use_switches(form: str) -> None:
+    """How the CBF's terms are switched for this process: ``known`` (the library's: each entry point reads which
+    terms the guidance values turn on, `sampling.cbf.static_switches`, and traces only those) or ``traced`` (as before
+    that: every term switched by its traced value, `sampling.cbf.branch`: on an accelerator both sides computed)."""
+    import jax
+
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling import cbf
+
+    if form not in SWITCH_FORMS:
+        raise ConfigurationError(f"switches {form!r}; allowed: {', '.join(SWITCH_FORMS)}")
+    if form == "traced":
+        cbf.static_switches = lambda g: g
+    jax.clear_caches()
 
 
 def single(robot, model, cfg, guide, probs, repeats: int, rows: list, emit, compact: bool = False) -> list[dict]:
@@ -221,6 +241,8 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
     ap.add_argument("--repeats", type=int, default=repeats)
     ap.add_argument("--products", choices=PRODUCTS, default="highest",
                     help="the kinematics' 3x3 products for this process (`use_products`): %(default)s")
+    ap.add_argument("--switches", choices=SWITCH_FORMS, default="known",
+                    help="how the CBF's terms are switched for this process (`use_switches`): %(default)s")
     ap.add_argument("--chunks", choices=tuple(CHUNKS), default="standard",
                     help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
 
@@ -246,6 +268,7 @@ def main(argv=None) -> int:
 
     use_products(args.products)
     chunks = use_chunks(args.chunks)
+    use_switches(args.switches)
 
     import gadget_jax as gj
     from gadget_jax.sampling import cbf
@@ -263,7 +286,7 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
-               "chunks": args.chunks, "chunks_in_effect": chunks,
+               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}

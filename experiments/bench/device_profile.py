@@ -31,7 +31,14 @@ import time
 
 import numpy as np
 
-from experiments.bench.device_latency import add_query_args, batch_inputs, in_turn, use_chunks, use_products
+from experiments.bench.device_latency import (
+    add_query_args,
+    batch_inputs,
+    in_turn,
+    use_chunks,
+    use_products,
+    use_switches,
+)
 from experiments.bench.plan import _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from experiments.machine import device_kind
@@ -239,6 +246,7 @@ def main(argv=None) -> int:
 
     use_products(args.products)
     chunks = use_chunks(args.chunks)
+    use_switches(args.switches)
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
     if args.accelerator_shape:
@@ -263,7 +271,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings,
-               "products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "batch_queries": args.batch_queries,
+               "products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "batch_queries": args.batch_queries,
                "accelerator_shape": args.accelerator_shape,
                "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}
     if args.keep_trace:

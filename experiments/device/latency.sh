@@ -9,7 +9,7 @@
 #   SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
 #   VARIANTS="select cond" SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
 #   VARIANTS="products_highest products_default products_elementwise" SITE_TAR=... bash experiments/device/latency.sh
-#   VARIANTS="products_highest chunks_wide" SITE_TAR=... bash experiments/device/latency.sh
+#   VARIANTS="products_highest chunks_wide switches_traced" SITE_TAR=... bash experiments/device/latency.sh
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
@@ -22,14 +22,16 @@ for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     extra=""; lim=${LIMIT:-85}
     [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
     [ "$v" = select_compact ] && { extra="--pieces --compact-slots --batch-samples 30"; lim=${LIMIT_COMPACT:-200}; }
-    b=${v%_cb}; b=${b%_compact}; prod=highest; ch=standard
+    b=${v%_cb}; b=${b%_compact}; prod=highest; ch=standard; sw=known
     # products_<form>: the kinematics' products in another form (experiments.bench.device_latency.use_products)
     case $v in products_*) prod=${v#products_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
     # chunks_<form>: the stages' loop chunks in another form (experiments.bench.device_latency.use_chunks)
     case $v in chunks_*) ch=${v#chunks_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
+    # switches_<form>: the CBF's terms switched another way (experiments.bench.device_latency.use_switches)
+    case $v in switches_*) sw=${v#switches_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
     # shellcheck disable=SC2086  # extra is a list
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
-        --branches "$b" --products "$prod" --chunks "$ch" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+        --branches "$b" --products "$prod" --chunks "$ch" --switches "$sw" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done

@@ -184,7 +184,7 @@ def diffusion_method(method: str, robot: Robot, s: EvalSettings) -> tuple[Callab
 def guide_record(guide: GuideParams) -> dict[str, float]:
     """The guidance values of a record; lambda_self and eps_self are left out while lambda_self = 0, and
     end_taper and smooth_width while they are 0 (the records made before those terms existed keep their config_id)."""
-    d = {k: float(v) for k, v in dataclasses.asdict(guide).items()}
+    d = guide.values()
     if d["lambda_self"] == 0.0:
         del d["lambda_self"], d["eps_self"]
     for k in ("end_taper", "smooth_width"):

@@ -77,10 +77,14 @@ rule of the de-normalisation.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
 import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from gadget_jax.check.device import interpolate_path, self_pair_selection
@@ -94,14 +98,23 @@ VOXEL_RADIUS_FACTOR = math.sqrt(3.0) / 2.0  # r_vox = this * voxel_size (circums
 # How `branch` switches a term of the barrier on or off by a traced guidance value: "cond" (`lax.cond`, the off
 # branch not run), "select" (both run, one kept) or None, per backend: a cond on a CPU, where compute is dear, and
 # a select on an accelerator, where each `lax.cond` reads its predicate back to the host, which drains the queue
-# of the device: the CBF pass holds several a gradient step ("Branches of the CBF" in docs/results.md).
+# of the device: the CBF pass holds several a gradient step ("Branches of the CBF" in docs/results.md). Where the
+# guidance values are known when a program is traced (`GuideParams.switches`, set by `guided_jit`), neither: the
+# term is traced in or left out.
 BRANCHES: str | None = None
 
+# The terms of the barrier a guidance value switches on, in the order of `GuideParams.switches`: h(x_t) (alpha_cbf
+# < 1), the self barrier (lambda_self > 0), the end relaxation (end_taper > 0) and the step smoothing (smooth_width > 0)
+SWITCHES = ("h_t", "self", "taper", "smooth")
 
-def branch(pred: jax.Array, on, off):
+
+def branch(pred: jax.Array, on, off, known: bool | None = None):
     """`off()` where the traced () bool `pred` is False, else `on()`: both thunks return pytrees of one structure and
-    shapes (`lax.cond`'s contract). Evaluated as `BRANCHES` says; the value (and its gradient, where the unselected
-    thunk's is finite) is the same either way."""
+    shapes (`lax.cond`'s contract). With `known` (the static value of `pred`, `GuideParams.switch`) the one thunk
+    alone is traced; else evaluated as `BRANCHES` says. The value (and its gradient, where the unselected thunk's is
+    finite) is the same every way."""
+    if known is not None:
+        return on() if known else off()
     mode = BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select")
     if mode == "cond":
         return jax.lax.cond(pred, on, off)
@@ -126,6 +139,10 @@ DEFAULT_EPS_SELF = 0.005
 @struct.dataclass
 class GuideParams:
     """Guidance strengths and margins: traced leaves, so sweeping them never recompiles.
+
+    Sweeping the values never recompiles within one pattern of the switches (the terms alpha_cbf < 1,
+    lambda_self > 0, end_taper > 0 and smooth_width > 0 turn on, `SWITCHES`): a jitted entry point of the sampler
+    (`guided_jit`) traces only the terms that are on, so a value that turns a term on or off compiles once more.
 
     Attributes:
         lambda_cfg: () classifier-free guidance weight w in eps = (1 + w) eps_cond - w eps_uncond
@@ -156,6 +173,17 @@ class GuideParams:
     eps_self: jax.Array
     end_taper: jax.Array
     smooth_width: jax.Array
+    # static: which of `SWITCHES` the values turn on, read from them where they were concrete (`static_switches`,
+    # at a `guided_jit` entry); None: unknown, each term then switches on its traced value (`branch`)
+    switches: tuple[bool, ...] | None = struct.field(pytree_node=False, default=None)
+
+    def values(self) -> dict[str, float]:
+        """The guidance values by name (not the switches), as floats: for records and result files."""
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "switches"}
+
+    def switch(self, name: str) -> bool | None:
+        """Whether the term `name` (one of `SWITCHES`) is on, where the values were known when traced; else None."""
+        return None if self.switches is None else self.switches[SWITCHES.index(name)]
 
     @staticmethod
     def create(lambda_cfg: float = 1.0, lambda_cbf: float | None = None, eps: float = 0.02,
@@ -177,6 +205,50 @@ class GuideParams:
         return GuideParams(lambda_cfg=f(lambda_cfg), lambda_cbf=f(lam), eps=f(eps), alpha_cbf=f(alpha_cbf),
                            max_step=f(max_step), lambda_self=f(lambda_self), eps_self=f(eps_self),
                            end_taper=f(end_taper), smooth_width=f(smooth_width))
+
+
+def static_switches(g: GuideParams) -> GuideParams:
+    """`g` with `GuideParams.switches` read from its values, where they are concrete; `g` as it is where they are
+    traced (an entry point called inside another's trace keeps the outer one's switches)."""
+    vals = (g.alpha_cbf, g.lambda_self, g.end_taper, g.smooth_width)
+    if any(isinstance(v, jax.core.Tracer) for v in vals):
+        return g
+    alpha, lam_self, taper, width = (np.asarray(v, np.float32) for v in vals)
+    # as the traced predicates: decay = 1 - alpha != 0 (float32), pair_w > 0, end_taper > 0, width > 0
+    on = (bool(np.float32(1.0) - alpha != 0), bool(lam_self > 0), bool(taper > 0), bool(width > 0))
+    return g if g.switches == on else g.replace(switches=on)
+
+
+class GuidedJit:
+    """`jax.jit` of a sampler function whose `guide` argument enters with its switches read from its values
+    (`static_switches`), so that the program holds only the barrier terms that are on; `__wrapped__`, `lower` and
+    `_cache_size` as the jitted function's."""
+
+    def __init__(self, fun, **jit_kwargs):
+        self._jit = jax.jit(fun, **jit_kwargs)
+        self._sig = inspect.signature(fun)
+        functools.update_wrapper(self, fun)
+
+    def _bind(self, args, kwargs):
+        b = self._sig.bind(*args, **kwargs)
+        b.arguments["guide"] = static_switches(b.arguments["guide"])
+        return b.args, b.kwargs
+
+    def __call__(self, *args, **kwargs):
+        a, k = self._bind(args, kwargs)
+        return self._jit(*a, **k)
+
+    def lower(self, *args, **kwargs):
+        a, k = self._bind(args, kwargs)
+        return self._jit.lower(*a, **k)
+
+    def _cache_size(self) -> int:
+        return self._jit._cache_size()
+
+
+def guided_jit(**jit_kwargs):
+    """Decorator: `GuidedJit` of the function with these `jax.jit` arguments."""
+    return lambda fun: GuidedJit(fun, **jit_kwargs)
 
 
 def _check_concrete(**values) -> None:
@@ -229,7 +301,8 @@ def smoothing_matrix(T: int, width: jax.Array) -> jax.Array:
     return G / jnp.diag(G)[None, :]
 
 
-def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array, matrix: jax.Array | None = None) -> jax.Array:
+def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array, matrix: jax.Array | None = None,
+                known: bool | None = None) -> jax.Array:
     """The CBF update (..., T, D) with each interior waypoint's step spread over its neighbours by
     `smoothing_matrix`, then clipped per waypoint to `max_norm` again (`clip_step`); the end rows
     (pinned) are dropped to zero. width 0 returns `step` unchanged (`branch`). `matrix`: `smoothing_matrix(T, width)`
@@ -248,7 +321,7 @@ def smooth_step(step: jax.Array, width: jax.Array, max_norm: jax.Array, matrix: 
         zero = jnp.zeros_like(step[..., :1, :])
         return clip_step(jnp.concatenate([zero, inner, zero], axis=-2), max_norm)
 
-    return branch(width > 0, smoothed, lambda: step)
+    return branch(width > 0, smoothed, lambda: step, known)
 
 
 def voxel_radius(voxel_size: float) -> float:
@@ -406,7 +479,7 @@ def _tapered_reach(reach: jax.Array, end_distance, T: int, substeps: int, g: Gui
         cut = jnp.maximum(w_start[:, None] * short[0][None, :], w_goal[:, None] * short[1][None, :])
         return reach[None, :] - cut
 
-    out = branch(g.end_taper > 0, relaxed, lambda: jnp.broadcast_to(reach, (M, reach.shape[0])))
+    out = branch(g.end_taper > 0, relaxed, lambda: jnp.broadcast_to(reach, (M, reach.shape[0])), g.switch("taper"))
     return jax.lax.stop_gradient(out)
 
 
@@ -536,7 +609,8 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     decay = sg(1.0 - g.alpha_cbf)
     # h_t enters only for alpha < 1: alpha = 1 (the default) skips FK(x_t) (a cond, not a select, so
     # it is not even run; a CPU CBF gradient of 30 samples went 80 -> 48 ms in an ad-hoc A/B probe, commit 7dd00b1)
-    c_t = jax.lax.cond(decay == 0, lambda: jnp.zeros_like(c_prev), lambda: fk(interpolate_path(sg(x_t), substeps)))
+    c_t = _cond(decay != 0, lambda: fk(interpolate_path(sg(x_t), substeps)), lambda: jnp.zeros_like(c_prev),
+                g.switch("h_t"))
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (M * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
     reach = state_reach(robot, sg(x_prev), voxels, g, substeps).reshape(M * S)
@@ -546,9 +620,9 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     # the self term is skipped (a cond) when off, so lambda_self = 0 costs nothing and changes nothing
     # the self term at the waypoints (every substeps-th state) only: self pairs are 5-10 cm spheres, which a
     # ~0.1 rad segment does not pass through as it does a 3 cm board, and the (P, S) product per state costs
-    self_term = jax.lax.cond(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps],
-                                                                              c_prev[::substeps], g, decay),
-                             lambda: jnp.zeros((), c_prev.dtype))
+    self_term = _cond(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps], c_prev[::substeps], g,
+                                                                       decay),
+                      lambda: jnp.zeros((), c_prev.dtype), g.switch("self"))
     c_prev = c_prev.reshape(M * S, 3)
     cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), reach))
     return _violation_sum(c_t.reshape(M * S, 3), c_prev, points, sg(weight), rad2, decay, cand) + self_term
@@ -566,11 +640,18 @@ def self_barrier(robot: Robot, centres: jax.Array, g: GuideParams) -> jax.Array:
     return jnp.sum(d * d, axis=-1) - rad * rad
 
 
+def _cond(pred: jax.Array, on, off, known: bool | None):
+    """`lax.cond(pred, on, off)`, or the one thunk where the static value of `pred` is `known`."""
+    if known is not None:
+        return on() if known else off()
+    return jax.lax.cond(pred, on, off)
+
+
 def _self_violation_sum(robot: Robot, c_t: jax.Array, c_prev: jax.Array, g: GuideParams, decay: jax.Array) -> jax.Array:
     """sum over states and self pairs of max(0, decay h^self(c_t) - h^self(c_prev))^2 (c_t a constant)."""
     h_prev = self_barrier(robot, c_prev, g)
     h_t = branch(decay != 0, lambda: decay * jax.lax.stop_gradient(self_barrier(robot, c_t, g)),
-                 lambda: jnp.zeros_like(h_prev))  # alpha = 1: h_t drops out (not computed under a cond)
+                 lambda: jnp.zeros_like(h_prev), g.switch("h_t"))  # alpha = 1: h_t drops out (not computed under a cond)
     r = jax.nn.relu(h_t - h_prev)
     return jnp.sum(r * r)
 

@@ -82,13 +82,13 @@ def cbf_field_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, field: Voxel
         c = fk(interpolate_path(sg(x_t), substeps))
         return c, decay * (field_distance(field, c) - reach)
 
-    c_t, h_t = branch(decay != 0, with_t, lambda: (jnp.zeros_like(c_prev), jnp.zeros_like(h_prev)))
+    c_t, h_t = branch(decay != 0, with_t, lambda: (jnp.zeros_like(c_prev), jnp.zeros_like(h_prev)), g.switch("h_t"))
     v = jax.nn.relu(sg(h_t) - h_prev)
     n_valid = jnp.sum(voxels.mask)
     pair_w = sg(g.lambda_self) / (M * S * jnp.maximum(n_valid, 1))  # as `cbf_loss`: per self pair and state
     self_term = branch(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps], c_prev[::substeps], g,
                                                                         decay),
-                       lambda: jnp.zeros((), c_prev.dtype))
+                       lambda: jnp.zeros((), c_prev.dtype), g.switch("self"))
     return FIELD_CBF_SCALE * jnp.sum(v * v) / (M * S) + self_term
 
 

@@ -16,7 +16,6 @@ Between the calls the host reads two (Q,) verdicts. What each query gets equals 
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Sequence
 
 import jax
@@ -27,7 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from gadget_jax.check.certify import DeviceCertificate
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.robot.arm import Robot
-from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.cbf import GuideParams, guided_jit
 from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, _certify, _repair, _sample_and_choose, _shortcut
 from gadget_jax.sampling.reverse import SamplerConfig, batch_cbf_config, cbf_field_for
 from gadget_jax.scene.arrays import STANDARD_CAPACITY
@@ -99,14 +98,14 @@ def _repair_one(params, robot, scene, first, q_start, q_goal, key, guide, cfg, r
     return (res,) + _finish_one(robot, scene, res.path, k_c, resolution, shortcut)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "shortcut", "chunk"))
+@guided_jit(static_argnames=("cfg", "shortcut", "chunk"))
 def _first_batch(params, robot, scenes, q_start, q_goal, keys, guide, cfg, resolution, shortcut, chunk):
     cfg = batch_cbf_config(cfg, chunk)
     one = lambda a: _first_one(params, robot, a[0], a[1], a[2], a[3], guide, cfg, resolution, shortcut)  # noqa: E731
     return jax.lax.map(one, (scenes, q_start, q_goal, keys), batch_size=min(chunk, q_start.shape[0]))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "shortcut"))
+@guided_jit(static_argnames=("cfg", "shortcut"))
 def _repair_chunk(params, robot, scenes, first, q_start, q_goal, keys, guide, cfg, resolution, shortcut):
     cfg = batch_cbf_config(cfg, q_start.shape[0])
     return jax.vmap(lambda s, f, a, b, k: _repair_one(params, robot, s, f, a, b, k, guide, cfg, resolution, shortcut))(

@@ -23,7 +23,7 @@ from gadget_jax.check.samples import check_samples_packed
 from gadget_jax.check.voxels import voxel_allow
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.robot.arm import Robot
-from gadget_jax.sampling.cbf import GuideParams
+from gadget_jax.sampling.cbf import GuidedJit, GuideParams
 from gadget_jax.sampling.reverse import SamplerConfig, cbf_field_for, denoise
 from gadget_jax.sampling.smooth import no_contacts, shortcut_device
 from gadget_jax.scene.arrays import SceneArrays, scene_arrays
@@ -239,4 +239,4 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
                       state_clearance=cert.state_clearance)
 
 
-device_plan = jax.jit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))
+device_plan = GuidedJit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))

@@ -90,6 +90,7 @@ from gadget_jax.sampling.cbf import (
     ReachGrid,
     cbf_loss,
     clip_step,
+    guided_jit,
     max_reach,
     reach_grid,
     smooth_step,
@@ -264,17 +265,20 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
 
     bs = cfg.cbf_batch_size or (1 if jax.default_backend() == "cpu" else cfg.num_samples)
 
-    smoothing = smoothing_matrix(mu_n.shape[-2], guide.smooth_width)  # once for the iterations (the identity at width 0)
+    smooth = guide.switch("smooth")
+    # once for the iterations (the identity at width 0); not at all where the smoothing is known to be off
+    smoothing = None if smooth is False else smoothing_matrix(mu_n.shape[-2], guide.smooth_width)
 
     def body(_, mu):
         g = jax.lax.map(grad_one, (x_n, mu), batch_size=min(bs, cfg.num_samples))
-        d = smooth_step(clip_step(guide.lambda_cbf * g, guide.max_step), guide.smooth_width, guide.max_step, smoothing)
+        d = smooth_step(clip_step(guide.lambda_cbf * g, guide.max_step), guide.smooth_width, guide.max_step, smoothing,
+                        smooth)
         return pin_ends(mu - d, q_start_n, q_goal_n)
 
     return jax.lax.fori_loop(0, cfg.cbf_iters, body, mu_n)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@guided_jit(static_argnames=("cfg",))
 def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: jax.Array, key: jax.Array,
             guide: GuideParams, cfg: SamplerConfig, cbf_voxels: VoxelSet | None = None, held: jax.Array | None = None,
             hold: jax.Array | None = None, field: VoxelField | None = None) -> jax.Array:
@@ -398,7 +402,7 @@ def batch_cbf_config(cfg: SamplerConfig, num_queries: int) -> SamplerConfig:
     return dataclasses.replace(cfg, cbf_batch_size=max(1, cfg.num_samples // num_queries))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@guided_jit(static_argnames=("cfg",))
 def denoise_batch(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: jax.Array, keys: jax.Array,
                   guide: GuideParams, cfg: SamplerConfig) -> jax.Array:
     """`denoise` for Q queries in one call (vmap over queries; one compile per Q and `cfg`).
