@@ -78,3 +78,20 @@ def test_batched_benches_take_the_families_queries_in_turn_and_cycle_a_short_fam
 
     assert in_turn([["a0", "a1", "a2"], ["b0"]], 6) == ["a0", "b0", "a1", "b0", "a2", "b0"]
     assert in_turn([["a0", "a1"], ["b0", "b1"]], 5) == ["a0", "b0", "a1", "b1", "a0"]
+
+
+def test_a_guided_entry_s_stages_are_named_below_its_function_not_its_wrapper(tiny_model, arm2):
+    """Through a `guided_jit` entry (`denoise`) the trace passes its wrapper's frames (`GuidedJit.lower`), which are no
+    stage: the stages are the functions below `denoise`."""
+    from experiments.bench.device_profile import hlo_sites
+    from gadget_jax.perception.voxels import VoxelSet
+    from gadget_jax.sampling.cbf import GuideParams
+    from gadget_jax.sampling.reverse import SamplerConfig, denoise
+
+    vox = VoxelSet(points=jnp.zeros((64, 3)), mask=jnp.arange(64) < 4, voxel_size=0.03)
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2, cbf_iters=1, cbf_field=True, num_steps=2, cbf_last_steps=1)
+    text = denoise.lower(tiny_model.params, arm2, vox, jnp.asarray([0.3, -0.5]), jnp.asarray([-1.2, 1.0]),
+                         jax.random.key(0), GuideParams.create(), cfg).compile().as_text()
+    stages = {st for st, _ in hlo_sites(text).values()}
+    assert not any("GuidedJit" in st for st in stages), stages
+    assert "_reverse_scans > _cbf_update" in stages, stages

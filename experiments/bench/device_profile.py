@@ -45,6 +45,7 @@ from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 GEMM_MARKERS = ("gemm", "xmma", "cublas", "cutlass", "dot")  # kernel names of matrix products
+WRAPPERS = ("GuidedJit.",)  # gadget_jax functions that only call the jitted one (`sampling.cbf.GuidedJit`)
 TOP_KERNELS = 40
 STAGE_DEPTH = 2  # functions below the entry that name a stage ("_finish > _shortcut")
 
@@ -80,9 +81,10 @@ def hlo_sites(text: str) -> dict[str, tuple[str, str]]:
             seen.add(frame)
             loc = locs.get(frames[frame].get("file_location_id", 0), {})
             path = files.get(loc.get("file_name_id", 0), "?")
-            if "gadget_jax/" in path:
+            fn = funcs.get(loc.get("function_name_id", 0), "?")
+            if "gadget_jax/" in path and not fn.startswith(WRAPPERS):  # the jit wrappers' frames are not stages
                 short = path.split("gadget_jax/", 1)[1]
-                chain.append((short, funcs.get(loc.get("function_name_id", 0), "?"), loc.get("line", 0)))
+                chain.append((short, fn, loc.get("line", 0)))
             frame = frames[frame].get("parent_frame_id", 0) - 1
         if not chain:
             return "other", "other"
