@@ -1,32 +1,32 @@
 #!/usr/bin/env bash
 # One device call: where `plan`'s device call spends its time (experiments.bench.device_profile: a profiler trace of
-# `device_plan` on one validation problem a family, summarised by kernel), for each form of the kinematics' products
-# in PRODUCTS (experiments.bench.device_latency.use_products), each in its own process, then the library's products
-# with each form of the stages' loop chunks in CHUNKS (default wide; `use_chunks`), then the batched call over
-# BATCH validation queries (default 64; 0: none). JSON in
-# results/bench/device_profile/<products>_<device>.json (chunks_<form>_<device>.json); $OUT/snap.tgz is rewritten every 30 s and at the end.
+# `device_plan` on one validation problem a family, summarised by kernel), for each variant in VARIANTS, each in its
+# own process: products_<form> (the kinematics' products, experiments.bench.device_latency.use_products),
+# chunks_<form> (the stages' loop chunks, `use_chunks`) or switches_<form> (`use_switches`); then the batched call
+# over BATCH validation queries (default 64; 0: none). JSON in results/bench/device_profile/<variant>_<device>.json;
+# $OUT/snap.tgz is rewritten every 30 s and at the end.
 #
 #   SITE_TAR=.carry/site312.tar.xz BUDGET=450 bash experiments/device/profile.sh
-#   PRODUCTS="highest elementwise default" SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
+#   VARIANTS="products_highest chunks_wide" BATCH=0 SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-450}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
 bench_call profile results/bench/device_profile || exit 3
-for pr in ${PRODUCTS:-highest elementwise}; do
+for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     [ "$(seconds_left)" -gt 40 ] || break
-    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --products "$pr" \
-        --out "$R/${pr}_${dev}.json" > "$L/$pr.log" 2>&1
-    echo "$pr rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
+    case $v in
+        products_*) arg="--products ${v#products_}" ;;
+        chunks_*) arg="--chunks ${v#chunks_}" ;;
+        switches_*) arg="--switches ${v#switches_}" ;;
+        *) echo "unknown variant $v" | tee -a "$L/jobs.log"; continue ;;
+    esac
+    # shellcheck disable=SC2086  # arg is two words
+    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg \
+        --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+    echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done
-for ch in ${CHUNKS-wide}; do
-    [ "$(seconds_left)" -gt 40 ] || break
-    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --chunks "$ch" \
-        --out "$R/chunks_${ch}_${dev}.json" > "$L/chunks_$ch.log" 2>&1
-    echo "chunks $ch rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
-    snapshot
-done
-if [ "${BATCH:-64}" -gt 0 ] && [ "$(seconds_left)" -gt 40 ]; then  # the batched call, the library's products
+if [ "${BATCH:-64}" -gt 0 ] && [ "$(seconds_left)" -gt 40 ]; then  # the batched call, the library's forms
     timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --batch-queries "${BATCH:-64}" \
         --out "$R/batch${BATCH:-64}_${dev}.json" > "$L/batch.log" 2>&1
     echo "batch ${BATCH:-64} rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
