@@ -1,10 +1,10 @@
 """Robots: loading an arm's MJCF into a `Robot` pytree, and its forward kinematics in pure JAX.
 
-Two FK paths compute the same thing from the same `mjx.Model` arrays:
+Two FK paths compute the same thing from the same MuJoCo model:
 
-* `fk_spheres_mjx` calls `mjx.kinematics`, the reference implementation;
-* `fk_spheres` is a serial-chain FK (one rotation per body, unrolled at trace time) that reads
-  `body_pos`, `body_quat`, `jnt_axis`, `jnt_pos` and `geom_pos` from the same `mjx.Model`. On CPU it
+* `fk_spheres_mjx` calls `mjx.kinematics` on `Robot.mx`, the reference implementation;
+* `fk_spheres` is a serial-chain FK (one product per joint, unrolled at trace time) whose constants come from
+  `body_pos`, `body_quat`, `jnt_axis`, `jnt_pos` and `geom_pos` of the `mujoco.MjModel`. On CPU it
   is about four orders of magnitude faster than `mjx.kinematics` under vmap (see `make bench`), so
   it is the path every batched consumer (collision checking, CBF guidance) uses.
 
@@ -14,6 +14,7 @@ Both are tested equal to `mujoco.mj_kinematics`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import pathlib
@@ -37,13 +38,14 @@ COLLISION_GROUP = 3  # MJCF geom group of the collision spheres (see robots/buil
 
 @struct.dataclass
 class Robot:
-    """An arm: its MuJoCo/MJX models, joint limits and collision spheres.
+    """An arm: its MuJoCo model, joint limits and collision spheres.
 
     Array fields are traced leaves; ids, names and the MuJoCo C model are static. Build with
-    `load_robot` (outside jit); share across vmap with `in_axes=None`.
+    `load_robot` (outside jit); share across vmap with `in_axes=None`. The MJX model (`mx`, for the reference FK)
+    is built from the C model when first asked for and is not a leaf: its ~120 arrays would be flattened and
+    handed over at every jitted call that takes the robot (~0.25 ms of dispatch a call on the 2-core CPU).
     """
 
-    mx: mjx.Model
     q_limits: jax.Array  # (nq, 2) rad
     q_home: jax.Array  # (nq,) rad
     sphere_radius: jax.Array  # (S,) m
@@ -58,6 +60,11 @@ class Robot:
     sphere_geom_ids: tuple[int, ...] = struct.field(pytree_node=False)  # (S,) MuJoCo geom ids
     sphere_body: tuple[int, ...] = struct.field(pytree_node=False)  # (S,) body id of each sphere
     tcp_site_id: int = struct.field(pytree_node=False)
+
+    @functools.cached_property
+    def mx(self) -> mjx.Model:
+        """The MJX model of `mj_model` (`mjx.put_model`), built once a `Robot` object."""
+        return mjx.put_model(self.mj_model)
 
     @property
     def dof(self) -> int:
@@ -121,7 +128,6 @@ def load_robot(name_or_path: str | os.PathLike) -> Robot:
     limits[unlimited] = (-np.pi, np.pi)
     home = np.asarray(m.key_qpos[0] if m.nkey else np.clip(np.zeros(m.nq), limits[:, 0], limits[:, 1]), np.float32)
     return Robot(
-        mx=mjx.put_model(m),
         q_limits=jnp.asarray(limits),
         q_home=jnp.asarray(home),
         sphere_radius=jnp.asarray(m.geom_size[list(sphere_ids), 0], jnp.float32),
@@ -235,7 +241,7 @@ def fk_spheres(robot: Robot, q: jax.Array) -> jax.Array:
     """Collision-sphere centres (S, 3) in the base (world) frame, m, for q (nq,). Pure JAX."""
     xpos, xmat = fk_bodies(robot, q)
     ids = np.asarray(robot.sphere_body)
-    local = robot.mx.geom_pos[np.asarray(robot.sphere_geom_ids)]  # (S, 3)
+    local = np.asarray(robot.mj_model.geom_pos[list(robot.sphere_geom_ids)], np.float32)  # (S, 3), as mjx's
     return xpos[ids] + jnp.einsum("sij,sj->si", xmat[ids], local, precision=_HI)
 
 
@@ -243,8 +249,8 @@ def fk_tcp(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """TCP site position (3,) m and rotation matrix (3, 3) in the base frame for q (nq,)."""
     xpos, xmat = fk_bodies(robot, q)
     b = int(robot.mj_model.site_bodyid[robot.tcp_site_id])
-    local_pos = robot.mx.site_pos[robot.tcp_site_id]
-    local_rot = _quat_to_mat(robot.mx.site_quat[robot.tcp_site_id])
+    local_pos = jnp.asarray(robot.mj_model.site_pos[robot.tcp_site_id], jnp.float32)
+    local_rot = _quat_to_mat(jnp.asarray(robot.mj_model.site_quat[robot.tcp_site_id], jnp.float32))
     return xpos[b] + _mm(xmat[b], local_pos), _mm(xmat[b], local_rot)
 
 
