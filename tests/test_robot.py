@@ -133,3 +133,18 @@ def test_validate_configs_errors(panda):
     with pytest.raises(ConfigurationError, match="shape"):
         fk_spheres(panda, jnp.zeros(6))
     np.testing.assert_array_equal(validate_configs(panda, panda.q_home), np.asarray(panda.q_home))
+
+
+def test_the_robot_pytree_carries_no_mjx_model_yet_its_mx_is_the_model(panda):
+    """A jitted call that takes a `Robot` flattens only its four arrays (not the MJX model's ~120, which cost ~0.26 ms
+    a call to flatten on the 2-core CPU: `python -m experiments.bench --only dispatch`); `Robot.mx` is still the MJX
+    model of its C model, built once an object, and a replaced robot builds its own."""
+    import jax
+    from mujoco import mjx
+
+    leaves = jax.tree_util.tree_leaves(panda)
+    assert len(leaves) == 4, [getattr(x, "shape", x) for x in leaves]
+    assert isinstance(panda.mx, mjx.Model) and panda.mx is panda.mx
+    np.testing.assert_array_equal(np.asarray(panda.mx.geom_pos), panda.mj_model.geom_pos.astype(np.float32))
+    grown = panda.replace(sphere_radius=panda.sphere_radius + 0.01)
+    assert isinstance(grown.mx, mjx.Model) and len(jax.tree_util.tree_leaves(grown)) == 4

@@ -7,6 +7,7 @@ Sections (each a function returning a dict; medians over repeats, after a compil
   fk          fast serial-chain FK vs `mjx.kinematics` for 30 x 64 Panda states
   check       `check_paths` for 30 paths x 64 waypoints at 0.01 rad (and MJX collision with --mjx)
   host        `HostChecker` (compiled) beside `NumpyHostChecker`: states/s, ms per 0.3 rad motion, per family
+  dispatch    jit's dispatch of `plan`'s device-call arguments: a jitted function that takes them and does nothing
   perception  carving / analytic voxelisation per scene (experiments.bench.perception)
   field       the voxel check with and without its distance field, one problem a family (experiments.bench.voxel_field)
   train       training steps/s (experiments.bench.train)
@@ -31,7 +32,7 @@ import numpy as np
 
 from experiments.machine import cpu_description
 
-SECTIONS = ("fk", "check", "host", "perception", "field", "train", "sampler")
+SECTIONS = ("fk", "check", "host", "dispatch", "perception", "field", "train", "sampler")
 
 
 def device_name() -> str:
@@ -228,6 +229,29 @@ def bench_host(num: int = 1000, num_motions: int = 100, repeats: int = 7, scenes
     return out
 
 
+def bench_dispatch(repeats: int = 300) -> dict:
+    """What jit's dispatch of `device_plan`'s arguments costs the host a call (their flattening and hand-over,
+    compared with the cached program's signature): a jitted function of the same arguments (the model's parameters,
+    the Panda, a prepared Scene, the ends, a key, the guidance) that returns a scalar, median of `repeats` calls,
+    and the flattening alone; beside it what flattening the robot's MJX model costs, which `Robot` no longer carries
+    as leaves (`Robot.mx`)."""
+    import gadget_jax as gj
+    from gadget_jax.sampling.cbf import GuideParams, static_switches
+
+    robot, model = gj.load_robot("panda"), gj.load_model()
+    p = gj.load_problems("data/valsets/panda_shelf.json")[0]
+    scene = gj.prepare_scene(robot, p.scene, model=model, allowed_contacts=p.allowed_contacts)
+    args = (model.params, robot, scene, jnp.asarray(p.q_start, jnp.float32), jnp.asarray(p.q_goal, jnp.float32),
+            jax.random.key(0), static_switches(GuideParams.create()), jnp.float32(0.01))
+    nothing = jax.jit(lambda *a: a[3][0])
+    per = lambda fn: 1e6 * _time(fn, repeats)["median_s"]  # noqa: E731  us
+    return {"leaves": len(jax.tree_util.tree_leaves(args)), "robot_leaves": len(jax.tree_util.tree_leaves(robot)),
+            "dispatch_us": per(lambda: nothing(*args).block_until_ready()),
+            "flatten_us": per(lambda: jax.tree_util.tree_flatten(args)),
+            "mjx_model_leaves": len(jax.tree_util.tree_leaves(robot.mx)),
+            "mjx_model_flatten_us": per(lambda: jax.tree_util.tree_flatten(robot.mx))}
+
+
 def _optional(module: str, fn: str):
     try:
         return getattr(importlib.import_module(module), fn)
@@ -246,6 +270,8 @@ def run(sections: tuple[str, ...], mjx: bool) -> dict:
             results[s] = bench_check(mjx=mjx)
         elif s == "host":
             results[s] = bench_host()
+        elif s == "dispatch":
+            results[s] = bench_dispatch()
         elif s == "perception":
             results[s] = _optional("experiments.bench.perception", "bench_perception")()
         elif s == "field":
