@@ -465,3 +465,14 @@ def test_obstacle_voxels_outside_grid_are_empty():
     far = Sphere((5.0, 5.0, 5.0), 0.2)
     assert obstacle_voxels(far, DEFAULT_GRID).shape == (0, 3)
     assert not bool(occupancy_to_voxel_set(analytic_occupancy(Scene((far,))), DEFAULT_GRID, 4).mask.any())
+
+
+def test_the_voxeliser_s_cross_product_is_numpy_s_bit_for_bit():
+    """`voxels._cross` (the separating axes of boxes, cylinders and triangles) gives `np.cross`'s values exactly, for the
+    broadcast shapes the voxeliser uses."""
+    from gadget_jax.perception.voxels import _cross
+
+    rng = np.random.default_rng(0)
+    for sa, sb in (((3, 3), (3, 3)), ((3, 1, 3), (1, 3, 3)), ((3,), (5, 3)), ((3, 3), (3,)), ((1, 3, 1, 3), (7, 1, 3, 3))):
+        a, b = rng.normal(size=sa), rng.normal(size=sb)
+        np.testing.assert_array_equal(_cross(a, b), np.cross(a, b))

@@ -295,6 +295,15 @@ def true_indices(occ: np.ndarray) -> np.ndarray:
 # Analytic voxelisation of primitives
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`np.cross` of (..., 3) arrays (broadcast), by components: the same products and differences, bit for bit,
+    without `np.cross`'s ~60 us of set-up a call on the few axes of a box or cylinder (a fifth of a scene's
+    voxelisation)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack(np.broadcast_arrays(a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
 def _candidate_range(box_lo: np.ndarray, box_hi: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
     """(i0, i1): the inclusive index range of the grid voxels whose cubes overlap the world AABB [box_lo, box_hi]
     (empty where some i1 < i0)."""
@@ -326,7 +335,7 @@ def _box_hits(o: Box, grid: VoxelGrid) -> np.ndarray:
     # separating-axis test of two boxes (Gottschalk et al. 1996): 3 + 3 face axes and 9 edge crosses
     a = rot.T  # (3, 3) rows = box axes in world
     e = np.eye(3)
-    axes = np.concatenate([a, e, np.cross(a[:, None, :], e[None, :, :]).reshape(9, 3)])  # (15, 3)
+    axes = np.concatenate([a, e, _cross(a[:, None, :], e[None, :, :]).reshape(9, 3)])  # (15, 3)
     rhs = np.abs(axes @ a.T) @ half + s * np.abs(axes).sum(1)  # (15,) sum of projected radii
     bound = rhs + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
     if voxelize_kernels.COMPILED and USE_KERNELS:
@@ -378,10 +387,10 @@ def _cylinder_hits(o: Cylinder, grid: VoxelGrid) -> np.ndarray:
     ring = o.radius / np.cos(np.pi / n) * np.stack([np.cos(ang), np.sin(ang), np.zeros(n)], -1)
     verts = np.concatenate([ring + [0, 0, -o.half_length], ring + [0, 0, o.half_length]]) @ rot.T + c  # (2N, 3)
     side = np.stack([np.cos(ang + np.pi / n), np.sin(ang + np.pi / n), np.zeros(n)], -1) @ rot.T  # face normals
-    cap_edge = np.cross(axis, side)  # (N, 3) directions of the cap polygon edges
+    cap_edge = _cross(axis, side)  # (N, 3) directions of the cap polygon edges
     e = np.eye(3)
-    axes = np.concatenate([e, side, axis[None], np.cross(e, axis),
-                           np.cross(e[:, None, :], cap_edge[None, :, :]).reshape(-1, 3)])  # (4N + 7, 3)
+    axes = np.concatenate([e, side, axis[None], _cross(e, axis),
+                           _cross(e[:, None, :], cap_edge[None, :, :]).reshape(-1, 3)])  # (4N + 7, 3)
     pv = verts @ axes.T  # (2N, A)
     pmin, pmax = pv.min(0), pv.max(0)
     r = s * np.abs(axes).sum(1) + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
@@ -478,8 +487,8 @@ def _triangle_voxels(tris: np.ndarray, grid: VoxelGrid) -> np.ndarray:
         idx = i0[tri] + np.stack([rank // (sy * sz), (rank // sz) % sy, rank % sz], -1)
         v = tris[tri] - grid.centres(idx)[:, None, :]  # (P, 3 vertices, 3)
         f = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 1], v[:, 0] - v[:, 2]], 1)  # (P, 3 edges, 3)
-        axes = np.cross(e[None, :, None, :], f[:, None, :, :]).reshape(-1, 9, 3)
-        normal = np.cross(f[:, 0], f[:, 1])[:, None, :]
+        axes = _cross(e[None, :, None, :], f[:, None, :, :]).reshape(-1, 9, 3)
+        normal = _cross(f[:, 0], f[:, 1])[:, None, :]
         axes = np.concatenate([axes, normal], 1)  # (P, 10, 3); grid axes are tested below
         proj = np.einsum("pak,pvk->pav", axes, v)
         r = s * np.abs(axes).sum(-1) + _TOL * (1.0 + np.linalg.norm(axes, axis=-1))
