@@ -138,7 +138,7 @@ DEFAULT_EPS_SELF = 0.005
 
 @struct.dataclass
 class GuideParams:
-    """Guidance strengths and margins: traced leaves, so sweeping them never recompiles.
+    """Guidance strengths and margins: traced leaves, and which terms they switch on (static, `switches`).
 
     Sweeping the values never recompiles within one pattern of the switches (the terms alpha_cbf < 1,
     lambda_self > 0, end_taper > 0 and smooth_width > 0 turn on, `SWITCHES`): a jitted entry point of the sampler
