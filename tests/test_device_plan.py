@@ -581,32 +581,38 @@ def test_plan_batch_runs_its_host_stages_on_threads_as_on_one(arm2, tiny_model, 
 
 
 def test_the_stages_loop_chunks_change_no_value_of_the_device_call(arm2, tiny_model, cfg, monkeypatch):
-    """`experiments.bench.device_latency --chunks wide` (the A/B of the stages' loop chunks on a GPU) times the same
-    call: with chunks small enough that every stage loops several times, and with the wide ones, the device call's
-    paths, samples and verdicts are bit for bit the same and its distances within float32 rounding (the states'
-    FK runs in batches of another shape); an unknown form is refused, and the library's chunks are back after it."""
+    """The device call's stages walk their states `StageChunks` at a time: with chunks small enough that every stage
+    loops several times and with `WIDE_CHUNKS` (the A/B candidate for single queries), its paths, samples and verdicts
+    are bit for bit the same and its distances within float32 rounding (the states' FK runs in batches of another
+    shape). `device_latency --chunks wide` sets the modules' constants that a call without its own chunks reads: the
+    wide call's outputs exactly; an unknown form is refused, and the library's constants are back after it."""
     from experiments.bench import device_latency
     from gadget_jax.check import certify, samples
     from gadget_jax.errors import ConfigurationError
     from gadget_jax.sampling import smooth
+    from gadget_jax.sampling.device_plan import WIDE_CHUNKS, StageChunks
 
     with pytest.raises(ConfigurationError, match="allowed"):
         device_latency.use_chunks("huge")
     scene = ball_scene(0.0, 0.55, 0.06)
-    for mod, name, small in ((smooth, "SHORTCUT_CHUNK", 5), (certify, "CERT_CHUNK", 96), (samples, "DEVICE_CHECK_CHUNK", 80)):
-        monkeypatch.setattr(mod, name, small)  # restored at the end, as the originals
+    looped, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0), chunks=StageChunks(check=80, certify=96, shortcut=5))
+    wide, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0), chunks=WIDE_CHUNKS)
+    for mod, name in ((smooth, "SHORTCUT_CHUNK"), (certify, "CERT_CHUNK"), (samples, "DEVICE_CHECK_CHUNK")):
+        monkeypatch.setattr(mod, name, getattr(mod, name))  # restored at the end
     try:
-        jax.clear_caches()
-        looped, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0))
-        assert device_latency.use_chunks("wide") == device_latency.CHUNKS["wide"]
-        wide, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0))
+        assert device_latency.use_chunks("wide") == {"samples.DEVICE_CHECK_CHUNK": WIDE_CHUNKS.check,
+                                                     "certify.CERT_CHUNK": WIDE_CHUNKS.certify,
+                                                     "smooth.SHORTCUT_CHUNK": WIDE_CHUNKS.shortcut}
+        patched, _ = _call(tiny_model, arm2, scene, cfg, jax.random.key(0))
     finally:
         monkeypatch.undo()
         jax.clear_caches()
     assert bool(looped.certified)
     distances = ("clearance", "min_distance", "scene_clearance", "state_clearance")
-    for (where, a), b in zip(jax.tree_util.tree_flatten_with_path(looped)[0], jax.tree.leaves(wide), strict=True):
+    for (where, a), b, c in zip(jax.tree_util.tree_flatten_with_path(looped)[0], jax.tree.leaves(wide),
+                                jax.tree.leaves(patched), strict=True):
         name = jax.tree_util.keystr(where)
+        np.testing.assert_array_equal(b, c, err_msg=name)
         if name.split(".")[-1] in distances:
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-6, err_msg=name)
         else:

@@ -36,10 +36,10 @@ from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
 
 PRODUCTS = ("highest", "default", "elementwise")
-# states (or chords) per loop iteration of the device call's stages under each form (`use_chunks`); "standard" is the
-# library's (bounded for the batched call, which vmaps 16 queries), "wide" takes each stage of one query in 1-6 rounds
-CHUNKS = {"standard": None, "wide": {"smooth.SHORTCUT_CHUNK": 24, "certify.CERT_CHUNK": 4096,
-                                     "samples.DEVICE_CHECK_CHUNK": 16384}}
+# states (or chords) per loop iteration of the device call's stages under each form (`use_chunks`): "standard" is the
+# library's (bounded for the batched call, which vmaps 16 queries), "wide" `sampling.device_plan.WIDE_CHUNKS` (each
+# stage of one query in 1-6 iterations)
+CHUNKS = ("standard", "wide")
 
 
 def elementwise_mm(a, b):
@@ -78,24 +78,27 @@ SWITCH_FORMS = ("known", "traced")
 
 
 def use_chunks(form: str) -> dict[str, int]:
-    """The loop chunks of the device call's stages for this process (`CHUNKS`; read when a program is traced): the
-    shortcut's chords a slice (`sampling.smooth.SHORTCUT_CHUNK`), the certificate's states a slice
-    (`check.certify.CERT_CHUNK`) and the sample check's (`check.samples.DEVICE_CHECK_CHUNK`). Each changes how many
-    states one loop iteration evaluates, not which states or their values. Returns the values in effect."""
+    """The loop chunks of the device call's stages for this process (`CHUNKS`; read when a program is traced), set as
+    the modules' constants that every call without its own `StageChunks` reads: the sample check's states a slice
+    (`check.samples.DEVICE_CHECK_CHUNK`), the certificate's (`check.certify.CERT_CHUNK`) and the shortcut's chords
+    (`sampling.smooth.SHORTCUT_CHUNK`). Each changes how many states one loop iteration evaluates, not which states or
+    their values. Returns the values in effect."""
     import jax
 
     from gadget_jax.check import certify, samples
     from gadget_jax.errors import ConfigurationError
     from gadget_jax.sampling import smooth
+    from gadget_jax.sampling.device_plan import WIDE_CHUNKS
 
     if form not in CHUNKS:
         raise ConfigurationError(f"chunks {form!r}; allowed: {', '.join(CHUNKS)}")
-    mods = {"smooth": smooth, "certify": certify, "samples": samples}
-    for name, value in (CHUNKS[form] or {}).items():
-        mod, attr = name.split(".")
-        setattr(mods[mod], attr, value)
+    where = {"check": (samples, "DEVICE_CHECK_CHUNK"), "certify": (certify, "CERT_CHUNK"),
+             "shortcut": (smooth, "SHORTCUT_CHUNK")}
+    if form == "wide":
+        for field, (mod, attr) in where.items():
+            setattr(mod, attr, getattr(WIDE_CHUNKS, field))
     jax.clear_caches()
-    return {n: getattr(mods[n.split(".")[0]], n.split(".")[1]) for n in CHUNKS["wide"]}
+    return {f"{mod.__name__.rsplit('.', 1)[1]}.{attr}": getattr(mod, attr) for mod, attr in where.values()}
 
 
 def use_switches(form: str) -> None:
@@ -243,7 +246,7 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
                     help="the kinematics' 3x3 products for this process (`use_products`): %(default)s")
     ap.add_argument("--switches", choices=SWITCH_FORMS, default="known",
                     help="how the CBF's terms are switched for this process (`use_switches`): %(default)s")
-    ap.add_argument("--chunks", choices=tuple(CHUNKS), default="standard",
+    ap.add_argument("--chunks", choices=CHUNKS, default="standard",
                     help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
 
 

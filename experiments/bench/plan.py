@@ -363,8 +363,15 @@ def main(argv=None) -> int:
                     help="plan's device call with each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES that "
                          "holds it (A/B of scene.arrays.DEVICE_CAPACITIES); the batched call on the problems the first "
                          "of them holds, in it")
+    ap.add_argument("--single-chunks", choices=("standard", "wide"), default="standard",
+                    help="the stages' loop chunks of plan's single-query device call "
+                         "(sampling.device_plan.SINGLE_QUERY_CHUNKS; A/B of WIDE_CHUNKS)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.single_chunks == "wide":
+        from gadget_jax.sampling import device_plan
+
+        device_plan.SINGLE_QUERY_CHUNKS = device_plan.WIDE_CHUNKS
     if args.compact_slots:
         from gadget_jax.scene import arrays
 
@@ -390,7 +397,7 @@ def main(argv=None) -> int:
     cfg, guide, s = _settings(model, args.settings)
     device = {"auto": None, "on": True, "off": False}[args.device]
     use_device = jax.default_backend() != "cpu" if device is None else device
-    warm = gj.warmup(robot, model, cfg=cfg, device=use_device, voxel_input=args.input != "scene")
+    warm = gj.warmup(robot, model, cfg=cfg, guide=guide, device=use_device, voxel_input=args.input != "scene")
     problems = _problems(args.families, args.num_problems, args.split)
     compiled_before = compile_counts()
     records, planned = run_plans(robot, model, cfg, guide, problems, out.with_suffix(".jsonl"), device,
@@ -402,7 +409,7 @@ def main(argv=None) -> int:
     sizes = sizes if args.input == "scene" else []  # the batched call is measured on Scenes
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
-               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "device_call": use_device,
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "single_chunks": args.single_chunks, "device_call": use_device,
                "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
                "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
                "queries_planned_by_this_process": planned}

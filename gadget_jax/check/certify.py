@@ -361,15 +361,16 @@ def _split(levers: Levers, vec, a, b, oa, ob, pa, pb):
 
 
 def certify_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | jax.Array | None, levers: Levers,
-                   path: jax.Array, resolution: jax.Array, field: VoxelField | None = None) -> DeviceCertificate:
+                   path: jax.Array, resolution: jax.Array, field: VoxelField | None = None,
+                   chunk: int | None = None) -> DeviceCertificate:
     """The certificate of one (T, dof) path on the device (traced): the base-level bounds of its ordered
     states, then the failing intervals (up to `MAX_REFINED`) each split into `REFINE` parts, and the parts that
-    still fail (up to `MAX_REFINED2`) split again, `CERT_CHUNK` states at a time (`states_vectors`: voxels with
-    their `field` read it)."""
+    still fail (up to `MAX_REFINED2`) split again, `chunk` states at a time (None: `CERT_CHUNK`; `states_vectors`:
+    voxels with their `field` read it)."""
     states, used, over = ordered_states(path, resolution)
     K, dof = states.shape
     vec = lambda qs: map_state_chunks(lambda x: states_vectors(robot, obstacles, allow, x, field),  # noqa: E731
-                                      qs, CERT_CHUNK)
+                                      qs, chunk or CERT_CHUNK)
     o, p = vec(states)
     lb, lb_o = interval_bounds(levers, states[:-1], states[1:], o[:-1], o[1:], p[:-1], p[1:])
     live = jnp.arange(K - 1) < used - 1

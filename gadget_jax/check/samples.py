@@ -74,16 +74,17 @@ def _check_samples_device(robot: Robot, arrays: SceneArrays | VoxelSet, allow, p
 PACKED_STATES_PER_PATH = 1024  # interior states per sample in the packed device check (B x this in all)
 
 
-@functools.partial(jax.jit, static_argnames=("voxel_check", "per_path"))
+@functools.partial(jax.jit, static_argnames=("voxel_check", "per_path", "chunk"))
 def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, paths: jax.Array, resolution: jax.Array,
                          voxel_check: bool, per_path: int = PACKED_STATES_PER_PATH,
-                         field: VoxelField | None = None) -> CheckResult:
+                         field: VoxelField | None = None, chunk: int | None = None) -> CheckResult:
     """`_check_samples_device` with every sample's interior states packed into one buffer of B x `per_path`
     slots (instead of (T - 1)(MAX_SUBSTEPS - 1) slots a path, mostly padding): the same states and verdicts
     while they fit; a sample whose states fall past the buffer's end (the samples together need more than
     B x `per_path` states) is not verified (invalid), as is one over the per-path budget of `segment_states`.
     With voxels and their `field` (`check.field.voxel_field`), the states go through `voxel_state_mins`
-    `DEVICE_CHECK_CHUNK` at a time (the same verdicts, and the same distances below `FIELD_EXACT_BELOW`)."""
+    (the same verdicts, and the same distances below `FIELD_EXACT_BELOW`). The states are evaluated `chunk` at a
+    time (static; None: `DEVICE_CHECK_CHUNK`): the same states and verdicts at any chunk."""
     B, T, dof = paths.shape
     if voxel_check:
         state_fn = lambda q: _voxel_state(robot, arrays, q, allow)  # noqa: E731
@@ -102,11 +103,11 @@ def check_samples_packed(robot: Robot, arrays: SceneArrays | VoxelSet, allow, pa
     u = ((j - (ends[seg] - counts[seg]) + 1) / n[seg]).astype(paths.dtype)
     states = paths[:, :-1].reshape(-1, dof)[seg] + u[:, None] * d.reshape(-1, dof)[seg]
     qs = jnp.concatenate([paths.reshape(B * T, dof), states])
+    chunk = chunk or DEVICE_CHECK_CHUNK
     if voxel_check and field is not None:
-        d_all, d_scene = map_state_chunks(lambda x: voxel_state_mins(robot, arrays, field, x, allow), qs,
-                                          DEVICE_CHECK_CHUNK)
+        d_all, d_scene = map_state_chunks(lambda x: voxel_state_mins(robot, arrays, field, x, allow), qs, chunk)
     else:
-        d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=DEVICE_CHECK_CHUNK)
+        d_all, d_scene = jax.lax.map(state_fn, qs, batch_size=chunk)
     w_all, w_scene = d_all[: B * T].reshape(B, T), d_scene[: B * T].reshape(B, T)
     s_all = jnp.where(used, d_all[B * T:], jnp.inf)
     s_scene = jnp.where(used, d_scene[B * T:], jnp.inf)

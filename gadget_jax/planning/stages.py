@@ -28,6 +28,7 @@ from gadget_jax.planning import retreat
 from gadget_jax.planning.portfolio import pool_for
 from gadget_jax.planning.query import Query, solve_goal_pose, state_checker
 from gadget_jax.planning.result import GadgetPlan, PlanStatus, outcome
+from gadget_jax.sampling import device_plan as device_plan_module
 from gadget_jax.sampling.device_plan import DevicePlan, DeviceScene, device_plan, device_scene
 from gadget_jax.sampling.reverse import SampleResult, Timings, sample_paths
 from gadget_jax.scene.arrays import device_capacity
@@ -145,11 +146,12 @@ def launch_on_device(query: Query, params, scene: DeviceScene, q_goal: np.ndarra
                      shortcut: bool) -> tuple[DevicePlan, float]:
     """Start the diffusion stage as one device call (`sampling.device_plan.device_plan`: sample, check, inpainting
     repair, shortcut, certificate) without waiting for it (JAX dispatches asynchronously): the host can check the
-    ends meanwhile. Returns (the call's pending result, its start time); `receive_from_device` waits."""
+    ends meanwhile. Its stages' loop chunks are `sampling.device_plan.SINGLE_QUERY_CHUNKS`, read at each call.
+    Returns (the call's pending result, its start time); `receive_from_device` waits."""
     t = time.perf_counter()
     out = device_plan(params, query.robot, scene, jnp.asarray(query.q_start, jnp.float32),
                       jnp.asarray(q_goal, jnp.float32), key, query.guide, query.cfg, jnp.float32(query.resolution),
-                      repair=repair, shortcut=shortcut)
+                      repair=repair, shortcut=shortcut, chunks=device_plan_module.SINGLE_QUERY_CHUNKS)
     return out, t
 
 

@@ -11,6 +11,8 @@ compilation serves them all. The first stage equals `sample_paths(..., check="al
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -75,6 +77,27 @@ def _choose(paths: jax.Array, chk: CheckResult) -> SampleChoice:
 
 # ---------------------------------------------------------------------------------------------
 # plan's diffusion stage in one call: sample, check, choose, repair, shortcut, certify
+
+@dataclasses.dataclass(frozen=True)
+class StageChunks:
+    """How many states (the shortcut: chords) one loop iteration of the device call's stages evaluates: the sample
+    check (`check.samples.check_samples_packed`), the certificate (`check.certify.certify_device`) and the shortcut
+    (`sampling.smooth.shortcut_device`). None: the module's constant (`DEVICE_CHECK_CHUNK`, `CERT_CHUNK`,
+    `SHORTCUT_CHUNK`), sized for the batched call, which vmaps 16 queries. The same states and verdicts at any chunk
+    (tests/test_device_plan.py); fewer, larger iterations launch fewer kernels."""
+
+    check: int | None = None
+    certify: int | None = None
+    shortcut: int | None = None
+
+
+STANDARD_CHUNKS = StageChunks()
+# each stage of one query in 1-6 iterations (the check's 32,640 states in 2, the certificate's first 16,384 in 4, the
+# shortcut's 24 chords in 1): an A/B candidate for the single-query call on accelerators (docs/results.md, "Loop
+# chunks of the device call"); too large for the batched call's vmap over 16 queries (~3 GB)
+WIDE_CHUNKS = StageChunks(check=16384, certify=4096, shortcut=24)
+# the chunks of `plan`'s single-query device call (`planning.stages.launch_on_device`), read at each call
+SINGLE_QUERY_CHUNKS = STANDARD_CHUNKS
 
 REPAIR_SAMPLES = 8  # colliding samples re-denoised around their colliding stretches when no sample is valid
 REPAIR_DILATE = 3  # waypoints freed on each side of a colliding segment
@@ -150,9 +173,10 @@ class DevicePlan:
     state_clearance: jax.Array
 
 
-def _check_and_choose(robot: Robot, scene: DeviceScene, paths: jax.Array, resolution: jax.Array) -> SampleChoice:
+def _check_and_choose(robot: Robot, scene: DeviceScene, paths: jax.Array, resolution: jax.Array,
+                      chunks: StageChunks = STANDARD_CHUNKS) -> SampleChoice:
     chk = check_samples_packed(robot, scene.obstacles, scene.allow, paths, resolution,
-                               voxel_check=isinstance(scene.obstacles, VoxelSet), field=scene.field)
+                               voxel_check=isinstance(scene.obstacles, VoxelSet), field=scene.field, chunk=chunks.check)
     return _choose(paths, chk)
 
 
@@ -170,7 +194,7 @@ def repair_mask(segment_collision: jax.Array, dilate: int = REPAIR_DILATE) -> ja
 
 
 def _repair(params, robot: Robot, scene: DeviceScene, first: SampleChoice, q_start, q_goal, key, guide, cfg,
-            resolution, field) -> SampleChoice:
+            resolution, field, chunks: StageChunks = STANDARD_CHUNKS) -> SampleChoice:
     """Re-denoise the colliding stretches of the `REPAIR_SAMPLES` least colliding samples, their other
     waypoints held (`denoise(..., held=, hold=)`), as many copies as the sampler has samples."""
     order = jnp.argsort(first.collision_intensity + 1e3 * ~jnp.isfinite(first.clearance))
@@ -179,59 +203,65 @@ def _repair(params, robot: Robot, scene: DeviceScene, first: SampleChoice, q_sta
     held = first.paths[pick]
     hold = repair_mask(first.segment_collision[pick])
     paths = denoise(params, robot, scene.voxels, q_start, q_goal, key, guide, cfg, held=held, hold=hold, field=field)
-    return _check_and_choose(robot, scene, paths, resolution)
+    return _check_and_choose(robot, scene, paths, resolution, chunks)
 
 
 def _sample_and_choose(params, robot: Robot, scene: DeviceScene, q_start, q_goal, key, guide, cfg, resolution,
-                       field) -> SampleChoice:
+                       field, chunks: StageChunks = STANDARD_CHUNKS) -> SampleChoice:
     """The first stage: the samples (ends exact), each checked, and the choice among them."""
     paths = denoise(params, robot, scene.voxels, q_start, q_goal, key, guide, cfg, field=field)
-    return _check_and_choose(robot, scene, _exact_ends(paths, q_start, q_goal), resolution)
+    return _check_and_choose(robot, scene, _exact_ends(paths, q_start, q_goal), resolution, chunks)
 
 
-def _shortcut(robot: Robot, scene: DeviceScene, x: jax.Array, key, resolution) -> jax.Array:
+def _shortcut(robot: Robot, scene: DeviceScene, x: jax.Array, key, resolution,
+              chunks: StageChunks = STANDARD_CHUNKS) -> jax.Array:
     """`shortcut_device` of a (T, dof) path in the prepared scene (no allowed contacts: a shortcut never cuts through
     a grasped object)."""
-    return shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution, field=scene.field)
+    return shortcut_device(robot, scene.obstacles, no_contacts(scene.allow), x, key, resolution, field=scene.field,
+                           chunk=chunks.shortcut)
 
 
-def _certify(robot: Robot, scene: DeviceScene, x: jax.Array, resolution) -> DeviceCertificate:
+def _certify(robot: Robot, scene: DeviceScene, x: jax.Array, resolution,
+             chunks: StageChunks = STANDARD_CHUNKS) -> DeviceCertificate:
     """`certify_device` of a (T, dof) path in the prepared scene."""
-    return certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution, scene.field)
+    return certify_device(robot, scene.obstacles, scene.allow, scene.levers, x, resolution, scene.field,
+                          chunks.certify)
 
 
-def _finish(robot: Robot, scene: DeviceScene, res: SampleChoice, key, resolution):
+def _finish(robot: Robot, scene: DeviceScene, res: SampleChoice, key, resolution, chunks: StageChunks = STANDARD_CHUNKS):
     """Shortcut the chosen sample and certify it; the sample as it is when the shortcut one is not certified."""
     x = res.path
-    xs = _shortcut(robot, scene, x, key, resolution)
-    cs = _certify(robot, scene, xs, resolution)
-    c0 = jax.lax.cond(cs.certified, lambda: cs, lambda: _certify(robot, scene, x, resolution))
+    xs = _shortcut(robot, scene, x, key, resolution, chunks)
+    cs = _certify(robot, scene, xs, resolution, chunks)
+    c0 = jax.lax.cond(cs.certified, lambda: cs, lambda: _certify(robot, scene, x, resolution, chunks))
     return jnp.where(cs.certified, xs, x), cs.certified, c0
 
 
 def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.Array, q_goal: jax.Array,
                          key: jax.Array, guide: GuideParams, cfg: SamplerConfig, resolution: jax.Array,
-                         repair: bool = True, shortcut: bool = True) -> DevicePlan:
+                         repair: bool = True, shortcut: bool = True,
+                         chunks: StageChunks = STANDARD_CHUNKS) -> DevicePlan:
     """The diffusion stage of `plan` for one query, traced (`device_plan` is its jitted form): sample; check
     every sample at `resolution`; when none is valid (and `repair`), re-denoise the colliding stretches of
     the least colliding ones with their free waypoints held, and check those; shortcut (`shortcut`) the
-    shortest valid sample and certify it (the sample as it is where the shortcut path is not certified)."""
+    shortest valid sample and certify it (the sample as it is where the shortcut path is not certified). The
+    stages walk their states `chunks` at a time (static, `StageChunks`)."""
     k_s, k_r, k_c = jax.random.split(key, 3)
     field = cbf_field_for(scene.voxels, cfg)  # once for the samples and the repair (under vmap both run)
-    first = _sample_and_choose(params, robot, scene, q_start, q_goal, k_s, guide, cfg, resolution, field)
+    first = _sample_and_choose(params, robot, scene, q_start, q_goal, k_s, guide, cfg, resolution, field, chunks)
     if repair:
         res = jax.lax.cond(first.best >= 0, lambda: first,
                            lambda: _repair(params, robot, scene, first, q_start, q_goal, k_r, guide, cfg, resolution,
-                                           field))
+                                           field, chunks))
     else:
         res = first
     none = DeviceCertificate(certified=jnp.bool_(False), clearance=jnp.float32(-jnp.inf),
                              scene_clearance=jnp.float32(-jnp.inf), num_failing=jnp.int32(0),
                              state_clearance=jnp.float32(-jnp.inf))
     if shortcut:
-        chosen = lambda: _finish(robot, scene, res, k_c, resolution)  # noqa: E731
+        chosen = lambda: _finish(robot, scene, res, k_c, resolution, chunks)  # noqa: E731
     else:
-        chosen = lambda: (res.path, jnp.bool_(False), _certify(robot, scene, res.path, resolution))  # noqa: E731
+        chosen = lambda: (res.path, jnp.bool_(False), _certify(robot, scene, res.path, resolution, chunks))  # noqa: E731
     path, short, cert = jax.lax.cond(res.best >= 0, chosen, lambda: (res.path, jnp.bool_(False), none))
     repaired = (first.best < 0) if repair else jnp.bool_(False)
     return DevicePlan(path=path, sample=res.best, repaired=repaired, certified=cert.certified,
@@ -239,4 +269,4 @@ def plan_scene_on_device(params, robot: Robot, scene: DeviceScene, q_start: jax.
                       state_clearance=cert.state_clearance)
 
 
-device_plan = GuidedJit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut"))
+device_plan = GuidedJit(plan_scene_on_device, static_argnames=("cfg", "repair", "shortcut", "chunks"))

@@ -43,9 +43,11 @@ def _chord_clearance(robot: Robot, obstacles, allow, a: jax.Array, b: jax.Array,
 
 def shortcut_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: AllowMask | None, path: jax.Array,
                     key: jax.Array, resolution: jax.Array, margin: float = SHORTCUT_MARGIN,
-                    rounds: int = SHORTCUT_ROUNDS, field: VoxelField | None = None) -> jax.Array:
+                    rounds: int = SHORTCUT_ROUNDS, field: VoxelField | None = None, chunk: int | None = None
+                    ) -> jax.Array:
     """Shorten a (T, dof) path by `rounds` rounds of parallel chord tests (module docstring); traced.
-    Voxels with their `field` (`check.field.voxel_field`) read it for the chords' clearance.
+    Voxels with their `field` (`check.field.voxel_field`) read it for the chords' clearance. The chords of a round
+    are tested `chunk` at a time (None: `SHORTCUT_CHUNK`).
 
     `allow` should hold no allowed contacts (a shortcut may not pass through the object a grasp touches).
     Returns a (T, dof) path with the same ends; waypoints outside every applied chord are kept exactly.
@@ -62,7 +64,7 @@ def shortcut_device(robot: Robot, obstacles: SceneArrays | VoxelSet, allow: Allo
         a, b = x[i], x[j]
         fits = jnp.max(jnp.abs(b - a), axis=-1) <= SHORTCUT_CHORD_STATES * resolution
         clear = jax.lax.map(lambda ab: _chord_clearance(robot, obstacles, allow, ab[0], ab[1], field), (a, b),
-                            batch_size=SHORTCUT_CHUNK)
+                            batch_size=chunk or SHORTCUT_CHUNK)
         cum = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.cumsum(jnp.linalg.norm(jnp.diff(x, axis=0), axis=-1))])
         saving = cum[j] - cum[i] - jnp.linalg.norm(b - a, axis=-1)
         score = jnp.where(fits & (clear > margin) & (j >= i + 2), saving, -jnp.inf)
