@@ -135,16 +135,20 @@ def test_validate_configs_errors(panda):
     np.testing.assert_array_equal(validate_configs(panda, panda.q_home), np.asarray(panda.q_home))
 
 
-def test_the_robot_pytree_carries_no_mjx_model_yet_its_mx_is_the_model(panda):
+def test_the_robot_pytree_carries_no_mjx_model_yet_its_mx_is_the_model():
     """A jitted call that takes a `Robot` flattens only its four arrays (not the MJX model's ~120, which cost ~0.26 ms
     a call to flatten on the 2-core CPU: `python -m experiments.bench --only dispatch`); `Robot.mx` is still the MJX
-    model of its C model, built once an object, and a replaced robot builds its own."""
+    model of its C model, built once an object with concrete arrays even when first asked for inside a trace (a robot
+    closed over by a jitted function), and a replaced robot builds its own."""
     import jax
     from mujoco import mjx
 
+    panda = load_robot("panda")  # a fresh object: its `mx` not yet built
     leaves = jax.tree_util.tree_leaves(panda)
     assert len(leaves) == 4, [getattr(x, "shape", x) for x in leaves]
-    assert isinstance(panda.mx, mjx.Model) and panda.mx is panda.mx
+    q = jnp.asarray(panda.q_home)
+    np.testing.assert_allclose(jax.jit(lambda x: fk_spheres_mjx(panda, x))(q), fk_spheres(panda, q), atol=1e-5)
+    assert isinstance(panda.mx, mjx.Model) and panda.mx is panda.mx  # built inside that trace, concrete
     np.testing.assert_array_equal(np.asarray(panda.mx.geom_pos), panda.mj_model.geom_pos.astype(np.float32))
     grown = panda.replace(sphere_radius=panda.sphere_radius + 0.01)
     assert isinstance(grown.mx, mjx.Model) and len(jax.tree_util.tree_leaves(grown)) == 4

@@ -63,8 +63,10 @@ class Robot:
 
     @functools.cached_property
     def mx(self) -> mjx.Model:
-        """The MJX model of `mj_model` (`mjx.put_model`), built once a `Robot` object."""
-        return mjx.put_model(self.mj_model)
+        """The MJX model of `mj_model` (`mjx.put_model`), built once a `Robot` object, with concrete arrays even when
+        first asked for inside a trace (a robot closed over by a jitted function)."""
+        with jax.ensure_compile_time_eval():
+            return mjx.put_model(self.mj_model)
 
     @property
     def dof(self) -> int:
