@@ -169,6 +169,8 @@ def test_the_switches_are_read_from_the_values_at_each_entry():
     on = cbf.static_switches(g.replace(alpha_cbf=jnp.float32(0.6), smooth_width=jnp.float32(2.0)))
     assert on.switches == (True, False, False, True) and on.switch("h_t") and on.switch("smooth")
     assert cbf.static_switches(G.replace(alpha_cbf=jnp.float32(1.0 - 1e-7))).switch("h_t")  # 1 - alpha != 0 in float32
+    several = jax.tree.map(lambda v: jnp.stack([v, v]), G)  # settings with a leading axis, to vmap over: unknown
+    assert cbf.static_switches(several).switches is None
     seen = []
     jax.jit(lambda gg: seen.append(cbf.static_switches(gg).switches) or gg.eps)(on)
     assert seen == [on.switches]  # a static field: it crosses the jit boundary, and the traced values are not read

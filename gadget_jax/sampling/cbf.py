@@ -208,10 +208,11 @@ class GuideParams:
 
 
 def static_switches(g: GuideParams) -> GuideParams:
-    """`g` with `GuideParams.switches` read from its values, where they are concrete; `g` as it is where they are
-    traced (an entry point called inside another's trace keeps the outer one's switches)."""
+    """`g` with `GuideParams.switches` read from its values, where they are concrete scalars; `g` as it is where they
+    are traced (an entry point called inside another's trace keeps the outer one's switches) or hold several settings
+    (a leading axis to vmap over: each term then switches on its traced value)."""
     vals = (g.alpha_cbf, g.lambda_self, g.end_taper, g.smooth_width)
-    if any(isinstance(v, jax.core.Tracer) for v in vals):
+    if any(isinstance(v, jax.core.Tracer) or np.ndim(v) != 0 for v in vals):
         return g
     alpha, lam_self, taper, width = (np.asarray(v, np.float32) for v in vals)
     # as the traced predicates: decay = 1 - alpha != 0 (float32), pair_w > 0, end_taper > 0, width > 0
