@@ -237,7 +237,7 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
 
 def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int) -> None:
     """The arguments the device-call benches share: the sampler's preset, which validation problems, the repeats of
-    each call, and the kinematics' products (`use_products`)."""
+    each call, and the process-wide forms (`apply_query_args`: the products, the loop chunks, the CBF's switches)."""
     ap.add_argument("--settings", default=PRESET)
     ap.add_argument("--num-problems", type=int, default=num_problems, help="validation problems a family")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
@@ -248,6 +248,15 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
                     help="how the CBF's terms are switched for this process (`use_switches`): %(default)s")
     ap.add_argument("--chunks", choices=CHUNKS, default="standard",
                     help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
+
+
+def apply_query_args(args: argparse.Namespace) -> dict[str, int]:
+    """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`)
+    and the CBF's switches (`use_switches`). Returns the chunks in effect."""
+    use_products(args.products)
+    chunks = use_chunks(args.chunks)
+    use_switches(args.switches)
+    return chunks
 
 
 def main(argv=None) -> int:
@@ -269,9 +278,7 @@ def main(argv=None) -> int:
     enable_compile_cache()
     import jax
 
-    use_products(args.products)
-    chunks = use_chunks(args.chunks)
-    use_switches(args.switches)
+    chunks = apply_query_args(args)
 
     import gadget_jax as gj
     from gadget_jax.sampling import cbf

@@ -31,14 +31,7 @@ import time
 
 import numpy as np
 
-from experiments.bench.device_latency import (
-    add_query_args,
-    batch_inputs,
-    in_turn,
-    use_chunks,
-    use_products,
-    use_switches,
-)
+from experiments.bench.device_latency import add_query_args, apply_query_args, batch_inputs, in_turn
 from experiments.bench.plan import _problems, _settings
 from experiments.cli import enable_compile_cache, run_main
 from experiments.machine import device_kind
@@ -246,9 +239,7 @@ def main(argv=None) -> int:
     import gadget_jax as gj
     from gadget_jax.sampling.device_plan import device_plan
 
-    use_products(args.products)
-    chunks = use_chunks(args.chunks)
-    use_switches(args.switches)
+    chunks = apply_query_args(args)
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
     if args.accelerator_shape:

@@ -86,12 +86,6 @@ def bench_problems(robot, num_problems: int, problems_path: str | None = None) -
     return out
 
 
-def _guide_fields(g) -> dict[str, float]:
-    """The guidance values of a `GuideParams`, for the result JSON."""
-    return {k: float(getattr(g, k)) for k in ("lambda_cfg", "lambda_cbf", "eps", "alpha_cbf", "max_step",
-                                                "lambda_self", "eps_self", "end_taper", "smooth_width")}
-
-
 def _time_gadget(robot, model, cfg, guide, key, problems, full_warmup: bool, plan, check: str = "all") -> dict[str, Any]:
     """Latency of the pure GADGET `plan` (``recover=False``: the paper's planner, no recovery or
     shortcutting) with (cfg, guide) on every problem: one warm-up pass (all problems, or the first only),
@@ -180,7 +174,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
                                             "cbf_last_steps": cbf_last_steps, "cbf_iters": cbf_iters,
                                             "cbf_substeps": cbf_substeps,
                                             "training_steps": model.cfg.diffusion.num_steps},
-                "guide": _guide_fields(guide),
+                "guide": guide.values(),
                 "gadget": gadget, "variants": timed_variants, "rrtconnect": rrt}
 
     gadget = time_gadget(cfg, guide)
@@ -191,7 +185,7 @@ def bench_sampler(num_problems: int = 10, checkpoint: str | None = None, random_
         vcfg = SamplerConfig(model=model.cfg, num_samples=num_samples, cond_only=float(g.lambda_cfg) == 0.0, **fields)
         timed_variants[tag] = {"sampler": {"num_steps": vcfg.steps, "cbf_last_steps": vcfg.cbf_last_steps,
                                            "cbf_iters": vcfg.cbf_iters, "cbf_substeps": vcfg.cbf_substeps},
-                               "guide": _guide_fields(g),
+                               "guide": g.values(),
                                **time_gadget(vcfg, g)}
         if on_partial is not None:
             on_partial(result(gadget, dict(timed_variants), None))

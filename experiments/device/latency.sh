@@ -22,16 +22,14 @@ for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     extra=""; lim=${LIMIT:-85}
     [ "$v" = select ] && { extra="--pieces --batch-samples ${BATCH_SAMPLES:-30 8} --chunk 16"; lim=${LIMIT_FIRST:-270}; }
     [ "$v" = select_compact ] && { extra="--pieces --compact-slots --batch-samples 30"; lim=${LIMIT_COMPACT:-200}; }
-    b=${v%_cb}; b=${b%_compact}; prod=highest; ch=standard; sw=known
-    # products_<form>: the kinematics' products in another form (experiments.bench.device_latency.use_products)
-    case $v in products_*) prod=${v#products_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
-    # chunks_<form>: the stages' loop chunks in another form (experiments.bench.device_latency.use_chunks)
-    case $v in chunks_*) ch=${v#chunks_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
-    # switches_<form>: the CBF's terms switched another way (experiments.bench.device_latency.use_switches)
-    case $v in switches_*) sw=${v#switches_}; b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150} ;; esac
-    # shellcheck disable=SC2086  # extra is a list
+    b=${v%_cb}; b=${b%_compact}
+    # products_<form>, chunks_<form>, switches_<form>: the kinematics' products, the stages' loop chunks or the CBF's
+    # switches in another form (env.sh's form_flag), with the call's parts; the other forms the library's
+    form=$(form_flag "$v")
+    [ -n "$form" ] && { b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150}; }
+    # shellcheck disable=SC2086  # extra and form are lists
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
-        --branches "$b" --products "$prod" --chunks "$ch" --switches "$sw" --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+        --branches "$b" $form --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done

@@ -2,7 +2,7 @@
 # One device call: where `plan`'s device call spends its time (experiments.bench.device_profile: a profiler trace of
 # `device_plan` on one validation problem a family, summarised by kernel), for each variant in VARIANTS, each in its
 # own process: products_<form> (the kinematics' products, experiments.bench.device_latency.use_products),
-# chunks_<form> (the stages' loop chunks, `use_chunks`) or switches_<form> (`use_switches`); then the batched call
+# chunks_<form> (the stages' loop chunks, `use_chunks`) or switches_<form> (`use_switches`; env.sh's form_flag); then the batched call
 # over BATCH validation queries (default 64; 0: none). JSON in results/bench/device_profile/<variant>_<device>.json;
 # $OUT/snap.tgz is rewritten every 30 s and at the end.
 #
@@ -14,12 +14,8 @@ source "$(dirname "$0")/env.sh"
 bench_call profile results/bench/device_profile || exit 3
 for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     [ "$(seconds_left)" -gt 40 ] || break
-    case $v in
-        products_*) arg="--products ${v#products_}" ;;
-        chunks_*) arg="--chunks ${v#chunks_}" ;;
-        switches_*) arg="--switches ${v#switches_}" ;;
-        *) echo "unknown variant $v" | tee -a "$L/jobs.log"; continue ;;
-    esac
+    arg=$(form_flag "$v")
+    [ -n "$arg" ] || { echo "unknown variant $v" | tee -a "$L/jobs.log"; continue; }
     # shellcheck disable=SC2086  # arg is two words
     timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg \
         --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1

@@ -108,14 +108,14 @@ BRANCHES: str | None = None
 SWITCHES = ("h_t", "self", "taper", "smooth")
 
 
-def branch(pred: jax.Array, on, off, known: bool | None = None):
+def branch(pred: jax.Array, on, off, known: bool | None = None, mode: str | None = None):
     """`off()` where the traced () bool `pred` is False, else `on()`: both thunks return pytrees of one structure and
     shapes (`lax.cond`'s contract). With `known` (the static value of `pred`, `GuideParams.switch`) the one thunk
-    alone is traced; else evaluated as `BRANCHES` says. The value (and its gradient, where the unselected thunk's is
-    finite) is the same every way."""
+    alone is traced; else evaluated as `mode` says ("cond" or "select"; None: `BRANCHES`). The value (and its
+    gradient, where the unselected thunk's is finite) is the same every way."""
     if known is not None:
         return on() if known else off()
-    mode = BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select")
+    mode = mode or BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select")
     if mode == "cond":
         return jax.lax.cond(pred, on, off)
     if mode != "select":
@@ -610,8 +610,8 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     decay = sg(1.0 - g.alpha_cbf)
     # h_t enters only for alpha < 1: alpha = 1 (the default) skips FK(x_t) (a cond, not a select, so
     # it is not even run; a CPU CBF gradient of 30 samples went 80 -> 48 ms in an ad-hoc A/B probe, commit 7dd00b1)
-    c_t = _cond(decay != 0, lambda: fk(interpolate_path(sg(x_t), substeps)), lambda: jnp.zeros_like(c_prev),
-                g.switch("h_t"))
+    c_t = branch(decay != 0, lambda: fk(interpolate_path(sg(x_t), substeps)), lambda: jnp.zeros_like(c_prev),
+                 g.switch("h_t"), mode="cond")
     n_valid = jnp.sum(voxels.mask)
     weight = jnp.where(voxels.mask, 1.0 / (M * S * jnp.maximum(n_valid, 1)), 0.0).astype(c_prev.dtype)
     reach = state_reach(robot, sg(x_prev), voxels, g, substeps).reshape(M * S)
@@ -621,9 +621,9 @@ def cbf_loss(robot: Robot, x_t: jax.Array, x_prev: jax.Array, voxels: VoxelSet, 
     # the self term is skipped (a cond) when off, so lambda_self = 0 costs nothing and changes nothing
     # the self term at the waypoints (every substeps-th state) only: self pairs are 5-10 cm spheres, which a
     # ~0.1 rad segment does not pass through as it does a 3 cm board, and the (P, S) product per state costs
-    self_term = _cond(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps], c_prev[::substeps], g,
-                                                                       decay),
-                      lambda: jnp.zeros((), c_prev.dtype), g.switch("self"))
+    self_term = branch(pair_w > 0, lambda: pair_w * _self_violation_sum(robot, c_t[::substeps], c_prev[::substeps], g,
+                                                                        decay),
+                       lambda: jnp.zeros((), c_prev.dtype), g.switch("self"), mode="cond")
     c_prev = c_prev.reshape(M * S, 3)
     cand = None if grid is None else sg(reach_candidates(sg(grid), sg(c_prev), reach))
     return _violation_sum(c_t.reshape(M * S, 3), c_prev, points, sg(weight), rad2, decay, cand) + self_term
@@ -639,13 +639,6 @@ def self_barrier(robot: Robot, centres: jax.Array, g: GuideParams) -> jax.Array:
     d = jnp.einsum("ps,...sk->...pk", sel, centres, precision=jax.lax.Precision.HIGHEST)
     rad = jax.lax.stop_gradient(g.eps_self + robot.sphere_radius[i] + robot.sphere_radius[j])
     return jnp.sum(d * d, axis=-1) - rad * rad
-
-
-def _cond(pred: jax.Array, on, off, known: bool | None):
-    """`lax.cond(pred, on, off)`, or the one thunk where the static value of `pred` is `known`."""
-    if known is not None:
-        return on() if known else off()
-    return jax.lax.cond(pred, on, off)
 
 
 def _self_violation_sum(robot: Robot, c_t: jax.Array, c_prev: jax.Array, g: GuideParams, decay: jax.Array) -> jax.Array:
