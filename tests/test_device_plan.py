@@ -618,3 +618,19 @@ def test_the_stages_loop_chunks_change_no_value_of_the_device_call(arm2, tiny_mo
         else:
             np.testing.assert_array_equal(a, b, err_msg=name)
     assert smooth.SHORTCUT_CHUNK == 4 and certify.CERT_CHUNK == 1024 and samples.DEVICE_CHECK_CHUNK == 4096
+
+
+def test_plans_single_query_call_takes_the_wide_chunks_on_accelerators_only(monkeypatch):
+    """`plan`'s single-query device call reads its loop chunks at each call (`single_query_chunks`): the wide ones on
+    an accelerator, the standard ones on a CPU (where the wide ones were not measured faster), and whatever
+    `SINGLE_QUERY_CHUNKS` is set to (the bench's `--single-chunks`) on either."""
+    from gadget_jax.sampling import device_plan as dp
+
+    assert dp.single_query_chunks() == (dp.STANDARD_CHUNKS if jax.default_backend() == "cpu" else dp.WIDE_CHUNKS)
+    for backend, chunks in (("cpu", dp.STANDARD_CHUNKS), ("gpu", dp.WIDE_CHUNKS), ("tpu", dp.WIDE_CHUNKS)):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        assert dp.single_query_chunks() == chunks, backend
+        monkeypatch.setattr(dp, "SINGLE_QUERY_CHUNKS", dp.STANDARD_CHUNKS)
+        assert dp.single_query_chunks() == dp.STANDARD_CHUNKS, backend
+        monkeypatch.setattr(dp, "SINGLE_QUERY_CHUNKS", None)
+    assert dp.WIDE_CHUNKS != dp.STANDARD_CHUNKS

@@ -330,6 +330,15 @@ def summarise(records: list[dict], rrt: list[dict] | None, audits: list[dict] | 
     return out
 
 
+
+def _single_chunks_in_effect() -> dict:
+    """The loop chunks `plan`'s single-query device call runs with in this process (`single_query_chunks`)."""
+    import dataclasses
+
+    from gadget_jax.sampling.device_plan import single_query_chunks
+
+    return dataclasses.asdict(single_query_chunks())
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--num-problems", type=int, default=100, help="per family (the first of its test set)")
@@ -363,15 +372,17 @@ def main(argv=None) -> int:
                     help="plan's device call with each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES that "
                          "holds it (A/B of scene.arrays.DEVICE_CAPACITIES); the batched call on the problems the first "
                          "of them holds, in it")
-    ap.add_argument("--single-chunks", choices=("standard", "wide"), default="standard",
+    ap.add_argument("--single-chunks", choices=("auto", "standard", "wide"), default="auto",
                     help="the stages' loop chunks of plan's single-query device call "
-                         "(sampling.device_plan.SINGLE_QUERY_CHUNKS; A/B of WIDE_CHUNKS)")
+                         "(sampling.device_plan.SINGLE_QUERY_CHUNKS; auto: the library's by backend, "
+                         "single_query_chunks)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    if args.single_chunks == "wide":
+    if args.single_chunks != "auto":
         from gadget_jax.sampling import device_plan
 
-        device_plan.SINGLE_QUERY_CHUNKS = device_plan.WIDE_CHUNKS
+        device_plan.SINGLE_QUERY_CHUNKS = {"standard": device_plan.STANDARD_CHUNKS,
+                                           "wide": device_plan.WIDE_CHUNKS}[args.single_chunks]
     if args.compact_slots:
         from gadget_jax.scene import arrays
 
@@ -409,7 +420,7 @@ def main(argv=None) -> int:
     sizes = sizes if args.input == "scene" else []  # the batched call is measured on Scenes
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
-               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "single_chunks": args.single_chunks, "device_call": use_device,
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "single_chunks": args.single_chunks, "single_chunks_in_effect": _single_chunks_in_effect(), "device_call": use_device,
                "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
                "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
                "queries_planned_by_this_process": planned}

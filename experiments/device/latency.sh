@@ -10,6 +10,7 @@
 #   VARIANTS="select cond" SITE_TAR=.carry/site312.tar.xz bash experiments/device/latency.sh
 #   VARIANTS="products_highest products_default products_elementwise" SITE_TAR=... bash experiments/device/latency.sh
 #   VARIANTS="products_highest chunks_wide switches_traced" SITE_TAR=... bash experiments/device/latency.sh
+#   VARIANTS="products_highest products_elementwise" FORM_EXTRA="--batch-samples 30" N=1 SITE_TAR=... bash ...
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
@@ -26,7 +27,8 @@ for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     # products_<form>, chunks_<form>, switches_<form>: the kinematics' products, the stages' loop chunks or the CBF's
     # switches in another form (env.sh's form_flag), with the call's parts; the other forms the library's
     form=$(form_flag "$v")
-    [ -n "$form" ] && { b=auto; extra="--pieces"; lim=${LIMIT_PRODUCTS:-150}; }
+    # (FORM_EXTRA: their arguments instead of --pieces, e.g. "--batch-samples 30" for the batched call's rate)
+    [ -n "$form" ] && { b=auto; extra=${FORM_EXTRA:---pieces}; lim=${LIMIT_PRODUCTS:-150}; }
     # shellcheck disable=SC2086  # extra and form are lists
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
         --branches "$b" $form --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1

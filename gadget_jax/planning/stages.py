@@ -146,12 +146,12 @@ def launch_on_device(query: Query, params, scene: DeviceScene, q_goal: np.ndarra
                      shortcut: bool) -> tuple[DevicePlan, float]:
     """Start the diffusion stage as one device call (`sampling.device_plan.device_plan`: sample, check, inpainting
     repair, shortcut, certificate) without waiting for it (JAX dispatches asynchronously): the host can check the
-    ends meanwhile. Its stages' loop chunks are `sampling.device_plan.SINGLE_QUERY_CHUNKS`, read at each call.
+    ends meanwhile. Its stages' loop chunks are `sampling.device_plan.single_query_chunks()`, read at each call.
     Returns (the call's pending result, its start time); `receive_from_device` waits."""
     t = time.perf_counter()
     out = device_plan(params, query.robot, scene, jnp.asarray(query.q_start, jnp.float32),
                       jnp.asarray(q_goal, jnp.float32), key, query.guide, query.cfg, jnp.float32(query.resolution),
-                      repair=repair, shortcut=shortcut, chunks=device_plan_module.SINGLE_QUERY_CHUNKS)
+                      repair=repair, shortcut=shortcut, chunks=device_plan_module.single_query_chunks())
     return out, t
 
 

@@ -93,11 +93,21 @@ class StageChunks:
 
 STANDARD_CHUNKS = StageChunks()
 # each stage of one query in 1-6 iterations (the check's 32,640 states in 2, the certificate's first 16,384 in 4, the
-# shortcut's 24 chords in 1): an A/B candidate for the single-query call on accelerators (docs/results.md, "Loop
-# chunks of the device call"); too large for the batched call's vmap over 16 queries (~3 GB)
+# shortcut's 24 chords in 1): the single-query call's on accelerators, where they take 3.4 ms off its 27.8 ms on an
+# H200 (docs/results.md, "Loop chunks of the device call"); too large for the batched call's vmap over 16 queries
+# (~3 GB)
 WIDE_CHUNKS = StageChunks(check=16384, certify=4096, shortcut=24)
-# the chunks of `plan`'s single-query device call (`planning.stages.launch_on_device`), read at each call
-SINGLE_QUERY_CHUNKS = STANDARD_CHUNKS
+# the chunks of `plan`'s single-query device call (`planning.stages.launch_on_device`), read at each call; None: by
+# backend (`single_query_chunks`)
+SINGLE_QUERY_CHUNKS: StageChunks | None = None
+
+
+def single_query_chunks() -> StageChunks:
+    """The loop chunks of `plan`'s single-query device call: `SINGLE_QUERY_CHUNKS` where set, else `WIDE_CHUNKS` on
+    an accelerator and `STANDARD_CHUNKS` on a CPU (where the wide ones were not measured faster)."""
+    if SINGLE_QUERY_CHUNKS is not None:
+        return SINGLE_QUERY_CHUNKS
+    return STANDARD_CHUNKS if jax.default_backend() == "cpu" else WIDE_CHUNKS
 
 REPAIR_SAMPLES = 8  # colliding samples re-denoised around their colliding stretches when no sample is valid
 REPAIR_DILATE = 3  # waypoints freed on each side of a colliding segment
