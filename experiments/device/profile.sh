@@ -8,6 +8,7 @@
 #
 #   SITE_TAR=.carry/site312.tar.xz BUDGET=450 bash experiments/device/profile.sh
 #   VARIANTS="products_highest chunks_wide" BATCH=0 SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
+#   VARIANTS=chunks_wide BATCH=0 EXTRA="--keep-trace --repeats 1" SITE_TAR=... bash experiments/device/profile.sh
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-450}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
@@ -17,7 +18,8 @@ for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     arg=$(form_flag "$v")
     [ -n "$arg" ] || { echo "unknown variant $v" | tee -a "$L/jobs.log"; continue; }
     # shellcheck disable=SC2086  # arg is two words
-    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg \
+    # shellcheck disable=SC2086  # EXTRA is a list (e.g. "--keep-trace --repeats 1")
+    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg ${EXTRA:-} \
         --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
