@@ -101,6 +101,23 @@ def use_chunks(form: str) -> dict[str, int]:
     return {f"{mod.__name__.rsplit('.', 1)[1]}.{attr}": getattr(mod, attr) for mod, attr in where.values()}
 
 
+UNROLL_FORMS = ("loops", "steps", "all")
+
+
+def use_unroll(form: str) -> None:
+    """How the reverse process's loops are compiled for this process (`sampling.reverse.UNROLL`): ``loops`` (the
+    library's), ``steps`` (the reverse steps unrolled) or ``all`` (the CBF's iterations too)."""
+    import jax
+
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling import reverse
+
+    if form not in UNROLL_FORMS:
+        raise ConfigurationError(f"unroll {form!r}; allowed: {', '.join(UNROLL_FORMS)}")
+    reverse.UNROLL = False if form == "loops" else form
+    jax.clear_caches()
+
+
 def use_switches(form: str) -> None:
     """How the CBF's terms are switched for this process: ``known`` (the library's: each entry point reads which
     terms the guidance values turn on, `sampling.cbf.static_switches`, and traces only those) or ``traced`` (as before
@@ -248,14 +265,18 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
                     help="how the CBF's terms are switched for this process (`use_switches`): %(default)s")
     ap.add_argument("--chunks", choices=CHUNKS, default="standard",
                     help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
+    ap.add_argument("--unroll", choices=UNROLL_FORMS, default="loops",
+                    help="the reverse process's loops for this process (`use_unroll`): %(default)s")
 
 
 def apply_query_args(args: argparse.Namespace) -> dict[str, int]:
-    """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`)
-    and the CBF's switches (`use_switches`). Returns the chunks in effect."""
+    """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`),
+    the CBF's switches (`use_switches`) and the reverse process's loops (`use_unroll`). Returns the chunks in
+    effect."""
     use_products(args.products)
     chunks = use_chunks(args.chunks)
     use_switches(args.switches)
+    use_unroll(args.unroll)
     return chunks
 
 
@@ -296,7 +317,7 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
-               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches,
+               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}

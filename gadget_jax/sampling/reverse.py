@@ -275,7 +275,7 @@ def _cbf_update(robot: Robot, x_n: jax.Array, mu_n: jax.Array, voxels: VoxelSet,
                         smooth)
         return pin_ends(mu - d, q_start_n, q_goal_n)
 
-    return jax.lax.fori_loop(0, cfg.cbf_iters, body, mu_n)
+    return jax.lax.fori_loop(0, cfg.cbf_iters, body, mu_n, unroll=UNROLL == "all")
 
 
 @guided_jit(static_argnames=("cfg",))
@@ -357,15 +357,23 @@ def denoise(params, robot: Robot, voxels: VoxelSet, q_start: jax.Array, q_goal: 
     return out if hold is None else jnp.where(hold[..., None], held, out)
 
 
+# How the reverse process's loops are compiled, read when a program is traced: False keeps the scan over the
+# reverse steps (`_reverse_scans`) and the CBF's iterations (`_cbf_update`) loops; "steps" unrolls the steps into
+# straight-line code, "all" the CBF's iterations too. The same operations and values, in fewer loop iterations: on a
+# GPU each iteration of a while loop reads its predicate back to the host. An A/B of the device call
+# (experiments.bench.device_latency --unroll; docs/results.md, "Unrolled reverse steps"), not a default yet.
+UNROLL: bool | str = False
+
+
 def _reverse_scans(step, x_T: jax.Array, n: int, n_cbf: int) -> jax.Array:
     """The reverse steps n - 1 .. 0 of `step(x, i, cbf)` as two scans, the steps without the CBF then the last n_cbf
     with it, rather than one scan with a `lax.cond` a step: on a GPU each conditional reads its predicate back to the
-    host."""
-    x = x_T
+    host. Unrolled where `UNROLL` says so."""
+    x, unroll = x_T, UNROLL in ("steps", "all")
     if n_cbf < n:
-        x, _ = jax.lax.scan(functools.partial(step, cbf=False), x, jnp.arange(n - 1, n_cbf - 1, -1))
+        x, _ = jax.lax.scan(functools.partial(step, cbf=False), x, jnp.arange(n - 1, n_cbf - 1, -1), unroll=unroll)
     if n_cbf > 0:
-        x, _ = jax.lax.scan(functools.partial(step, cbf=True), x, jnp.arange(n_cbf - 1, -1, -1))
+        x, _ = jax.lax.scan(functools.partial(step, cbf=True), x, jnp.arange(n_cbf - 1, -1, -1), unroll=unroll)
     return x
 
 
