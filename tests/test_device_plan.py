@@ -5,6 +5,8 @@ queries alone; and `plan(device=True)` on a CPU returns only certified paths."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -634,3 +636,33 @@ def test_plans_single_query_call_takes_the_wide_chunks_on_accelerators_only(monk
         assert dp.single_query_chunks() == dp.STANDARD_CHUNKS, backend
         monkeypatch.setattr(dp, "SINGLE_QUERY_CHUNKS", None)
     assert dp.WIDE_CHUNKS != dp.STANDARD_CHUNKS
+
+
+def test_unrolled_reverse_loops_give_the_same_samples(arm2, tiny_model, cfg, monkeypatch):
+    """`sampling.reverse.UNROLL` unrolls the reverse steps' scans ("steps") and the CBF's iterations too ("all") when
+    traced: fewer loop iterations, the same samples (here bit for bit: the same ops on a CPU), from a longer program
+    (so the form took effect). `device_latency.use_unroll` sets it for a process and refuses an unknown form."""
+    from experiments.bench import device_latency
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.sampling import reverse
+
+    with pytest.raises(ConfigurationError, match="allowed"):
+        device_latency.use_unroll("twice")
+    vox = scene_voxels(ball_scene(0.0, 0.55, 0.06), n_max=tiny_model.cfg.encoder.num_points)
+    ccfg = dataclasses.replace(cfg, num_steps=6, cbf_last_steps=3, cbf_iters=3)
+    args = (tiny_model.params, arm2, vox, jnp.asarray(Q_START), jnp.asarray(Q_GOAL), jax.random.key(3),
+            GuideParams.create(), ccfg)
+    monkeypatch.setattr(reverse, "UNROLL", reverse.UNROLL)  # restored at the end
+    out, size = {}, {}
+    try:
+        for form in ("loops", "steps", "all"):
+            device_latency.use_unroll(form)
+            out[form] = np.asarray(denoise(*args))
+            size[form] = len(denoise.lower(*args).compile().as_text())
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    np.testing.assert_array_equal(out["loops"], out["steps"])
+    np.testing.assert_array_equal(out["loops"], out["all"])
+    assert reverse.UNROLL is False
+    assert size["loops"] < size["steps"] < size["all"], size
