@@ -141,28 +141,31 @@ def test_sphere_voxels_are_exactly_the_cubes_it_meets():
     assert occ.sum() == (d <= s.radius).sum()
 
 
-def test_compiled_box_and_cylinder_loops_equal_the_numpy_tests(monkeypatch):
-    """`voxelize_kernels` gives the numpy path's cubes, index for index, on every obstacle of generated scenes."""
+def test_compiled_sphere_box_and_cylinder_loops_equal_the_numpy_tests(monkeypatch):
+    """`voxelize_kernels` gives the numpy path's cubes, index for index, on every obstacle of generated scenes, and on
+    spheres that touch a cube at a corner, an edge and a face to within `_TOL`."""
     from gadget_jax.perception import voxelize_kernels, voxels
 
     if not voxelize_kernels.COMPILED:
         pytest.skip("numba is not installed")
-    tested = {"Box": 0, "Cylinder": 0}
+    tested = {"Box": 0, "Cylinder": 0, "Sphere": 0}
+    corner = DEFAULT_GRID.centres(np.array([[30, 30, 20]]))[0] + DEFAULT_GRID.voxel_size / 2  # of eight cubes
+    obstacles = [Sphere(tuple(corner + off), rad) for off, rad in (  # touching cubes at a face, an edge, a corner
+        ((0.05, 0.0, 0.0), 0.05), ((0.03, 0.04, 0.0), 0.05), ((0.02, 0.02, 0.01), 0.03), ((0.0, 0.0, 0.0), 1e-4),
+        ((0.1, 0.1, 0.1), np.sqrt(3) * 0.1 + 1e-12))]
     for fam in FAMILIES + ("tabletop", "tabletop_under", "crate", "cage", "bookshelf", "composed"):
-        for seed in range(3):
-            for o in generate_scene(fam, seed).obstacles:
-                if isinstance(o, Sphere):
-                    continue
-                monkeypatch.setattr(voxels, "USE_KERNELS", True)
-                a = voxels.obstacle_voxels(o, DEFAULT_GRID)
-                monkeypatch.setattr(voxels, "USE_KERNELS", False)
-                b = voxels.obstacle_voxels(o, DEFAULT_GRID)
-                np.testing.assert_array_equal(a, b)
-                tested[type(o).__name__] += 1
-    assert tested["Box"] > 50 and tested["Cylinder"] > 10, tested
+        obstacles += [o for seed in range(3) for o in generate_scene(fam, seed).obstacles]
+    for o in obstacles:
+        monkeypatch.setattr(voxels, "USE_KERNELS", True)
+        a = voxels.obstacle_voxels(o, DEFAULT_GRID)
+        monkeypatch.setattr(voxels, "USE_KERNELS", False)
+        b = voxels.obstacle_voxels(o, DEFAULT_GRID)
+        np.testing.assert_array_equal(a, b)
+        tested[type(o).__name__] += 1
+    assert tested["Box"] > 50 and tested["Cylinder"] > 10 and tested["Sphere"] > 50, tested
     # beyond the grid on two axes (two empty index ranges, whose product of sizes is positive): no cube
     for o in (Box((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), (0.1, 0.1, 0.1)),
-              Cylinder((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), 0.05, 0.1)):
+              Cylinder((5.0, -5.0, 0.3), (1.0, 0.0, 0.0, 0.0), 0.05, 0.1), Sphere((5.0, -5.0, 0.3), 0.1)):
         for compiled in (True, False):
             monkeypatch.setattr(voxels, "USE_KERNELS", compiled)
             assert len(voxels.obstacle_voxels(o, DEFAULT_GRID)) == 0

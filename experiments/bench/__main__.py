@@ -9,6 +9,7 @@ Sections (each a function returning a dict; medians over repeats, after a compil
   host        `HostChecker` (compiled) beside `NumpyHostChecker`: states/s, ms per 0.3 rad motion, per family
   dispatch    jit's dispatch of `plan`'s device-call arguments: a jitted function that takes them and does nothing
   perception  carving / analytic voxelisation per scene (experiments.bench.perception)
+  voxelize    `plan`'s voxelize stage on the validation scenes of the eight families (bench_voxelize there)
   field       the voxel check with and without its distance field, one problem a family (experiments.bench.voxel_field)
   train       training steps/s (experiments.bench.train)
   sampler     GADGET end-to-end latency beside RRTConnect (experiments.bench.sampler, when present)
@@ -32,7 +33,7 @@ import numpy as np
 
 from experiments.machine import cpu_description
 
-SECTIONS = ("fk", "check", "host", "dispatch", "perception", "field", "train", "sampler")
+SECTIONS = ("fk", "check", "host", "dispatch", "perception", "voxelize", "field", "train", "sampler")
 
 
 def device_name() -> str:
@@ -274,6 +275,8 @@ def run(sections: tuple[str, ...], mjx: bool) -> dict:
             results[s] = bench_dispatch()
         elif s == "perception":
             results[s] = _optional("experiments.bench.perception", "bench_perception")()
+        elif s == "voxelize":
+            results[s] = _optional("experiments.bench.perception", "bench_voxelize")()
         elif s == "field":
             from experiments.bench.voxel_field import bench_voxel_field
 

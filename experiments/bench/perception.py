@@ -72,6 +72,33 @@ def bench_perception(num_scenes: int = 5, robot_name: str = "panda") -> dict[str
     return out
 
 
+def bench_voxelize(num_problems: int = 20, repeats: int = 5) -> dict[str, dict[str, float]]:
+    """`plan`'s voxelize stage (`scene_voxels` of a Scene at the encoder's 1,024 points) on the first `num_problems`
+    validation scenes of each of `experiments.bench.plan`'s families: per family the median over its scenes of each
+    scene's best of `repeats` (after one warm call), ms; and the median over all scenes. The validation sets only."""
+    from experiments.bench.plan import FAMILIES as PLAN_FAMILIES
+    from experiments.bench.plan import _problems
+
+    def best_ms(scene) -> float:
+        scene_voxels(scene, DEFAULT_GRID, 1024)
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            scene_voxels(scene, DEFAULT_GRID, 1024)
+            ts.append(time.perf_counter() - t0)
+        return 1e3 * min(ts)
+
+    out, every = {}, []
+    for fam in PLAN_FAMILIES:
+        ms = [best_ms(p.scene) for *_, p in _problems([fam], num_problems, "val")]
+        every += ms
+        out[fam] = {"median_ms": statistics.median(ms), "max_ms": max(ms), "scenes": len(ms)}
+    out["all"] = {"median_ms": statistics.median(every), "max_ms": max(every), "scenes": len(every)}
+    print(f"voxelize (scene_voxels, 1,024 points; best of {repeats} a scene, medians): "
+          + ", ".join(f"{k} {v['median_ms']:.2f} ms" for k, v in out.items()))
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--num-scenes", type=int, default=5)

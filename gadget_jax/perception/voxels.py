@@ -19,6 +19,7 @@ gets.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import pathlib
@@ -38,7 +39,7 @@ if TYPE_CHECKING:  # trimesh is imported lazily: only mesh input needs it
     import trimesh
 
 DEFAULT_N_MAX = 1024
-USE_KERNELS = True  # False: the numpy loops of the box and cylinder tests instead of `voxelize_kernels` (A/B, tests)
+USE_KERNELS = True  # False: the numpy passes of the sphere, box and cylinder tests instead of `voxelize_kernels` (A/B, tests)
 _TOL = 1e-9  # m: "touching" slack in the intersection tests
 _PAIR_CHUNK = 200_000  # (triangle, voxel) pairs per vectorised SAT batch: bounds the memory
 
@@ -74,14 +75,28 @@ class VoxelGrid:
         if np.any(np.abs(n - np.round(n)) > 1e-6):
             raise GadgetError(f"VoxelGrid: hi - lo = {tuple(span)} is not a whole number of {self.voxel_size} m voxels")
 
-    @property
+    @functools.cached_property
     def shape(self) -> tuple[int, int, int]:
         n = np.round((np.asarray(self.hi) - np.asarray(self.lo)) / self.voxel_size).astype(int)
         return int(n[0]), int(n[1]), int(n[2])
 
+    @functools.cached_property
+    def shape_array(self) -> np.ndarray:
+        """`shape` as a read-only (3,) int64 array (the compiled voxelisation's argument)."""
+        a = np.asarray(self.shape, np.int64)
+        a.setflags(write=False)
+        return a
+
+    @functools.cached_property
+    def _origin(self) -> np.ndarray:
+        a = np.asarray(self.lo, np.float64)
+        a.setflags(write=False)
+        return a
+
     @property
     def origin(self) -> np.ndarray:
-        return np.asarray(self.lo, np.float64)
+        """The lower corner `lo` as a (3,) float64 array (a fresh copy: callers may write to it)."""
+        return self._origin.copy()
 
     def centres(self, idx: np.ndarray) -> np.ndarray:
         """(K, 3) integer voxel indices -> (K, 3) float64 centres, m."""
@@ -322,7 +337,11 @@ def _candidates(box_lo: np.ndarray, box_hi: np.ndarray, grid: VoxelGrid) -> np.n
 
 
 def _sphere_hits(o: Sphere, grid: VoxelGrid) -> np.ndarray:
-    c, r, s = np.asarray(o.position), o.radius, grid.voxel_size / 2
+    c, r, s = np.asarray(o.position, np.float64), o.radius, grid.voxel_size / 2
+    if voxelize_kernels.COMPILED and USE_KERNELS:  # ~100 -> ~20 us a sphere on the 2-core CPU
+        i0, i1 = _candidate_range(c - r, c + r, grid)
+        return voxelize_kernels.sphere_hits(i0, i1, grid.origin, float(grid.voxel_size), c, float(s),
+                                            float((r + _TOL) ** 2))
     idx = _candidates(c - r, c + r, grid)
     v = grid.centres(idx)
     closest = np.clip(c, v - s, v + s)  # closest point of each cube to the sphere centre
@@ -331,6 +350,9 @@ def _sphere_hits(o: Sphere, grid: VoxelGrid) -> np.ndarray:
 
 def _box_hits(o: Box, grid: VoxelGrid) -> np.ndarray:
     c, rot, half, s = np.asarray(o.position), quat_to_mat_np(o.quaternion), np.asarray(o.half_extents), grid.voxel_size / 2
+    if voxelize_kernels.COMPILED and USE_KERNELS:  # the set-up below and the loops in one call: ~70 -> ~15 us a box
+        return voxelize_kernels.box_cubes(c, rot, np.asarray(half, np.float64), grid.origin, float(grid.voxel_size),
+                                          grid.shape_array, _TOL)
     ext = np.abs(rot) @ half
     # separating-axis test of two boxes (Gottschalk et al. 1996): 3 + 3 face axes and 9 edge crosses
     a = rot.T  # (3, 3) rows = box axes in world
@@ -338,9 +360,6 @@ def _box_hits(o: Box, grid: VoxelGrid) -> np.ndarray:
     axes = np.concatenate([a, e, _cross(a[:, None, :], e[None, :, :]).reshape(9, 3)])  # (15, 3)
     rhs = np.abs(axes @ a.T) @ half + s * np.abs(axes).sum(1)  # (15,) sum of projected radii
     bound = rhs + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
-    if voxelize_kernels.COMPILED and USE_KERNELS:
-        i0, i1 = _candidate_range(c - ext, c + ext, grid)
-        return voxelize_kernels.box_hits(i0, i1, grid.origin, float(grid.voxel_size), c, axes, bound)
     idx = _candidates(c - ext, c + ext, grid)
     t = grid.centres(idx) - c
     sep = np.abs(np.einsum("kj,aj->ka", t, axes)) > bound
@@ -366,17 +385,15 @@ def _cylinder_hits(o: Cylinder, grid: VoxelGrid) -> np.ndarray:
     separating-axis test against the prism over the circumscribed regular N-gon, with N chosen so
     that the prism exceeds the cylinder by at most `CYLINDER_TOL`."""
     c, rot, s = np.asarray(o.position), quat_to_mat_np(o.quaternion), grid.voxel_size / 2
+    if voxelize_kernels.COMPILED and USE_KERNELS:  # the steps below in one call: ~120 -> ~30 us a cylinder
+        return voxelize_kernels.cylinder_cubes(np.asarray(c, np.float64), rot, float(o.radius), float(o.half_length),
+                                               grid.origin, float(grid.voxel_size), grid.shape_array, _TOL,
+                                               CYLINDER_TOL)
     axis = rot[:, 2]
     ext = o.half_length * np.abs(axis) + o.radius * np.sqrt(np.maximum(0.0, 1.0 - axis**2))
-    if voxelize_kernels.COMPILED and USE_KERNELS:
-        i0, i1 = _candidate_range(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
-        idx, d = voxelize_kernels.cylinder_distances(i0, i1, grid.origin, float(grid.voxel_size), c, rot,
-                                                     float(o.radius), float(o.half_length))
-        v = grid.centres(idx)
-    else:
-        idx = _candidates(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
-        v = grid.centres(idx)
-        d = np.linalg.norm(_project_cylinder(v, c, rot, o.radius, o.half_length) - v, axis=1)
+    idx = _candidates(c - ext - CYLINDER_TOL, c + ext + CYLINDER_TOL, grid)
+    v = grid.centres(idx)
+    d = np.linalg.norm(_project_cylinder(v, c, rot, o.radius, o.half_length) - v, axis=1)
     hit = d <= s + _TOL  # the cube's inscribed ball reaches the solid
     band = np.flatnonzero(~hit & (d <= np.sqrt(3.0) * s + CYLINDER_TOL))
     if len(band) == 0:
@@ -394,9 +411,6 @@ def _cylinder_hits(o: Cylinder, grid: VoxelGrid) -> np.ndarray:
     pv = verts @ axes.T  # (2N, A)
     pmin, pmax = pv.min(0), pv.max(0)
     r = s * np.abs(axes).sum(1) + _TOL * (1.0 + np.linalg.norm(axes, axis=1))
-    if voxelize_kernels.COMPILED and USE_KERNELS:
-        hit[band[voxelize_kernels.cylinder_band_hits(np.ascontiguousarray(v[band]), axes, pmin, pmax, r)]] = True
-        return idx[hit]
     pc = np.einsum("bj,aj->ba", v[band], axes)  # (B, A)
     sep = np.any((pc - r > pmax) | (pc + r < pmin), axis=1)
     hit[band[~sep]] = True
