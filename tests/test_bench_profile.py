@@ -97,3 +97,20 @@ def test_a_guided_entry_s_stages_are_named_below_its_function_not_its_wrapper(ti
     stages = {st for st, _ in hlo_sites(text).values()}
     assert not any("GuidedJit" in st for st in stages), stages
     assert "_reverse_scans > _cbf_update" in stages, stages
+
+
+def test_plans_profile_summarises_the_traced_calls_stage_medians():
+    """`device_profile --plan`: the stage medians (ms) of the traced `plan` calls, the stages that served them, and the
+    loop chunks their device call takes on this backend (`single_query_chunks`)."""
+    import dataclasses
+
+    from experiments.bench.device_profile import _plan_summary
+    from gadget_jax.sampling.device_plan import single_query_chunks
+
+    rows = [{"status": "SUCCESS", "source": "diffusion", "voxelize_s": 0.002, "sample_s": 0.030},
+            {"status": "SUCCESS", "source": "repaired", "voxelize_s": 0.004, "sample_s": 0.020},
+            {"status": "SUCCESS", "source": "diffusion", "voxelize_s": 0.003, "sample_s": 0.025}]
+    s = _plan_summary(rows)
+    assert s["plan_stage_median_ms"] == pytest.approx({"voxelize_s": 3.0, "sample_s": 25.0})
+    assert s["plan_sources"] == ["diffusion", "repaired"] and s["plan_calls"] == 3
+    assert s["single_chunks_in_effect"] == dataclasses.asdict(single_query_chunks())

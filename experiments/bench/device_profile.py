@@ -5,6 +5,7 @@ by kernel.
     python -m experiments.bench.device_profile --products elementwise --out ...   # the products' A/B
     python -m experiments.bench.device_profile --batch-queries 64 --out ...       # the batched call
     python -m experiments.bench.device_profile --accelerator-shape --out ...      # a GPU's program, on a CPU
+    python -m experiments.bench.device_profile --plan --out ...                   # gj.plan end to end
 
 Each problem's call runs once to compile and warm, then `--repeats` times inside `jax.profiler.trace` (Perfetto's
 JSON export, which needs no viewer). The summary, per call: the wall time, how many kernels (device events) ran and
@@ -220,12 +221,45 @@ def _batch_call(robot, model, cfg, guide, families, queries: int):
     return device_plan_batch, (model.params, robot, sc, qs, qg, keys, guide, cfg, jnp.float32(0.01))
 
 
+def _plan_call(robot, model, cfg, guide, index: int, problem, rows: list):
+    """`gj.plan` of one validation problem (recovery on, the problem's key index) and its arguments; each call's stage
+    timings, source and status go to `rows`."""
+    import jax
+
+    import gadget_jax as gj
+
+    def call(*_):
+        res = gj.plan(robot, problem.scene, problem.q_start, problem.q_goal, model=model, cfg=cfg, guide=guide,
+                      key=jax.random.key(index), allowed_contacts=problem.allowed_contacts)
+        rows.append({"status": res.status.name, "source": res.source, **res.timings})
+        return res.path
+
+    return call, ()
+
+
+def _plan_summary(rows: list[dict]) -> dict:
+    """The traced `plan` calls' stage medians, ms, with the stages' names as `GadgetPlan.timings` has them, and
+    the loop chunks their device call ran with."""
+    import dataclasses
+
+    from gadget_jax.sampling.device_plan import single_query_chunks
+
+    keys = [k for k in (rows[0] if rows else {}) if k.endswith("_s")]
+    return {"plan_stage_median_ms": {k: 1e3 * float(np.median([r[k] for r in rows])) for k in keys},
+            "plan_sources": sorted({str(r["source"]) for r in rows}), "plan_calls": len(rows),
+            "single_chunks_in_effect": dataclasses.asdict(single_query_chunks())}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_query_args(ap, num_problems=1, repeats=3)
     ap.add_argument("--batch-queries", type=int, default=0,
                     help="profile `device_plan_batch` over this many validation queries (the families in turn) "
                          "instead of single calls")
+    ap.add_argument("--plan", action="store_true",
+                    help="profile `gj.plan` end to end (recovery on, its single-query chunks) on the validation "
+                         "problems instead of `device_plan` alone: the device's busy time against plan's wall, and "
+                         "plan's stage medians")
     ap.add_argument("--accelerator-shape", action="store_true",
                     help="on a CPU, trace the program an accelerator runs (`accelerator_shape`): its kernel counts "
                          "and loops, not its timings")
@@ -245,8 +279,12 @@ def main(argv=None) -> int:
     if args.accelerator_shape:
         cfg = accelerator_shape(cfg)
     res = jnp.float32(0.01)
+    stage_rows: list[dict] = []
     if args.batch_queries:
         jobs = [_batch_call(robot, model, cfg, guide, args.families, args.batch_queries)]
+    elif args.plan:
+        jobs = [_plan_call(robot, model, cfg, guide, i, p, stage_rows) for _, i, p in
+                _problems(args.families, args.num_problems, "val")]
     else:
         jobs = []
         for _, i, p in _problems(args.families, args.num_problems, "val"):
@@ -256,6 +294,7 @@ def main(argv=None) -> int:
     calls = [lambda j=j: j[0](*j[1]) for j in jobs]
     log_dir = tempfile.mkdtemp(prefix="device_profile_")
     events, n, wall = profile_calls(calls, args.repeats, log_dir)
+    traced = stage_rows[len(jobs):]  # the traced calls' plans (after each one's warm call)
     fn, a0 = jobs[0]  # the compiled module of the calls (one layout: one program), for the kernels' sources; the
     # batched call is several jitted programs with host steps between them, so its kernels stay unmapped
     sites = hlo_sites(fn.lower(*a0).compile().as_text()) if hasattr(fn, "lower") else None
@@ -265,7 +304,8 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings,
                "products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "batch_queries": args.batch_queries,
-               "accelerator_shape": args.accelerator_shape,
+               "accelerator_shape": args.accelerator_shape, "plan": args.plan,
+               **(_plan_summary(traced) if args.plan else {}),
                "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}
     if args.keep_trace:
         shutil.copy(trace_file(log_dir), out.with_suffix(".trace.json.gz"))

@@ -9,6 +9,7 @@
 #   SITE_TAR=.carry/site312.tar.xz BUDGET=450 bash experiments/device/profile.sh
 #   VARIANTS="products_highest chunks_wide" BATCH=0 SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
 #   VARIANTS=chunks_wide BATCH=0 EXTRA="--keep-trace --repeats 1" SITE_TAR=... bash experiments/device/profile.sh
+#   VARIANTS=products_highest BATCH=0 EXTRA="--plan" PREFIX=plan_ SITE_TAR=... bash ...   # gj.plan end to end
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-450}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
@@ -20,7 +21,7 @@ for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     # shellcheck disable=SC2086  # arg is two words
     # shellcheck disable=SC2086  # EXTRA is a list (e.g. "--keep-trace --repeats 1")
     timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg ${EXTRA:-} \
-        --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+        --out "$R/${PREFIX:-}${v}_${dev}.json" > "$L/${PREFIX:-}$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done
