@@ -666,3 +666,53 @@ def test_unrolled_reverse_loops_give_the_same_samples(arm2, tiny_model, cfg, mon
     np.testing.assert_array_equal(out["loops"], out["all"])
     assert reverse.UNROLL is False
     assert size["loops"] < size["steps"] < size["all"], size
+
+
+def test_plan_batch_runs_a_groups_host_stages_while_the_next_groups_call_runs(arm2, tiny_model, monkeypatch):
+    """The host stages of the queries one layout group's calls leave start as soon as those calls return, on
+    `HOST_THREADS` threads, while the next group's calls run: with the first group's queries sent to the host and
+    their host stage made to take 1 s longer, the second group's call starts before that stage ends; every query
+    still gets its status and source, and with one thread (no overlap) the same ones."""
+    import threading
+    import time as _time
+
+    import gadget_jax as gj
+    from gadget_jax.planning import batch as batch_mod
+    from gadget_jax.scene import arrays
+
+    cfg = SamplerConfig(model=tiny_model.cfg, num_samples=2)
+    big = parse_scene({"obstacles": [ball_scene(0.0, 0.55, 0.06).to_dict()["obstacles"][0], *far_boxes(20)]})
+    scenes = [ball_scene(0.35, 0.25), big]  # two layouts: two groups, the small scene's first
+    monkeypatch.setattr(batch_mod, "BATCH_CAPACITIES", arrays.COMPACT_CAPACITIES)
+    calls, receive = batch_mod._batched_calls, batch_mod._receive
+    events: list[tuple[str, float]] = []
+    lock = threading.Lock()
+
+    def note(what):
+        with lock:
+            events.append((what, _time.perf_counter()))
+
+    def batched(robot, model, live, *a, **k):
+        note(f"call{len(live[0][1].obstacles.obstacles)}")
+        ones, wall = calls(robot, model, live, *a, **k)
+        first = len(live[0][1].obstacles.obstacles) == 1  # the small scene's group: to the host
+        return [o.replace(certified=np.False_) if first else o for o in ones], wall
+
+    def slow_receive(row, one, passes, out):
+        if not bool(one.certified):
+            _time.sleep(1.0)
+        receive(row, one, passes, out)
+        note(f"host{row[0]}")
+
+    monkeypatch.setattr(batch_mod, "_batched_calls", batched)
+    monkeypatch.setattr(batch_mod, "_receive", slow_receive)
+    kw = dict(model=tiny_model, cfg=cfg, keys=[jax.random.key(i) for i in range(2)], resolution=RES, time_budget=60.0)
+    res = {}
+    for threads in (4, 1):
+        monkeypatch.setattr(batch_mod, "HOST_THREADS", threads)
+        events.clear()
+        res[threads] = gj.plan_batch(arm2, scenes, [Q_START] * 2, [Q_GOAL] * 2, **kw)
+        at = dict(events)
+        assert (at[f"call{len(big.obstacles)}"] < at["host0"]) == (threads > 1), (threads, events)
+    for a, b in zip(res[1], res[4], strict=True):
+        assert a.status == b.status and a.source == b.source

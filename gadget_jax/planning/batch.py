@@ -21,7 +21,7 @@ import dataclasses
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -59,7 +59,8 @@ PREPARE_THREADS = min(8, os.cpu_count() or 1)
 # left without a certified path, at once against their shared deadline (1: one after another, as before 2026-12-25,
 # when a batch's wall was the sum of its slowest queries: three unsolvable ones of 20 s each made a 256-query batch
 # take 60 s). The fallback's tries run on the process's `portfolio.FallbackPool`; OMPL in the process takes
-# `ompl.OMPL_LOCK`, since its seed is process-global
+# `ompl.OMPL_LOCK`, since its seed is process-global. One pool serves every layout group: a group's host stages start
+# as soon as its batched calls return and run while the next group's calls run on the device
 HOST_THREADS = min(8, os.cpu_count() or 1)
 
 
@@ -135,8 +136,16 @@ def plan_batch(robot: Robot, scenes: Sequence[Scene | VoxelSet], q_start: Sequen
         else:
             groups.setdefault(_layout(row[-1]), []).append((i, *row))
     first = BATCH_FIRST_SAMPLES if first_samples is None else first_samples
-    for live in groups.values():
-        _device_stage(robot, model, live, out, devices, first or None)
+    pool = ThreadPoolExecutor(HOST_THREADS) if HOST_THREADS > 1 else None
+    try:
+        host: list = []  # the host stages of every group, started as each group's calls return
+        for live in groups.values():
+            host += _device_stage(robot, model, live, out, devices, first or None, pool)
+        for f in host:  # in order: the first failing query's error is raised, as on one thread
+            f.result()
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     return out
 
 
@@ -167,11 +176,12 @@ def _prepare(robot, model, scene, q_start, q_goal, key, contacts, *, cfg, guide,
     return (query, hc, certify, done, key, qg, timings, scene), None
 
 
-def _device_stage(robot, model, live, out, devices, first_samples: int | None) -> None:
-    """The batched device calls for the live queries (of one layout), then each one's certified path or its host
-    stages. With `first_samples` below the setting's samples, every query first gets that many samples (no
-    repair); only those left without a certified path get a second call with the setting's samples (and the
-    repair), from their key folded with 1."""
+def _device_stage(robot, model, live, out, devices, first_samples: int | None, pool: ThreadPoolExecutor | None) -> list:
+    """The batched device calls for the live queries (of one layout), then each one's certified path, or its host
+    stages started on `pool` (None: run here, one after another). With `first_samples` below the setting's samples,
+    every query first gets that many samples (no repair); only those left without a certified path get a second
+    call with the setting's samples (and the repair), from their key folded with 1. Returns the host stages' futures
+    (to wait for)."""
     cfg = live[0][1].cfg
     passes = []
     if first_samples is not None and first_samples < cfg.num_samples:
@@ -186,7 +196,7 @@ def _device_stage(robot, model, live, out, devices, first_samples: int | None) -
                 rest.append(row)
         live = rest
         if not live:
-            return
+            return []
     ones, wall = _batched_calls(robot, model, live, devices, cfg, fold=1 if passes else None, repair=live[0][1].recover)
     passes.append(wall)
     host = []
@@ -195,7 +205,19 @@ def _device_stage(robot, model, live, out, devices, first_samples: int | None) -
             _receive(row, one, passes, out)
         else:
             host.append((row, one))
-    _on_threads(lambda item: _receive(*item, passes, out), host, HOST_THREADS)
+    return [_submit(pool, _receive, row, one, passes, out) for row, one in host]
+
+
+def _submit(pool: ThreadPoolExecutor | None, fn, *args) -> Future:
+    """`fn(*args)` on `pool`, or here and now (None): its future either way."""
+    if pool is not None:
+        return pool.submit(fn, *args)
+    f: Future = Future()
+    try:
+        f.set_result(fn(*args))
+    except Exception as e:  # re-raised by f.result(), in the caller's order
+        f.set_exception(e)
+    return f
 
 
 def _batched_calls(robot, model, live, devices, cfg: SamplerConfig, fold: int | None, repair: bool):
