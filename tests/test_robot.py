@@ -84,6 +84,37 @@ def test_fk_gradient_matches_finite_differences(panda):
     np.testing.assert_allclose(np.asarray(jax.grad(f)(q)), np.asarray(fd), atol=2e-3, rtol=2e-3)
 
 
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_fk_spheres_frames_by_runs_equal_the_gather_bit_for_bit_and_add_no_scatter(robots, name, monkeypatch):
+    """`arm.SPHERE_FRAMES = "runs"` gives each sphere its body's frame by broadcasting it over the body's run of
+    spheres: the same centres as the gather, bit for bit, and the same gradient up to the order of its sums (a sum
+    over each run instead of a scatter-add), with no gather or scatter in the gradient's program (the gather form
+    has both); the runs split the spheres wherever the body changes, in any order."""
+    from gadget_jax.robot import arm
+
+    robot = robots[name]
+    qs = np.asarray(random_configs(robot, jax.random.key(5), 16))
+    out, text = {}, {}
+    for form in ("gather", "runs"):
+        monkeypatch.setattr(arm, "SPHERE_FRAMES", form)
+        f = jax.jit(jax.vmap(jax.value_and_grad(lambda q: jnp.sum(jnp.sin(3.0 * fk_spheres(robot, q))))))
+        out[form] = jax.tree.map(np.asarray, (f(qs), jax.jit(jax.vmap(lambda q: fk_spheres(robot, q)))(qs)))
+        text[form] = f.lower(qs).as_text()
+    (value_g, grad_g), centres_g = out["gather"]
+    (value_r, grad_r), centres_r = out["runs"]
+    np.testing.assert_array_equal(centres_g, centres_r)
+    np.testing.assert_allclose(value_r, value_g, rtol=1e-5)  # a sum over the spheres, fused otherwise
+    np.testing.assert_allclose(grad_r, grad_g, rtol=1e-5, atol=1e-5 * np.abs(grad_g).max())
+    assert "scatter" in text["gather"] and "scatter" not in text["runs"] and "gather" not in text["runs"]
+    runs = arm._sphere_runs(robot)
+    assert [b for b, _, _ in runs] == sorted(set(robot.sphere_body)) and runs[-1][2] == robot.num_spheres
+
+    class Unsorted:
+        sphere_body = (1, 1, 2, 1, 3, 3)
+
+    assert arm._sphere_runs(Unsorted) == [(1, 0, 2), (2, 2, 3), (1, 3, 4), (3, 4, 6)]
+
+
 def test_self_pairs_match_mujoco_filtering(arm2, panda):
     # arm2: base-link1 is excluded, link1-link2 is parent-child -> only base/c0 vs link2/c0 remains
     assert np.asarray(arm2.self_pairs).tolist() == [[0, 3]]

@@ -102,6 +102,22 @@ def use_chunks(form: str) -> dict[str, int]:
 
 
 UNROLL_FORMS = ("loops", "steps", "all")
+FRAME_FORMS = ("gather", "runs")
+
+
+def use_frames(form: str) -> None:
+    """How `fk_spheres` gives each sphere its body's frame for this process (`robot.arm.SPHERE_FRAMES`): ``gather``
+    (the library's) or ``runs`` (each body's frame broadcast over its run of spheres: no gather, no scatter-add in
+    the gradient)."""
+    import jax
+
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.robot import arm
+
+    if form not in FRAME_FORMS:
+        raise ConfigurationError(f"frames {form!r}; allowed: {', '.join(FRAME_FORMS)}")
+    arm.SPHERE_FRAMES = form
+    jax.clear_caches()
 
 
 def use_unroll(form: str) -> None:
@@ -267,16 +283,20 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
                     help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
     ap.add_argument("--unroll", choices=UNROLL_FORMS, default="loops",
                     help="the reverse process's loops for this process (`use_unroll`): %(default)s")
+    ap.add_argument("--frames", choices=FRAME_FORMS, default="gather",
+                    help="how fk_spheres gives each sphere its body's frame for this process (`use_frames`): "
+                         "%(default)s")
 
 
 def apply_query_args(args: argparse.Namespace) -> dict[str, int]:
     """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`),
-    the CBF's switches (`use_switches`) and the reverse process's loops (`use_unroll`). Returns the chunks in
-    effect."""
+    the CBF's switches (`use_switches`), the reverse process's loops (`use_unroll`) and the spheres' frames
+    (`use_frames`). Returns the chunks in effect."""
     use_products(args.products)
     chunks = use_chunks(args.chunks)
     use_switches(args.switches)
     use_unroll(args.unroll)
+    use_frames(args.frames)
     return chunks
 
 
@@ -317,7 +337,7 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
-               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll,
+               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}

@@ -223,6 +223,12 @@ def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         xpos (nbody, 3) in m and xmat (nbody, 3, 3), as `mujoco.MjData.xpos/xmat` after
         `mj_kinematics` (body 0 is the world).
     """
+    xpos, xmat = _chain(robot, q)
+    return jnp.stack(xpos), jnp.stack(xmat)
+
+
+def _chain(robot: Robot, q: jax.Array) -> tuple[list[jax.Array], list[jax.Array]]:
+    """`fk_bodies` as lists of each body's (3,) position and (3, 3) rotation (body 0 the world)."""
     _check_q_shape(robot, q)
     xpos = [jnp.zeros(3, q.dtype)]
     xmat = [jnp.eye(3, dtype=q.dtype)]
@@ -236,15 +242,42 @@ def fk_bodies(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
             pos = pos - _mm(rot, anchor)
         xpos.append(pos)
         xmat.append(rot)
-    return jnp.stack(xpos), jnp.stack(xmat)
+    return xpos, xmat
+
+
+def _sphere_runs(robot: Robot) -> list[tuple[int, int, int]]:
+    """(body, first, end) of each run of consecutive collision spheres on one body (every arm here lists its
+    spheres body by body: one run a body)."""
+    ids = list(robot.sphere_body)
+    runs, first = [], 0
+    for k in range(1, len(ids) + 1):
+        if k == len(ids) or ids[k] != ids[first]:
+            runs.append((int(ids[first]), first, k))
+            first = k
+    return runs
+
+
+# How `fk_spheres` gives each sphere its body's frame, read when a program is traced: "gather" indexes the stacked
+# frames by sphere (one gather, whose gradient is a scatter-add); "runs" broadcasts each body's frame over its run
+# of spheres and concatenates the runs (no gather: the gradient is a sum over each run). The same centres bit for
+# bit, the gradient up to the order of its sums (tests/test_robot.py). "runs" is an A/B candidate for accelerators, where the CBF's gradients ran the
+# scatter-add as kernels of their own (docs/results.md, "Sphere frames without a gather"); not a default yet.
+SPHERE_FRAMES = "gather"
 
 
 def fk_spheres(robot: Robot, q: jax.Array) -> jax.Array:
-    """Collision-sphere centres (S, 3) in the base (world) frame, m, for q (nq,). Pure JAX."""
-    xpos, xmat = fk_bodies(robot, q)
-    ids = np.asarray(robot.sphere_body)
+    """Collision-sphere centres (S, 3) in the base (world) frame, m, for q (nq,). Pure JAX: each sphere's body frame
+    (`SPHERE_FRAMES`) applied to its offset in one product for all spheres."""
+    xpos, xmat = _chain(robot, q)
     local = np.asarray(robot.mj_model.geom_pos[list(robot.sphere_geom_ids)], np.float32)  # (S, 3), as mjx's
-    return xpos[ids] + jnp.einsum("sij,sj->si", xmat[ids], local, precision=_HI)
+    if SPHERE_FRAMES == "runs":
+        runs = _sphere_runs(robot)
+        pos = jnp.concatenate([jnp.broadcast_to(xpos[b], (hi - lo, 3)) for b, lo, hi in runs])
+        rot = jnp.concatenate([jnp.broadcast_to(xmat[b], (hi - lo, 3, 3)) for b, lo, hi in runs])
+    else:
+        ids = np.asarray(robot.sphere_body)
+        pos, rot = jnp.stack(xpos)[ids], jnp.stack(xmat)[ids]
+    return pos + jnp.einsum("sij,sj->si", rot, local, precision=_HI)
 
 
 def fk_tcp(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
