@@ -11,6 +11,7 @@
 #   VARIANTS="products_highest products_default products_elementwise" SITE_TAR=... bash experiments/device/latency.sh
 #   VARIANTS="products_highest chunks_wide switches_traced" SITE_TAR=... bash experiments/device/latency.sh
 #   VARIANTS="products_highest products_elementwise" FORM_EXTRA="--batch-samples 30" N=1 SITE_TAR=... bash ...
+# PREFIX=<name>_ prefixes the JSON and log names (e.g. so that a later call's baseline does not overwrite an earlier one)
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-540}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
@@ -31,7 +32,7 @@ for v in ${VARIANTS:-select select_compact cond cond_cb select_cb}; do
     [ -n "$form" ] && { b=auto; extra=${FORM_EXTRA:---pieces}; lim=${LIMIT_PRODUCTS:-150}; }
     # shellcheck disable=SC2086  # extra and form are lists
     XLA_FLAGS="$flags" timeout "$(capped "$lim")" python3 -m experiments.bench.device_latency \
-        --branches "$b" $form --num-problems "${N:-2}" $extra --out "$R/${v}_${dev}.json" > "$L/$v.log" 2>&1
+        --branches "$b" $form --num-problems "${N:-2}" $extra --out "$R/${PREFIX:-}${v}_${dev}.json" > "$L/${PREFIX:-}$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot
 done
