@@ -225,6 +225,25 @@ def test_surface_is_the_shell_and_grid_edge_is_not_a_surface():
     assert s[0].sum() == s[1].sum()  # edge column like an inner one: only top and bottom
 
 
+def test_compiled_surface_equals_the_numpy_shell(monkeypatch):
+    """`voxelize_kernels.surface` marks the same cells as the numpy shifts of `surface_mask`, on generated scenes of
+    every family, on a slab through the whole grid (its cut faces at the grid's edge are not surface), on a full and
+    an empty grid."""
+    from gadget_jax.perception import voxelize_kernels, voxels
+
+    if not voxelize_kernels.COMPILED:
+        pytest.skip("numba is not installed")
+    slab = Box((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (5.0, 5.0, 0.05))
+    grids = [analytic_occupancy(generate_scene(f, seed), DEFAULT_GRID) for f in FAMILIES for seed in range(2)]
+    grids += [analytic_occupancy(Scene((slab,)), DEFAULT_GRID), DEFAULT_GRID.empty(), ~DEFAULT_GRID.empty()]
+    for occ in grids:
+        monkeypatch.setattr(voxels, "USE_KERNELS", True)
+        a = surface_mask(occ)
+        monkeypatch.setattr(voxels, "USE_KERNELS", False)
+        np.testing.assert_array_equal(a, surface_mask(occ))
+    assert grids[-1].all() and not surface_mask(grids[-1]).any()  # a full grid: no free neighbour anywhere
+
+
 def test_scene_voxels_on_generated_scenes():
     for family in FAMILIES:
         scene = generate_scene(family, 0)

@@ -230,3 +230,18 @@ def cylinder_cubes(c: np.ndarray, rot: np.ndarray, radius: float, half: float, o
             hit[band[b]] = True
     return idx[hit]
 
+
+@_njit
+def surface(occ: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """`voxels.surface_mask`: the occupied cells of an (nx, ny, nz) bool grid (their C-order flat indices `flat`) with
+    at least one free 6-neighbour, a neighbour outside the grid counting as occupied."""
+    nx, ny, nz = occ.shape
+    out = np.zeros_like(occ)
+    for f in flat:
+        i, r = divmod(f, ny * nz)
+        j, k = divmod(r, nz)
+        if ((i > 0 and not occ[i - 1, j, k]) or (i < nx - 1 and not occ[i + 1, j, k])
+                or (j > 0 and not occ[i, j - 1, k]) or (j < ny - 1 and not occ[i, j + 1, k])
+                or (k > 0 and not occ[i, j, k - 1]) or (k < nz - 1 and not occ[i, j, k + 1])):
+            out[i, j, k] = True
+    return out

@@ -448,6 +448,9 @@ def surface_mask(occ: np.ndarray) -> np.ndarray:
     Returns:
         (nx, ny, nz) bool surface voxels.
     """
+    if voxelize_kernels.COMPILED and USE_KERNELS and occ.ndim == 3 and occ.dtype == np.bool_:
+        occ = np.ascontiguousarray(occ)
+        return voxelize_kernels.surface(occ, np.flatnonzero(occ))
     out = np.zeros_like(occ)
     nz = true_indices(occ)
     if len(nz) == 0:
