@@ -47,9 +47,14 @@ def _random_frames(key, k):
     return jax.random.uniform(jax.random.fold_in(key, 1), (k, 3), minval=-0.5, maxval=0.5), q
 
 
-def test_all_primitive_sdfs_equal_the_single_primitive_ones():
-    """boxes_sdf / cylinders_sdf (the checker's fast layout) give point_box_sdf / point_cylinder_sdf for
-    every (point, primitive) pair: points inside, outside, near faces, edges and corners."""
+@pytest.mark.parametrize("form", ["matmul", "elementwise"])
+def test_all_primitive_sdfs_equal_the_single_primitive_ones(form, monkeypatch):
+    """boxes_sdf / cylinders_sdf (the checker's fast layout, in either `geometry.LOCAL_FORM`) give point_box_sdf /
+    point_cylinder_sdf for every (point, primitive) pair: points inside, outside, near faces, edges and corners; the
+    elementwise form's program holds no dot."""
+    from gadget_jax.check import geometry
+
+    monkeypatch.setattr(geometry, "LOCAL_FORM", form)
     key = jax.random.key(5)
     pos, rot = _random_frames(key, 6)
     half = jax.random.uniform(jax.random.fold_in(key, 2), (6, 3), minval=0.02, maxval=0.3)
@@ -64,6 +69,8 @@ def test_all_primitive_sdfs_equal_the_single_primitive_ones():
     for f, args in ((boxes_sdf, (half,)), (cylinders_sdf, (rad, hl))):
         g = jax.grad(lambda x, f=f, args=args: jnp.sum(f(x, pos, rot, *args)))(pos)
         assert np.all(np.isfinite(np.asarray(g)))
+        text = jax.jit(lambda x, f=f, args=args: f(x, pos, rot, *args)).lower(pts).as_text()
+        assert ("dot_general" in text) == (form == "matmul"), form
 
 
 @pytest.mark.parametrize("fn,args", [

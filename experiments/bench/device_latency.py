@@ -103,6 +103,21 @@ def use_chunks(form: str) -> dict[str, int]:
 
 UNROLL_FORMS = ("loops", "steps", "all")
 FRAME_FORMS = ("gather", "runs")
+LOCAL_FORMS = ("matmul", "elementwise")
+
+
+def use_local(form: str) -> None:
+    """How the check's box and cylinder distances rotate the spheres into the primitives' frames for this process
+    (`check.geometry.LOCAL_FORM`): ``matmul`` (the library's) or ``elementwise``."""
+    import jax
+
+    from gadget_jax.check import geometry
+    from gadget_jax.errors import ConfigurationError
+
+    if form not in LOCAL_FORMS:
+        raise ConfigurationError(f"local {form!r}; allowed: {', '.join(LOCAL_FORMS)}")
+    geometry.LOCAL_FORM = form
+    jax.clear_caches()
 
 
 def use_frames(form: str) -> None:
@@ -283,6 +298,9 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
                     help="states a loop iteration of the device call's stages (`use_chunks`): %(default)s")
     ap.add_argument("--unroll", choices=UNROLL_FORMS, default="loops",
                     help="the reverse process's loops for this process (`use_unroll`): %(default)s")
+    ap.add_argument("--local", choices=LOCAL_FORMS, default="matmul",
+                    help="how the check's primitive distances take the spheres into the primitives' frames for this "
+                         "process (`use_local`): %(default)s")
     ap.add_argument("--frames", choices=FRAME_FORMS, default="gather",
                     help="how fk_spheres gives each sphere its body's frame for this process (`use_frames`): "
                          "%(default)s")
@@ -290,13 +308,14 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
 
 def apply_query_args(args: argparse.Namespace) -> dict[str, int]:
     """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`),
-    the CBF's switches (`use_switches`), the reverse process's loops (`use_unroll`) and the spheres' frames
-    (`use_frames`). Returns the chunks in effect."""
+    the CBF's switches (`use_switches`), the reverse process's loops (`use_unroll`), the spheres' frames
+    (`use_frames`) and the primitives' frames (`use_local`). Returns the chunks in effect."""
     use_products(args.products)
     chunks = use_chunks(args.chunks)
     use_switches(args.switches)
     use_unroll(args.unroll)
     use_frames(args.frames)
+    use_local(args.local)
     return chunks
 
 
@@ -337,7 +356,7 @@ def main(argv=None) -> int:
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
-               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames,
+               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames, "local": args.local,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}

@@ -303,7 +303,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings,
-               "products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames, "batch_queries": args.batch_queries,
+               "products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames, "local": args.local, "batch_queries": args.batch_queries,
                "accelerator_shape": args.accelerator_shape, "plan": args.plan,
                **(_plan_summary(traced) if args.plan else {}),
                "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}

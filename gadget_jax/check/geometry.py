@@ -47,13 +47,27 @@ def point_cylinder_sdf(p: jax.Array, pos: jax.Array, rot: jax.Array, radius: jax
     return jnp.minimum(jnp.max(d, axis=-1), 0.0) + safe_norm(jnp.maximum(d, 0.0))
 
 
+# How `_local_coords` rotates the points into the primitives' frames, read when a program is traced: "matmul" (one
+# (3, 3K) product at `Precision.HIGHEST`: a matrix-product kernel on a GPU, whose (..., 3K) output the distance's
+# elementwise work reads back) or "elementwise" (rot^T (p - pos) as products and sums of elements: exact float32 on
+# every backend, no dot, fused with the distance around it). The same coordinates up to float32 rounding
+# (tests/test_collision.py). "elementwise" is an A/B candidate for accelerators (docs/results.md, "Primitive frames
+# without a product"); not a default yet.
+LOCAL_FORM = "matmul"
+
+
 def _local_coords(p: jax.Array, pos: jax.Array, rot: jax.Array) -> jax.Array:
     """Points p (..., 3) in the frames of K primitives (pos (K, 3), rot (K, 3, 3)): (..., 3, K).
 
     rot^T (p - pos) for all K at once as one (3, 3K) product, p @ R - rot^T pos, with the coordinate
     axis before the primitive axis so that the elementwise work after it runs over contiguous K-blocks
-    (on CPU 2-3x faster than the broadcast (..., K, 3, 3) einsum of `point_box_sdf`).
+    (on CPU 2-3x faster than the broadcast (..., K, 3, 3) einsum of `point_box_sdf`); or by elements
+    (`LOCAL_FORM`).
     """
+    if LOCAL_FORM == "elementwise":
+        d = p[..., :, None] - pos.T  # (..., 3, K): p - pos, coordinate j before primitive b
+        rt = jnp.transpose(rot, (1, 2, 0))  # rt[j, i, b] = rot[b, j, i]
+        return d[..., 0:1, :] * rt[0] + d[..., 1:2, :] * rt[1] + d[..., 2:3, :] * rt[2]
     k = pos.shape[0]
     r = jnp.transpose(rot, (1, 2, 0)).reshape(3, 3 * k)  # r[j, i K + b] = rot[b, j, i]
     off = jnp.einsum("bj,bji->ib", pos, rot, precision=_HI)  # (3, K) rot^T pos
