@@ -114,3 +114,29 @@ def test_plans_profile_summarises_the_traced_calls_stage_medians():
     assert s["plan_stage_median_ms"] == pytest.approx({"voxelize_s": 3.0, "sample_s": 25.0})
     assert s["plan_sources"] == ["diffusion", "repaired"] and s["plan_calls"] == 3
     assert s["single_chunks_in_effect"] == dataclasses.asdict(single_query_chunks())
+
+
+def test_the_latency_bench_s_forms_set_the_library_s_switches_and_refuse_unknown_ones(monkeypatch):
+    """`device_latency.use_frames`, `use_local` and `use_unroll` set the process-wide form the library reads when it
+    traces (the spheres' frames, the primitives' frames, the reverse loops), and refuse a form they do not know,
+    naming the allowed ones."""
+    from experiments.bench import device_latency as dl
+    from gadget_jax.check import geometry
+    from gadget_jax.errors import ConfigurationError
+    from gadget_jax.robot import arm
+    from gadget_jax.sampling import reverse
+
+    cases = ((dl.use_frames, arm, "SPHERE_FRAMES", "runs", "runs"), (dl.use_local, geometry, "LOCAL_FORM",
+             "elementwise", "elementwise"), (dl.use_unroll, reverse, "UNROLL", "steps", "steps"),
+             (dl.use_unroll, reverse, "UNROLL", "loops", False))
+    try:
+        for use, mod, name, form, value in cases:
+            monkeypatch.setattr(mod, name, getattr(mod, name))  # restored at the end
+            use(form)
+            assert getattr(mod, name) == value, (name, form)
+            with pytest.raises(ConfigurationError, match="allowed"):
+                use("nope")
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    assert arm.SPHERE_FRAMES == "gather" and geometry.LOCAL_FORM == "matmul" and reverse.UNROLL is False
