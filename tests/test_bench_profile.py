@@ -1,4 +1,5 @@
-"""experiments.bench.device_profile: the trace summary counts what ran, and a real trace of this backend parses."""
+"""experiments.bench: the device profile's trace summary counts what ran, a real trace of this backend parses, and the
+benches' summaries of plan and plan_batch runs say where the time went."""
 
 from __future__ import annotations
 
@@ -140,3 +141,24 @@ def test_the_latency_bench_s_forms_set_the_library_s_switches_and_refuse_unknown
         monkeypatch.undo()
         jax.clear_caches()
     assert arm.SPHERE_FRAMES == "gather" and geometry.LOCAL_FORM == "matmul" and reverse.UNROLL is False
+
+
+def test_a_plan_batch_run_says_where_its_wall_went():
+    """`bench.plan.batch_walls`: the device calls' wall (the largest sample stage), the longest host stages of one
+    query, and the slowest queries first, with their sources."""
+    import types
+
+    from experiments.bench.plan import SLOWEST, batch_walls
+
+    def plan(source, total, sample, repair=0.0, fallback=0.0):
+        return types.SimpleNamespace(source=source, status=types.SimpleNamespace(name="SUCCESS"),
+                                     timings={"total_s": total, "sample_s": sample, "repair_s": repair,
+                                              "fallback_s": fallback, "shortcut_s": 0.01})
+
+    res = [plan("diffusion", 1.0, 0.9), plan("fallback", 4.0, 0.9, repair=0.5, fallback=2.5),
+           plan("repaired", 2.0, 0.9, repair=0.8), plan("diffusion", 1.0, 0.7), plan("diffusion", 0.9, 0.9)]
+    w = batch_walls(res)
+    assert w["device_calls_s"] == 0.9 and w["host_stages_max_s"] == pytest.approx(3.01)
+    assert [r["index"] for r in w["slowest"]] == [1, 2, 0][:SLOWEST]
+    assert w["slowest"][0]["source"] == "fallback" and w["slowest"][0]["fallback_s"] == 2.5
+    assert batch_walls([]) == {"device_calls_s": 0.0, "host_stages_max_s": 0.0, "slowest": []}

@@ -271,6 +271,21 @@ def run_batches(robot, model, cfg, guide, problems, sizes, compact: bool = False
     return out
 
 
+SLOWEST = 3  # `batch_walls`' slowest queries
+
+
+def batch_walls(res) -> dict:
+    """Where a `plan_batch` call's wall went, from its plans' stage timings: the device calls' wall (the largest
+    ``sample_s``: each query's is the sum of its group's calls), the longest host stages of one query (repair,
+    fallback and shortcut), and the `SLOWEST` queries by ``total_s`` with their source and stages."""
+    host = ("repair_s", "fallback_s", "shortcut_s")
+    rows = [{"index": i, "source": r.source, "status": r.status.name,
+             **{k: float(r.timings.get(k, 0.0)) for k in ("total_s", "sample_s", *host)}} for i, r in enumerate(res)]
+    slow = sorted(rows, key=lambda r: -r["total_s"])[:SLOWEST]
+    return {"device_calls_s": max((r["sample_s"] for r in rows), default=0.0),
+            "host_stages_max_s": max((sum(r[k] for k in host) for r in rows), default=0.0), "slowest": slow}
+
+
 def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> dict[str, dict]:
     """`gj.plan_batch` end to end at each size and first call's samples a query (module docstring; keys ``<Q>``, or
     ``<Q>f<first>`` for a first call of fewer samples): successes a second and the stages that served the queries."""
@@ -294,7 +309,7 @@ def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> 
         ok = sum(r.success for r in res)
         key = str(q) if not first else f"{q}f{first}"
         out[key] = {"queries": q, "first_samples": first, "successes": ok, "wall_s": wall, "first_call_s": warm_s,
-                    "plans_per_s": ok / wall, "served_by": served_shares(r.source for r in res)}
+                    "plans_per_s": ok / wall, "served_by": served_shares(r.source for r in res), **batch_walls(res)}
         print(f"plan_batch Q={q}{f' (first call {first} samples)' if first else ''}: {ok}/{q} in {wall:.3f} s"
               f": {ok / wall:.1f} plans/s, served {out[key]['served_by']}", flush=True)
     return out
