@@ -106,47 +106,42 @@ FRAME_FORMS = ("gather", "runs")
 LOCAL_FORMS = ("matmul", "elementwise")
 
 
+def _set_form(flag: str, form: str, allowed: tuple[str, ...], module, attr: str, value) -> None:
+    """`module.attr = value` for this process (a form the library reads when it traces) once `form` is one of
+    `allowed`, then the compiled programs dropped, so that the next call traces with it."""
+    import jax
+
+    from gadget_jax.errors import ConfigurationError
+
+    if form not in allowed:
+        raise ConfigurationError(f"{flag} {form!r}; allowed: {', '.join(allowed)}")
+    setattr(module, attr, value)
+    jax.clear_caches()
+
+
 def use_local(form: str) -> None:
     """How the check's box and cylinder distances rotate the spheres into the primitives' frames for this process
     (`check.geometry.LOCAL_FORM`): ``matmul`` (the library's) or ``elementwise``."""
-    import jax
-
     from gadget_jax.check import geometry
-    from gadget_jax.errors import ConfigurationError
 
-    if form not in LOCAL_FORMS:
-        raise ConfigurationError(f"local {form!r}; allowed: {', '.join(LOCAL_FORMS)}")
-    geometry.LOCAL_FORM = form
-    jax.clear_caches()
+    _set_form("local", form, LOCAL_FORMS, geometry, "LOCAL_FORM", form)
 
 
 def use_frames(form: str) -> None:
     """How `fk_spheres` gives each sphere its body's frame for this process (`robot.arm.SPHERE_FRAMES`): ``gather``
     (the library's) or ``runs`` (each body's frame broadcast over its run of spheres: no gather, no scatter-add in
     the gradient)."""
-    import jax
-
-    from gadget_jax.errors import ConfigurationError
     from gadget_jax.robot import arm
 
-    if form not in FRAME_FORMS:
-        raise ConfigurationError(f"frames {form!r}; allowed: {', '.join(FRAME_FORMS)}")
-    arm.SPHERE_FRAMES = form
-    jax.clear_caches()
+    _set_form("frames", form, FRAME_FORMS, arm, "SPHERE_FRAMES", form)
 
 
 def use_unroll(form: str) -> None:
     """How the reverse process's loops are compiled for this process (`sampling.reverse.UNROLL`): ``loops`` (the
     library's), ``steps`` (the reverse steps unrolled) or ``all`` (the CBF's iterations too)."""
-    import jax
-
-    from gadget_jax.errors import ConfigurationError
     from gadget_jax.sampling import reverse
 
-    if form not in UNROLL_FORMS:
-        raise ConfigurationError(f"unroll {form!r}; allowed: {', '.join(UNROLL_FORMS)}")
-    reverse.UNROLL = False if form == "loops" else form
-    jax.clear_caches()
+    _set_form("unroll", form, UNROLL_FORMS, reverse, "UNROLL", False if form == "loops" else form)
 
 
 def use_switches(form: str) -> None:
@@ -285,7 +280,7 @@ def batched(robot, model, cfg, guide, probs, samples: list[int], rows: list, emi
 
 def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int) -> None:
     """The arguments the device-call benches share: the sampler's preset, which validation problems, the repeats of
-    each call, and the process-wide forms (`apply_query_args`: the products, the loop chunks, the CBF's switches)."""
+    each call, and the process-wide forms (`apply_query_args`)."""
     ap.add_argument("--settings", default=PRESET)
     ap.add_argument("--num-problems", type=int, default=num_problems, help="validation problems a family")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
@@ -306,17 +301,19 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
                          "%(default)s")
 
 
-def apply_query_args(args: argparse.Namespace) -> dict[str, int]:
+def apply_query_args(args: argparse.Namespace) -> dict:
     """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`),
     the CBF's switches (`use_switches`), the reverse process's loops (`use_unroll`), the spheres' frames
-    (`use_frames`) and the primitives' frames (`use_local`). Returns the chunks in effect."""
+    (`use_frames`) and the primitives' frames (`use_local`). Returns them for a result file, with the chunks in
+    effect."""
     use_products(args.products)
     chunks = use_chunks(args.chunks)
     use_switches(args.switches)
     use_unroll(args.unroll)
     use_frames(args.frames)
     use_local(args.local)
-    return chunks
+    return {"products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches,
+            "unroll": args.unroll, "frames": args.frames, "local": args.local}
 
 
 def main(argv=None) -> int:
@@ -338,7 +335,7 @@ def main(argv=None) -> int:
     enable_compile_cache()
     import jax
 
-    chunks = apply_query_args(args)
+    forms = apply_query_args(args)
 
     import gadget_jax as gj
     from gadget_jax.sampling import cbf
@@ -355,8 +352,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_latency " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "backend": jax.default_backend(),
-               "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, "products": args.products,
-               "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames, "local": args.local,
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "branches": args.branches, **forms,
                "branches_in_effect": cbf.BRANCHES or ("cond" if jax.default_backend() == "cpu" else "select"),
                "settings": args.settings, "slot_layouts": [list(c) for c in arrays.DEVICE_CAPACITIES],
                "single": [], "pieces": [], "batched": []}

@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from experiments.bench.device_latency import add_query_args, apply_query_args, batch_inputs, in_turn
-from experiments.bench.plan import _problems, _settings
+from experiments.bench.plan import _problems, _settings, single_chunks_in_effect
 from experiments.cli import enable_compile_cache, run_main
 from experiments.machine import device_kind
 from gadget_jax.scene.files import atomic_write_text
@@ -240,14 +240,10 @@ def _plan_call(robot, model, cfg, guide, index: int, problem, rows: list):
 def _plan_summary(rows: list[dict]) -> dict:
     """The traced `plan` calls' stage medians, ms, with the stages' names as `GadgetPlan.timings` has them, and
     the loop chunks their device call ran with."""
-    import dataclasses
-
-    from gadget_jax.sampling.device_plan import single_query_chunks
-
     keys = [k for k in (rows[0] if rows else {}) if k.endswith("_s")]
     return {"plan_stage_median_ms": {k: 1e3 * float(np.median([r[k] for r in rows])) for k in keys},
             "plan_sources": sorted({str(r["source"]) for r in rows}), "plan_calls": len(rows),
-            "single_chunks_in_effect": dataclasses.asdict(single_query_chunks())}
+            "single_chunks_in_effect": single_chunks_in_effect()}
 
 
 def main(argv=None) -> int:
@@ -273,7 +269,7 @@ def main(argv=None) -> int:
     import gadget_jax as gj
     from gadget_jax.sampling.device_plan import device_plan
 
-    chunks = apply_query_args(args)
+    forms = apply_query_args(args)
     robot, model = gj.load_robot("panda"), gj.load_model()
     cfg, guide, _ = _settings(model, args.settings)
     if args.accelerator_shape:
@@ -303,7 +299,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {"command": "python -m experiments.bench.device_profile " + " ".join(argv or os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "settings": args.settings,
-               "products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches, "unroll": args.unroll, "frames": args.frames, "local": args.local, "batch_queries": args.batch_queries,
+               **forms, "batch_queries": args.batch_queries,
                "accelerator_shape": args.accelerator_shape, "plan": args.plan,
                **(_plan_summary(traced) if args.plan else {}),
                "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}

@@ -346,7 +346,7 @@ def summarise(records: list[dict], rrt: list[dict] | None, audits: list[dict] | 
 
 
 
-def _single_chunks_in_effect() -> dict:
+def single_chunks_in_effect() -> dict:
     """The loop chunks `plan`'s single-query device call runs with in this process (`single_query_chunks`)."""
     import dataclasses
 
@@ -435,7 +435,7 @@ def main(argv=None) -> int:
     sizes = sizes if args.input == "scene" else []  # the batched call is measured on Scenes
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
-               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "single_chunks": args.single_chunks, "single_chunks_in_effect": _single_chunks_in_effect(), "device_call": use_device,
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "single_chunks": args.single_chunks, "single_chunks_in_effect": single_chunks_in_effect(), "device_call": use_device,
                "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
                "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
                "queries_planned_by_this_process": planned}

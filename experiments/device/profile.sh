@@ -18,8 +18,7 @@ for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     [ "$(seconds_left)" -gt 40 ] || break
     arg=$(form_flag "$v")
     [ -n "$arg" ] || { echo "unknown variant $v" | tee -a "$L/jobs.log"; continue; }
-    # shellcheck disable=SC2086  # arg is two words
-    # shellcheck disable=SC2086  # EXTRA is a list (e.g. "--keep-trace --repeats 1")
+    # shellcheck disable=SC2086  # arg is two words, EXTRA a list (e.g. "--keep-trace --repeats 1")
     timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg ${EXTRA:-} \
         --out "$R/${PREFIX:-}${v}_${dev}.json" > "$L/${PREFIX:-}$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"

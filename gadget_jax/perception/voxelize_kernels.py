@@ -1,11 +1,13 @@
-"""Compiled (numba) loops of the analytic voxelisation of spheres, boxes and cylinders (`perception.voxels`): the same tests,
-in the same float64 arithmetic, over the same candidate cubes, written as loops instead of numpy passes over
-(candidate, axis) arrays. A scene's ~6 boxes and ~3 cylinders cost numpy ~0.4 ms each in array set-up; here the
-set-up (the 15 or 4N + 7 separating axes) stays in numpy and only the loops over the candidates are compiled.
+"""Compiled (numba) analytic voxelisation of spheres, boxes and cylinders and the surface mask (`perception.voxels`):
+the same tests, in the same float64 arithmetic, over the same candidate cubes, written as loops instead of numpy
+passes over (candidate, axis) arrays. A scene's few boxes and cylinders cost numpy ~70-200 us each, most of it
+array set-up; here each primitive is one call (`sphere_cubes`, `box_cubes`, `cylinder_cubes`: its candidate range,
+its separating axes and their bounds, its cube tests), and `surface` marks the occupied cells with a free
+neighbour.
 
-`sphere_hits`, `box_hits`, `cylinder_distances` and `cylinder_band_hits` return what `voxels._sphere_hits`,
-`voxels._box_hits`, the projection and the band step of `voxels._cylinder_hits` do (tests/test_perception.py compares the cubes on every obstacle of generated
-scenes). Without numba `COMPILED` is False and `perception.voxels` keeps its numpy path.
+They return what `voxels._sphere_hits`, `voxels._box_hits`, `voxels._cylinder_hits` and `voxels.surface_mask` do with
+`voxels.USE_KERNELS` off (tests/test_perception.py compares the cubes on every obstacle of generated scenes, and the
+surface cells). Without numba `COMPILED` is False and `perception.voxels` keeps its numpy path.
 """
 
 from __future__ import annotations
@@ -94,10 +96,16 @@ def box_cubes(c: np.ndarray, rot: np.ndarray, half: np.ndarray, origin: np.ndarr
 
 
 @_njit
-def sphere_hits(i0: np.ndarray, i1: np.ndarray, origin: np.ndarray, voxel: float, c: np.ndarray, half: float,
-                reach_sq: float) -> np.ndarray:
-    """(K, 3) int64 indices, in C order, of the cubes in [i0, i1] (inclusive) whose closest point to the centre c is
-    within sqrt(reach_sq) of it (`voxels._sphere_hits`: the centre clipped to each cube, the same float64 steps)."""
+def sphere_cubes(c: np.ndarray, radius: float, origin: np.ndarray, voxel: float, shape: np.ndarray,
+                 tol: float) -> np.ndarray:
+    """`voxels._sphere_hits` in one compiled call: the candidate range of the sphere's bounding box and the cubes, in
+    C order, whose closest point to the centre c is within radius + tol of it (the centre clipped to each cube, the
+    same float64 steps)."""
+    half, reach_sq = voxel / 2, (radius + tol) ** 2
+    lo, hi = np.empty(3), np.empty(3)
+    for d in range(3):
+        lo[d], hi[d] = c[d] - radius, c[d] + radius
+    i0, i1 = candidate_range(lo, hi, origin, voxel, shape, tol)
     n = (i1[0] - i0[0] + 1) * (i1[1] - i0[1] + 1) * (i1[2] - i0[2] + 1)
     out = np.empty((max(n, 0), 3), np.int64)
     k = 0

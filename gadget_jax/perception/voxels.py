@@ -39,7 +39,7 @@ if TYPE_CHECKING:  # trimesh is imported lazily: only mesh input needs it
     import trimesh
 
 DEFAULT_N_MAX = 1024
-USE_KERNELS = True  # False: the numpy passes of the sphere, box and cylinder tests instead of `voxelize_kernels` (A/B, tests)
+USE_KERNELS = True  # False: the numpy passes of the cube tests and the surface instead of `voxelize_kernels` (tests)
 _TOL = 1e-9  # m: "touching" slack in the intersection tests
 _PAIR_CHUNK = 200_000  # (triangle, voxel) pairs per vectorised SAT batch: bounds the memory
 
@@ -87,16 +87,9 @@ class VoxelGrid:
         a.setflags(write=False)
         return a
 
-    @functools.cached_property
-    def _origin(self) -> np.ndarray:
-        a = np.asarray(self.lo, np.float64)
-        a.setflags(write=False)
-        return a
-
     @property
     def origin(self) -> np.ndarray:
-        """The lower corner `lo` as a (3,) float64 array (a fresh copy: callers may write to it)."""
-        return self._origin.copy()
+        return np.asarray(self.lo, np.float64)
 
     def centres(self, idx: np.ndarray) -> np.ndarray:
         """(K, 3) integer voxel indices -> (K, 3) float64 centres, m."""
@@ -338,10 +331,8 @@ def _candidates(box_lo: np.ndarray, box_hi: np.ndarray, grid: VoxelGrid) -> np.n
 
 def _sphere_hits(o: Sphere, grid: VoxelGrid) -> np.ndarray:
     c, r, s = np.asarray(o.position, np.float64), o.radius, grid.voxel_size / 2
-    if voxelize_kernels.COMPILED and USE_KERNELS:  # ~100 -> ~20 us a sphere on the 2-core CPU
-        i0, i1 = _candidate_range(c - r, c + r, grid)
-        return voxelize_kernels.sphere_hits(i0, i1, grid.origin, float(grid.voxel_size), c, float(s),
-                                            float((r + _TOL) ** 2))
+    if voxelize_kernels.COMPILED and USE_KERNELS:  # the steps below in one call: ~100 -> ~10 us a sphere
+        return voxelize_kernels.sphere_cubes(c, float(r), grid.origin, float(grid.voxel_size), grid.shape_array, _TOL)
     idx = _candidates(c - r, c + r, grid)
     v = grid.centres(idx)
     closest = np.clip(c, v - s, v + s)  # closest point of each cube to the sphere centre

@@ -260,8 +260,9 @@ def _sphere_runs(robot: Robot) -> list[tuple[int, int, int]]:
 # How `fk_spheres` gives each sphere its body's frame, read when a program is traced: "gather" indexes the stacked
 # frames by sphere (one gather, whose gradient is a scatter-add); "runs" broadcasts each body's frame over its run
 # of spheres and concatenates the runs (no gather: the gradient is a sum over each run). The same centres bit for
-# bit, the gradient up to the order of its sums (tests/test_robot.py). "runs" is an A/B candidate for accelerators, where the CBF's gradients ran the
-# scatter-add as kernels of their own (docs/results.md, "Sphere frames without a gather"); not a default yet.
+# bit, the gradient up to the order of its sums (tests/test_robot.py). "runs" is an A/B candidate for
+# accelerators, where the CBF's gradients ran the scatter-add as kernels of their own (docs/results.md, "Sphere
+# frames without a gather"); not a default yet.
 SPHERE_FRAMES = "gather"
 
 
