@@ -9,7 +9,8 @@ success, which the audit re-checks). The next call carries the state back. The r
 grow by ~1.7 MB a family of 1,000 problems, and a call carries at most 64 MiB with the tree, the site, the data
 pack and a checkpoint, so a full study's sidecars (~30 MB) cannot travel.
 
-``keep`` splits a returned state: every sidecar is merged into the ``--paths`` folder here (the union of the paths
+``keep`` splits a returned state: a record file the call moved aside (another configuration, or unfinished
+records of another device) takes the sidecar kept here for its records along; every sidecar is merged into the ``--paths`` folder here (the union of the paths
 by problem index; a problem whose path differs from the one kept stops it with a typed error, since a record is
 written once), and the rest is written as ``--carry``/state.tgz without sidecars (atomically, replacing the one
 there). On the machine, `experiments.evaluation.run.run_method` finds no sidecar, writes the new paths alone, and
@@ -29,7 +30,7 @@ import tempfile
 import numpy as np
 
 from experiments.cli import run_main
-from experiments.evaluation.records import read_paths, write_paths
+from experiments.evaluation.records import paths_file, read_paths, write_paths
 from gadget_jax.errors import GadgetError
 
 SIDECAR_SUFFIX = ".paths.npz"
@@ -74,13 +75,43 @@ def _write_tgz(folder: pathlib.Path, out: pathlib.Path) -> None:
     tmp.replace(out)
 
 
+def _members(archive: pathlib.Path) -> set[str]:
+    """The file names in a .tgz state (none where there is no archive yet)."""
+    if not archive.exists():
+        return set()
+    try:
+        with tarfile.open(archive, "r:gz") as tar:
+            return {pathlib.PurePosixPath(m.name).as_posix().removeprefix("./") for m in tar.getmembers() if m.isfile()}
+    except (OSError, tarfile.TarError) as e:
+        raise StateError(f"{archive}: not a readable .tgz state ({e})") from e
+
+
+def _set_aside_sidecars(root: pathlib.Path, before: set[str], paths: pathlib.Path) -> int:
+    """Record files the call moved aside (``<method>.<tag>.stale.jsonl.gz``, new since the carried state `before`):
+    the sidecar kept here for the method's live records belongs to the records moved aside, so it moves with them
+    (`experiments.evaluation.run.run_method`'s restart_stale and restart_device). Returns how many moved."""
+    moved = 0
+    for f in sorted(root.rglob("*.stale.jsonl.gz")):
+        rel = f.relative_to(root)
+        if rel.as_posix() in before:
+            continue
+        live = paths / rel.parent / (rel.name.split(".", 1)[0] + SIDECAR_SUFFIX)
+        if live.exists():
+            merge_sidecar(live, paths / rel.parent / paths_file(rel).name)
+            live.unlink()
+            moved += 1
+    return moved
+
+
 def keep(state: pathlib.Path, carry: pathlib.Path, paths: pathlib.Path) -> dict[str, int]:
     """Split a returned `state` archive: its sidecars merged into `paths`, the rest written as `carry`/state.tgz.
-    Returns counts: sidecars, paths added and paths already kept."""
+    A record file the call moved aside takes the sidecar kept for it along (`_set_aside_sidecars`).
+    Returns counts: sidecars, paths added, paths already kept and sidecars set aside."""
+    before = _members(carry / STATE_NAME)
     with tempfile.TemporaryDirectory() as d:
         root = pathlib.Path(d)
         _extract(state, root)
-        counts = {"sidecars": 0, "added": 0, "kept": 0}
+        counts = {"sidecars": 0, "added": 0, "kept": 0, "set_aside": _set_aside_sidecars(root, before, paths)}
         for f in sorted(root.rglob(f"*{SIDECAR_SUFFIX}")):
             added, kept = merge_sidecar(f, paths / f.relative_to(root))
             counts["sidecars"] += 1
@@ -128,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.cmd == "keep":
         c = keep(args.state, args.carry, args.paths)
         print(f"kept {args.state}: {c['sidecars']} sidecars ({c['added']} paths added, {c['kept']} already kept) "
-              f"-> {args.paths}; the rest -> {args.carry / STATE_NAME}")
+              f"-> {args.paths}, {c['set_aside']} set aside with their records; the rest -> {args.carry / STATE_NAME}")
     else:
         n = assemble(args.carry, args.paths, args.out)
         print(f"assembled {args.carry / STATE_NAME} and {n} sidecars into {args.out}")

@@ -299,7 +299,9 @@ def index_for_audit(mdir: pathlib.Path, robot_name: str, family: str, set_id: st
 def evaluate_model(mdir: pathlib.Path, family: str, problems: list, set_id: str, robot, s: EvalSettings,
                    clock: Clock, query_batch: int, timed_first: int = 0) -> bool:
     """Run ``gadget`` with the model's checkpoint on `problems`, in chunks while the deadline allows; the first
-    `timed_first` problems alone and timed, the others `query_batch` at a time (`run_method`).
+    `timed_first` problems alone and timed, the others `query_batch` at a time (`run_method`). A family's records
+    are of one device: an unfinished family begun on another device starts over here, its records moved aside
+    (`run_method`'s restart_device), so the study's calls may come on either GPU kind.
     Returns whether every problem has a record."""
     env_dir = mdir / "eval" / f"{robot.name}_{family}"
     index_for_audit(mdir, robot.name, family, set_id)
@@ -316,7 +318,7 @@ def evaluate_model(mdir: pathlib.Path, family: str, problems: list, set_id: str,
         # whole query batches per chunk: a short last batch is padded to the full batch (sample_paths_batch)
         run_method(METHOD, robot, problems, env_dir, s, set_id=set_id, progress=False,
                    stop_after=query_batch * max(1, round(EVAL_CHUNK / query_batch)), query_batch=query_batch,
-                   timed_first=timed_first)
+                   timed_first=timed_first, restart_device=True)
         chunk_s = time.perf_counter() - t0
         have = len(load_method_records(env_dir, METHOD, len(problems)))
         print(f"[generalize] {mdir.name} on {family}: {have}/{len(problems)} ({chunk_s:.0f} s this chunk, "
@@ -329,7 +331,8 @@ def sr_entry(mdir: pathlib.Path, robot_name: str, family: str, n: int) -> dict[s
     recs = load_method_records(env_dir, METHOD, n) if env_dir.exists() else []
     agg = metrics.aggregate(recs) if recs else {"n": 0, "num_success": 0, "sr": None, "sr_ci95": None}
     return {"n": agg["n"], "num_success": agg["num_success"], "sr": agg["sr"], "sr_ci95": agg["sr_ci95"],
-            "complete": len(recs) == n, "records": str(env_dir / f"{METHOD}.jsonl")}
+            "complete": len(recs) == n, "records": str(env_dir / f"{METHOD}.jsonl"),
+            "devices": sorted({str(r.get("device")) for r in recs})}
 
 
 def summarize(out: pathlib.Path, study: Study, units: tuple[tuple[str, ...], ...], n: int, s: EvalSettings,
@@ -351,6 +354,20 @@ def summarize(out: pathlib.Path, study: Study, units: tuple[tuple[str, ...], ...
     return summary
 
 
+def _devices_note(summary: dict[str, Any]) -> str:
+    """Where the table's records were made: the one device of them all, or each device with the cells it made."""
+    cells: dict[str, list[str]] = {}
+    for r in summary["rows"]:
+        for col in ("unseen", "all"):
+            for d in r[col].get("devices", []):
+                cells.setdefault(d, []).append(f"{r['family']} ({'unseen' if col == 'unseen' else 'all'})")
+    if not cells:
+        return f"this call on {summary['device']}"
+    if len(cells) == 1:
+        return f"records on {next(iter(cells))}"
+    return "records on " + "; ".join(f"{d}: {', '.join(c)}" for d, c in sorted(cells.items()))
+
+
 def render_table(summary: dict[str, Any]) -> str:
     """The leave-one-out table (markdown): per family, SR of the model that never saw it and of ``all``."""
 
@@ -365,7 +382,7 @@ def render_table(summary: dict[str, Any]) -> str:
            else f"fine-tuned from `{summary['init_from']}`")
     lines = [f"Leave-one-family-out, pure GADGET (`{summary['method']}`, no recovery), SR [%] (successes/n; Wilson 95 %) "
              f"on the first {summary['n']} test problems of each family; every model {how} "
-             f"({summary['device']}). Both columns of a row share its problems.", "",
+             f"({_devices_note(summary)}). Both columns of a row share its problems.", "",
              "| held-out family | model that never saw it | model that saw every family | difference [points] |"
              + (" initial weights saw it |" if summary["mode"] == "finetune" else ""),
              "| --- | --- | --- | --- |" + (" --- |" if summary["mode"] == "finetune" else "")]

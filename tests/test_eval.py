@@ -185,6 +185,16 @@ def test_other_config_is_refused_and_fresh_restarts(arm2, tmp_path):
     with pytest.raises(GadgetError, match="timed on"):
         ev.run_method("linear", arm2, more, tmp_path, S, set_id="other problems", progress=False)
     ev.run_method("linear", arm2, more, tmp_path, S, set_id="other problems", progress=False, stop_after=0)
+    # restart_device: finished records of another machine stay (nothing runs); unfinished ones move aside intact
+    # and the set starts over on this machine, so a record file holds one device's records
+    two = f.read_bytes()
+    ev.run_method("linear", arm2, probs, tmp_path, S, set_id="other problems", progress=False, restart_device=True)
+    assert f.read_bytes() == two and not list(tmp_path.glob("linear.*.stale.jsonl.gz"))
+    ev.run_method("linear", arm2, more, tmp_path, S, set_id="other problems", progress=False, restart_device=True)
+    aside = tmp_path / "linear.another_machine.stale.jsonl.gz"
+    assert gzip.decompress(aside.read_bytes()) == two
+    recs = ev.read_records(f)
+    assert [r["index"] for r in recs] == [0, 1, 2] and {r["device"] for r in recs} == {ev.device_tag("linear")}
 
 
 def test_config_id_ignores_where_the_checkpoint_lies_but_not_what_it_is():

@@ -262,3 +262,17 @@ def test_a_models_records_are_indexed_for_the_audit(tmp_path):
         ("bin", "gadget", 2, 2, 1, 1)]
     info = json.loads((mdir / "eval" / "summary_panda.json").read_text())
     assert info["envs"] == {"bin": {"problems": str(testset_file("panda", "bin")), "problem_set_id": sid}}
+
+
+def test_the_table_names_the_device_of_each_cell_when_the_records_differ():
+    """A study whose calls came on two GPU kinds says which cells each made; one kind is named once."""
+    def entry(dev):
+        return {"n": 10, "num_success": 9, "sr": 0.9, "sr_ci95": (0.6, 0.98), "complete": True, "devices": [dev]}
+
+    rows = [{"family": "bin", "held_out": ["bin"], "unseen": entry("H200"), "all": entry("H100")},
+            {"family": "cage", "held_out": ["cage"], "unseen": entry("H200"), "all": entry("H100")}]
+    summary = {"method": "gadget", "n": 10, "mode": "scratch", "init_from": None, "device": "H200", "rows": rows}
+    text = generalize.render_table(summary)
+    assert "records on H100: bin (all), cage (all); H200: bin (unseen), cage (unseen)" in text
+    one = [{**r, "all": entry("H200")} for r in rows]
+    assert "(records on H200)" in generalize.render_table({**summary, "rows": one})

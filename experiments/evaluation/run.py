@@ -8,6 +8,7 @@ import hashlib
 import os
 import pathlib
 import platform
+import re
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -57,7 +58,8 @@ PATH_FLUSH_S = 10.0  # the longest a finished record waits for its path to reach
 def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: pathlib.Path, s: EvalSettings, *,
                set_id: str, workers: int = 1, fresh: bool = False, progress: bool = True,
                stop_after: int | None = None, query_batch: int = 1, timed_first: int = 100,
-               restart_stale: bool = False, only: Sequence[int] | None = None) -> dict[str, Any]:
+               restart_stale: bool = False, restart_device: bool = False,
+               only: Sequence[int] | None = None) -> dict[str, Any]:
     """Evaluate one method on `problems`, appending to ``out_dir/<method>.jsonl``; resumes.
 
     The returned path of every success goes to the sidecar ``out_dir/<method>.paths.npz`` (`paths_file`),
@@ -78,6 +80,10 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
         fresh: delete existing records first.
         restart_stale: existing records made with another configuration or problem set are moved aside
             (compressed, to ``<method>.<their config_id>.stale.jsonl.gz``) and the run starts over, instead of an error.
+        restart_device: unfinished records made on another device (`device_tag`) are moved aside in the same way
+            (to ``<method>.<device_slug of theirs>.stale.jsonl.gz``) and the run starts over on this one, instead of
+            an error; finished ones are kept (nothing runs). For studies whose device calls may come on either GPU
+            kind: each record file stays of one device.
         progress: print progress.
         stop_after: stop after this many new records (tests: a simulated kill); 0 (--aggregate-only) also
             accepts records of another configuration (nothing runs), naming their ids in the returned
@@ -154,15 +160,28 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     elif others:
         raise GadgetError(f"{path} holds records made with another configuration or problem set "
                           f"({others[0]} != {cid}); rerun with --fresh, --restart-stale or another --out")
-    have = {r["index"] for r in done}
-    todo = [i for i in (range(len(problems)) if only is None else sorted(set(only))) if i not in have]
-    if stop_after is not None:
-        todo = todo[:stop_after]
+
+    def left_to_run(done: list[dict[str, Any]]) -> list[int]:
+        have = {r["index"] for r in done}
+        todo = [i for i in (range(len(problems)) if only is None else sorted(set(only))) if i not in have]
+        return todo if stop_after is None else todo[:stop_after]
+
+    todo = left_to_run(done)
     device = device_tag(method)
     other = sorted({str(r.get("device")) for r in done} - {device})
+    if todo and other and restart_device:
+        aside = out_dir / f"{method}.{device_slug(other[0])}.stale.jsonl.gz"
+        move_aside(path, aside)
+        if sidecar.exists():
+            os.replace(sidecar, paths_file(aside))
+        print(f"[eval] {path}: {len(done)} records of another device ({', '.join(other)}) moved to {aside.name}; "
+              f"starting over on {device}", flush=True)
+        done, other = [], []
+        todo = left_to_run(done)
     if todo and other:  # timings of two machines must not mix in one row
         raise GadgetError(f"{path} holds records timed on {other}, this run is on {device!r}; use --fresh or "
                           f"another --out (or --aggregate-only to summarise them)")
+    have = {r["index"] for r in done}
     if progress:
         print(f"[eval] {out_dir.name}/{method}: {len(have)} done, {len(todo)} to run", flush=True)
     # paths of records not in the JSONL file (a kill after the sidecar was written) are dropped
@@ -221,6 +240,11 @@ def devices_record() -> dict[str, Any]:
     devs = jax.devices()
     return {"jax_backend": jax.default_backend(), "jax_devices": [d.device_kind for d in devs],
             "jax_version": jax.__version__, "cpu": cpu_model(), "cpu_count": os.cpu_count(), "host": platform.node()}
+
+
+def device_slug(tag: str) -> str:
+    """A device tag (`device_tag`) as a file-name part: lower case, each run of other characters one '_'."""
+    return re.sub(r"[^a-z0-9]+", "_", tag.lower()).strip("_") or "device"
 
 
 def device_tag(method: str) -> str:
