@@ -162,3 +162,42 @@ def test_a_plan_batch_run_says_where_its_wall_went():
     assert [r["index"] for r in w["slowest"]] == [1, 2, 0][:SLOWEST]
     assert w["slowest"][0]["source"] == "fallback" and w["slowest"][0]["fallback_s"] == 2.5
     assert batch_walls([]) == {"device_calls_s": 0.0, "host_stages_max_s": 0.0, "slowest": []}
+
+
+def test_the_programs_of_a_multi_call_entry_are_recorded_and_their_kernels_mapped_by_module():
+    """`Recorder` keeps the first call's arguments of each wrapped function (and restores them on exit);
+    `program_sites` maps a kernel by its (module, op) pair, so two programs' ops of one name keep their own sites."""
+    import types
+
+    from experiments.bench.device_profile import Recorder, program_sites
+    from gadget_jax.robot import arm
+    from gadget_jax.robot.arm import load_robot
+
+    panda = load_robot("panda")
+    def spheres(q):
+        return arm.fk_spheres(panda, q)
+
+    def tcp(q):
+        return arm.fk_tcp(panda, q)
+
+    ns = types.SimpleNamespace(spheres=jax.jit(spheres), tcp=jax.jit(tcp))  # modules jit_spheres and jit_tcp
+    original = ns.spheres
+    q = jnp.zeros(panda.dof, jnp.float32)
+    with Recorder(ns, ("spheres", "tcp")) as rec:
+        ns.spheres(q), ns.spheres(q + 1.0), ns.tcp(q)
+        assert ns.spheres is not original
+    assert ns.spheres is original and sorted(rec.calls) == ["spheres", "tcp"]
+    assert float(rec.calls["spheres"][0][0][0]) == 0.0  # the first call's arguments
+    texts = rec.compiled_texts()
+    sites = program_sites(texts)
+    modules = {k[0] for k in sites if isinstance(k, tuple)}
+    assert len(modules) == 2, modules
+    picks = {}
+    for m in modules:  # one mapped op of each program
+        op, where = next((k[1], v) for k, v in sites.items() if isinstance(k, tuple) and k[0] == m and v[1] != "other")
+        picks[m] = (op, where)
+    meta = [{"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}}]
+    dev = [{"ph": "X", "pid": 2, "ts": 10 * i, "dur": 1, "name": op, "args": {"hlo_op": op, "hlo_module": m}}
+           for i, (m, (op, _)) in enumerate(picks.items())]
+    s = summarise_trace(meta + dev, calls=1, wall_s=0.001, sites=sites)
+    assert {r["where"] for r in s["by_site"]} == {w[1] for _, w in picks.values()}

@@ -13,7 +13,10 @@ for how long in all (the union of their intervals: the device's busy time; the r
 host work and transfers), the time in matrix-product kernels (cuBLAS / CUTLASS gemms, by name), and the kernels that
 took the most time, each with XLA's op name where the trace gives it; and the kernels by stage (the `gadget_jax`
 functions below the entry: `_sample_and_choose > denoise`, `_finish > _shortcut`, ...) and by innermost source line, from
-the compiled module's stack frames (`hlo_sites`). On a CPU the XLA thunks stand in for kernels.
+the compiled modules' stack frames (`hlo_sites`; the batched call's three programs, `BATCH_PROGRAMS`, each lowered
+again with the arguments of its first call). Kernels that XLA runs inside command buffers (CUDA graphs) name the
+buffer, not their op, and stay unmapped: `XLA_FLAGS=--xla_gpu_enable_command_buffer=` runs them one by one (a form
+for attribution, not for timing; the summary records `XLA_FLAGS`). On a CPU the XLA thunks stand in for kernels.
 The raw trace stays in the run folder unless `--keep-trace` copies it beside the summary.
 """
 
@@ -42,6 +45,7 @@ GEMM_MARKERS = ("gemm", "xmma", "cublas", "cutlass", "dot")  # kernel names of m
 WRAPPERS = ("GuidedJit.",)  # gadget_jax functions that only call the jitted one (`sampling.cbf.GuidedJit`)
 TOP_KERNELS = 40
 STAGE_DEPTH = 2  # functions below the entry that name a stage ("_finish > _shortcut")
+BATCH_PROGRAMS = ("_first_batch", "_repair_chunk", "_certify_chunk")  # the jitted stages of `device_plan_batch`
 
 
 _TABLE = re.compile(r"^(\d+) (.*)$")
@@ -101,6 +105,50 @@ def hlo_sites(text: str) -> dict[str, tuple[str, str]]:
     return out
 
 
+_MODULE = re.compile(r"^HloModule ([\w.\-]+)", re.M)
+
+
+def program_sites(texts: list[str]) -> dict:
+    """`hlo_sites` of several compiled modules' texts in one lookup: by (module name, instruction name), as the trace's
+    kernels name them (`hlo_module`, `hlo_op`), and by instruction name alone where no module is given (the first
+    module that has it)."""
+    out: dict = {}
+    for text in texts:
+        m = _MODULE.search(text)
+        for op, where in hlo_sites(text).items():
+            out[(m.group(1) if m else None, op)] = where
+            out.setdefault(op, where)
+    return out
+
+
+class Recorder:
+    """Replaces functions of a module by wrappers that keep the arguments of each one's first call, so that the
+    programs a multi-call entry point ran (`sampling.device_batch.device_plan_batch`'s jitted stages) can be lowered
+    again for their sources (`compiled_texts`). A context manager: the functions are restored on exit."""
+
+    def __init__(self, module, names: tuple[str, ...]):
+        self.module, self.names, self.calls, self._saved = module, names, {}, {}
+
+    def __enter__(self):
+        for n in self.names:
+            fn = self._saved[n] = getattr(self.module, n)
+
+            def wrapper(*a, _n=n, _fn=fn, **k):
+                self.calls.setdefault(_n, (a, k))
+                return _fn(*a, **k)
+
+            setattr(self.module, n, wrapper)
+        return self
+
+    def __exit__(self, *exc):
+        for n, fn in self._saved.items():
+            setattr(self.module, n, fn)
+
+    def compiled_texts(self) -> list[str]:
+        """The compiled text of each recorded function's program, for the arguments of its first call."""
+        return [self._saved[n].lower(*a, **k).compile().as_text() for n, (a, k) in self.calls.items()]
+
+
 def _busy_us(intervals: list[tuple[float, float]]) -> float:
     """Length of the union of (start, end) intervals."""
     total, end = 0.0, -np.inf
@@ -144,8 +192,10 @@ def summarise_trace(events: list[dict], calls: int, wall_s: float,
         for key, pos in (("by_stage", 0), ("by_site", 1)):
             g: dict[str, list[float]] = {}
             for e in kern:
-                op = (e.get("args") or {}).get("hlo_op") or e["name"]
-                w = sites.get(op, ("unmapped", "unmapped"))[pos]
+                args = e.get("args") or {}
+                op = args.get("hlo_op") or e["name"]
+                w = sites.get((args.get("hlo_module"), op)) or sites.get(op) or ("unmapped", "unmapped")
+                w = w[pos]
                 g.setdefault(w, [0, 0.0])
                 g[w][0] += 1
                 g[w][1] += float(e["dur"])
@@ -289,11 +339,18 @@ def main(argv=None) -> int:
                                        jnp.asarray(p.q_goal, jnp.float32), jax.random.key(i), guide, cfg, res)))
     calls = [lambda j=j: j[0](*j[1]) for j in jobs]
     log_dir = tempfile.mkdtemp(prefix="device_profile_")
-    events, n, wall = profile_calls(calls, args.repeats, log_dir)
+    from gadget_jax.sampling import device_batch
+
+    # the batched call is several jitted programs with host steps between them: the first call of each is recorded
+    # (during the warm-up) and lowered again for the kernels' sources
+    with Recorder(device_batch, BATCH_PROGRAMS if args.batch_queries else ()) as rec:
+        events, n, wall = profile_calls(calls, args.repeats, log_dir)
     traced = stage_rows[len(jobs):]  # the traced calls' plans (after each one's warm call)
-    fn, a0 = jobs[0]  # the compiled module of the calls (one layout: one program), for the kernels' sources; the
-    # batched call is several jitted programs with host steps between them, so its kernels stay unmapped
-    sites = hlo_sites(fn.lower(*a0).compile().as_text()) if hasattr(fn, "lower") else None
+    fn, a0 = jobs[0]  # the compiled module of the calls (one layout: one program), for the kernels' sources
+    if args.batch_queries:
+        sites = program_sites(rec.compiled_texts())
+    else:
+        sites = program_sites([fn.lower(*a0).compile().as_text()]) if hasattr(fn, "lower") else None
     dev = device_kind()
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -302,6 +359,7 @@ def main(argv=None) -> int:
                **forms, "batch_queries": args.batch_queries,
                "accelerator_shape": args.accelerator_shape, "plan": args.plan,
                **(_plan_summary(traced) if args.plan else {}),
+               "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "problems": args.batch_queries or len(calls), **summarise_trace(events, n, wall, sites)}
     if args.keep_trace:
         shutil.copy(trace_file(log_dir), out.with_suffix(".trace.json.gz"))

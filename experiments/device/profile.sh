@@ -10,12 +10,14 @@
 #   VARIANTS="products_highest chunks_wide" BATCH=0 SITE_TAR=.carry/site312.tar.xz bash experiments/device/profile.sh
 #   VARIANTS=chunks_wide BATCH=0 EXTRA="--keep-trace --repeats 1" SITE_TAR=... bash experiments/device/profile.sh
 #   VARIANTS=products_highest BATCH=0 EXTRA="--plan" PREFIX=plan_ SITE_TAR=... bash ...   # gj.plan end to end
+#   VARIANTS=none PREFIX=nocb_ BATCH_XLA_FLAGS=--xla_gpu_enable_command_buffer= SITE_TAR=... bash ...  # batch: sources
 set -u; T0=$SECONDS; BUDGET=${BUDGET:-450}; OUT=${OUT:-/tmp/out}
 # shellcheck source=experiments/device/env.sh
 source "$(dirname "$0")/env.sh"
 bench_call profile results/bench/device_profile || exit 3
 for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     [ "$(seconds_left)" -gt 40 ] || break
+    [ "$v" = none ] && continue
     arg=$(form_flag "$v")
     [ -n "$arg" ] || { echo "unknown variant $v" | tee -a "$L/jobs.log"; continue; }
     # shellcheck disable=SC2086  # arg is two words, EXTRA a list (e.g. "--keep-trace --repeats 1")
@@ -25,8 +27,10 @@ for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     snapshot
 done
 if [ "${BATCH:-64}" -gt 0 ] && [ "$(seconds_left)" -gt 40 ]; then  # the batched call, the library's forms
-    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile --batch-queries "${BATCH:-64}" \
-        --out "$R/batch${BATCH:-64}_${dev}.json" > "$L/batch.log" 2>&1
+    # BATCH_XLA_FLAGS: e.g. --xla_gpu_enable_command_buffer= (every kernel named by its op, for the sources' map)
+    # shellcheck disable=SC2086  # BATCH_EXTRA is a list
+    XLA_FLAGS="${BATCH_XLA_FLAGS:-}" timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile \
+        --batch-queries "${BATCH:-64}" ${BATCH_EXTRA:-} --out "$R/${PREFIX:-}batch${BATCH:-64}_${dev}.json" > "$L/${PREFIX:-}batch.log" 2>&1
     echo "batch ${BATCH:-64} rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
 fi
 snapshots_stop
