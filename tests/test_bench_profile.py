@@ -3,6 +3,8 @@ benches' summaries of plan and plan_batch runs say where the time went."""
 
 from __future__ import annotations
 
+import time
+
 import jax
 import jax.numpy as jnp
 import pytest
@@ -201,3 +203,30 @@ def test_the_programs_of_a_multi_call_entry_are_recorded_and_their_kernels_mappe
            for i, (m, (op, _)) in enumerate(picks.items())]
     s = summarise_trace(meta + dev, calls=1, wall_s=0.001, sites=sites)
     assert {r["where"] for r in s["by_site"]} == {w[1] for _, w in picks.values()}
+
+
+def test_plan_batch_rows_report_the_call_of_median_wall(monkeypatch):
+    """`bench.plan.run_plan_batches` times several calls after its warm one and reports the one of median wall (its
+    successes and sources), with every wall: one slow first call does not set the rate."""
+    import types
+
+    import gadget_jax
+    from experiments.bench import plan as bench_plan
+
+    calls = []
+
+    def fake_plan_batch(robot, scenes, q_start, q_goal, *, time_budget, **kw):
+        k = len(calls)
+        calls.append(time_budget)
+        time.sleep({1: 0.30, 2: 0.02, 3: 0.10}.get(k, 0.0))  # warm call 0, then timed calls of 0.30, 0.02, 0.10 s
+        ok = k != 3  # the median call (0.10 s) fails one query: its successes are the ones reported
+        return [types.SimpleNamespace(success=ok or i, source="diffusion", status=types.SimpleNamespace(name="SUCCESS"),
+                                      timings={"total_s": 0.1, "sample_s": 0.05}) for i in range(len(scenes))]
+
+    monkeypatch.setattr(gadget_jax, "plan_batch", fake_plan_batch)
+    p = types.SimpleNamespace(scene=None, q_start=None, q_goal=None, allowed_contacts=())
+    out = bench_plan.run_plan_batches(None, None, None, None, [("spheres", 0, p)], [2], repeats=3)
+    row = out["2"]
+    assert calls == [0.05, 20.0, 20.0, 20.0] and len(row["walls_s"]) == 3
+    assert row["wall_s"] == sorted(row["walls_s"])[1] and 0.09 < row["wall_s"] < 0.25
+    assert row["successes"] == 1 and row["plans_per_s"] == pytest.approx(1 / row["wall_s"])

@@ -15,8 +15,9 @@ device call (`device_plan_batch` with its device repair, which runs only for the
 at each of `--batch-sizes`: verified plans a second, i.e. certified paths over the median wall time of
 `BATCH_REPEATS` calls; and
 `gj.plan_batch` end to end (recovery on: its layout groups' batched calls, then the host stages of the queries
-they leave) at each of `--plan-batch-sizes`, over the problems of every family in turn: its successes over its
-wall time, after one call of the same size with a 0.05 s budget (which compiles the same device calls).
+they leave) at each of `--plan-batch-sizes`, over the problems of every family in turn: its successes over the
+median wall time of `BATCH_REPEATS` calls (since 7eaf67a; one call before), after one call of the same size with a
+0.05 s budget (which compiles the same device calls).
 
 Records go to ``<out>.jsonl`` as they are made (a killed run resumes where it stopped); the summary JSON to
 ``--out`` (default ``results/bench/plan_<device>.json``): p50 / p95 / p99, SR, the share each stage served,
@@ -286,9 +287,10 @@ def batch_walls(res) -> dict:
             "host_stages_max_s": max((sum(r[k] for k in host) for r in rows), default=0.0), "slowest": slow}
 
 
-def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> dict[str, dict]:
+def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,), repeats: int = BATCH_REPEATS) -> dict[str, dict]:
     """`gj.plan_batch` end to end at each size and first call's samples a query (module docstring; keys ``<Q>``, or
-    ``<Q>f<first>`` for a first call of fewer samples): successes a second and the stages that served the queries."""
+    ``<Q>f<first>`` for a first call of fewer samples), after a warm call: successes a second and the stages that served
+    the queries, of the call of median wall among `repeats` (every wall in ``walls_s``)."""
     import gadget_jax as gj
 
     out = {}
@@ -303,13 +305,18 @@ def run_plan_batches(robot, model, cfg, guide, problems, sizes, firsts=(0,)) -> 
         t = time.perf_counter()
         call(0.05)
         warm_s = time.perf_counter() - t
-        t = time.perf_counter()
-        res = call(20.0)
-        wall = time.perf_counter() - t
+        walls, runs = [], []
+        for _ in range(repeats):  # the median of several, as the batched call's rows (a first timed call can lag)
+            t = time.perf_counter()
+            runs.append(call(20.0))
+            walls.append(time.perf_counter() - t)
+        k = int(np.argsort(walls)[len(walls) // 2])
+        res, wall = runs[k], walls[k]
         ok = sum(r.success for r in res)
         key = str(q) if not first else f"{q}f{first}"
-        out[key] = {"queries": q, "first_samples": first, "successes": ok, "wall_s": wall, "first_call_s": warm_s,
-                    "plans_per_s": ok / wall, "served_by": served_shares(r.source for r in res), **batch_walls(res)}
+        out[key] = {"queries": q, "first_samples": first, "successes": ok, "wall_s": wall, "walls_s": walls,
+                    "first_call_s": warm_s, "plans_per_s": ok / wall, "served_by": served_shares(r.source for r in res),
+                    **batch_walls(res)}
         print(f"plan_batch Q={q}{f' (first call {first} samples)' if first else ''}: {ok}/{q} in {wall:.3f} s"
               f": {ok / wall:.1f} plans/s, served {out[key]['served_by']}", flush=True)
     return out
