@@ -424,9 +424,30 @@ def test_device_capacity_takes_the_first_layout_that_holds_the_scene(monkeypatch
     assert arrays.device_capacity(boxes(40)) == arrays.default_capacity(boxes(40)) == (16, 64, 64)
 
 
+def test_the_tight_layouts_hold_every_validation_scene_and_each_takes_some(monkeypatch):
+    """`TIGHT_CAPACITIES` (for `bench.plan --slot-layouts tight`): every validation scene of the eight families fits one
+    of them, each is the first fit of some scene, and a spheres-only scene takes (16, 0, 0)."""
+    from gadget_jax.robot.arm import load_robot
+    from gadget_jax.scene import arrays
+    from gadget_jax.scene.files import load_problems
+
+    monkeypatch.setattr(arrays, "DEVICE_CAPACITIES", arrays.TIGHT_CAPACITIES)
+    panda = load_robot("panda")
+    taken = set()
+    for fam in ("spheres", "bin", "shelf", "tabletop", "tabletop_under", "crate", "cage", "bookshelf"):
+        for p in load_problems(f"data/valsets/panda_{fam}.json.gz", panda):
+            cap = arrays.device_capacity(p.scene)
+            assert cap in arrays.TIGHT_CAPACITIES, (fam, p.name, cap)
+            taken.add(cap)
+            if fam == "spheres":
+                assert cap == (16, 0, 0)
+    assert taken == set(arrays.TIGHT_CAPACITIES)
+
+
 def test_a_compact_slot_layout_gives_the_standard_layouts_result(arm2, tiny_model, cfg):
-    """The same query in a scene padded to (16, 16, 16) slots and to `STANDARD_CAPACITY`: the same samples, verdicts,
-    chosen, shortcut and certified path (padding slots are masked out of every obstacle pass)."""
+    """The same query in a scene padded to (16, 16, 16) slots, to (16, 0, 0) (no box or cylinder slots: a layout of
+    `TIGHT_CAPACITIES`) and to `STANDARD_CAPACITY`: the same samples, verdicts, chosen, shortcut and certified path
+    (padding slots are masked out of every obstacle pass, and a type without slots is skipped)."""
     n = tiny_model.cfg.encoder.num_points
     g = GuideParams.create()
     seen_certified = 0
@@ -435,25 +456,28 @@ def test_a_compact_slot_layout_gives_the_standard_layouts_result(arm2, tiny_mode
         outs = [jax.tree.map(np.asarray, device_plan(tiny_model.params, arm2, device_scene(arm2, scene, vox, (), cap),
                                                      jnp.asarray(Q_START), jnp.asarray(Q_GOAL), jax.random.key(seed),
                                                      g, cfg, jnp.float32(RES)))
-                for cap in (None, (16, 16, 16))]
-        std, compact = outs
-        np.testing.assert_array_equal(compact.samples.valid, std.samples.valid)
-        np.testing.assert_allclose(compact.samples.clearance, std.samples.clearance, atol=1e-6)
-        assert bool(compact.certified) == bool(std.certified) and int(compact.sample) == int(std.sample)
-        np.testing.assert_allclose(compact.path, std.path, atol=1e-6)
-        np.testing.assert_allclose(compact.clearance, std.clearance, atol=1e-6)
+                for cap in (None, (16, 16, 16), (16, 0, 0))]
+        std = outs[0]
+        for compact in outs[1:]:
+            np.testing.assert_array_equal(compact.samples.valid, std.samples.valid)
+            np.testing.assert_allclose(compact.samples.clearance, std.samples.clearance, atol=1e-6)
+            assert bool(compact.certified) == bool(std.certified) and int(compact.sample) == int(std.sample)
+            np.testing.assert_allclose(compact.path, std.path, atol=1e-6)
+            np.testing.assert_allclose(compact.clearance, std.clearance, atol=1e-6)
         seen_certified += bool(std.certified)
     assert seen_certified >= 1
 
 
-@pytest.mark.slow  # slow: compiles `plan`'s device call with recovery for two slot layouts (~90 s on the 2-core CPU)
-def test_warmup_compiles_every_slot_layout(arm2, tiny_model, cfg, monkeypatch):
-    """With two layouts (`COMPACT_CAPACITIES`), `warmup(device=True)` compiles the device call for both: a query in a
-    small scene and one in a scene that needs `STANDARD_CAPACITY` compile nothing more."""
+@pytest.mark.slow  # slow: compiles `plan`'s device call with recovery for 2 and 5 slot layouts (~90 s and ~4 min, 2-core CPU)
+@pytest.mark.parametrize("layouts", ["COMPACT_CAPACITIES", "TIGHT_CAPACITIES"])
+def test_warmup_compiles_every_slot_layout(arm2, tiny_model, cfg, monkeypatch, layouts):
+    """With several layouts (`COMPACT_CAPACITIES`; `TIGHT_CAPACITIES`, whose first has no box or cylinder slots),
+    `warmup(device=True)` compiles the device call for each: a query in a small scene and one in a scene that needs
+    `STANDARD_CAPACITY` compile nothing more."""
     from gadget_jax.planning.plan import plan, warmup
     from gadget_jax.scene import arrays
 
-    monkeypatch.setattr(arrays, "DEVICE_CAPACITIES", arrays.COMPACT_CAPACITIES)
+    monkeypatch.setattr(arrays, "DEVICE_CAPACITIES", getattr(arrays, layouts))
     warmup(arm2, tiny_model, cfg=cfg, resolution=RES, device=True)
     before = device_plan._cache_size()
     big = parse_scene({"obstacles": far_boxes(20)})

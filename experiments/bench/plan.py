@@ -394,6 +394,10 @@ def main(argv=None) -> int:
                     help="plan's device call with each Scene in the smallest of scene.arrays.COMPACT_CAPACITIES that "
                          "holds it (A/B of scene.arrays.DEVICE_CAPACITIES); the batched call on the problems the first "
                          "of them holds, in it")
+    ap.add_argument("--slot-layouts", choices=("library", "compact", "tight"), default="library",
+                    help="the Scene layouts of plan's device call and of plan_batch's groups (scene.arrays."
+                         "DEVICE_CAPACITIES and planning.batch.BATCH_CAPACITIES): the library's, COMPACT_CAPACITIES or "
+                         "TIGHT_CAPACITIES for both (A/B); the batched device call's rows keep one layout")
     ap.add_argument("--single-chunks", choices=("auto", "standard", "wide"), default="auto",
                     help="the stages' loop chunks of plan's single-query device call "
                          "(sampling.device_plan.SINGLE_QUERY_CHUNKS; auto: the library's by backend, "
@@ -409,6 +413,12 @@ def main(argv=None) -> int:
         from gadget_jax.scene import arrays
 
         arrays.DEVICE_CAPACITIES = arrays.COMPACT_CAPACITIES
+    if args.slot_layouts != "library":
+        from gadget_jax.planning import batch
+        from gadget_jax.scene import arrays
+
+        arrays.DEVICE_CAPACITIES = batch.BATCH_CAPACITIES = {
+            "compact": arrays.COMPACT_CAPACITIES, "tight": arrays.TIGHT_CAPACITIES}[args.slot_layouts]
     if args.no_field:
         import gadget_jax.check.field
 
@@ -442,7 +452,7 @@ def main(argv=None) -> int:
     sizes = sizes if args.input == "scene" else []  # the batched call is measured on Scenes
     summary = {"command": "python -m experiments.bench.plan " + " ".join(argv if argv is not None else os.sys.argv[1:]),
                "date": time.strftime("%Y-%m-%d"), "device": dev, "devices": [str(d) for d in jax.devices()],
-               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "single_chunks": args.single_chunks, "single_chunks_in_effect": single_chunks_in_effect(), "device_call": use_device,
+               "cpu": cpu_model(), "cores": os.cpu_count(), "settings": args.settings, "split": args.split, "input": args.input, "field": not args.no_field, "compact_slots": args.compact_slots, "slot_layouts": args.slot_layouts, "single_chunks": args.single_chunks, "single_chunks_in_effect": single_chunks_in_effect(), "device_call": use_device,
                "warmup_s": warm, "plan": summarise(records, rrt, host), "batched": {},
                "compiled_after_warmup": {k: v - compiled_before[k] for k, v in compile_counts().items()},
                "queries_planned_by_this_process": planned}

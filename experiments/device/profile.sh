@@ -21,7 +21,8 @@ for v in ${VARIANTS:-products_highest products_elementwise chunks_wide}; do
     arg=$(form_flag "$v")
     [ -n "$arg" ] || { echo "unknown variant $v" | tee -a "$L/jobs.log"; continue; }
     # shellcheck disable=SC2086  # arg is two words, EXTRA a list (e.g. "--keep-trace --repeats 1")
-    timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg ${EXTRA:-} \
+    # VARIANT_XLA_FLAGS: as BATCH_XLA_FLAGS, for the single calls (command buffers hide 13 of the 15.6 ms, H200)
+    XLA_FLAGS="${VARIANT_XLA_FLAGS:-}" timeout "$(capped "${LIMIT:-150}")" python3 -m experiments.bench.device_profile $arg ${EXTRA:-} \
         --out "$R/${PREFIX:-}${v}_${dev}.json" > "$L/${PREFIX:-}$v.log" 2>&1
     echo "$v rc $? at $((SECONDS - T0)) s" | tee -a "$L/jobs.log"
     snapshot

@@ -54,7 +54,7 @@ from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_plan import DeviceScene, device_scene
 from gadget_jax.sampling.reverse import SamplerConfig, SampleResult, Timings
 from gadget_jax.scene import arrays
-from gadget_jax.scene.primitives import Box, Cylinder, Scene, Sphere
+from gadget_jax.scene.primitives import OBSTACLE_TYPES, Box, Cylinder, Scene, Sphere
 
 __all__ = ["DEFAULT_CHECKPOINT", "GadgetModel", "GadgetPlan", "PlanStatus", "load_model", "path_clearance",
            "path_length", "plan", "prepare_scene", "warmup"]
@@ -284,11 +284,13 @@ def warmup_ends(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
 
 def _warm_layouts(robot: Robot, model: GadgetModel, q0: np.ndarray, q1: np.ndarray, kw: dict) -> None:
     """`plan`'s device call compiled for every slot layout of `DEVICE_CAPACITIES` but the one `WARMUP_SCENE` takes
-    (which `warmup` has just planned), by planning it again padded to each."""
+    (which `warmup` has just planned), by planning it again padded to each; a layout with no slots of a type takes
+    `WARMUP_SCENE` without its obstacle of that type."""
     enc = scene_voxels(WARMUP_SCENE, n_max=model.cfg.encoder.num_points)
     for cap in arrays.DEVICE_CAPACITIES:  # read at the call (bench.plan --compact-slots sets it)
         if tuple(cap) != arrays.device_capacity(WARMUP_SCENE):
-            plan(robot, WARMUP_SCENE, q0, q1, prepared=device_scene(robot, WARMUP_SCENE, enc, (), tuple(cap)), **kw)
+            fits = Scene(tuple(o for o in WARMUP_SCENE.obstacles if cap[OBSTACLE_TYPES.index(o.type)] > 0))
+            plan(robot, fits, q0, q1, prepared=device_scene(robot, fits, enc, (), tuple(cap)), **kw)
 
 
 WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: out of every arm's reach (snapped to each lattice)

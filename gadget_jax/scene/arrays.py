@@ -73,6 +73,13 @@ STANDARD_CAPACITY = (16, 32, 64)
 # GPU run decides (`bench.plan --compact-slots`).
 DEVICE_CAPACITIES: tuple[tuple[int, int, int], ...] = (STANDARD_CAPACITY,)
 COMPACT_CAPACITIES: tuple[tuple[int, int, int], ...] = ((16, 16, 16), STANDARD_CAPACITY)
+# Layouts fitted to the families' scenes, cheapest first, for the A/B of `bench.plan --slot-layouts tight` (not the
+# library's default): the validation scenes fill 20.8 slot-costs at the mean (a box or cylinder slot counted twice
+# a sphere's), and these give them 41 against 85 for `COMPACT_CAPACITIES` and 208 for the standard layout (the 400
+# validation problems: 50 take (16, 0, 0), 197 (4, 8, 4), 111 (0, 16, 8), 25 (0, 16, 16), 17 the standard; an
+# ad-hoc count over `_type_counts`, docs/results.md "Where the batched call's GPU time goes"). A type with 0 slots
+# is skipped by every check (`check.device.sphere_scene_distances`).
+TIGHT_CAPACITIES: tuple[tuple[int, int, int], ...] = ((16, 0, 0), (4, 8, 4), (0, 16, 8), (0, 16, 16), STANDARD_CAPACITY)
 
 
 def _type_counts(scene: Scene) -> list[int]:
