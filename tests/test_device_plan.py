@@ -468,7 +468,7 @@ def test_a_compact_slot_layout_gives_the_standard_layouts_result(arm2, tiny_mode
     assert seen_certified >= 1
 
 
-@pytest.mark.slow  # slow: compiles `plan`'s device call with recovery for 2 and 5 slot layouts (~90 s and ~4 min, 2-core CPU)
+@pytest.mark.slow  # slow: compiles `plan`'s device call with recovery for 2 and 5 slot layouts (70-90 s each, 2-core CPU)
 @pytest.mark.parametrize("layouts", ["COMPACT_CAPACITIES", "TIGHT_CAPACITIES"])
 def test_warmup_compiles_every_slot_layout(arm2, tiny_model, cfg, monkeypatch, layouts):
     """With several layouts (`COMPACT_CAPACITIES`; `TIGHT_CAPACITIES`, whose first has no box or cylinder slots),
