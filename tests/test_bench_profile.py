@@ -124,14 +124,14 @@ def test_the_latency_bench_s_forms_set_the_library_s_switches_and_refuse_unknown
     traces (the spheres' frames, the primitives' frames, the reverse loops), and refuse a form they do not know,
     naming the allowed ones."""
     from experiments.bench import device_latency as dl
-    from gadget_jax.check import geometry
+    from gadget_jax.check import field, geometry
     from gadget_jax.errors import ConfigurationError
     from gadget_jax.robot import arm
     from gadget_jax.sampling import reverse
 
     cases = ((dl.use_frames, arm, "SPHERE_FRAMES", "runs", "runs"), (dl.use_local, geometry, "LOCAL_FORM",
              "elementwise", "elementwise"), (dl.use_unroll, reverse, "UNROLL", "steps", "steps"),
-             (dl.use_unroll, reverse, "UNROLL", "loops", False))
+             (dl.use_unroll, reverse, "UNROLL", "loops", False), (dl.use_fieldread, field, "FIELD_READ", "block", "block"))
     try:
         for use, mod, name, form, value in cases:
             monkeypatch.setattr(mod, name, getattr(mod, name))  # restored at the end
@@ -143,6 +143,7 @@ def test_the_latency_bench_s_forms_set_the_library_s_switches_and_refuse_unknown
         monkeypatch.undo()
         jax.clear_caches()
     assert arm.SPHERE_FRAMES == "gather" and geometry.LOCAL_FORM == "matmul" and reverse.UNROLL is False
+    assert field.FIELD_READ == "corners"
 
 
 def test_a_plan_batch_run_says_where_its_wall_went():

@@ -285,6 +285,38 @@ def test_interpolation_gradient_is_the_derivative_of_the_interpolant():
     np.testing.assert_array_equal(np.asarray(jax.grad(lambda x: jnp.sum(field_distance(f, x)))(beyond)), 0.0)
 
 
+def test_a_block_read_of_the_nodes_gives_the_corner_reads_bit_for_bit(monkeypatch):
+    """`FIELD_READ = "block"` (one (2, 2, 2) slice a point) gives the same interpolated values and gradients as the
+    eight corner gathers, for points inside the lattice, on node planes and beyond its faces, under jit and under a
+    vmap over two fields (as the batched call reads them)."""
+    from gadget_jax.check import field
+
+    fa, fb = _device_field(_surface("shelf", 3)), _device_field(_surface("bin", 0, pad=5))
+    rng = np.random.default_rng(4)
+    h = float(fa.pitch)
+    p = np.asarray(fa.origin, np.float64) + rng.uniform(-5, 170, (2, 300, 3)) * h
+    p[:, :20] = np.asarray(fa.origin) + np.round(p[:, :20] / h) * h  # on nodes
+    pts = jnp.asarray(p, jnp.float32)
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), fa, fb)
+
+    def run():
+        one = jax.jit(jax.value_and_grad(lambda x: jnp.sum(field_distance(fa, x))))(pts[0])
+        both = jax.jit(jax.vmap(lambda f, x: jax.vmap(jax.grad(lambda y: field_distance(f, y)))(x)))(stacked, pts)
+        return jax.tree.map(np.asarray, (one, both, jax.jit(jax.vmap(field_distance))(stacked, pts)))
+
+    corners = run()
+    monkeypatch.setattr(field, "FIELD_READ", "block")
+    jax.clear_caches()
+    try:
+        block = run()
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    for a, b in zip(jax.tree.leaves(corners), jax.tree.leaves(block), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(corners[1]).max() > 0.1  # gradients that are not all zero
+
+
 def test_device_field_under_vmap_equals_one_at_a_time():
     """`device_plan_batch` vmaps the field build over queries: a batch of two sets gives each set's own field."""
     a, b = _surface("bin", 0, pad=5), _surface("spheres", 1)

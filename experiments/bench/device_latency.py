@@ -104,6 +104,7 @@ def use_chunks(form: str) -> dict[str, int]:
 UNROLL_FORMS = ("loops", "steps", "all")
 FRAME_FORMS = ("gather", "runs")
 LOCAL_FORMS = ("matmul", "elementwise")
+FIELD_READS = ("corners", "block")
 
 
 def _set_form(flag: str, form: str, allowed: tuple[str, ...], module, attr: str, value) -> None:
@@ -125,6 +126,14 @@ def use_local(form: str) -> None:
     from gadget_jax.check import geometry
 
     _set_form("local", form, LOCAL_FORMS, geometry, "LOCAL_FORM", form)
+
+
+def use_fieldread(form: str) -> None:
+    """How the CBF's field interpolant reads a point's 8 nodes for this process (`check.field.FIELD_READ`):
+    ``corners`` (the library's) or ``block`` (one (2, 2, 2) slice a point)."""
+    from gadget_jax.check import field
+
+    _set_form("fieldread", form, FIELD_READS, field, "FIELD_READ", form)
 
 
 def use_frames(form: str) -> None:
@@ -299,21 +308,25 @@ def add_query_args(ap: argparse.ArgumentParser, num_problems: int, repeats: int)
     ap.add_argument("--frames", choices=FRAME_FORMS, default="gather",
                     help="how fk_spheres gives each sphere its body's frame for this process (`use_frames`): "
                          "%(default)s")
+    ap.add_argument("--fieldread", choices=FIELD_READS, default="corners",
+                    help="how the CBF's field interpolant reads its 8 nodes for this process (`use_fieldread`): "
+                         "%(default)s")
 
 
 def apply_query_args(args: argparse.Namespace) -> dict:
     """The process-wide forms `add_query_args` parsed: the products (`use_products`), the loop chunks (`use_chunks`),
     the CBF's switches (`use_switches`), the reverse process's loops (`use_unroll`), the spheres' frames
-    (`use_frames`) and the primitives' frames (`use_local`). Returns them for a result file, with the chunks in
-    effect."""
+    (`use_frames`), the primitives' frames (`use_local`) and the field's node reads (`use_fieldread`). Returns them
+    for a result file, with the chunks in effect."""
     use_products(args.products)
     chunks = use_chunks(args.chunks)
     use_switches(args.switches)
     use_unroll(args.unroll)
     use_frames(args.frames)
     use_local(args.local)
+    use_fieldread(args.fieldread)
     return {"products": args.products, "chunks": args.chunks, "chunks_in_effect": chunks, "switches": args.switches,
-            "unroll": args.unroll, "frames": args.frames, "local": args.local}
+            "unroll": args.unroll, "frames": args.frames, "local": args.local, "fieldread": args.fieldread}
 
 
 def main(argv=None) -> int:

@@ -102,4 +102,4 @@ seconds_left() { echo $((BUDGET - 15 - (SECONDS - T0))); }
 capped() { local l; l=$(seconds_left); [ "$1" -lt "$l" ] && echo "$1" || echo "$l"; }
 # the device benches' flag of a variant named <products|chunks|switches|unroll|frames|local>_<form> (experiments.bench.device_latency's
 # use_products / use_chunks / use_switches / use_unroll / use_frames / use_local: one process-wide form otherwise than the library's); nothing for others
-form_flag() { case $1 in products_*|chunks_*|switches_*|unroll_*|frames_*|local_*) echo "--${1%%_*} ${1#*_}" ;; esac; }
+form_flag() { case $1 in products_*|chunks_*|switches_*|unroll_*|frames_*|local_*|fieldread_*) echo "--${1%%_*} ${1#*_}" ;; esac; }

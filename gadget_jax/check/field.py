@@ -50,6 +50,11 @@ FIELD_BOX = ((-1.1775, -1.1775, -0.4725), (1.1775, 1.1775, 1.5075))  # grown by 
 LATTICE_TOL = 1e-3  # share of the edge by which a centre may miss the lattice (float32 centres)
 USE_FIELD = True  # False: `voxel_field` builds none, so every voxel check runs the dense pass (for A/B benchmarks)
 _BOUND_SLACK = 2e-5  # m, covers float32 rounding of the corner distances
+# How the CBF's interpolant (`field_distance`) reads a point's 8 nodes, read when a program is traced: "corners", one
+# gather a corner (the library's), or "block", one (2, 2, 2) dynamic slice a point (a single gather of 8 values);
+# the same values either way (tests/test_field.py). On the H100 the CBF's field reads are 18 % of the batched call's
+# GPU time, most of it the fusion that holds the 8 gathers (docs/results.md, "Where the batched call's GPU time goes").
+FIELD_READ = "corners"
 
 
 @struct.dataclass
@@ -285,6 +290,17 @@ def field_distance(field: VoxelField, p: jax.Array) -> jax.Array:
     return _interpolate(field.values, field.origin, field.pitch, p)
 
 
+def _cell_values(values: jax.Array, i0: jax.Array) -> jax.Array:
+    """(..., 2, 2, 2) the node values of the cells whose lowest corners are i0 (..., 3), each within the lattice
+    (`FIELD_READ`: eight gathers, or one (2, 2, 2) block a point)."""
+    if FIELD_READ == "block":
+        flat = i0.reshape(-1, 3)
+        blocks = jax.vmap(lambda i: jax.lax.dynamic_slice(values, (i[0], i[1], i[2]), (2, 2, 2)))(flat)
+        return blocks.reshape(i0.shape[:-1] + (2, 2, 2))
+    f = jnp.stack([values[i0[..., 0] + a, i0[..., 1] + b, i0[..., 2] + c] for a, b, c in _CORNERS], axis=-1)
+    return f.reshape(i0.shape[:-1] + (2, 2, 2))
+
+
 def _value_and_gradient(values: jax.Array, origin: jax.Array, pitch: jax.Array, p: jax.Array):
     """(value (...,), gradient (..., 3)) of the trilinear interpolant of `values` at p."""
     G = jnp.asarray(values.shape)
@@ -293,8 +309,7 @@ def _value_and_gradient(values: jax.Array, origin: jax.Array, pitch: jax.Array, 
     t = u - i0
     inside = (t >= 0.0) & (t <= 1.0)  # per axis: beyond a face the interpolant is constant along that axis
     t = jnp.clip(t, 0.0, 1.0)
-    f = jnp.stack([values[i0[..., 0] + a, i0[..., 1] + b, i0[..., 2] + c] for a, b, c in _CORNERS], axis=-1)
-    f = f.reshape(p.shape[:-1] + (2, 2, 2))
+    f = _cell_values(values, i0)  # (..., 2, 2, 2)
     tx, ty, tz = t[..., 0, None, None], t[..., 1, None], t[..., 2]
     fx = f[..., 0, :, :] * (1.0 - tx) + f[..., 1, :, :] * tx  # (..., 2, 2): along x
     fxy = fx[..., 0, :] * (1.0 - ty) + fx[..., 1, :] * ty  # (..., 2): along y
