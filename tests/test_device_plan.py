@@ -444,6 +444,21 @@ def test_the_tight_layouts_hold_every_validation_scene_and_each_takes_some(monke
     assert taken == set(arrays.TIGHT_CAPACITIES)
 
 
+def test_the_batch_warm_up_has_a_far_scene_in_every_layout():
+    """`warmup_batch`'s scenes (`planning.batch._layout_scenes`): one for each layout of `COMPACT_CAPACITIES` and of
+    `TIGHT_CAPACITIES` (some of which have no slots of a type), each taking its layout, every obstacle more than 1.2 m
+    from the arms' base at the origin (their reach is under 0.95 m)."""
+    from gadget_jax.planning.batch import _layout_scenes
+    from gadget_jax.scene import arrays
+
+    base = np.zeros(3)
+    for layouts in (arrays.COMPACT_CAPACITIES, arrays.TIGHT_CAPACITIES):
+        scenes = _layout_scenes(layouts)
+        assert [arrays.device_capacity(s, layouts) for s in scenes] == list(layouts)
+        for s in scenes:
+            assert min(np.linalg.norm(np.asarray(o.position) - base) for o in s.obstacles) > 1.2
+
+
 def test_a_compact_slot_layout_gives_the_standard_layouts_result(arm2, tiny_model, cfg):
     """The same query in a scene padded to (16, 16, 16) slots, to (16, 0, 0) (no box or cylinder slots: a layout of
     `TIGHT_CAPACITIES`) and to `STANDARD_CAPACITY`: the same samples, verdicts, chosen, shortcut and certified path

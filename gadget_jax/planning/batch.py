@@ -40,7 +40,7 @@ from gadget_jax.sampling.cbf import GuideParams
 from gadget_jax.sampling.device_batch import DEVICE_BATCH_CHUNK, device_plan_batch, shard_queries, stack_scenes
 from gadget_jax.sampling.reverse import SamplerConfig
 from gadget_jax.scene import arrays
-from gadget_jax.scene.primitives import Box, Scene
+from gadget_jax.scene.primitives import OBSTACLE_TYPES, Box, Cylinder, Scene, Sphere
 
 __all__ = ["plan_batch", "warmup_batch"]
 
@@ -292,17 +292,27 @@ def warmup_batch(robot: Robot, model: GadgetModel, *, cfg: SamplerConfig | None 
 
 
 def _layout_scenes(capacities: tuple[tuple[int, int, int], ...]) -> list[Scene]:
-    """A scene out of every arm's reach in each of `capacities` (`scene.arrays.device_capacity`): `WARMUP_SCENE`, with
-    far boxes added until it takes the next layout (the layouts grow in boxes: `COMPACT_CAPACITIES`); a layout that
-    boxes cannot reach is left out."""
+    """A scene out of every arm's reach in each of `capacities` (`scene.arrays.device_capacity`): the obstacles of
+    `WARMUP_SCENE` of the types the layout has slots for, with far boxes, then cylinders, then spheres added one at a
+    time until it takes that layout (`COMPACT_CAPACITIES` grow in boxes; `TIGHT_CAPACITIES` also have layouts
+    without some types); a layout no such scene takes (one that an earlier layout holds) is left out."""
     x, y, z = WARMUP_VOXELS[1]
-    far: list[Box] = []
+
+    def far(kind: str, n: int):
+        at = (x, y + 0.07 * n, z)
+        if kind == "box":
+            return Box(at, (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03))
+        return Cylinder(at, (1.0, 0.0, 0.0, 0.0), 0.03, 0.03) if kind == "cylinder" else Sphere(at, 0.03)
+
     scenes = []
     for cap in map(tuple, capacities):
-        scene = Scene(WARMUP_SCENE.obstacles + tuple(far))
-        while arrays.device_capacity(scene, capacities) != cap and len(far) <= cap[1]:
-            far.append(Box((x, y + 0.07 * (len(far) + 1), z), (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03)))
-            scene = Scene(WARMUP_SCENE.obstacles + tuple(far))
+        obstacles = [o for o in WARMUP_SCENE.obstacles if cap[OBSTACLE_TYPES.index(o.type)] > 0]
+        for kind in ("box", "cylinder", "sphere"):
+            k = OBSTACLE_TYPES.index(kind)
+            while (arrays.device_capacity(Scene(tuple(obstacles)), capacities) != cap
+                   and sum(o.type == kind for o in obstacles) < cap[k]):
+                obstacles.append(far(kind, len(obstacles) + 1))
+        scene = Scene(tuple(obstacles))
         if arrays.device_capacity(scene, capacities) == cap:
             scenes.append(scene)
     return scenes
