@@ -144,10 +144,7 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     done = read_records(held, repair=not held.name.endswith(".gz"))
     stale = next((r.get("config_id") for r in done if r.get("config_id") not in accepted), None)
     if stale is not None and restart_stale:
-        aside = out_dir / f"{method}.{stale}.stale.jsonl.gz"
-        move_aside(path, aside)  # kept, compressed, not deleted: a stale set is still a result of its own configuration
-        if sidecar.exists():
-            os.replace(sidecar, paths_file(aside))
+        aside = _set_aside(path, sidecar, out_dir / f"{method}.{stale}.stale.jsonl.gz")
         if progress:
             print(f"[eval] {path}: records of another configuration ({stale}) moved to {aside.name}; starting over")
         done = []
@@ -170,10 +167,7 @@ def run_method(method: str, robot: Robot, problems: list[Problem], out_dir: path
     device = device_tag(method)
     other = sorted({str(r.get("device")) for r in done} - {device})
     if todo and other and restart_device:
-        aside = out_dir / f"{method}.{device_slug(other[0])}.stale.jsonl.gz"
-        move_aside(path, aside)
-        if sidecar.exists():
-            os.replace(sidecar, paths_file(aside))
+        aside = _set_aside(path, sidecar, out_dir / f"{method}.{device_slug(other[0])}.stale.jsonl.gz")
         print(f"[eval] {path}: {len(done)} records of another device ({', '.join(other)}) moved to {aside.name}; "
               f"starting over on {device}", flush=True)
         done, other = [], []
@@ -240,6 +234,15 @@ def devices_record() -> dict[str, Any]:
     devs = jax.devices()
     return {"jax_backend": jax.default_backend(), "jax_devices": [d.device_kind for d in devs],
             "jax_version": jax.__version__, "cpu": cpu_model(), "cpu_count": os.cpu_count(), "host": platform.node()}
+
+
+def _set_aside(path: pathlib.Path, sidecar: pathlib.Path, aside: pathlib.Path) -> pathlib.Path:
+    """Move the record file `path` to `aside` (compressed, kept: set-aside records are still results of their own
+    configuration or device) and its path sidecar beside it (`paths_file`); returns `aside`."""
+    move_aside(path, aside)
+    if sidecar.exists():
+        os.replace(sidecar, paths_file(aside))
+    return aside
 
 
 def device_slug(tag: str) -> str:

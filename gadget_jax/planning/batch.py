@@ -31,7 +31,7 @@ from gadget_jax.check.device import DEFAULT_RESOLUTION
 from gadget_jax.errors import ConfigurationError
 from gadget_jax.perception.voxels import VoxelSet
 from gadget_jax.planning import stages
-from gadget_jax.planning.plan import WARMUP_SCENE, WARMUP_VOXELS, GadgetModel, warmup_ends
+from gadget_jax.planning.plan import WARMUP_VOXELS, GadgetModel, warmup_ends, warmup_obstacles
 from gadget_jax.planning.query import prepare_query
 from gadget_jax.planning.recovery import RecoveryConfig
 from gadget_jax.planning.result import GadgetPlan
@@ -306,7 +306,7 @@ def _layout_scenes(capacities: tuple[tuple[int, int, int], ...]) -> list[Scene]:
 
     scenes = []
     for cap in map(tuple, capacities):
-        obstacles = [o for o in WARMUP_SCENE.obstacles if cap[OBSTACLE_TYPES.index(o.type)] > 0]
+        obstacles = list(warmup_obstacles(cap))
         for kind in ("box", "cylinder", "sphere"):
             k = OBSTACLE_TYPES.index(kind)
             while (arrays.device_capacity(Scene(tuple(obstacles)), capacities) != cap

@@ -289,7 +289,7 @@ def _warm_layouts(robot: Robot, model: GadgetModel, q0: np.ndarray, q1: np.ndarr
     enc = scene_voxels(WARMUP_SCENE, n_max=model.cfg.encoder.num_points)
     for cap in arrays.DEVICE_CAPACITIES:  # read at the call (bench.plan --compact-slots sets it)
         if tuple(cap) != arrays.device_capacity(WARMUP_SCENE):
-            fits = Scene(tuple(o for o in WARMUP_SCENE.obstacles if cap[OBSTACLE_TYPES.index(o.type)] > 0))
+            fits = Scene(warmup_obstacles(cap))
             plan(robot, fits, q0, q1, prepared=device_scene(robot, fits, enc, (), tuple(cap)), **kw)
 
 
@@ -299,6 +299,11 @@ WARMUP_VOXELS = ((-0.84, -0.84, 1.2), (-0.84, 0.0, 1.2))  # m: out of every arm'
 # cylinder is tilted and off the lattice so that its band test (`voxelize_kernels.cylinder_band_hits`) runs
 WARMUP_SCENE = Scene((Sphere(WARMUP_VOXELS[0], 0.03), Box(WARMUP_VOXELS[1], (1.0, 0.0, 0.0, 0.0), (0.03, 0.03, 0.03)),
                       Cylinder((-0.83, 0.83, 1.19), (0.9239, 0.3827, 0.0, 0.0), 0.045, 0.05)))
+
+
+def warmup_obstacles(capacity: tuple[int, int, int]) -> tuple:
+    """The obstacles of `WARMUP_SCENE` of the types a slot layout (spheres, boxes, cylinders) has slots for."""
+    return tuple(o for o in WARMUP_SCENE.obstacles if capacity[OBSTACLE_TYPES.index(o.type)] > 0)
 
 
 WARM_RECOVERY_VOXELS = 2048  # rows of `_warm_recovery`'s voxel set (its surface voxels at 1.5 cm: ~700)
