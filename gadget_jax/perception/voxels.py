@@ -89,6 +89,7 @@ class VoxelGrid:
 
     @property
     def origin(self) -> np.ndarray:
+        """The lower corner `lo` as a new (3,) float64 array."""
         return np.asarray(self.lo, np.float64)
 
     def centres(self, idx: np.ndarray) -> np.ndarray:
